@@ -8,8 +8,8 @@ layer ids are written with the public API (onnx_surgery.annotate).
 """
 from __future__ import annotations
 
-import os
 import sys
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -72,13 +72,14 @@ def export(module: nn.Module, example, path: Path, *, inputs=("obs",), outputs=(
            dynamo=False):
     module.eval()
     path = Path(path)
-    tmp = path.with_suffix(".tmp.onnx")
     dyn = {n: {0: "batch"} for n in list(inputs) + list(outputs)}
-    with torch.no_grad():
+    # in a folder of its own: the dynamo exporter writes `<name>.data` beside its output, which
+    # unlinking the exported file alone left behind in models/
+    with tempfile.TemporaryDirectory(prefix="export-") as folder, torch.no_grad():
+        tmp = Path(folder) / path.name
         torch.onnx.export(module, example, str(tmp), input_names=list(inputs), output_names=list(outputs),
                           dynamic_axes=None if dynamo else dyn, dynamo=dynamo, opset_version=17)
-    model = onnx_surgery.annotate(str(tmp), units=units or {}, layers=layers or {})
-    os.unlink(tmp)
+        model = onnx_surgery.annotate(str(tmp), units=units or {}, layers=layers or {})
     onnx_surgery.save(model, path)
     print(f"  {path.name}: {path.stat().st_size / 1024:.1f} KiB")
 

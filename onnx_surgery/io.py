@@ -3,11 +3,14 @@
 Loading never follows external data outside the model's own folder and checks
 every external tensor's offset and length against the file before reading it.
 Saving writes beside the destination and renames into place, so a crash leaves
-either no output or a complete one; it refuses to write over an input.
+either no output or a complete one; it refuses to write over an input. External data
+gets a file name of its own on every write (see _publish).
 """
 from __future__ import annotations
 
 import os
+import re
+import secrets
 import stat
 import tempfile
 from pathlib import Path
@@ -462,21 +465,69 @@ def _check_output_path(out: Path, inputs: list) -> None:
         raise SurgeryError(f"{out}: give a file name for the output")
     if out.exists() and out.is_dir():
         raise SurgeryError(f"{out}: is a directory; give a file name for the output")
-    data = folder / (out.name + ".data")   # where save() puts the tensors of a model over 2 GB
     for src in inputs:
         if src is None or isinstance(src, onnx.ModelProto):
             continue
         src = Path(src)
         if _same_file(out, src) or os.path.realpath(out) == os.path.realpath(src):
             raise SurgeryError(f"{out}: is one of the input models; choose another output path")
-        if _same_file(data, src):
-            raise SurgeryError(f"{out}: its external data file {data.name} would replace the input model {src}; choose another output path")
         for used in _EXTERNAL_FILES.get(_key(src), ()):
             if _same_file(out, used) or os.path.realpath(out) == str(used):
                 raise SurgeryError(f"{out}: is the external data of the input model {src}; choose another output path")
-            if _same_file(data, used):
-                raise SurgeryError(f"{out}: its external data file {data.name} would replace the external data of the input "
-                                   f"model {src}; choose another output path")
+
+
+# -- external data of an output ------------------------------------------------------------
+#
+# Each write gives its data file a name of its own, `<output>.<16 hex>.data`, and the model names
+# it. The data file is complete and renamed before the model is renamed over the old one, and the
+# data files of earlier writes (that name and the older `<output>.data`) are removed only after:
+# a kill at any moment leaves a model beside the data it names.
+
+def new_data_name(out: Path) -> str:
+    return f"{out.name}.{secrets.token_hex(8)}.data"
+
+
+def _earlier_data_files(out: Path, folder: Path, keep: str, inputs) -> list[Path]:
+    """Data files of earlier writes to `out`, never one an input reads."""
+    pattern = re.compile(re.escape(out.name) + r"(\.[0-9a-f]{16})?\.data")
+    protected = set()
+    for src in inputs:
+        if src is not None and not isinstance(src, onnx.ModelProto):
+            protected |= {str(p) for p in _EXTERNAL_FILES.get(_key(src), ())}
+            protected.add(os.path.realpath(src))
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return []
+    return [folder / n for n in names if n != keep and pattern.fullmatch(n)
+            and os.path.realpath(folder / n) not in protected and (folder / n).is_file()]
+
+
+def _fsync_folder(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:  # pragma: no cover - a system without folder fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover - some file systems refuse fsync on folders
+        pass
+    finally:
+        os.close(fd)
+
+
+def _publish(out: Path, folder: Path, tmp_model: str, tmp_data: str | None, data_name: str | None, inputs) -> None:
+    """Rename the written temp files into place: the data first, the model last, then drop older data files."""
+    if tmp_data:
+        os.replace(tmp_data, folder / data_name)
+        _fsync_folder(folder)
+    os.replace(tmp_model, out)
+    _fsync_folder(folder)
+    for stale in _earlier_data_files(out, folder, data_name if tmp_data else "", inputs):
+        try:
+            stale.unlink()
+        except OSError:  # pragma: no cover - left behind, harmless: nothing names it
+            pass
 
 
 def _fsync_write(fd: int, data: bytes) -> None:
@@ -489,22 +540,22 @@ def _fsync_write(fd: int, data: bytes) -> None:
 
 def save(model: onnx.ModelProto, path, *, inputs: list = (), data: dict | None = None, progress=None,
          external: bool | None = None) -> Path:
-    """Write atomically. Models over 2 GB put their tensors in `<name>.data` beside the output.
+    """Write atomically. Models over 2 GB put their tensors in `<name>.<16 hex>.data` beside the output.
 
     `data` maps initializer names to their values (arrays, or objects with nbytes and
     iter_chunks(limit)): those are written from there, tensor by tensor, whatever the model holds;
-    with it, external=True writes `<name>.data` whatever the size."""
+    with it, external=True writes external data whatever the size."""
     out = Path(path)
     check_output_path(out, list(inputs))
     folder = out.parent if str(out.parent) else Path(".")
     if data is not None:
-        return _save_streaming(model, out, folder, data, progress, external)
+        return _save_streaming(model, out, folder, data, progress, external, inputs)
     size = model.ByteSize()
     tmp_model = None
-    tmp_data = None
+    tmp_data = data_name = None
     try:
         if size > PROTOBUF_LIMIT - 2**20:
-            data_name = out.name + ".data"
+            data_name = new_data_name(out)
             fd, tmp_data = tempfile.mkstemp(prefix=".onnx-surgery-", suffix=".data.tmp", dir=folder)
             offset = 0
             with os.fdopen(fd, "wb") as fh:
@@ -527,11 +578,8 @@ def save(model: onnx.ModelProto, path, *, inputs: list = (), data: dict | None =
             _fsync_write(fd, model.SerializeToString())
         finally:
             os.close(fd)
-        if tmp_data:
-            os.replace(tmp_data, folder / (out.name + ".data"))
-            tmp_data = None
-        os.replace(tmp_model, out)
-        tmp_model = None
+        _publish(out, folder, tmp_model, tmp_data, data_name, inputs)
+        tmp_model = tmp_data = None
     finally:
         for leftover in (tmp_model, tmp_data):
             if leftover and os.path.exists(leftover):
@@ -839,9 +887,10 @@ class _Writeback:
             self.pending = 0
 
 
-def _save_streaming(model: onnx.ModelProto, out: Path, folder: Path, data: dict, progress, external=None) -> Path:
+def _save_streaming(model: onnx.ModelProto, out: Path, folder: Path, data: dict, progress, external=None,
+                    inputs=()) -> Path:
     """Write `model` with the values of the tensors in `data` taken from there, tensor by tensor.
-    Up to 2 GB in one file; above, in `<name>.data` beside it (4 KiB aligned)."""
+    Up to 2 GB in one file; above, in `<name>.<16 hex>.data` beside it (4 KiB aligned)."""
     graph = model.graph
     for t in graph.initializer:
         if t.name not in data and ext.uses_external_data(t):
@@ -858,7 +907,7 @@ def _save_streaming(model: onnx.ModelProto, out: Path, folder: Path, data: dict,
         headers.append(h)
         inline_total += h.ByteSize() + sizes.get(t.name, 0) + 16
     external = bool(external) or inline_total > PROTOBUF_LIMIT - 2**20
-    data_name = out.name + ".data"
+    data_name = new_data_name(out)
     total = sum(sizes.values())
     if progress is not None:
         progress.start("writing", total, len(data))
@@ -925,11 +974,8 @@ def _save_streaming(model: onnx.ModelProto, out: Path, folder: Path, data: dict,
                 if progress is not None:
                     progress.tensor_done(name)
             os.fsync(fh.fileno())
-        if tmp_data:
-            os.replace(tmp_data, folder / data_name)
-            tmp_data = None
-        os.replace(tmp_model, out)
-        tmp_model = None
+        _publish(out, folder, tmp_model, tmp_data, data_name, inputs)
+        tmp_model = tmp_data = None
     finally:
         if progress is not None:
             progress.finish()

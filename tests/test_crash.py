@@ -1,9 +1,13 @@
-"""Crash consistency: the command is killed with SIGKILL while it writes a large output, 20 times.
+"""Crash consistency: the command is killed with SIGKILL while it writes a large output, 20 times,
+for an inline output and for one with external data.
 
 Each time the destination must be absent, the complete new output (onnx.checker accepts it, and it is
-byte-identical to an uninterrupted run), or, where one was there before, the previous output untouched.
-Most kills land while the output is being written (after the temp file beside it appears); a few at
-any moment of the run. A killed run may leave its `.onnx-surgery-*.tmp` file: never a partial output.
+byte-identical to an uninterrupted run; with external data: the model and the data file it names hold
+the tensors of an uninterrupted run), or, where one was there before, the previous output untouched
+(with external data: the previous model beside the data it names). Most kills land while the output
+is being written (after the temp file beside it appears); a few at any moment of the run. A killed run
+may leave its `.onnx-surgery-*.tmp` files and, with external data, a data file nothing names: never a
+partial output, never a model beside the wrong data.
 """
 from __future__ import annotations
 
@@ -15,8 +19,11 @@ import sys
 import time
 from pathlib import Path
 
+import re
+
 import onnx
 import pytest
+from onnx import numpy_helper
 
 sys.path.insert(0, str(Path(__file__).parent / "hostile"))
 import make_corpus  # noqa: E402
@@ -67,11 +74,38 @@ def _temps(folder: Path) -> list[Path]:
     return [p for p in folder.iterdir() if p.name.startswith(".onnx-surgery-")]
 
 
-@pytest.fixture(scope="module")
-def big(tmp_path_factory):
-    d = tmp_path_factory.mktemp("crash")
+def _pair_digest(path: Path) -> str:
+    """The model (its data file's name left out: each write has its own) and the bytes of the data file it
+    names. Equal to an uninterrupted run's: the same model beside the same data; a missing file raises."""
+    model = onnx.load(str(path), load_external_data=False)
+    files = set()
+    for t in model.graph.initializer:
+        for e in t.external_data:
+            if e.key == "location":
+                files.add(e.value)
+                e.value = "-"
+    h = hashlib.sha256(model.SerializeToString())
+    for name in sorted(files):
+        h.update(_digest(path.parent / name).encode())
+    return h.hexdigest()
+
+
+def _save_external(model: onnx.ModelProto, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save_model(model, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
+                    location=path.name + ".data", size_threshold=1024)
+    return path
+
+
+@pytest.fixture(scope="module", params=["inline", "external"])
+def big(request, tmp_path_factory):
+    external = request.param == "external"
+    d = tmp_path_factory.mktemp(f"crash-{request.param}")
     old, new = make_corpus.big_pair(HIDDEN)
-    o, n = make_corpus.save(old, d / "old.onnx"), make_corpus.save(new, d / "new.onnx")
+    if external:   # a new model that keeps its weights outside gets an output that does too
+        o, n = _save_external(old, d / "o" / "old.onnx"), _save_external(new, d / "n" / "new.onnx")
+    else:
+        o, n = make_corpus.save(old, d / "old.onnx"), make_corpus.save(new, d / "new.onnx")
     del old, new
     ref = d / "reference.onnx"
     # uninterrupted runs: the output every completed kill-run must equal, and how long writing takes
@@ -92,14 +126,31 @@ def big(tmp_path_factory):
         totals.append(end - start)
         writes.append(end - (seen or start))
     onnx.checker.check_model(str(ref))
-    return {"dir": d, "old": o, "new": n, "digest": _digest(ref), "total": max(totals), "write": max(max(writes), 0.05),
-            "size": ref.stat().st_size}
+    data = [p for p in d.iterdir() if p.name.startswith("reference.onnx.") and p.name.endswith(".data")]
+    assert len(data) == external, data   # the second run replaced the first run's data file
+    return {"dir": d, "old": o, "new": n, "external": external, "size": sum(p.stat().st_size for p in [ref, *data]),
+            "digest": _pair_digest(ref) if external else _digest(ref), "total": max(totals), "write": max(max(writes), 0.05)}
+
+
+def _named_data(model_path: Path) -> set[str]:
+    m = onnx.load(str(model_path), load_external_data=False)
+    return {e.value for t in m.graph.initializer for e in t.external_data if e.key == "location"}
+
+
+def onnx_surgery_save(model: onnx.ModelProto, out: Path) -> None:
+    """Write `model` as the tool writes an output with external data."""
+    from onnx_surgery import io as sio
+    sio.save(model, out, data={t.name: numpy_helper.to_array(t) for t in model.graph.initializer}, external=True)
+    assert _named_data(out), "the previous output should keep its weights in a data file"
 
 
 def test_sigkill_while_writing_leaves_no_partial_output(big):
     rng = random.Random(int(os.environ.get("ONNX_SURGERY_CRASH_SEED", "6")))
     d = big["dir"]
-    previous = make_corpus.example_pair()[1]
+    external = big["external"]
+    digest = _pair_digest if external else _digest
+    # with external data, the previous output is one this tool wrote (a data file of its own name)
+    previous = make_corpus.mlp(2, 64, 2) if external else make_corpus.example_pair()[1]
     outcomes = {"absent": 0, "complete": 0, "previous": 0}
     mid_write = 0
     for i in range(KILLS):
@@ -108,8 +159,11 @@ def test_sigkill_while_writing_leaves_no_partial_output(big):
         out = run / "result.onnx"
         had_previous = i % 3 == 1
         if had_previous:   # an older output at the destination: it must survive whole or be replaced whole
-            make_corpus.save(previous, out)
-            prev_digest = _digest(out)
+            if external:
+                onnx_surgery_save(previous, out)
+            else:
+                make_corpus.save(previous, out)
+            prev_digest = digest(out)
         child = _Run([str(big["old"]), str(big["new"]), "-o", str(out), "--no-verify", "-q"], fresh=i < EXEC_RUNS)
         if i % 5 == 4:   # any moment of the run
             time.sleep(rng.uniform(0, big["total"] * 1.1))
@@ -123,25 +177,31 @@ def test_sigkill_while_writing_leaves_no_partial_output(big):
         child.wait()
         present = out.exists()
         if present:
-            digest = _digest(out)
-            if had_previous and digest == prev_digest:
+            found = digest(out)   # with external data: fails if the data the model names is missing or short
+            if had_previous and found == prev_digest:
                 outcomes["previous"] += 1
             else:
-                assert digest == big["digest"], f"kill {i}: the destination is neither absent nor the complete output"
+                assert found == big["digest"], f"kill {i}: the destination is neither absent nor the complete output"
                 onnx.checker.check_model(str(out))
                 outcomes["complete"] += 1
         else:
             assert not had_previous, f"kill {i}: the previous output was removed"
             outcomes["absent"] += 1
-        if writing and (not present or (had_previous and digest == prev_digest)):
+        if writing and (not present or (had_previous and found == prev_digest)):
             mid_write += 1
-        leftovers = [p for p in run.iterdir() if p != out]
-        assert all(p.name.startswith(".onnx-surgery-") and p.name.endswith(".tmp") for p in leftovers), leftovers
+        named = _named_data(out) if present else set()
+        leftovers = [p for p in run.iterdir() if p != out and p.name not in named]
+        orphan = re.compile(r"result\.onnx\.[0-9a-f]{16}\.data")   # renamed in, or not yet removed: nothing names it
+        assert all((p.name.startswith(".onnx-surgery-") and p.name.endswith(".tmp")) or (external and orphan.fullmatch(p.name))
+                   for p in leftovers), leftovers
         for p in leftovers:
             p.unlink()
         if present:
+            for name in named:
+                (run / name).unlink()
             out.unlink()
         run.rmdir()
-    print(f"{KILLS} kills survived: {outcomes}, {mid_write} of them mid-write; output {big['size'] / 1e6:.0f} MB, "
+    print(f"{KILLS} kills survived ({'external data' if external else 'inline'}): {outcomes}, 0 mismatched pairs, "
+          f"{mid_write} of them mid-write; output {big['size'] / 1e6:.0f} MB, "
           f"written in {big['write']:.2f} s of {big['total']:.2f} s")
     assert mid_write >= 2, f"too few kills landed while writing ({mid_write}); the test did not test much"

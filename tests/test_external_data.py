@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io as _io
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -85,10 +86,11 @@ def test_surgery_and_verification_with_external_data(pair, tmp_path):
     out_dir.mkdir()
     out = result.save(out_dir / "result.onnx")
     # the output's external data lands beside it, and nothing else is written
-    assert sorted(p.name for p in out_dir.iterdir()) == ["result.onnx", "result.onnx.data"]
+    names = sorted(p.name for p in out_dir.iterdir())
+    assert len(names) == 2 and names[0] == "result.onnx" and re.fullmatch(r"result\.onnx\.[0-9a-f]{16}\.data", names[1]), names
     raw = onnx.load(str(out), load_external_data=False)
     locations = {e.value for t in raw.graph.initializer for e in t.external_data if e.key == "location"}
-    assert locations == {"result.onnx.data"}
+    assert locations == {names[1]}
     onnx.checker.check_model(str(out))
     got, want = arrays(out), reference(old, new)
     assert got.keys() == want.keys()
@@ -182,13 +184,13 @@ def test_inline_input_written_as_external_above_the_limit(pair, tmp_path, monkey
     want = reference(inline_old, inline_new)
     out = tmp_path / "small.onnx"
     onnx_surgery.surgery(str(inline_old), str(inline_new), verify=False).save(out)
-    assert not Path(str(out) + ".data").exists()       # inline in, inline out
+    assert not list(tmp_path.glob("small.onnx*.data"))       # inline in, inline out
     for k, v in arrays(out).items():
         np.testing.assert_array_equal(v, want[k])
     monkeypatch.setattr(sio, "PROTOBUF_LIMIT", 2**20 + 10_000)
     big = tmp_path / "big.onnx"
     onnx_surgery.surgery(str(inline_old), str(inline_new), verify=False).save(big)
-    assert Path(str(big) + ".data").exists()
+    assert len(list(tmp_path.glob("big.onnx.*.data"))) == 1
     for k, v in arrays(big).items():
         np.testing.assert_array_equal(v, want[k])
 
@@ -256,3 +258,46 @@ def test_nan_in_a_slabbed_tensor_is_noted_when_written(tmp_path):
     assert any("'fc1.weight' holds 2 NaN or Inf" in n for n in r.report()["notes"]), r.report()["notes"]
     got = arrays(tmp_path / "out.onnx")["fc1.weight"]
     assert np.isnan(got[5, 7]) and np.isinf(got[60, 1])
+
+
+def test_each_write_names_its_own_data_file_and_drops_the_earlier_one(pair, tmp_path):
+    """Writing over an output with external data: the new data file gets a new name, the model names
+    it, and the earlier data file (also the older `<output>.data` naming) is gone only afterwards."""
+    old, new = pair
+    out = tmp_path / "w" / "result.onnx"
+    out.parent.mkdir()
+    (out.parent / "result.onnx.data").write_bytes(b"from an older version")
+    (out.parent / "other.onnx.0123456789abcdef.data").write_bytes(b"not ours")
+    result = onnx_surgery.surgery(str(old), str(new), verify=False)
+    seen = []
+    for _ in range(2):
+        result.save(out)
+        files = sorted(p.name for p in out.parent.iterdir() if p.name.startswith("result.onnx."))
+        assert len(files) == 1 and files[0] not in seen, files
+        seen.append(files[0])
+        raw = onnx.load(str(out), load_external_data=False)
+        assert {e.value for t in raw.graph.initializer for e in t.external_data if e.key == "location"} == {files[0]}
+        got, want = arrays(out), reference(old, new)
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    assert (out.parent / "other.onnx.0123456789abcdef.data").exists()
+    # an inline write over it removes the external data that nothing names any more
+    small = onnx_surgery.surgery(str(old), str(new), verify=False).model
+    onnx_surgery.save(small, out)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["other.onnx.0123456789abcdef.data", "result.onnx"]
+
+
+def test_an_inputs_data_file_with_the_outputs_name_is_kept(tmp_path):
+    """An input whose external data happens to be called `<output>.data`: the output is written beside
+    it under its own name and the input's file is left as it was."""
+    folder = tmp_path / "m"
+    folder.mkdir()
+    onnx.save_model(mlp([4, WIDTH, 3], 1), str(folder / "old.onnx"), save_as_external_data=True,
+                    all_tensors_to_one_file=True, location="result.onnx.data", size_threshold=0)
+    new = save_external(mlp([4, WIDTH + 4, 3], 2), tmp_path / "n" / "new.onnx")
+    before = (folder / "result.onnx.data").read_bytes()
+    result = onnx_surgery.surgery(str(folder / "old.onnx"), str(new), verify=False)
+    result.save(folder / "result.onnx")
+    assert (folder / "result.onnx.data").read_bytes() == before
+    onnx.checker.check_model(str(folder / "result.onnx"))
+    onnx_surgery.load(folder / "old.onnx")
