@@ -17,6 +17,7 @@ command's --report timings. Results go to benchmarks/RESULTS.md and benchmarks/s
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import os
 import platform
@@ -71,7 +72,8 @@ def settle() -> None:
 
 
 def remove_model(path: Path) -> None:
-    for p in (path, Path(str(path) + ".data")):
+    # the tool names an output's data file `<out>.<16 hex>.data`; onnx's own writer `<out>.data`
+    for p in (path, *path.parent.glob(glob.escape(path.name) + "*.data")):
         if p.exists():
             p.unlink()
 
