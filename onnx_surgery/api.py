@@ -114,11 +114,11 @@ def analyse_pair(old, new, *, rename: dict[str, str] | None = None, max_bytes: i
 
 
 def plan(old, new, *, init: str = "preserve", new_units: str = "keep", rename=None, max_bytes=None,
-         timings: dict | None = None) -> Plan:
+         timings: dict | None = None, noise: float = 0.0) -> Plan:
     timings = {} if timings is None else timings
     old_v, new_v = analyse_pair(old, new, rename=rename, max_bytes=max_bytes, timings=timings)
     start = time.perf_counter()
-    p = make_plan(old_v, new_v, init=init, new_units=new_units)
+    p = make_plan(old_v, new_v, init=init, new_units=new_units, noise=noise)
     # planning: reading layers, propagating unit ids through both graphs, pairing (not loading)
     timings["plan"] = time.perf_counter() - start + timings.get("analyse", 0.0)
     return p
@@ -164,18 +164,20 @@ def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
 
 def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify: bool = True, samples: int = 64,
             seed: int = 0, atol: float = 1e-5, rtol: float = 1e-5, rename: dict[str, str] | None = None,
-            strict: bool = False, max_bytes: int | None = None, progress: bool | None = None) -> Result:
+            strict: bool = False, max_bytes: int | None = None, progress: bool | None = None, noise: float = 0.0) -> Result:
     """Carry the old model's weights into the new model.
 
     old, new: paths or onnx.ModelProto (never modified). Returns a Result whose `model` is the new
     model with its initializers replaced. With strict=True a surgery expected to preserve the old
-    function that does not raises NotPreservedError (the command's exit code 3). progress: False
+    function that does not raises NotPreservedError (the command's exit code 3). init: preserve,
+    keep or clone (new hidden units copy old ones, the weights reading them are shared; `noise`
+    adds noise of that relative size to the copies). progress: False
     for silence, None for a progress bar on stderr when it is a terminal and the work takes a while.
 
     Models loaded from paths are memory-mapped, not parsed whole; the result is computed tensor
     by tensor as Result.save() writes it (see Result)."""
     timings: dict = {}
-    p = plan(old, new, init=init, new_units=new_units, rename=rename, max_bytes=max_bytes, timings=timings)
+    p = plan(old, new, init=init, new_units=new_units, rename=rename, max_bytes=max_bytes, timings=timings, noise=noise)
     start = time.perf_counter()
     out, data = _output_model(p.new)
     notes = apply_plan(p, out, data)

@@ -1,6 +1,8 @@
 """Applying a plan: numpy remaps with index arrays, and the init strategies."""
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 import onnx
 from onnx import helper, numpy_helper
@@ -184,9 +186,11 @@ class Applier:
                                    f"positions but the layer has {len(m)} units there")
             maps.append(m)
         key = None
+        lo = 0
         if rows is not None:
-            key = tuple(m.tobytes() for m in maps)
+            key = tuple(m.tobytes() for m in maps) + _share_key(lp, roles)
             ax = _slab_axis(out.shape)
+            lo = rows[0]
             maps[ax] = maps[ax][rows[0]:rows[1]]
             out = out[(slice(None),) * ax + (slice(rows[0], rows[1]),)]
         # the new values are read only where they are kept: positions that some axis does not map
@@ -211,15 +215,17 @@ class Applier:
         sel_old = [m[s] for m, s in zip(maps, sel_new)]
         if all(len(s) for s in sel_new):
             _block_copy(out, old, sel_new, sel_old)
+        if lp.share or (self.plan.noise and lp.cloned is not None):
+            _share_and_perturb(out, roles, lp, slot, self.plan.noise, None if rows is None else (ax, lo))
         if rows is not None:
             if slot.old_tensor and np.issubdtype(old.dtype, np.floating):
                 self._count_rows(slot.old_tensor, old, ax, maps[ax])
             return out, key, slot.old_tensor
-        return out.reshape(new.shape), tuple(m.tobytes() for m in maps), slot.old_tensor
+        return out.reshape(new.shape), tuple(m.tobytes() for m in maps) + _share_key(lp, roles), slot.old_tensor
 
     def _initialise(self, lp, slot, out, roles, maps) -> None:
         plan = self.plan
-        if plan.init == "preserve" and slot.name in WEIGHT_SLOTS:
+        if plan.init in ("preserve", "clone") and slot.name in WEIGHT_SLOTS:
             for axis, role in enumerate(roles):
                 if role in ("in", "self") or role.startswith("k"):
                     zeros_(out, axis, np.flatnonzero(maps[axis] < 0))
@@ -299,6 +305,45 @@ class Applier:
                 node.input.append("")
             node.input[pos] = name
         slot.new_tensor = name
+
+
+SHARED_SLOTS = {"in": WEIGHT_SLOTS, "self": WEIGHT_SLOTS, "out": ("scale", "bias")}
+
+
+def _share_key(lp: LayerPlan, roles) -> tuple:
+    return tuple(lp.share[r].tobytes() for r in roles if r in lp.share)
+
+
+def _share_and_perturb(out: np.ndarray, roles, lp: LayerPlan, slot: SlotPlan, noise: float, rows) -> None:
+    """--init clone: divide the weights that read cloned units by their number of copies, and with
+    `noise` add noise of that relative size to the copies' own weights. rows=(axis, first row) when
+    `out` holds only some rows along that axis (a slab)."""
+    for axis, role in enumerate(roles):
+        d = lp.share.get(role)
+        if d is None or slot.name not in SHARED_SLOTS[role]:
+            continue
+        if rows is not None and rows[0] == axis:
+            d = d[rows[1]:rows[1] + out.shape[axis]]
+        shape = [1] * out.ndim
+        shape[axis] = len(d)
+        out /= d.reshape(shape).astype(out.dtype)
+    if not noise or lp.cloned is None or not len(lp.cloned) or slot.name not in WEIGHT_SLOTS or "out" not in roles:
+        return
+    axis = roles.index("out")
+    h = len(lp.new.out_ids)
+    pos = np.concatenate([lp.cloned + g * h for g in range(slot.gates)])
+    lo = 0
+    if rows is not None and rows[0] == axis:
+        lo = rows[1]
+        pos = pos[(pos >= lo) & (pos < lo + out.shape[axis])] - lo
+    if not len(pos):
+        return
+    block = np.take(out, pos, axis=axis)
+    rng = np.random.default_rng([zlib.crc32(slot.new_tensor.encode()), lo])
+    scale = float(block.std()) or 1.0
+    index = [slice(None)] * out.ndim
+    index[axis] = pos
+    out[tuple(index)] = block + (noise * scale * rng.standard_normal(block.shape)).astype(out.dtype)
 
 
 def _same(a, b) -> bool:

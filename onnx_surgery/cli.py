@@ -55,9 +55,13 @@ def main_parser() -> argparse.ArgumentParser:
     p.add_argument("old", metavar="OLD", help="the trained model (.onnx)")
     p.add_argument("new", metavar="NEW", help="the changed, untrained model (.onnx)")
     p.add_argument("-o", "--output", metavar="OUT", help="where to write the result (default: NEW's stem + .surgery.onnx beside NEW)")
-    p.add_argument("--init", choices=["preserve", "keep"], default="preserve",
+    p.add_argument("--init", choices=["preserve", "keep", "clone"], default="preserve",
                    help="preserve (default): new inputs and new units start with zero influence, new layers as identity; "
-                        "keep: only copy, everything else keeps the new model's initialisation (the seed paper)")
+                        "keep: only copy, everything else keeps the new model's initialisation (the seed paper); "
+                        "clone: new hidden units copy old units and the weights that read them are shared between "
+                        "the copies (Net2WiderNet; exact through norms for an integer growth factor)")
+    p.add_argument("--noise", type=float, default=0.0, metavar="S",
+                   help="with --init clone: add noise of relative size S to the copies to break their symmetry")
     p.add_argument("--new-units", default="keep", metavar="keep|zero|mean|copy:ID",
                    help="new output units (an added action): keep their new initialisation (default), zero them, "
                         "the mean of the old units, or a copy of old unit ID")
@@ -133,7 +137,8 @@ def run_main(args) -> int:
     from .api import plan as make_plan, surgery
     rename = _pairs(args.rename, "--rename")
     if args.dry_run:
-        p = make_plan(args.old, args.new, init=args.init, new_units=args.new_units, rename=rename, max_bytes=args.max_bytes)
+        p = make_plan(args.old, args.new, init=args.init, new_units=args.new_units, rename=rename, max_bytes=args.max_bytes,
+                      noise=args.noise)
         if args.picture:
             _picture(p, args.picture, [args.old, args.new])
         if not args.quiet:
@@ -149,7 +154,8 @@ def run_main(args) -> int:
     try:
         result = surgery(args.old, args.new, init=args.init, new_units=args.new_units, verify=not args.no_verify,
                          samples=args.samples, seed=args.seed, atol=args.atol, rtol=args.rtol, rename=rename,
-                         strict=not args.force, max_bytes=args.max_bytes, progress=False if args.quiet else None)
+                         strict=not args.force, max_bytes=args.max_bytes, progress=False if args.quiet else None,
+                         noise=args.noise)
     except NotPreservedError as exc:
         if not args.quiet and exc.result is not None:
             print(result_text(exc.result))

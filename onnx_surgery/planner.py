@@ -7,10 +7,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .analyse import ModelView
+from .clone import mixer_reason, plan_clones
 from .errors import SurgeryError
 from .layers import Layer
 
-STRATEGIES = ("preserve", "keep")
+STRATEGIES = ("preserve", "keep", "clone")
 
 
 def id_map(new_ids: list[str], old_ids: list[str]) -> np.ndarray:
@@ -75,6 +76,8 @@ class LayerPlan:
     new_outputs: list[int] = field(default_factory=list)   # out positions that are new graph-output units
     exact_identity: bool = False
     copy: bool = True
+    share: dict[str, np.ndarray] = field(default_factory=dict)   # --init clone: role -> divisor per position
+    cloned: np.ndarray | None = None                              # --init clone: out positions that are copies
 
     def as_dict(self):
         d = {"id": self.id, "kind": self.kind, "status": self.status,
@@ -114,9 +117,10 @@ class Plan:
     notes: list[str]
     old: ModelView
     new: ModelView
+    noise: float = 0.0          # --init clone --noise: relative size of the noise on the copies
 
     def to_dict(self) -> dict:
-        return {"init": self.init, "new_units": self.new_units,
+        return {"init": self.init, "new_units": self.new_units, "noise": self.noise,
                 "layers": [lp.as_dict() for lp in self.layers],
                 "ports": [p.as_dict() for p in self.ports],
                 "expected_preserved": self.expected_preserved,
@@ -182,9 +186,11 @@ def _identity_is_exact(view: ModelView, layer: Layer) -> bool:
 
 
 def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_units: str = "keep",
-              port_map: dict[str, str] | None = None) -> Plan:
+              port_map: dict[str, str] | None = None, noise: float = 0.0) -> Plan:
     if init not in STRATEGIES:
-        raise SurgeryError(f"--init {init!r}: choose preserve or keep")
+        raise SurgeryError(f"--init {init!r}: choose preserve, keep or clone")
+    if not np.isfinite(noise) or noise < 0 or (noise and init != "clone"):
+        raise SurgeryError(f"--noise {noise!r}: a relative size of at least 0, for --init clone only")
     mode, copy_id = parse_new_units(new_units)
     if copy_id is not None and not any(p.units and copy_id in p.units for p in old.outputs.values()):
         raise SurgeryError(f"--new-units copy:{copy_id}: the old model has no output unit {copy_id!r}")
@@ -230,14 +236,20 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
     for p in old.inputs.values():
         if p.units:
             old_ids.update(p.uid(u) for u in p.units)
+    sources = plan_clones(old, new, plans, reasons, noise) if init == "clone" else None
     for where, raw in new.prop.mixers:
         ids = new.table.resolve(raw)
+        if sources is not None:
+            why = mixer_reason(where, ids, old_ids, sources, new.table)
+            if why:
+                reasons.append(why)
+            continue
         fresh = [u for u in ids if u not in old_ids]
         if fresh:
             reasons.append(f"{where} now also spans {len(fresh)} new unit(s), which changes the old units' values")
     notes += _streams(new, plans)
     expected = not reasons
-    return Plan(init, new_units, plans, ports, expected, list(dict.fromkeys(reasons)), notes, old, new)
+    return Plan(init, new_units, plans, ports, expected, list(dict.fromkeys(reasons)), notes, old, new, noise)
 
 
 def _partners(old: ModelView, new: ModelView) -> dict[str, Layer]:
