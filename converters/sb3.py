@@ -1,45 +1,87 @@
 """Stable-Baselines3 / sb3-contrib <-> annotated ONNX (through ``converters.torch``).
 
-Supported algorithms and the graph each one becomes:
+Algorithms (``SUPPORTED``) and the graph each one becomes.  Every graph reads
+the raw observation, SB3's preprocessing included (uint8 images / 255), so it
+is the policy's own function of what the environment returns:
 
-``DQN``
-    ``algo.q_net`` (features extractor + ``q_net`` Sequential): input ``obs``,
-    output ``q``.  Layer ids ``q_net.0``, ``q_net.2``, ...
-``PPO``, ``A2C`` (``MlpPolicy``, any ``ActorCriticPolicy`` with a non-dict
-observation space)
-    features extractor(s), ``mlp_extractor``, ``action_net`` and ``value_net``
-    as one graph: input ``obs``, outputs ``action_logits`` (``action_mean``
-    for Box action spaces) and ``value``.  Layer ids
-    ``mlp_extractor.policy_net.0``, ``mlp_extractor.value_net.0``,
-    ``action_net``, ``value_net``.  A Box policy's ``log_std`` is a free
-    parameter, not part of the graph: it is left as it is on load.
-``RecurrentPPO`` (sb3-contrib, ``MlpLstmPolicy``)
+``DQN``, ``QRDQN``
+    the Q network: input ``obs``, output ``q`` [B, actions] (QR-DQN:
+    ``quantiles`` [B, n_quantiles * actions], quantile k of action a in
+    column ``k * actions + a``, unit ids ``"<action>:q<k>"``).
+``PPO``, ``A2C``, ``MaskablePPO``
+    features extractor(s), ``mlp_extractor``, ``action_net`` and ``value_net``:
+    outputs ``action_logits`` (``action_mean`` for a Box action space; the
+    masks of MaskablePPO are applied outside the network) and ``value``.  A
+    Box policy's ``log_std`` is a free parameter, not part of the graph: it is
+    left as the new agent has it.
+``SAC``, ``TQC``
+    the actor and every critic: inputs ``obs`` and ``actions`` (what the
+    critics read beside the observation, so a new action dimension is a new
+    unit there too); outputs ``action_mean`` (before the tanh squashing),
+    ``action_log_std`` (clamped as SB3 does) and ``q0``, ``q1``, ... one per
+    critic ([B, 1]; TQC: [B, n_quantiles]).
+``TD3``, ``DDPG``
+    the same with the deterministic actor: outputs ``action`` (tanh, in
+    [-1, 1]) and ``q0``, ...
+``RecurrentPPO`` (``MlpLstmPolicy``, ``CnnLstmPolicy``, ``MultiInputLstmPolicy``)
     a single-step graph, the one ``model.predict`` runs per environment step:
-    inputs ``obs`` [B, obs], ``h_pi``, ``c_pi`` [n_lstm_layers, B, H],
-    ``h_vf``, ``c_vf`` (only with a separate critic LSTM, the default) and
+    inputs ``obs``, ``h_pi``, ``c_pi`` [n_lstm_layers, B, H], ``h_vf``,
+    ``c_vf`` (only with a separate critic LSTM, the default) and
     ``episode_start`` [B] (1.0 resets the states, as in SB3); outputs
     ``action_logits``/``action_mean``, ``value``, ``h_pi_out``, ``c_pi_out``
-    (and ``h_vf_out``, ``c_vf_out``).  Layer ids ``lstm_actor``,
-    ``lstm_critic`` (``lstm_actor.l0``, ... with n_lstm_layers > 1),
-    ``mlp_extractor.*``, ``action_net``, ``value_net`` (``critic`` when the
-    critic is a Linear layer).
+    (and ``h_vf_out``, ``c_vf_out``).
 
-Unit ids default from the gymnasium spaces: ``obs`` of a 1-D Box gets
-positional ids "0".."n-1"; the action output of Discrete(n) "0".."n-1", of a
-1-D Box positional.
+Policies: ``MlpPolicy``; ``CnnPolicy`` (NatureCNN; the input is the image
+SB3's VecTransposeImage makes channel-first, [B, C, H, W], its unit axis is the
+channel axis 1 and is declared in the metadata: more stacked frames or
+channels are new input units); ``MultiInputPolicy`` (CombinedExtractor): one
+graph input per Dict key, named ``obs.<key>``, so a new key is a new graph
+input (it starts with zero influence), a removed key is reported, and a key
+whose Box grows gains units.  Shared and separate features extractors both.
+
+Layer ids name each layer by its role, not by its position in an
+``nn.Sequential``: the k-th Linear of a hidden stack is ``<stack>.hidden<k>``,
+the last Linear of a network that ends in its output (``q_net``,
+``quantile_net``, the critics ``qf<i>``, TD3's ``mu``) is ``<stack>.out``, the
+k-th Conv2d ``<stack>.conv<k>``.  So ``net_arch=[8]`` to ``[8, 8]`` keeps
+``q_net.out`` the output layer and makes ``q_net.hidden1`` a new layer.  Ids:
+``q_net.hidden0``, ``q_net.out``, ``mlp_extractor.policy_net.hidden0``,
+``mlp_extractor.value_net.hidden0``, ``action_net``, ``value_net``,
+``actor.latent_pi.hidden0``, ``actor.mu`` (SAC) or ``actor.mu.out`` (TD3),
+``actor.log_std``, ``critic.qf0.hidden0``, ``critic.qf0.out``,
+``features_extractor.cnn.conv0`` .. ``conv2``,
+``features_extractor.linear.hidden0``,
+``features_extractor.extractors.<key>.cnn.conv0``, ``lstm_actor``,
+``lstm_critic``, ``critic`` (RecurrentPPO's Linear critic).  Separate
+extractors are ``pi_features_extractor.*`` / ``vf_features_extractor.*``
+(on-policy) or ``actor.features_extractor.*`` / ``critic.features_extractor.*``.
+
+Unit ids default from the gymnasium spaces: positional along the feature
+axis of every observation input (the channel axis of an image); the action
+output of Discrete(n) "0".."n-1", of a 1-D Box positional.  ``obs_units`` is a
+list (or, for a Dict space, ``{key: list}``); ``action_units`` a list.
 
 ``load_weights(algo, path)`` loads an ONNX file (a surgery result) into the
-policy; for DQN it then copies ``q_net`` into ``q_net_target``; and it
-recreates the policy optimiser (same class and hyper-parameters, fresh state:
-the old Adam moments belong to other weights).  When the surgery changed the
-spaces (CartPole 2 -> 4 observations), build a NEW algorithm on the new
-environment and load the result into it.
+policy, copies the networks into their targets (``q_net_target``,
+``quantile_net_target``, ``critic_target``, ``actor_target``) and recreates
+each optimiser with a fresh state (the old Adam moments belong to other
+weights).  When the surgery changed the spaces, build a NEW algorithm on the
+new environment and load the result into it.  ``remap_vecnormalize`` carries a
+saved ``VecNormalize``'s observation statistics through the same surgery.
+
+Anything else (another algorithm, a custom features extractor that does not
+export, Discrete observations) is a one-line ConversionError naming what is
+supported: export the policy's modules with ``converters.torch`` instead.
 """
 
 from __future__ import annotations
 
 import copy
-from typing import Any, Sequence
+import json
+import pickle
+import re
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import onnx
@@ -47,35 +89,143 @@ import torch
 from torch import nn
 
 from . import ConversionError
+from . import _common as C
 from . import torch as _ct
 
-__all__ = ["export", "load_weights", "SUPPORTED", "ConversionError"]
+__all__ = ["export", "load_weights", "remap_vecnormalize", "SUPPORTED", "POLICIES",
+           "ConversionError"]
 
-SUPPORTED = ("DQN", "PPO (MlpPolicy)", "A2C (MlpPolicy)", "RecurrentPPO (MlpLstmPolicy)")
+SUPPORTED = ("A2C", "PPO", "DQN", "SAC", "TD3", "DDPG", "QRDQN", "TQC", "MaskablePPO",
+             "RecurrentPPO")
+POLICIES = ("MlpPolicy", "CnnPolicy (NatureCNN)", "MultiInputPolicy (CombinedExtractor)",
+            "and their Lstm variants for RecurrentPPO")
+_HELP = (f"supported: {', '.join(SUPPORTED)} with {', '.join(POLICIES)}; for anything else "
+         f"export the policy's modules with converters.torch")
+
+# networks that end in their output layer: their last Linear is "<name>.out"
+_OUTPUT_STACKS = re.compile(r"(^|\.)(q_net|quantile_net|qf\d+|mu)$")
 
 
 # --------------------------------------------------------------------------
-# wrappers
+# observations: one graph input per array the policy reads
 # --------------------------------------------------------------------------
 
-class _ActorCritic(nn.Module):
+@dataclass
+class _ObsInput:
+    name: str          # graph input name
+    key: str | None    # Dict key, None for a plain Box
+    space: Any         # the (sub)space after SB3's wrappers
+    image: bool        # channel-first image: unit axis 1
+
+    @property
+    def axis(self) -> int:
+        return 1 if self.image else len(self.space.shape)
+
+
+def _obs_inputs(algo: Any) -> list[_ObsInput]:
+    import gymnasium as gym
+    from stable_baselines3.common.preprocessing import is_image_space
+
+    space = algo.observation_space
+    normalize = getattr(algo.policy, "normalize_images", True)
+
+    def one(name: str, key: str | None, sub: Any) -> _ObsInput:
+        if not isinstance(sub, gym.spaces.Box):
+            what = f"key {key!r} of the Dict space" if key else "the observation space"
+            raise ConversionError(
+                f"{type(algo).__name__}: {what} is {type(sub).__name__}, only Box observations "
+                f"are supported ({_HELP})")
+        image = len(sub.shape) == 3 and is_image_space(sub, check_channels=False,
+                                                       normalized_image=not normalize)
+        if len(sub.shape) != 1 and not image:
+            raise ConversionError(
+                f"{type(algo).__name__}: observation {name!r} has shape {list(sub.shape)}; "
+                f"supported are 1-D Boxes and channel-first images ({_HELP})")
+        return _ObsInput(name, key, sub, image)
+
+    if isinstance(space, gym.spaces.Dict):
+        return [one(f"obs.{k}", k, s) for k, s in space.spaces.items()]
+    return [one("obs", None, space)]
+
+
+def _example_obs(algo: Any, inputs: list[_ObsInput], batch: int = 2) -> tuple[torch.Tensor, ...]:
+    out = []
+    for i, inp in enumerate(inputs):
+        space = copy.deepcopy(inp.space)  # do not touch the algo's RNG
+        space.seed(i)
+        obs = np.stack([np.asarray(space.sample()) for _ in range(batch)])
+        out.append(torch.as_tensor(obs, device=algo.device))
+    return tuple(out)
+
+
+class _Net(nn.Module):
+    """Base of the wrappers: rebuilds SB3's observation (a tensor or a dict) from the graph inputs."""
+
+    def __init__(self, keys: Sequence[str | None]) -> None:
+        super().__init__()
+        self._keys = list(keys)
+
+    def _obs(self, tensors: Sequence[torch.Tensor]) -> Any:
+        if self._keys[0] is None:
+            return tensors[0]
+        return dict(zip(self._keys, tensors))
+
+    # named positional parameters, not *args: torch.export wants one dynamic shape per input
+    def forward(self, x0: torch.Tensor, x1: Any = None, x2: Any = None, x3: Any = None,
+                x4: Any = None, x5: Any = None, x6: Any = None, x7: Any = None, x8: Any = None,
+                x9: Any = None, x10: Any = None, x11: Any = None) -> Any:
+        args = [a for a in (x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11) if a is not None]
+        return self.step(*args)
+
+    def step(self, *args: torch.Tensor) -> Any:
+        raise NotImplementedError
+
+
+MAX_INPUTS = 12
+
+
+# --------------------------------------------------------------------------
+# wrappers: the algorithm's networks under their SB3 attribute names
+# --------------------------------------------------------------------------
+
+class _QNet(_Net):
+    """DQN's q_net / QR-DQN's quantile_net: obs -> Q-values (flat quantiles)."""
+
+    def __init__(self, net: Any, stack: str, keys: Sequence[str | None]) -> None:
+        super().__init__(keys)
+        self._net = [net]  # not a submodule: keeps the parameter names short
+        self.features_extractor = net.features_extractor
+        setattr(self, stack, getattr(net, stack))
+        self._stack = stack
+
+    def step(self, *obs: torch.Tensor) -> torch.Tensor:
+        net = self._net[0]
+        features = net.extract_features(self._obs(obs), net.features_extractor)
+        return getattr(self, self._stack)(features)
+
+
+def _set_extractors(wrapper: nn.Module, policy: Any) -> None:
+    if policy.share_features_extractor:
+        wrapper.features_extractor = policy.features_extractor
+    else:
+        wrapper.pi_features_extractor = policy.pi_features_extractor
+        wrapper.vf_features_extractor = policy.vf_features_extractor
+
+
+class _ActorCritic(_Net):
     """obs -> (action logits or mean, value), with the policy's module names."""
 
-    def __init__(self, policy: Any) -> None:
-        super().__init__()
-        self._policy = [policy]  # not a submodule: keeps the parameter names short
-        if policy.share_features_extractor:
-            self.features_extractor = policy.features_extractor
-        else:
-            self.pi_features_extractor = policy.pi_features_extractor
-            self.vf_features_extractor = policy.vf_features_extractor
+    def __init__(self, policy: Any, keys: Sequence[str | None]) -> None:
+        super().__init__(keys)
+        self._policy = [policy]
+        _set_extractors(self, policy)
         self.mlp_extractor = policy.mlp_extractor
         self.action_net = policy.action_net
         self.value_net = policy.value_net
 
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def step(self, *obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         policy = self._policy[0]
-        features = policy.extract_features(obs)
+        features = policy.extract_features(self._obs(obs))
         if policy.share_features_extractor:
             latent_pi, latent_vf = self.mlp_extractor(features)
         else:
@@ -85,17 +235,37 @@ class _ActorCritic(nn.Module):
         return self.action_net(latent_pi), self.value_net(latent_vf)
 
 
-class _RecurrentActorCritic(nn.Module):
+class _OffPolicyActorCritic(_Net):
+    """(obs, actions) -> actor outputs, then one output per critic."""
+
+    def __init__(self, policy: Any, keys: Sequence[str | None], squashed: bool,
+                 quantiles: bool) -> None:
+        super().__init__(keys)
+        self.actor = policy.actor
+        self.critic = policy.critic
+        self._squashed = squashed    # SAC/TQC: mean and log_std; TD3/DDPG: the action
+        self._quantiles = quantiles  # TQC: the critics' outputs are stacked
+
+    def step(self, *args: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        obs, actions = self._obs(args[:-1]), args[-1]
+        if self._squashed:
+            mean, log_std, _ = self.actor.get_action_dist_params(obs)
+            head: tuple[torch.Tensor, ...] = (mean, log_std)
+        else:
+            head = (self.actor(obs),)
+        q = self.critic(obs, actions)
+        if self._quantiles:
+            q = tuple(q[:, i] for i in range(q.shape[1]))
+        return (*head, *q)
+
+
+class _RecurrentActorCritic(_Net):
     """One environment step of a RecurrentActorCriticPolicy."""
 
-    def __init__(self, policy: Any) -> None:
-        super().__init__()
+    def __init__(self, policy: Any, keys: Sequence[str | None]) -> None:
+        super().__init__(keys)
         self._policy = [policy]
-        if policy.share_features_extractor:
-            self.features_extractor = policy.features_extractor
-        else:
-            self.pi_features_extractor = policy.pi_features_extractor
-            self.vf_features_extractor = policy.vf_features_extractor
+        _set_extractors(self, policy)
         self.lstm_actor = policy.lstm_actor
         self.lstm_critic = policy.lstm_critic  # None without a critic LSTM
         self.critic = policy.critic  # Linear when neither shared nor critic LSTM
@@ -103,19 +273,19 @@ class _RecurrentActorCritic(nn.Module):
         self.mlp_extractor = policy.mlp_extractor
         self.action_net = policy.action_net
         self.value_net = policy.value_net
+        self._n_obs = len(keys)
 
     @property
     def has_vf_states(self) -> bool:
         return self.lstm_critic is not None
 
-    def forward(self, obs: torch.Tensor, h_pi: torch.Tensor, c_pi: torch.Tensor,
-                h_vf: torch.Tensor, c_vf: torch.Tensor,
-                episode_start: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return self._step(obs, h_pi, c_pi, h_vf, c_vf, episode_start)
-
-    def _step(self, obs: torch.Tensor, h_pi: torch.Tensor, c_pi: torch.Tensor,
-              h_vf: torch.Tensor | None, c_vf: torch.Tensor | None,
-              episode_start: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def step(self, *args: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        n = self._n_obs
+        obs = self._obs(args[:n])
+        if self.has_vf_states:
+            h_pi, c_pi, h_vf, c_vf, episode_start = args[n:]
+        else:
+            (h_pi, c_pi, episode_start), h_vf, c_vf = args[n:], None, None
         policy = self._policy[0]
         features = policy.extract_features(obs)
         if policy.share_features_extractor:
@@ -142,51 +312,83 @@ class _RecurrentActorCritic(nn.Module):
                 *vf_states)
 
 
-class _RecurrentActorNoCriticStates(_RecurrentActorCritic):
-    """Same, for a critic without its own LSTM (no h_vf / c_vf)."""
+# --------------------------------------------------------------------------
+# which algorithm
+# --------------------------------------------------------------------------
 
-    def forward(self, obs: torch.Tensor, h_pi: torch.Tensor, c_pi: torch.Tensor,  # type: ignore[override]
-                episode_start: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return self._step(obs, h_pi, c_pi, None, None, episode_start)
+def _classes() -> dict[str, Any]:
+    import stable_baselines3 as sb3
+
+    found = {n: getattr(sb3, n) for n in ("A2C", "PPO", "DQN", "SAC", "TD3", "DDPG")}
+    try:
+        import sb3_contrib
+    except ImportError:  # pragma: no cover - sb3-contrib not installed
+        return found
+    for n in ("QRDQN", "TQC", "MaskablePPO", "RecurrentPPO"):
+        found[n] = getattr(sb3_contrib, n)
+    return found
+
+
+_KIND = {"RecurrentPPO": "recurrent", "DQN": "dqn", "QRDQN": "qrdqn", "PPO": "actor_critic",
+         "A2C": "actor_critic", "MaskablePPO": "actor_critic", "SAC": "sac", "TQC": "tqc",
+         "TD3": "td3", "DDPG": "td3"}
 
 
 def _kind(algo: Any) -> str:
-    from stable_baselines3 import A2C, DQN, PPO
-    from stable_baselines3.common.policies import ActorCriticPolicy
-
-    try:
-        from sb3_contrib import RecurrentPPO
-    except ImportError:  # pragma: no cover - sb3-contrib not installed
-        RecurrentPPO = None
-
-    supported = ", ".join(SUPPORTED)
-    name = type(algo).__name__
-    policy = getattr(algo, "policy", None)
-    if RecurrentPPO is not None and isinstance(algo, RecurrentPPO):
-        kind = "recurrent"
-    elif isinstance(algo, DQN):
-        kind = "dqn"
-    elif isinstance(algo, (PPO, A2C)) and isinstance(policy, ActorCriticPolicy):
-        kind = "actor_critic"
+    classes = _classes()
+    # the most derived class first (DDPG is a TD3, RecurrentPPO and MaskablePPO are not PPOs)
+    for name in ("RecurrentPPO", "MaskablePPO", "QRDQN", "TQC", "DDPG", "TD3", "SAC", "DQN",
+                 "PPO", "A2C"):
+        cls = classes.get(name)
+        if cls is not None and isinstance(algo, cls):
+            kind = _KIND[name]
+            break
     else:
-        raise ConversionError(f"unsupported algorithm {name}; supported: {supported}")
-    import gymnasium as gym
-
-    if isinstance(algo.observation_space, gym.spaces.Dict):
+        raise ConversionError(f"unsupported algorithm {type(algo).__name__}; {_HELP}")
+    policy = algo.policy
+    if kind in ("sac", "tqc") and getattr(policy.actor, "use_sde", False):
         raise ConversionError(
-            f"{name} with {type(policy).__name__} (dict observations) is not supported; "
-            f"supported: {supported}")
+            f"{type(algo).__name__} with use_sde=True is not supported (its exploration noise "
+            f"is no layer); {_HELP}")
     return kind
 
 
-def _module(algo: Any, kind: str) -> nn.Module:
+@dataclass
+class _Spec:
+    kind: str
+    module: nn.Module
+    obs: list[_ObsInput]
+    input_names: list[str] = field(default_factory=list)
+    output_names: list[str] = field(default_factory=list)
+
+
+def _spec(algo: Any, kind: str | None = None) -> _Spec:
+    kind = kind or _kind(algo)
+    obs = _obs_inputs(algo)
+    keys = [o.key for o in obs]
+    policy = algo.policy
+    obs_names = [o.name for o in obs]
     if kind == "dqn":
-        return algo.q_net
+        return _Spec(kind, _QNet(algo.q_net, "q_net", keys), obs, obs_names, ["q"])
+    if kind == "qrdqn":
+        return _Spec(kind, _QNet(algo.quantile_net, "quantile_net", keys), obs, obs_names,
+                     ["quantiles"])
+    action = _action_output(algo)
     if kind == "actor_critic":
-        return _ActorCritic(algo.policy)
-    if algo.policy.lstm_critic is not None:
-        return _RecurrentActorCritic(algo.policy)
-    return _RecurrentActorNoCriticStates(algo.policy)
+        return _Spec(kind, _ActorCritic(policy, keys), obs, obs_names, [action, "value"])
+    if kind in ("sac", "tqc", "td3"):
+        module = _OffPolicyActorCritic(policy, keys, squashed=kind != "td3",
+                                       quantiles=kind == "tqc")
+        head = ["action_mean", "action_log_std"] if kind != "td3" else ["action"]
+        critics = [f"q{i}" for i in range(len(policy.critic.q_networks))]
+        return _Spec(kind, module, obs, obs_names + ["actions"], head + critics)
+    module = _RecurrentActorCritic(policy, keys)
+    inputs = obs_names + ["h_pi", "c_pi"]
+    outputs = [action, "value", "h_pi_out", "c_pi_out"]
+    if module.has_vf_states:
+        inputs += ["h_vf", "c_vf"]
+        outputs += ["h_vf_out", "c_vf_out"]
+    return _Spec(kind, module, obs, inputs + ["episode_start"], outputs)
 
 
 def _action_output(algo: Any) -> str:
@@ -205,89 +407,286 @@ def _default_units(space: Any) -> list[str] | None:
     return None
 
 
-def _example_obs(algo: Any, batch: int = 2) -> torch.Tensor:
-    space = copy.deepcopy(algo.observation_space)  # do not touch the algo's RNG
-    space.seed(0)
-    obs = np.stack([np.asarray(space.sample()) for _ in range(batch)])
-    return torch.as_tensor(obs, device=algo.device)
+# --------------------------------------------------------------------------
+# role names
+# --------------------------------------------------------------------------
+
+def role_names(module: nn.Module) -> dict[str, str]:
+    """Module name -> role name for every Linear / Conv2d inside an nn.Sequential."""
+    roles: dict[str, str] = {}
+    for name, mod in module.named_modules():
+        if not isinstance(mod, nn.Sequential):
+            continue
+        prefix = f"{name}." if name else ""
+        children = list(mod.named_children())
+        linears = [n for n, c in children if isinstance(c, nn.Linear)]
+        ends_in_output = bool(_OUTPUT_STACKS.search(name))
+        convs = 0
+        for n, child in children:
+            if isinstance(child, nn.Linear):
+                k = linears.index(n)
+                last = ends_in_output and k == len(linears) - 1
+                roles[prefix + n] = prefix + ("out" if last else f"hidden{k}")
+            elif isinstance(child, nn.Conv2d):
+                roles[prefix + n] = f"{prefix}conv{convs}"
+                convs += 1
+    return roles
+
+
+def _role(layer: str, roles: Mapping[str, str]) -> str:
+    # the longest module name that is the layer id or its prefix ("lstm.l0" of "lstm")
+    best = max((m for m in roles if layer == m or layer.startswith(m + ".")), key=len,
+               default=None)
+    return layer if best is None else roles[best] + layer[len(best):]
+
+
+def _relabel(model: onnx.ModelProto, roles: Mapping[str, str]) -> None:
+    for node in model.graph.node:
+        lid = C.get_meta(node.metadata_props, C.LAYER_ID_KEY)
+        if lid is not None:
+            C.set_meta(node.metadata_props, C.LAYER_ID_KEY, _role(lid, roles))
+    doc = json.loads(C.get_meta(model.metadata_props, C.PARAM_MAP_KEY))
+    for entry in doc["params"]:
+        entry["layer"] = _role(entry["layer"], roles)
+    C.set_meta(model.metadata_props, C.PARAM_MAP_KEY, json.dumps(doc))
 
 
 # --------------------------------------------------------------------------
-# public API
+# export
 # --------------------------------------------------------------------------
+
+def _obs_unit_lists(spec: _Spec, obs_units: Any) -> dict[str, list[str]]:
+    if obs_units is None:
+        given: dict[Any, Any] = {}
+    elif spec.obs[0].key is None:
+        if isinstance(obs_units, Mapping):
+            raise ConversionError("obs_units is a mapping, but the observation space is not a Dict")
+        given = {None: obs_units}
+    else:
+        if not isinstance(obs_units, Mapping):
+            raise ConversionError("the observation space is a Dict: give obs_units as {key: [ids]}")
+        unknown = set(obs_units) - {o.key for o in spec.obs}
+        if unknown:
+            raise ConversionError(f"obs_units names {sorted(unknown)}, which are not keys of the "
+                                  f"observation space {[o.key for o in spec.obs]}")
+        given = dict(obs_units)
+    out: dict[str, list[str]] = {}
+    for inp in spec.obs:
+        width = int(inp.space.shape[0])  # channels (channel-first) or features
+        ids = given.get(inp.key)
+        if ids is None:
+            ids = [str(i) for i in range(width)]
+        ids = [str(u) for u in ids]
+        if len(ids) != width:
+            what = "channels" if inp.image else "features"
+            raise ConversionError(f"{len(ids)} unit ids given for {inp.name!r}, which has "
+                                  f"{width} {what}")
+        out[inp.name] = ids
+    return out
+
 
 def export(algo: Any, path: Any = None, *,
-           obs_units: Sequence[Any] | None = None,
+           obs_units: Sequence[Any] | Mapping[str, Sequence[Any]] | None = None,
            action_units: Sequence[Any] | None = None,
            dynamo: bool = True) -> onnx.ModelProto:
-    """Export an SB3 algorithm's network(s) to an annotated ONNX model."""
-    kind = _kind(algo)
-    module = _module(algo, kind)
-    obs = _example_obs(algo)
-    obs_units = list(obs_units) if obs_units is not None else _default_units(algo.observation_space)
-    action_units = list(action_units) if action_units is not None else \
-        _default_units(algo.action_space)
-    if kind == "dqn":
-        inputs: tuple = (obs,)
-        input_names = ["obs"]
-        output_names = ["q"]
-        batch_axes: dict[str, int] = {"obs": 0}
-    elif kind == "actor_critic":
-        inputs = (obs,)
-        input_names = ["obs"]
-        output_names = [_action_output(algo), "value"]
-        batch_axes = {"obs": 0}
-    else:
-        policy = algo.policy
-        layers, _, hidden = policy.lstm_hidden_state_shape
-        batch = obs.shape[0]
+    """Export an SB3 algorithm's network(s) to an annotated ONNX model (see the module doc)."""
+    spec = _spec(algo)
+    kind, module = spec.kind, spec.module
+    if len(spec.input_names) > MAX_INPUTS:
+        raise ConversionError(f"{type(algo).__name__}: {len(spec.input_names)} graph inputs, "
+                              f"more than the {MAX_INPUTS} this converter exports ({_HELP})")
+    obs = _example_obs(algo, spec.obs)
+    units = _obs_unit_lists(spec, obs_units)
+    actions = list(action_units) if action_units is not None else _default_units(algo.action_space)
+    batch = obs[0].shape[0]
+    inputs: tuple = obs
+    batch_axes: dict[str, int] = {o.name: 0 for o in spec.obs}
+    if kind in ("sac", "tqc", "td3"):
+        gen = torch.Generator().manual_seed(0)
+        width = int(np.prod(algo.action_space.shape))
+        inputs += (torch.rand(batch, width, generator=gen).to(algo.device) * 2 - 1,)
+        batch_axes["actions"] = 0
+    elif kind == "recurrent":
+        layers, _, hidden = algo.policy.lstm_hidden_state_shape
         gen = torch.Generator().manual_seed(0)
         state = lambda: torch.randn(layers, batch, hidden, generator=gen).to(algo.device)  # noqa: E731
-        input_names = ["obs", "h_pi", "c_pi"]
-        inputs = (obs, state(), state())
-        output_names = [_action_output(algo), "value", "h_pi_out", "c_pi_out"]
-        if module.has_vf_states:
-            input_names += ["h_vf", "c_vf"]
-            inputs += (state(), state())
-            output_names += ["h_vf_out", "c_vf_out"]
-        input_names.append("episode_start")
+        n_states = 4 if module.has_vf_states else 2
+        inputs += tuple(state() for _ in range(n_states))
         inputs += (torch.tensor([0.0, 1.0][:batch] + [0.0] * max(0, batch - 2),
                                 device=algo.device),)
-        batch_axes = {n: (0 if n in ("obs", "episode_start") else 1) for n in input_names}
-    units: dict[str, list[str]] = {}
-    if obs_units is not None:
-        units["obs"] = [str(u) for u in obs_units]
-    if action_units is not None:
-        units[output_names[0]] = [str(u) for u in action_units]
-    return _ct.export(module, inputs, path, units=units or None, input_names=input_names,
-                      output_names=output_names, dynamo=dynamo, dynamic_batch=batch_axes)
+        batch_axes.update({n: 1 for n in spec.input_names[len(spec.obs):-1]})
+        batch_axes["episode_start"] = 0
+    if actions is not None:
+        actions = [str(u) for u in actions]
+        if kind == "qrdqn":
+            n_q = int(algo.policy.n_quantiles)
+            units["quantiles"] = [f"{a}:q{k}" for k in range(n_q) for a in actions]
+        elif kind in ("sac", "tqc"):
+            units.update({"action_mean": actions, "action_log_std": actions, "actions": actions})
+        elif kind == "td3":
+            units.update({"action": actions, "actions": actions})
+        else:
+            units[spec.output_names[0]] = actions
+    try:
+        model = _ct.export(module, inputs, None, units=units, input_names=spec.input_names,
+                           output_names=spec.output_names, dynamo=dynamo,
+                           dynamic_batch=batch_axes)
+    except ConversionError as exc:
+        raise ConversionError(f"{type(algo).__name__} with {type(algo.policy).__name__}: {exc} "
+                              f"({_HELP})") from None
+    _relabel(model, role_names(module))
+    for inp in spec.obs:  # the unit axis, so that no inference behind the preprocessing is needed
+        C.set_meta(model.metadata_props, f"onnx_surgery.axis.{inp.name}", str(inp.axis))
+    if path is not None:
+        C.save_model(model, path)
+    return model
+
+
+# --------------------------------------------------------------------------
+# load back
+# --------------------------------------------------------------------------
+
+_TARGETS = {"dqn": (("q_net", "q_net_target"),),
+            "qrdqn": (("quantile_net", "quantile_net_target"),),
+            "sac": (("critic", "critic_target"),), "tqc": (("critic", "critic_target"),),
+            "td3": (("critic", "critic_target"), ("actor", "actor_target"))}
 
 
 def load_weights(algo: Any, path_or_model: Any, *, strict: bool = True,
                  reset_optimizer: bool = True) -> list[str]:
     """Load an ONNX file (e.g. a surgery result) into ``algo``'s policy.
 
-    All or nothing (see ``converters.torch.load_weights``).  DQN: q_net_target
-    becomes a copy of q_net.  The optimiser is recreated with a fresh state.
+    All or nothing (see ``converters.torch.load_weights``).  The target networks
+    become copies of the loaded ones; every optimiser is recreated with a fresh
+    state (``reset_optimizer=False`` keeps them as they are).
     """
     kind = _kind(algo)
-    module = _module(algo, kind)
-    loaded = _ct.load_weights(module, path_or_model, strict=strict)
-    if kind == "dqn":
-        algo.q_net_target.load_state_dict(algo.q_net.state_dict())
+    loaded = _load_into(algo, kind, path_or_model, strict=strict)
+    sync_targets(algo, kind)
     if reset_optimizer:
-        _reset_optimizer(algo.policy)
+        for holder in optimizer_holders(algo):
+            _reset_optimizer(holder)
     return loaded
 
 
-def _reset_optimizer(policy: Any) -> None:
-    opt = getattr(policy, "optimizer", None)
-    if opt is None:
-        return
+def _load_into(algo: Any, kind: str, path_or_model: Any, *, strict: bool) -> list[str]:
+    return _ct.load_weights(_spec(algo, kind).module, path_or_model, strict=strict)
+
+
+def sync_targets(algo: Any, kind: str | None = None) -> None:
+    """Copy the online networks into their target networks (as SB3 does at a hard update)."""
+    policy = algo.policy
+    for online, target in _TARGETS.get(kind or _kind(algo), ()):
+        getattr(policy, target).load_state_dict(getattr(policy, online).state_dict())
+
+
+def optimizer_holders(algo: Any) -> list[Any]:
+    """The modules whose ``optimizer`` attribute trains the exported networks."""
+    policy = algo.policy
+    holders = [m for m in (policy, getattr(policy, "actor", None), getattr(policy, "critic", None))
+               if m is not None and getattr(m, "optimizer", None) is not None]
+    return list({id(h): h for h in holders}.values())
+
+
+def _reset_optimizer(holder: Any) -> None:
+    opt = holder.optimizer
     groups = [dict(g) for g in opt.param_groups]
     for g in groups:
         g["params"] = list(g["params"])
     try:  # keep the constructor defaults too (SB3 passes e.g. eps=1e-5 for PPO)
-        policy.optimizer = type(opt)(groups, **opt.defaults)
+        holder.optimizer = type(opt)(groups, **opt.defaults)
     except TypeError:  # an optimiser whose defaults are not all constructor arguments
-        policy.optimizer = type(opt)(groups)
+        holder.optimizer = type(opt)(groups)
+
+
+# --------------------------------------------------------------------------
+# VecNormalize
+# --------------------------------------------------------------------------
+
+def _ports(result: Any) -> tuple[Any, Any]:
+    plan = getattr(result, "plan", result)
+    if not (hasattr(plan, "old") and hasattr(plan, "new") and hasattr(plan.new, "inputs")):
+        raise ConversionError(
+            f"expected the Result (or Plan) of onnx_surgery.surgery, got {type(result).__name__}")
+    return plan.old.inputs, plan.new.inputs
+
+
+def remap_vecnormalize(old: Any, result: Any, new_env: Any) -> Any:
+    """A VecNormalize around ``new_env`` holding ``old``'s observation statistics, remapped
+    by the unit ids of the surgery ``result`` (a path to a saved VecNormalize or the object).
+
+    Shared features keep their running mean and variance, new features (and new Dict keys)
+    start at mean 0 and variance 1, so that a zero input stays zero after normalisation,
+    removed ones are dropped.  The reward statistics and settings are kept as they are;
+    the observation count stays the old one (it weighs the old statistics when they update).
+    ``old`` is never modified.
+    """
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+    from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+
+    if isinstance(old, VecNormalize):
+        src = old
+    else:
+        try:
+            with open(old, "rb") as fh:
+                src = pickle.load(fh)  # what VecNormalize.load does, without its shape check
+        except (OSError, pickle.UnpicklingError, EOFError, TypeError) as exc:
+            raise ConversionError(f"cannot read a saved VecNormalize from {old!r}: {exc}") from None
+        if not isinstance(src, VecNormalize):
+            raise ConversionError(f"{old!r} holds a {type(src).__name__}, not a VecNormalize")
+    if not isinstance(new_env, VecEnv):
+        raise ConversionError(f"new_env must be a VecEnv (e.g. DummyVecEnv), got "
+                              f"{type(new_env).__name__}")
+    old_ports, new_ports = _ports(result)
+    out = VecNormalize(new_env, training=src.training, norm_obs=src.norm_obs,
+                       norm_reward=src.norm_reward, clip_obs=src.clip_obs,
+                       clip_reward=src.clip_reward, gamma=src.gamma, epsilon=src.epsilon,
+                       norm_obs_keys=_new_norm_keys(src, new_env))
+    out.ret_rms = copy.deepcopy(src.ret_rms)
+    if not src.norm_obs:
+        return out
+    old_stats = src.obs_rms if isinstance(src.obs_rms, dict) else {None: src.obs_rms}
+    new_stats = out.obs_rms if isinstance(out.obs_rms, dict) else {None: out.obs_rms}
+    for key, rms in new_stats.items():
+        name = "obs" if key is None else f"obs.{key}"
+        port = new_ports.get(name)
+        old_rms = old_stats.get(key)
+        fresh = RunningMeanStd(shape=rms.mean.shape)  # mean 0, var 1
+        if old_rms is None or port is None or port.canonical not in old_ports:
+            new_stats[key] = fresh
+            continue
+        old_port = old_ports[port.canonical]
+        axis = port.axis - 1  # the statistics have no batch axis
+        mean, var = fresh.mean.copy(), fresh.var.copy()
+        old_pos = {u: i for i, u in enumerate(old_port.units)}
+        for j, u in enumerate(port.units):
+            if u in old_pos:
+                i = old_pos[u]
+                _put(mean, axis, j, _take(old_rms.mean, old_port.axis - 1, i))
+                _put(var, axis, j, _take(old_rms.var, old_port.axis - 1, i))
+        fresh.mean, fresh.var, fresh.count = mean, var, old_rms.count
+        new_stats[key] = fresh
+    out.obs_rms = new_stats if isinstance(out.obs_rms, dict) else new_stats[None]
+    return out
+
+
+def _take(a: np.ndarray, axis: int, i: int) -> np.ndarray:
+    return np.take(a, i, axis=axis)
+
+
+def _put(a: np.ndarray, axis: int, j: int, value: np.ndarray) -> None:
+    index = [slice(None)] * a.ndim
+    index[axis] = j
+    a[tuple(index)] = value
+
+
+def _new_norm_keys(src: Any, new_env: Any) -> list[str] | None:
+    import gymnasium as gym
+
+    space = new_env.observation_space
+    if not isinstance(space, gym.spaces.Dict) or not src.norm_obs:
+        return None
+    old_keys = set(src.norm_obs_keys or [])
+    old_all = set(getattr(src.observation_space, "spaces", {}))
+    # keys normalised before stay so; a new key is normalised (with identity statistics)
+    return [k for k in space.spaces if k in old_keys or k not in old_all]

@@ -267,12 +267,10 @@ def _q_check(old_model, new_model, old_side, new_side, n: int = 256) -> dict:
 
 
 def _layer_ids(exp: RLExp, side) -> dict[str, str] | None:
-    """The Q network's output layer gets the id ``q_out`` in both models (the
-    converter's default ids are Sequential positions, q_net.0, q_net.2, ...,
-    which would pair the old output layer with an inserted hidden layer)."""
-    if exp.algo != "dqn":
-        return None
-    return {f"q_net.{2 * len(side.net_arch)}": "q_out"}
+    """No relabelling: converters.sb3 names the Q network's layers by role
+    (q_net.hidden0, q_net.hidden1, q_net.out), so an inserted hidden layer is
+    the new one, not the output."""
+    return None
 
 
 def run_rl(exp: RLExp, variant: str, seed: int, scale: float, tag: str) -> dict:

@@ -75,7 +75,23 @@ def _infer_input_axis(gi: GraphIndex, layers: list[Layer], name: str, rank: int)
                 frontier.append((node.output[0], [mapping[p] for p in perm]))
             elif node.op_type in PASS_AXIS and node.input[0] == tensor:
                 frontier.append((node.output[0], mapping))
+            elif _scales_by_constant(gi, node, tensor, len(mapping)):
+                frontier.append((node.output[0], mapping))
     return rank - 1 if rank else None
+
+
+SCALE_OPS = {"Div", "Mul", "Add", "Sub"}
+
+
+def _scales_by_constant(gi: GraphIndex, node, tensor: str, rank: int) -> bool:
+    """x / 255 and the like (SB3's image preprocessing): an elementwise op with a constant of no
+    higher rank keeps the axes of x."""
+    if node.op_type not in SCALE_OPS or len(node.input) != 2 or tensor not in node.input:
+        return False
+    other = node.input[1] if node.input[0] == tensor else node.input[0]
+    if other == tensor or other not in gi.constants:
+        return False
+    return len(gi.constants[other].dims) <= rank
 
 
 def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None = None,

@@ -1,4 +1,5 @@
-"""converters.sb3: DQN, PPO, A2C and RecurrentPPO policies to annotated ONNX and back."""
+"""converters.sb3: round trips of DQN, PPO, A2C and RecurrentPPO policies to annotated ONNX and back
+(the surgeries of every algorithm and policy family are in test_sb3_surgery.py)."""
 from __future__ import annotations
 
 import json
@@ -108,7 +109,7 @@ def test_dqn_round_trip(dynamo, tmp_path):
     path = tmp_path / "dqn.onnx"
     model = cs.export(algo, path, dynamo=dynamo)
     assert [i.name for i in model.graph.input] == ["obs"] and [o.name for o in model.graph.output] == ["q"]
-    assert layer_ids(model) == {"q_net.0", "q_net.2"}
+    assert layer_ids(model) == {"q_net.hidden0", "q_net.out"}  # role names
     m = meta(model)
     assert json.loads(m["onnx_surgery.units.obs"]) == ["0", "1", "2", "3"]
     assert json.loads(m["onnx_surgery.units.q"]) == ["0", "1"]
@@ -154,7 +155,7 @@ def test_ppo_round_trip(dynamo, tmp_path):
     algo = ppo(0)
     model = cs.export(algo, tmp_path / "ppo.onnx", dynamo=dynamo)
     assert [o.name for o in model.graph.output] == ["action_logits", "value"]
-    assert layer_ids(model) == {"mlp_extractor.policy_net.0", "mlp_extractor.value_net.0",
+    assert layer_ids(model) == {"mlp_extractor.policy_net.hidden0", "mlp_extractor.value_net.hidden0",
                                 "action_net", "value_net"}
     assert json.loads(meta(model)["onnx_surgery.units.action_logits"]) == ["0", "1"]
     obs = observations(algo)
@@ -219,8 +220,8 @@ def test_recurrent_ppo_round_trip(dynamo, tmp_path):
     assert [i.name for i in model.graph.input] == ["obs", "h_pi", "c_pi", "h_vf", "c_vf", "episode_start"]
     assert [o.name for o in model.graph.output] == ["action_logits", "value", "h_pi_out", "c_pi_out",
                                                     "h_vf_out", "c_vf_out"]
-    assert layer_ids(model) == {"lstm_actor", "lstm_critic", "mlp_extractor.policy_net.0",
-                                "mlp_extractor.value_net.0", "action_net", "value_net"}
+    assert layer_ids(model) == {"lstm_actor", "lstm_critic", "mlp_extractor.policy_net.hidden0",
+                                "mlp_extractor.value_net.hidden0", "action_net", "value_net"}
     assert {n.op_type for n in model.graph.node} >= {"LSTM", "Gemm"}
     rng = np.random.default_rng(0)
     obs = observations(algo, n=4)
@@ -252,12 +253,20 @@ def test_recurrent_ppo_without_critic_lstm():
 
 # --------------------------------------------------------------------------- bad input
 
+class HerReplayBufferFree:
+    """Not an SB3 algorithm at all."""
+    policy = None
+
+
 def test_unsupported_and_mismatched():
-    sac = SAC("MlpPolicy", gym.make("Pendulum-v1"), buffer_size=10, learning_starts=0)
-    with pytest.raises(ConversionError, match="unsupported algorithm SAC; supported: DQN, PPO"):
-        cs.export(sac)
-    with pytest.raises(ConversionError, match="SAC"):
-        cs.load_weights(sac, "whatever.onnx")
+    her = HerReplayBufferFree()
+    with pytest.raises(ConversionError, match=r"unsupported algorithm HerReplayBufferFree; supported: A2C, PPO, DQN, SAC.*converters\.torch"):
+        cs.export(her)
+    with pytest.raises(ConversionError, match="unsupported algorithm"):
+        cs.load_weights(her, "whatever.onnx")
+    sde = SAC("MlpPolicy", gym.make("Pendulum-v1"), buffer_size=10, use_sde=True)
+    with pytest.raises(ConversionError, match="use_sde=True is not supported"):
+        cs.export(sde)
 
     model = cs.export(dqn(0), dynamo=False)
     wider = DQN("MlpPolicy", gym.make("CartPole-v1"), policy_kwargs=dict(net_arch=[17]), buffer_size=10)
