@@ -13,17 +13,22 @@ import numpy as np
 from .errors import SurgeryError
 from .ids import MAX_UNITS, check_count
 from .graph import GraphIndex, attr
+from . import heads
 from .layers import Layer
+from .shapes import RuntimeShapes, need as need_shapes
 from .units import TU, UnitTable
 
 Rule = Callable[["Propagation", int, object, list], list]
 RULES: dict[str, Rule] = {}
+GRID_RULES: set[str] = set()   # rules that also follow units spread over several axes (heads)
 
 
-def rule(*op_types: str):
+def rule(*op_types: str, grid: bool = False):
     def register(fn: Rule) -> Rule:
         for op in op_types:
             RULES[op] = fn
+            if grid:
+                GRID_RULES.add(op)
         return fn
     return register
 
@@ -75,6 +80,13 @@ class Propagation:
                 self.layer_of[k] = layer
         self.mixers: list[tuple[str, list[str]]] = []   # (where, ids) of ops that mix all units of an axis
         self.notes: list[str] = []
+        self.head_dims: dict[str, int] = {}   # layer whose units an attention contracts -> head_dim
+        self.shapes = RuntimeShapes(gi)
+
+    def rename(self, names: dict[str, str] | None) -> None:
+        """Give units the names of their place in a head split (both models name them alike)."""
+        for old, new in (names or {}).items():
+            self.table.rename(old, new)
 
     def rank(self, name: str, fallback: int | None = None) -> int | None:
         s = self.gi.shape(name)
@@ -100,6 +112,10 @@ class Propagation:
                     raise SurgeryError(
                         f"{self.gi.where}: {self.gi.node_label(k)} ({node.op_type}) reads unit-carrying tensor {carried!r} "
                         "and onnx-surgery has no rule for this op; see README 'Supported ops'")
+                if node.op_type not in GRID_RULES and any(t is not None and t.grid for t in ins):
+                    raise SurgeryError(
+                        f"{self.gi.where}: {self.gi.node_label(k)} ({node.op_type}) reads attention heads (units spread "
+                        "over several axes) and onnx-surgery has no rule for this op on them")
                 outs = fn(self, k, node, ins)
             for name, tu in zip(node.output, outs):
                 if name:
@@ -126,6 +142,8 @@ class Propagation:
             if tu is None:
                 layer.in_ids = self.new_ids(f"{layer.id}.in", layer.attrs["in_size"])
             else:
+                if tu.grid:
+                    raise SurgeryError(f"{where} reads units spread over several axes (attention heads not merged back)")
                 if tu.axis != axis:
                     raise SurgeryError(f"{where} reads its input units on axis {axis}, but they are on axis {tu.axis} "
                                        "of its input; state the axis with onnx_surgery.axis.<input>")
@@ -167,19 +185,19 @@ UNARY = ("Relu", "LeakyRelu", "Tanh", "Sigmoid", "Elu", "Selu", "Celu", "Softplu
          "LRN", "IsNaN", "IsInf")
 
 
-@rule(*UNARY)
+@rule(*UNARY, grid=True)
 def _unary(p: Propagation, k, node, ins):
     data = ins[0]
     return [data] + [None] * (len(node.output) - 1) if data else [None] * len(node.output)
 
 
-@rule("Softmax", "LogSoftmax", "Hardmax")
+@rule("Softmax", "LogSoftmax", "Hardmax", grid=True)
 def _softmax(p: Propagation, k, node, ins):
     tu = ins[0]
     axis = int(attr(node, "axis", -1))
     if axis < 0:
         axis += tu.rank
-    if axis == tu.axis:
+    if axis in [g[0] for g in heads.grid_of(tu)]:   # over keys in attention: no units there
         p.mixers.append((f"{node.op_type} {p.gi.node_label(k)} over the unit axis", tu.ids))
     return [tu]
 
@@ -205,7 +223,7 @@ def _aligned(tu: TU, rank: int) -> int:
 
 
 @rule("Add", "Sub", "Mul", "Div", "Pow", "Max", "Min", "Mean", "Sum", "PRelu", "Where",
-      "Equal", "Less", "Greater", "LessOrEqual", "GreaterOrEqual", "And", "Or", "Xor", "BitShift", "Mod")
+      "Equal", "Less", "Greater", "LessOrEqual", "GreaterOrEqual", "And", "Or", "Xor", "BitShift", "Mod", grid=True)
 def _elementwise(p: Propagation, k, node, ins):
     where = f"{p.gi.where}: {p.gi.node_label(k)}"
     out_rank = p.rank(node.output[0])
@@ -213,6 +231,13 @@ def _elementwise(p: Propagation, k, node, ins):
     if out_rank is None:
         ranks = [p.rank(i) for i in node.input if i]
         out_rank = max([r for r in ranks if r is not None] + [t.rank for t in carried])
+    if any(t.grid for t in carried):   # heads: every operand that carries them carries the same layout
+        grids = [[(g[0] + out_rank - t.rank,) + tuple(g[1:]) for g in heads.grid_of(t)] for t in carried]
+        for t, g in zip(carried[1:], grids[1:]):
+            if [x[:3] for x in g] != [x[:3] for x in grids[0]]:
+                raise SurgeryError(f"{where}: its operands carry attention heads laid out differently")
+            p.table.unify(carried[0].ids, t.ids, where)
+        return [heads.make_tu(grids[0], carried[0].ids, out_rank)] + [None] * (len(node.output) - 1)
     first = carried[0]
     axis = _aligned(first, out_rank)
     ids = first.ids
@@ -232,11 +257,13 @@ def _elementwise(p: Propagation, k, node, ins):
     return [TU(axis, ids, out_rank)] + [None] * (len(node.output) - 1)
 
 
-@rule("Transpose")
+@rule("Transpose", grid=True)
 def _transpose(p: Propagation, k, node, ins):
     tu = ins[0]
-    perm = attr(node, "perm") or list(range(tu.rank))[::-1]
-    return [TU(list(perm).index(tu.axis), tu.ids, tu.rank)]
+    perm = list(attr(node, "perm") or list(range(tu.rank))[::-1])
+    if tu.grid:
+        return [heads.move_axes(tu, {a: perm.index(a) for a in range(tu.rank)}, tu.rank)]
+    return [TU(perm.index(tu.axis), tu.ids, tu.rank)]
 
 
 @rule("Concat")
@@ -272,18 +299,27 @@ def _int_list(p: Propagation, node, input_index: int, attr_name: str):
     return None if v is None else [int(x) for x in v]
 
 
-@rule("Split")
+@rule("Split", grid=True)
 def _split(p: Propagation, k, node, ins):
     tu = ins[0]
     axis = int(attr(node, "axis", 0)) % tu.rank
+    if tu.grid and axis not in [g[0] for g in tu.grid]:
+        return [tu] * len(node.output)
     if axis != tu.axis:
         return [tu] * len(node.output)
     sizes = _int_list(p, node, 1, "split")
-    n = len(tu.ids)
+    n = len(tu.ids) if not tu.grid else tu.grid[-1][1]
     if sizes is None:
         parts = len(node.output)
         step = -(-n // parts)
         sizes = [min(step, n - i * step) for i in range(parts)]
+    if tu.grid:
+        where = f"{p.gi.where}: {p.gi.node_label(k)}"
+        return [heads.pick(tu, axis, list(range(st, st + sz)), True, where)
+                for st, sz in zip(np.cumsum([0] + sizes[:-1]), sizes)]
+    if len(sizes) > 1 and len(set(sizes)) == 1:   # a packed projection cut in equal blocks (q, k, v)
+        rows = heads.split_names(p.table.resolve(tu.ids), [(axis, n, 1, True)], 0, [len(sizes), sizes[0]])
+        p.rename(rows)
     out, start = [], 0
     for s in sizes:
         out.append(TU(axis, tu.ids[start:start + s], tu.rank))
@@ -291,9 +327,11 @@ def _split(p: Propagation, k, node, ins):
     return out
 
 
-@rule("Slice")
+@rule("Slice", grid=True)
 def _slice(p: Propagation, k, node, ins):
     tu = ins[0]
+    if tu is None:
+        raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} slices by unit-carrying bounds")
     starts = _int_list(p, node, 1, "starts")
     ends = _int_list(p, node, 2, "ends")
     axes = _int_list(p, node, 3, "axes")
@@ -302,6 +340,13 @@ def _slice(p: Propagation, k, node, ins):
         raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} slices unit-carrying data by computed bounds")
     axes = [a % tu.rank for a in (axes if axes is not None else range(len(starts)))]
     steps = steps or [1] * len(starts)
+    if tu.grid:
+        for a, s, e, st in zip(axes, starts, ends, steps):
+            on = [g for g in tu.grid if g[0] == a]
+            if on and tu is not None:
+                tu = heads.pick(tu, a, list(range(*slice(s, e, st).indices(on[0][1]))), True,
+                                f"{p.gi.where}: {p.gi.node_label(k)}")
+        return [tu]
     ids = tu.ids
     for a, s, e, st in zip(axes, starts, ends, steps):
         if a == tu.axis:
@@ -310,7 +355,7 @@ def _slice(p: Propagation, k, node, ins):
     return [TU(tu.axis, ids, tu.rank)]
 
 
-@rule("Gather")
+@rule("Gather", grid=True)
 def _gather(p: Propagation, k, node, ins):
     tu = ins[0]
     if tu is None:
@@ -318,6 +363,15 @@ def _gather(p: Propagation, k, node, ins):
     axis = int(attr(node, "axis", 0)) % tu.rank
     idx = p.gi.const(node.input[1])
     idx_rank = len(p.gi.shape(node.input[1]) or ([] if idx is None else list(np.shape(idx))))
+    if tu.grid:
+        where = f"{p.gi.where}: {p.gi.node_label(k)}"
+        if axis in [g[0] for g in tu.grid]:
+            if idx is None or np.ndim(idx) > 1:
+                raise SurgeryError(f"{where} picks heads by computed or multi-dimensional indices")
+            n = next(g[1] for g in tu.grid if g[0] == axis)
+            return [heads.pick(tu, axis, [int(i) % n for i in np.ravel(idx)], np.ndim(idx) == 1, where)]
+        shift = {a: (a if a < axis else a - 1 + idx_rank) for a in range(tu.rank)}
+        return [heads.move_axes(tu, shift, tu.rank - 1 + idx_rank)]
     if axis == tu.axis:
         if idx is None:
             raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} picks units by computed indices")
@@ -329,11 +383,84 @@ def _gather(p: Propagation, k, node, ins):
     return [TU(new_axis, tu.ids, tu.rank - 1 + idx_rank)]
 
 
+@rule("MatMul", grid=True)
+def _matmul_activations(p: Propagation, k, node, ins):
+    """A times B, both computed (Q K^T, attention times V): the contracted axis pairs the units of
+    both operands and carries none after; the other axes keep theirs (the head axis survives)."""
+    where = f"{p.gi.where}: {p.gi.node_label(k)}"
+    ranks = [t.rank if t else p.rank(n) for t, n in zip(ins, node.input)]
+    if any(r is None or r < 2 for r in ranks):
+        raise SurgeryError(f"{where}: a MatMul of rank {ranks} with unit-carrying operands; only rank 2 or more is followed")
+    r = max(ranks)
+    sides = []
+    for j, (tu, rk) in enumerate(zip(ins, ranks)):
+        if tu is None:
+            sides.append(None)
+            continue
+        grid = heads.grid_of(tu)
+        c_axis = rk - 1 if j == 0 else rk - 2
+        kept = [(g[0] + r - rk,) + tuple(g[1:]) for g in grid if g[0] != c_axis]
+        con = [g for g in grid if g[0] == c_axis]
+        sides.append((tu, grid, kept, con, rk))
+    carrying = [s for s in sides if s is not None]
+    cons = [s for s in carrying if s[3]]
+    if len(cons) == 2:
+        (ta, _, _, ca, _), (tb, _, _, cb, _) = cons
+        if [g[1:3] for g in ca] != [g[1:3] for g in cb]:
+            raise SurgeryError(f"{where}: the contracted axis carries {[g[1] for g in ca]} units in one operand and "
+                               f"{[g[1] for g in cb]} in the other")
+        hd = int(np.prod([g[1] for g in ca]))
+        for tu in (ta, tb):
+            for b in {heads.base(u) for u in p.table.resolve(tu.ids)}:
+                p.head_dims[b] = hd
+    elif len(cons) == 1:
+        p.mixers.append((f"MatMul {p.gi.node_label(k)} sums over units with a computed operand", cons[0][0].ids))
+    # one attention head has no head axis: name its units as head 0 of a split (as a model with more heads does)
+    for j, s in enumerate(sides):
+        other = sides[1 - j]
+        if s is None or s[0].grid or (other is not None and other[2]):
+            continue
+        unit_axis = s[0].axis
+        if (j == 0 and unit_axis == s[4] - 1) or (j == 1 and unit_axis >= s[4] - 2):
+            p.rename(heads.split_names(p.table.resolve(s[0].ids), heads.grid_of(s[0]), 0, [1, len(s[0].ids)]))
+    # the kept digits: a batch axis both operands carry (heads) pairs position by position
+    out_digits, owners = [], []
+    for j, s in enumerate(sides):
+        if s is None:
+            continue
+        for g in s[2]:
+            same = next((i for i, d in enumerate(out_digits) if d[0] == g[0]), None)
+            if same is not None:
+                if out_digits[same][1:3] != g[1:3]:
+                    raise SurgeryError(f"{where}: its operands carry {out_digits[same][1]} and {g[1]} heads on axis {g[0]}")
+                owners[same].add(j)
+                continue
+            out_digits.append(g)
+            owners.append({j})
+    if not out_digits:
+        return [None]
+    for j, s in enumerate(sides):   # all kept digits are one operand's own, and it contracted none: its cells
+        if s is not None and not s[3] and all(j in o for o in owners) and len(s[2]) == len(s[1]):
+            return [heads.make_tu(s[2], s[0].ids, r)]
+    n = int(np.prod([d[1] for d in out_digits]))
+    return [heads.make_tu(out_digits, p.new_ids(f"{node.name or k}.heads", n), r)]
+
+
+@rule("LayerNormalization", grid=False)
+def _layernorm_no_weights(p: Propagation, k, node, ins):
+    """A LayerNormalization without trainable tensors (elementwise_affine=False)."""
+    tu = ins[0]
+    axis = int(attr(node, "axis", -1)) % tu.rank
+    if tu.axis >= axis:
+        p.mixers.append((f"LayerNormalization {p.gi.node_label(k)} over the unit axis", tu.ids))
+    return [tu] + [None] * (len(node.output) - 1)
+
+
 REDUCE = ("ReduceMean", "ReduceMax", "ReduceMin", "ReduceSum", "ReduceProd", "ReduceL1", "ReduceL2",
           "ReduceLogSum", "ReduceLogSumExp", "ReduceSumSquare")
 
 
-@rule(*REDUCE)
+@rule(*REDUCE, grid=True)
 def _reduce(p: Propagation, k, node, ins):
     tu = ins[0]
     axes = _int_list(p, node, 1, "axes")
@@ -343,6 +470,13 @@ def _reduce(p: Propagation, k, node, ins):
             raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} reduces over computed axes")
         axes = [] if attr(node, "noop_with_empty_axes", 0) else list(range(tu.rank))
     axes = sorted(a % tu.rank for a in axes)
+    if tu.grid:
+        grid = heads.grid_of(tu)
+        if any(g[0] in axes for g in grid):
+            p.mixers.append((f"{node.op_type} {p.gi.node_label(k)} over attention heads", tu.ids))
+            return [None]
+        shift = {a: (a if keep else a - sum(1 for x in axes if x < a)) for a in range(tu.rank)}
+        return [heads.move_axes(tu, shift, tu.rank if keep else tu.rank - len(axes))]
     if tu.axis in axes:
         p.mixers.append((f"{node.op_type} {p.gi.node_label(k)} over the unit axis", tu.ids))
         return [None]
@@ -351,15 +485,19 @@ def _reduce(p: Propagation, k, node, ins):
     return [TU(tu.axis - sum(1 for a in axes if a < tu.axis), tu.ids, tu.rank - len(axes))]
 
 
-@rule("ArgMax", "ArgMin", "Shape", "Size", "NonZero")
+@rule("ArgMax", "ArgMin", "Shape", "Size", "NonZero", grid=True)
 def _no_units(p: Propagation, k, node, ins):
     return [None] * len(node.output)
 
 
-@rule("Expand", "Tile")
+@rule("Expand", "Tile", grid=True)
 def _expand(p: Propagation, k, node, ins):
     tu = ins[0]
     rank = p.rank(node.output[0], tu.rank)
+    if tu.grid:
+        if node.op_type == "Tile":
+            raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} repeats attention heads")
+        return [heads.move_axes(tu, {a: a + rank - tu.rank for a in range(tu.rank)}, rank)]
     if node.op_type == "Tile":
         reps = p.gi.const(node.input[1])
         if reps is None or int(np.asarray(reps).ravel()[tu.axis]) != 1:
@@ -367,12 +505,18 @@ def _expand(p: Propagation, k, node, ins):
     return [TU(_aligned(tu, rank), tu.ids, rank)]
 
 
-@rule("Flatten", "Reshape", "Squeeze", "Unsqueeze")
+@rule("Flatten", "Reshape", "Squeeze", "Unsqueeze", grid=True)
 def _reshape(p: Propagation, k, node, ins):
     tu = ins[0]
     where = f"{p.gi.where}: {p.gi.node_label(k)}"
     in_shape = p.gi.shape(node.input[0])
     out_shape = p.gi.shape(node.output[0])
+    # (a symbolic batch in front is fine: the static rule below knows it)
+    static = in_shape is not None and out_shape is not None and all(isinstance(d, int) for d in in_shape[1:] + out_shape[1:])
+    if tu.grid or not static:   # heads, or dims shape inference left open: line them up on concrete shapes
+        moved = _reshape_concrete(p, node, tu, where, required=bool(tu.grid))
+        if moved is not None:
+            return [moved]
     if in_shape is not None and len(in_shape) != tu.rank:
         raise SurgeryError(f"{where}: its input is declared with shape {in_shape} but carries units on axis {tu.axis} of "
                            f"rank {tu.rank}; the model's shapes contradict each other")
@@ -406,6 +550,51 @@ def _reshape(p: Propagation, k, node, ins):
                        "the features after it have no partner and are initialised, not copied")
         return [TU(len(out_shape) - 1, p.new_ids(f"?{p.gi.where}:{node.name or k}", out_shape[-1]), len(out_shape))]
     return [moved]
+
+
+def _reshape_concrete(p: Propagation, node, tu: TU, where: str, required: bool) -> TU | None:
+    """The reshape followed on the shapes of two samples (see shapes.py); a unit axis cut in two
+    (a projection split into heads) gives a grid whose cells are renamed by their place in it."""
+    if required:
+        a, b = need_shapes(p.shapes, node.input[0], where), need_shapes(p.shapes, node.output[0], where)
+    else:
+        a, b = p.shapes.get(node.input[0]), p.shapes.get(node.output[0])
+        if a is None or b is None:
+            return None
+    results = []
+    for in_s, out_s in zip(a, b):
+        if len(in_s) != tu.rank:
+            raise SurgeryError(f"{where}: its input has shape {in_s} but carries units of rank {tu.rank}")
+        if not tu.grid:
+            if in_s[tu.axis] != len(tu.ids):
+                raise SurgeryError(f"{where}: its input has {in_s[tu.axis]} positions on axis {tu.axis}, which carries "
+                                   f"{len(tu.ids)} units")
+            moved = reshape_units(tu, in_s, out_s)
+            if moved is not None:
+                results.append(("plain", moved.axis, tuple(moved.ids), moved.rank))
+                continue
+        try:
+            grid, pieces = heads.reshape_grid(tu, in_s, out_s)
+        except SurgeryError as exc:
+            raise SurgeryError(f"{where}: {exc}") from None
+        results.append(("grid", tuple(g[:3] for g in grid), tuple(map(tuple, pieces)), tuple(g[3] for g in grid)))
+    first, second = results
+    if first[:3] != second[:3]:
+        if not required:
+            return None
+        raise SurgeryError(f"{where}: where its units go depends on the batch size ({list(a[0])} -> {list(b[0])}); "
+                           "onnx-surgery cannot follow it")
+    if first[0] == "plain":
+        return TU(first[1], list(first[2]), first[3])
+    ids = p.table.resolve(tu.ids)
+    old_grid = heads.grid_of(tu)
+    for g, cut in enumerate(first[2]):
+        names = heads.split_names(ids, old_grid, g, list(cut))
+        if names:
+            p.rename(names)
+            ids = [names.get(u, u) for u in ids]
+    grid = [dig + (w1 and w2,) for dig, w1, w2 in zip(first[1], first[3], second[3])]
+    return heads.make_tu(grid, ids, len(b[0]))
 
 
 def _fallback_out_shape(p: Propagation, node, tu: TU, in_shape):

@@ -13,6 +13,10 @@ class TU:
     axis: int
     ids: list[str]
     rank: int
+    # units spread over several axes (attention heads): ((axis, n, inner), ...) outer first; `ids` are
+    # the cells in C order over these; `inner` is the size of the axis's static factor inside the
+    # units (a head axis merged into `batch*heads` has one outside); None: units fill `axis` alone
+    grid: tuple | None = None
 
 
 class UnitTable:
@@ -65,6 +69,18 @@ class UnitTable:
         if bad:
             raise SurgeryError(f"{where}: operands carry different declared unit ids ({_short(a)} vs {_short(b)}); "
                                "position k of both must be the same unit")
+
+    def rename(self, uid: str, new: str) -> bool:
+        """Make `new` the name of uid's class (a unit renamed by where it sits in a head split);
+        False when the class is declared or `new` already names another class."""
+        root = self.find(uid)
+        if root == new:
+            return True
+        if root in self.fixed or new in self.parent:
+            return False
+        self.add(new)
+        self.parent[root] = new
+        return True
 
     def resolve(self, ids: list[str]) -> list[str]:
         return [self.find(u) for u in ids]
