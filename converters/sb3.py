@@ -553,13 +553,18 @@ _TARGETS = {"dqn": (("q_net", "q_net_target"),),
 
 
 def load_weights(algo: Any, path_or_model: Any, *, strict: bool = True,
-                 reset_optimizer: bool = True) -> list[str]:
+                 reset_optimizer: bool = True, continue_from: Any = None, **carry: Any) -> Any:
     """Load an ONNX file (e.g. a surgery result) into ``algo``'s policy.
 
     All or nothing (see ``converters.torch.load_weights``).  The target networks
     become copies of the loaded ones; every optimiser is recreated with a fresh
     state (``reset_optimizer=False`` keeps them as they are).
+    ``continue_from=old_algo`` (with the surgery's Result): also carry the old
+    agent's training state, see ``converters.sb3_continue``; returns what was carried.
     """
+    if continue_from is not None:
+        from .sb3_continue import load_continuing
+        return load_continuing(algo, path_or_model, continue_from, strict=strict, **carry)
     kind = _kind(algo)
     loaded = _load_into(algo, kind, path_or_model, strict=strict)
     sync_targets(algo, kind)

@@ -52,14 +52,15 @@ def run_all(names: list[str], seeds: list[int] | None, scale: float, jobs: int, 
     """Run every missing (experiment, variant, seed); a variant that starts
     from the old model waits for that seed's old run.  ``seeds`` None: each
     experiment's default.  Returns all results."""
-    from .definitions import EXPERIMENTS, needs_old
+    from .definitions import EXPERIMENTS, continue_config, needs_old
 
     tag = scale_tag(scale)
     todo, done = [], []
     for name in names:
         exp = EXPERIMENTS[name]
+        extra = [v for v in (variants or []) if v not in exp.variants]
         for seed in (seeds if seeds is not None else range(exp.default_seeds)):
-            for v in exp.variants:
+            for v in list(exp.variants) + extra:
                 if variants and v not in variants and not (v == "old"):
                     continue
                 r = None if force else cached(name, v, seed, tag)
@@ -71,13 +72,17 @@ def run_all(names: list[str], seeds: list[int] | None, scale: float, jobs: int, 
     # JSON, not the models) is run again when a variant still needs it.
     from .common import model_dir
 
+    retrain: set = set()
     for name, v, seed in list(todo):
         if needs_old(v) and (name, "old", seed) not in todo:
             d = model_dir(name, seed, tag)
-            if not ((d / "old.pt").exists() or (d / "old_policy.pt").exists()):
+            # the continue variants need the old agent's replay buffer too
+            buffer_missing = continue_config(v) is not None and not (d / "old_buffer.pkl").exists()
+            if buffer_missing or not ((d / "old.pt").exists() or (d / "old_policy.pt").exists()):
                 done = [r for r in done if not (r["experiment"] == name and r["variant"] == "old"
                                                 and r["seed"] == seed)]
                 todo.append((name, "old", seed))
+                retrain.add((name, "old", seed))   # its JSON is cached: the worker must not skip it
     n_total = len(todo)
     if n_total == 0:
         log(f"all {len(done)} runs cached")
@@ -130,7 +135,7 @@ def run_all(names: list[str], seeds: list[int] | None, scale: float, jobs: int, 
                 continue
             ready.sort(key=prio)
             t = ready.pop(0)
-            report(_worker(*t, scale, tag, force))
+            report(_worker(*t, scale, tag, force or t in retrain))
             ready += release()
         return done
 
@@ -140,7 +145,7 @@ def run_all(names: list[str], seeds: list[int] | None, scale: float, jobs: int, 
             ready.sort(key=prio)
             while ready and len(pending) < jobs:
                 t = ready.pop(0)
-                pending[ex.submit(_worker, *t, scale, tag, force)] = t
+                pending[ex.submit(_worker, *t, scale, tag, force or t in retrain)] = t
             if not pending:
                 break
             fin, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
@@ -181,6 +186,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=None,
                     help=f"number of seeds, 0..N-1 (default {DEFAULT_SEEDS}; 2 for the two "
                          f"experiments beyond the paper's, lunar_actions and cartpole_lstm)")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="seeds FIRST..FIRST+N-1 (the confirmation seeds: --first-seed 10 --seeds 20)")
+    ap.add_argument("--variant", action="append", metavar="NAME",
+                    help="run only these variants (and the old runs they need); repeatable or "
+                         "comma-separated; also the continue variants recipe, cand_*")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
                     help="parallel worker processes (default: min(2, cores))")
     ap.add_argument("--budget-scale", type=float, default=1.0,
@@ -204,7 +214,9 @@ def main(argv=None) -> int:
     if unknown:
         ap.error(f"unknown experiment(s) {unknown}; choose from {list(EXPERIMENTS)}")
     scale = SMOKE_SCALE if a.smoke else a.budget_scale
-    seeds = list(range(a.seeds)) if a.seeds is not None else ([0] if a.smoke else None)
+    seeds = list(range(a.first_seed, a.first_seed + a.seeds)) if a.seeds is not None else \
+        ([a.first_seed] if a.smoke else None)
+    variants = [x.strip() for item in a.variant or [] for x in item.split(",") if x.strip()] or None
     if not a.report_only:
         from .surgery_step import available
 
@@ -213,7 +225,7 @@ def main(argv=None) -> int:
             print(f"warning: surgery API not available ({why}); transfer/keep runs will fail "
                   f"and be retried on the next invocation", file=sys.stderr)
         t0 = time.time()
-        results = run_all(names, seeds, scale, a.jobs, force=a.force)
+        results = run_all(names, seeds, scale, a.jobs, force=a.force, variants=variants)
         print(f"done in {time.time() - t0:.0f}s")
         errors = [r for r in results if r.get("status") != "ok"]
         if errors:

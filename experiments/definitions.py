@@ -30,8 +30,36 @@ VARIANT_LABEL = {
 NEW_SEED_OFFSET = 1000
 
 
+# Continuing from the old agent (converters.sb3.load_weights(..., continue_from=old)): the surgery's
+# init (and lever), and which parts of the old agent's training state are carried.  The cand_* are the
+# candidates tried on the tuning seeds 0-9; `recipe` is the one chosen, the continue path's default
+# (converters.sb3_continue.RECIPE_SURGERY / RECIPE), run on the confirmation seeds 10-29.
+_NO_RESTART = dict(exploration=True, replay_buffer=True, optimizer=False, counters=False)
+CONTINUE_VARIANTS = {
+    "cand_preserve": dict(init="preserve", perturb=None, carry=_NO_RESTART),
+    "cand_keep": dict(init="keep", perturb=None, carry=_NO_RESTART),
+    "cand_small": dict(init="preserve", perturb="small:0.1", carry=_NO_RESTART),
+    "cand_shrink": dict(init="preserve", perturb="shrink:0.8:0.2", carry=_NO_RESTART),
+    "cand_keep_opt": dict(init="keep", perturb=None, carry=dict(_NO_RESTART, optimizer=True)),
+}
+
+
+def continue_config(variant: str) -> dict | None:
+    if variant == "recipe":
+        from converters.sb3_continue import RECIPE, RECIPE_SURGERY
+
+        return dict(RECIPE_SURGERY, carry=dict(RECIPE))
+    return CONTINUE_VARIANTS.get(variant)
+
+
+VARIANT_LABEL.update({v: f"continue: {c['init']}{' + ' + c['perturb'] if c['perturb'] else ''}"
+                      f"{' + optimiser' if c['carry'].get('optimizer') else ''}, no restart, old buffer"
+                      for v, c in CONTINUE_VARIANTS.items()})
+VARIANT_LABEL["recipe"] = "recipe (continue path's default)"
+
+
 def needs_old(variant: str) -> bool:
-    return variant in ("transfer", "keep", "naive")
+    return variant in ("transfer", "keep", "naive") or continue_config(variant) is not None
 
 
 # ---------------------------------------------------------------- supervised
@@ -293,6 +321,8 @@ def run_rl(exp: RLExp, variant: str, seed: int, scale: float, tag: str) -> dict:
     if variant == "old":
         res = rl.train(model, exp.env_id, side, steps, eval_freq, n_eval)
         model.save(mdir / "old_sb3.zip")
+        if hasattr(model, "replay_buffer"):  # the continue variants carry it
+            model.save_replay_buffer(mdir / "old_buffer.pkl")
         torch.save(model.policy.state_dict(), mdir / "old_policy.pt")
         try:
             surgery_step.export_sb3(model, mdir / "old.onnx", side.obs_units(exp.env_id),
@@ -300,7 +330,22 @@ def run_rl(exp: RLExp, variant: str, seed: int, scale: float, tag: str) -> dict:
         except Exception as e:  # exported again by the first transfer run
             extra["export_error"] = repr(e)
         return dict(res, **extra)
-    if needs_old(variant):
+    cont = continue_config(variant)
+    if cont is not None:
+        if exp.algo != "dqn":
+            raise ValueError(f"{variant}: the continue variants are for DQN experiments")
+        old = surgery_step.load_old_dqn(mdir, rl.make_env(exp.env_id, exp.old))
+        for p in ("old.onnx",):
+            if not (mdir / p).exists():
+                raise FileNotFoundError(f"{mdir / p}: run the old variant first")
+        new_path = mdir / f"new_{variant}.onnx"
+        surgery_step.export_sb3(model, new_path, side.obs_units(exp.env_id),
+                                side.action_units(exp.env_id), _layer_ids(exp, side))
+        extra["surgery"], extra["carried"] = surgery_step.continue_from(
+            mdir / "old.onnx", new_path, cont, model, old, new_units=exp.new_units)
+        extra["check"] = _q_check(old, model, exp.old, exp.new)
+        extra["old_final_eval"] = rl.greedy_eval(old, exp.env_id, exp.old, n_eval)
+    elif needs_old(variant):
         old = _build(exp, exp.old, hp, seed)
         old.policy.load_state_dict(torch.load(mdir / "old_policy.pt"))
         if variant == "naive":

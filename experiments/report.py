@@ -11,10 +11,12 @@ import numpy as np
 from .common import HERE, fmt_ci, mean_ci, read_json, results_root
 
 COLORS = {"old": "tab:red", "transfer": "tab:green", "scratch": "tab:blue",
-          "keep": "tab:orange", "naive": "tab:purple"}
+          "keep": "tab:orange", "naive": "tab:purple", "recipe": "black",
+          "cand_preserve": "tab:olive", "cand_keep": "tab:brown", "cand_small": "tab:pink",
+          "cand_shrink": "tab:cyan", "cand_keep_opt": "tab:gray"}
 
 
-def load_runs(name: str, tag: str) -> dict[str, list[dict]]:
+def load_runs(name: str, tag: str, variants=None) -> dict[str, list[dict]]:
     root = results_root() / "runs" / f"{name}{tag}"
     out: dict[str, list[dict]] = {}
     if not root.exists():
@@ -29,8 +31,10 @@ def load_runs(name: str, tag: str) -> dict[str, list[dict]]:
             except Exception:
                 continue
             runs.append(r)
-        if runs:
+        if runs and (variants is None or variants == "all" or vdir.name in variants):
             out[vdir.name] = runs
+    if variants == "all":
+        return out
     # Only seeds that every variant has reached (an interrupted run leaves
     # some seeds with only part of their variants; comparisons need all).
     if out:
@@ -423,10 +427,17 @@ def write_report(scale: float = 1.0, argv_for_report=None) -> Path:
     cpu_seconds, cpu_runs, n_runs = 0.0, 0, 0
     index = ["## Summary", "", "| experiment | seeds | transfer against scratch |", "|---|---|---|"]
     body = []
+    study_index, study_body = [], []
     for name, exp in EXPERIMENTS.items():
-        runs = load_runs(name, tag)
+        runs = load_runs(name, tag, variants=list(exp.variants))
         if not runs:
             continue
+        from .study import study_section
+
+        st = study_section(exp, load_runs(name, tag, variants="all"), root, tag)
+        if st is not None:
+            study_index.append(st[0])
+            study_body += st[1]
         for rs in runs.values():
             total_seconds += sum(r.get("seconds", 0.0) for r in rs)
             n_runs += len(rs)
@@ -455,7 +466,12 @@ def write_report(scale: float = 1.0, argv_for_report=None) -> Path:
                      f"{' --seeds ' + str(len(seeds)) if len(seeds) != exp.default_seeds else ''}"
                      f"{' --budget-scale ' + format(scale, 'g') if tag else ''}`.", "",
                  "Hyper-parameters: `" + json.dumps(exp.hparams(), default=str) + "`", "", img, ""]
-    md += index + [""] + body
+    md += index + [""]
+    if study_index:
+        from .study import study_intro
+
+        md += study_intro() + study_index + [""] + study_body
+    md += body
     search_md = root / "dqn_search.md"
     md += ["## DQN hyper-parameters: how they were chosen", ""]
     from .definitions import DQN_CARTPOLE

@@ -102,3 +102,29 @@ def load_sb3(algo, path) -> None:
     from converters import sb3
 
     sb3.load_weights(algo, str(path))
+
+
+def load_old_dqn(mdir: Path, env):
+    """The old DQN agent as its training left it: weights, optimiser, exploration rate, replay buffer."""
+    from stable_baselines3 import DQN
+
+    old = DQN.load(mdir / "old_sb3.zip", env=env, device="cpu")
+    old.load_replay_buffer(mdir / "old_buffer.pkl")
+    return old
+
+
+def continue_from(old_path, new_path, cfg: dict, new_algo, old_algo, new_units: str = "keep"):
+    """Surgery with ``cfg``'s init and lever, then ``load_weights(new_algo, result,
+    continue_from=old_algo, **cfg["carry"])``.  Returns (surgery summary, what was carried)."""
+    import onnx_surgery
+    from converters import sb3
+
+    res = onnx_surgery.surgery(str(old_path), str(new_path), init=cfg["init"], new_units=new_units,
+                               perturb=cfg.get("perturb"))
+    ver = res.verification
+    out = {"init": cfg["init"], "new_units": new_units, "perturb": res.perturbation,
+           "max_abs_diff": ver.max_abs_diff, "preserved": ver.preserved,
+           "expected_preserve": ver.expected_preserved, "plan": str(res.plan)}
+    carried = sb3.load_weights(new_algo, res, continue_from=old_algo, **cfg["carry"])
+    carried.pop("loaded", None)
+    return out, carried

@@ -11,6 +11,7 @@ _EXPORTS = {
     "surgery": "api", "plan": "api", "verify_models": "api", "inspect": "api",
     "annotate": "api", "Result": "api", "load": "io", "save": "io", "covered_ops": "propagate",
     "Plan": "planner", "Verification": "verify", "SurgeryError": "errors", "NotPreservedError": "errors",
+    "remap_state": "remap",
 }
 __all__ = sorted(_EXPORTS) + ["__version__"]
 

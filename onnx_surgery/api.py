@@ -35,6 +35,7 @@ class Result:
     data: dict | None = None
     timings: dict = field(default_factory=dict)   # seconds: load, plan, apply, verify, save
     progress: bool | None = None     # None: a progress bar when stderr is a terminal and it takes a while
+    perturbation: dict | None = None  # what an init lever (onnx_surgery.perturb) changed after the plan
 
     @property
     def model(self) -> onnx.ModelProto:
@@ -70,7 +71,14 @@ class Result:
         d["notes"] = list(dict.fromkeys(d["notes"] + self.notes))
         d["verification"] = self.verification.as_dict() if self.verification else None
         d["timings"] = {k: round(v, 4) for k, v in self.timings.items()}
+        d["perturbation"] = self.perturbation
         return d
+
+    def remap_like(self, new_tensor: str, old_array):
+        """An array shaped like the old initializer feeding `new_tensor` (an optimiser moment, say),
+        moved by the plan into `new_tensor`'s shape; new positions zero (onnx_surgery.remap)."""
+        from .remap import remap_like
+        return remap_like(self.plan, new_tensor, old_array)
 
     def __str__(self) -> str:
         from .report import result_text
@@ -164,7 +172,8 @@ def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
 
 def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify: bool = True, samples: int = 64,
             seed: int = 0, atol: float = 1e-5, rtol: float = 1e-5, rename: dict[str, str] | None = None,
-            strict: bool = False, max_bytes: int | None = None, progress: bool | None = None, noise: float = 0.0) -> Result:
+            strict: bool = False, max_bytes: int | None = None, progress: bool | None = None, noise: float = 0.0,
+            perturb=None) -> Result:
     """Carry the old model's weights into the new model.
 
     old, new: paths or onnx.ModelProto (never modified). Returns a Result whose `model` is the new
@@ -175,7 +184,14 @@ def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify
     for silence, None for a progress bar on stderr when it is a terminal and the work takes a while.
 
     Models loaded from paths are memory-mapped, not parsed whole; the result is computed tensor
-    by tensor as Result.save() writes it (see Result)."""
+    by tensor as Result.save() writes it (see Result).
+
+    perturb: an init lever on top of the plan (onnx_surgery.perturb): "small:TOL" (the zeroed columns of new
+    inputs and units get random values moving the outputs by at most TOL) or "shrink:L:S" (shrink and perturb)."""
+    from . import perturb as _perturb
+    lever = _perturb.parse(perturb)   # a bad spec fails before any work
+    if lever is not None and lever["mode"] == "small":   # the stated tolerance is what "preserved" means then
+        atol = max(atol, lever["tolerance"])
     timings: dict = {}
     p = plan(old, new, init=init, new_units=new_units, rename=rename, max_bytes=max_bytes, timings=timings, noise=noise)
     start = time.perf_counter()
@@ -183,6 +199,10 @@ def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify
     notes = apply_plan(p, out, data)
     timings["apply"] = time.perf_counter() - start
     result = Result(out, p, None, notes, inputs=(old, new), data=data, timings=timings, progress=progress)
+    if perturb is not None:
+        start = time.perf_counter()
+        _perturb.apply(result, perturb, samples=samples, seed=seed)
+        timings["perturb"] = time.perf_counter() - start
     if verify:
         start = time.perf_counter()
         result.verification = _verify(p.old, p.new, out, samples=samples, seed=seed, atol=atol, rtol=rtol,

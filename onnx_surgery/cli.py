@@ -65,6 +65,10 @@ def main_parser() -> argparse.ArgumentParser:
     p.add_argument("--new-units", default="keep", metavar="keep|zero|mean|copy:ID",
                    help="new output units (an added action): keep their new initialisation (default), zero them, "
                         "the mean of the old units, or a copy of old unit ID")
+    p.add_argument("--perturb", default=None, metavar="small:TOL|shrink:L:S",
+                   help="an init lever for the training that follows: small:TOL gives the zeroed columns of new inputs "
+                        "and units random values moving the outputs by at most TOL; shrink:L:S makes every weight "
+                        "L x its value + S x the new model's own (shrink and perturb, not preserving)")
     p.add_argument("--report", metavar="REPORT.json", help="write the plan and verification as JSON")
     p.add_argument("--picture", metavar="PLAN.png", help="draw each layer's weights coloured by origin: copied, zero, new (needs matplotlib)")
     p.add_argument("--dry-run", action="store_true", help="print the plan; write nothing")
@@ -155,7 +159,7 @@ def run_main(args) -> int:
         result = surgery(args.old, args.new, init=args.init, new_units=args.new_units, verify=not args.no_verify,
                          samples=args.samples, seed=args.seed, atol=args.atol, rtol=args.rtol, rename=rename,
                          strict=not args.force, max_bytes=args.max_bytes, progress=False if args.quiet else None,
-                         noise=args.noise)
+                         noise=args.noise, perturb=args.perturb)
     except NotPreservedError as exc:
         if not args.quiet and exc.result is not None:
             print(result_text(exc.result))

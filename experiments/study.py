@@ -1,0 +1,186 @@
+"""The continue-to-train study (issue 14): candidates on the tuning seeds, the chosen recipe against
+scratch and the paper's keep on confirmation seeds the choice never saw; tables and plots."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .common import fmt_ci, mean_ci
+
+TUNING_SEEDS = list(range(10))
+CONFIRM_SEEDS = list(range(10, 30))
+METRICS = [("mean_all", "greedy, area under the curve"), ("mean_last20", "greedy, last 20%"),
+           ("train_mean_all", "training episodes, area"), ("train_mean_last20", "training episodes, last 20%")]
+COMPARED = ("recipe", "scratch", "keep")
+# How the recipe is chosen on the tuning seeds: the candidate with the largest mean, over the tuning
+# experiments that ran, of its difference to scratch in greedy area plus training-episode area.
+RULE = ("the candidate with the largest mean (over the tuning experiments that ran) of "
+        "(greedy area - scratch's) + (training-episode area - scratch's), seeds 0-9")
+
+
+def study_intro() -> list[str]:
+    from converters.sb3_continue import RECIPE, RECIPE_SURGERY
+
+    carried = ", ".join(k for k, v in RECIPE.items() if v) or "nothing"
+    not_carried = ", ".join(k for k, v in RECIPE.items() if not v) or "nothing"
+    return [
+        "## Continuing to train: the recipe (issue 14)", "",
+        "Candidates for how to continue after the surgery (`cand_*`, all DQN, through "
+        "`converters.sb3.load_weights(new, result, continue_from=old, ...)`) ran on the tuning seeds "
+        f"{TUNING_SEEDS[0]}-{TUNING_SEEDS[-1]}; the recipe was chosen by one rule: {RULE}. The recipe "
+        f"then ran, with scratch and the paper's keep, on the confirmation seeds {CONFIRM_SEEDS[0]}-"
+        f"{CONFIRM_SEEDS[-1]}, which the choice never saw.", "",
+        f"The recipe (the continue path's default, `converters/sb3_continue.py`): surgery "
+        f"`{RECIPE_SURGERY}`; carried from the old agent: {carried}; not carried: {not_carried}.", "",
+        "Area under the curve = the mean return over all evaluation points (greedy) or all training "
+        "episodes; last 20% = the same over the last 20% of steps. Differences are paired by seed "
+        "(same new-model initialisation), mean ± 95% t interval. Only seeds where every compared "
+        "variant finished are used; the seed lists say which.", "",
+        "| experiment | tuning seeds run | confirmation seeds run | recipe - scratch, greedy area | "
+        "recipe - scratch, training area |", "|---|---|---|---|---|",
+    ]
+
+
+def _ok(rs):
+    return [r for r in rs if r.get("status") == "ok"]
+
+
+def _by_seed(runs, v, seeds, threshold):
+    from .report import rl_metrics
+
+    return {r["seed"]: rl_metrics(r, threshold) for r in _ok(runs.get(v, [])) if r["seed"] in seeds}
+
+
+def _seeds_txt(seeds) -> str:
+    seeds = sorted(seeds)
+    if not seeds:
+        return "none"
+    if seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{seeds[0]}-{seeds[-1]} ({len(seeds)})"
+    return f"{', '.join(map(str, seeds))} ({len(seeds)})"
+
+
+def _ci(vals, d=1):
+    m, h, _ = mean_ci(vals)
+    return fmt_ci(m, h, d)
+
+
+def candidates(runs) -> list[str]:
+    return sorted(v for v in runs if v.startswith("cand_"))
+
+
+def tuning_scores(exp, runs) -> dict[str, tuple[float, int]]:
+    """Candidate -> (score of the rule on this experiment, seeds)."""
+    sc = _by_seed(runs, "scratch", TUNING_SEEDS, exp.threshold)
+    out = {}
+    for v in candidates(runs):
+        m = _by_seed(runs, v, TUNING_SEEDS, exp.threshold)
+        seeds = sorted(set(m) & set(sc))
+        if seeds:
+            out[v] = (float(np.mean([m[s]["mean_all"] - sc[s]["mean_all"] + m[s]["train_mean_all"]
+                                     - sc[s]["train_mean_all"] for s in seeds])), len(seeds))
+    return out
+
+
+def study_section(exp, runs: dict, root, tag: str):
+    """(index line, body lines) for one experiment, or None when it has no study runs."""
+    from .definitions import VARIANT_LABEL, continue_config
+
+    if exp.family != "rl" or not (candidates(runs) or "recipe" in runs):
+        return None
+    body = [f"### {exp.name}: continuing to train", ""]
+    # tuning
+    cands = candidates(runs)
+    tvars = cands + [v for v in ("transfer", "keep", "scratch") if v in runs]
+    tm = {v: _by_seed(runs, v, TUNING_SEEDS, exp.threshold) for v in tvars}
+    tseeds = sorted(set.intersection(*[set(m) for m in tm.values()])) if tm else []
+    scores = tuning_scores(exp, {v: [r for r in runs[v] if r["seed"] in tseeds] for v in tvars})
+    if cands and tseeds:
+        body += [f"Tuning seeds {_seeds_txt(tseeds)} (every candidate, transfer, keep and scratch):", "",
+                 "| variant | " + " | ".join(t for _, t in METRICS) + " | rule score |",
+                 "|---|" + "---|" * (len(METRICS) + 1)]
+        for v in tvars:
+            vals = [[tm[v][s][k] for s in tseeds] for k, _ in METRICS]
+            score = f"{scores[v][0]:+.1f}" if v in scores else ""
+            body.append(f"| {VARIANT_LABEL.get(v, v)} (`{v}`) | " + " | ".join(_ci(x) for x in vals)
+                        + f" | {score} |")
+        body.append("")
+    # confirmation
+    cm = {v: _by_seed(runs, v, CONFIRM_SEEDS, exp.threshold) for v in COMPARED}
+    cseeds = sorted(set.intersection(*[set(m) for m in cm.values()]))
+    diff_txt = ("n/a", "n/a")
+    if cseeds:
+        full = len(cseeds) == len(CONFIRM_SEEDS)
+        body += [f"**Recipe against scratch, {len(cseeds)} confirmation seeds** ({_seeds_txt(cseeds)}"
+                 f"{'' if full else f'; of the planned {CONFIRM_SEEDS[0]}-{CONFIRM_SEEDS[-1]}, the others did not run'}):",
+                 "", "| | " + " | ".join(t for _, t in METRICS) + " |", "|---|" + "---|" * len(METRICS)]
+        for v in COMPARED:
+            body.append(f"| {v} | " + " | ".join(_ci([cm[v][s][k] for s in cseeds]) for k, _ in METRICS) + " |")
+        for a, b in (("recipe", "scratch"), ("recipe", "keep"), ("keep", "scratch")):
+            d = [[cm[a][s][k] - cm[b][s][k] for s in cseeds] for k, _ in METRICS]
+            body.append(f"| {a} - {b} | " + " | ".join(_ci(x) for x in d) + " |")
+            if (a, b) == ("recipe", "scratch"):
+                diff_txt = (_ci(d[0]), _ci(d[2]))
+        wins = sum(cm["recipe"][s]["mean_all"] > cm["scratch"][s]["mean_all"] for s in cseeds)
+        body += ["", f"The recipe's greedy area beat scratch's in {wins} of {len(cseeds)} seeds.", ""]
+        png = root / f"{exp.name}{tag}_recipe.png"
+        try:
+            _plot(exp, runs, cseeds, png)
+            body += [f"![{exp.name} recipe](results/{png.name})", ""]
+        except Exception as e:  # a plot must not stop the report
+            body += [f"(plot failed: {e!r})", ""]
+    else:
+        body += ["No confirmation seed has all of recipe, scratch and keep: the confirmation did not run "
+                 "for this experiment.", ""]
+    cfg = continue_config("recipe")
+    body += [f"Commands: `python -m experiments --only {exp.name} --seeds 10 --variant {','.join(cands) or 'cand_keep'}` "
+             f"(tuning), `python -m experiments --only {exp.name} --first-seed 10 --seeds 20 --variant "
+             f"recipe,scratch,keep` (confirmation). Recipe: `{cfg}`.", ""]
+    index = (f"| [{exp.name}](#{exp.name}-continuing-to-train) | {_seeds_txt(tseeds) if cands else 'none'} | "
+             f"{_seeds_txt(cseeds)} | {diff_txt[0]} | {diff_txt[1]} |")
+    return index, body
+
+
+def _plot(exp, runs, seeds, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .report import COLORS
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    for v in ("scratch", "keep", "recipe"):
+        rs = [r for r in _ok(runs.get(v, [])) if r["seed"] in seeds]
+        if not rs:
+            continue
+        steps = np.asarray(rs[0]["eval_steps"])
+        ys = [np.asarray([np.mean(x) for x in r["eval_returns"]]) for r in rs]
+        ys = [y for y in ys if len(y) == len(steps)]
+        m = np.mean(ys, axis=0)
+        h = 1.96 * np.std(ys, axis=0, ddof=1) / math.sqrt(len(ys)) if len(ys) > 1 else 0 * m
+        axes[0].plot(steps, m, color=COLORS[v], lw=2.2, label=f"{v} (n={len(ys)})")
+        axes[0].fill_between(steps, m - h, m + h, color=COLORS[v], alpha=0.15)
+        grid = np.linspace(0, steps[-1], 41)[1:]
+        g = []
+        for r in rs:
+            ts, tr = np.asarray(r["train_steps"]), np.asarray(r["train_returns"])
+            g.append([tr[ts <= x][-10:].mean() if np.any(ts <= x) else np.nan for x in grid])
+        with np.errstate(all="ignore"):
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                axes[1].plot(grid, np.nanmean(g, axis=0), color=COLORS[v], lw=2.2, label=v)
+    axes[0].set_title("greedy return, confirmation seeds (mean, 95% band)")
+    axes[1].set_title("training episodes (mean of last 10)")
+    for ax in axes:
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("return")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="best")
+    fig.suptitle(f"{exp.title}: recipe against scratch and keep")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

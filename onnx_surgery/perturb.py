@@ -1,0 +1,189 @@
+"""Initialisation levers applied to a surgery's result, for training that follows it.
+
+``small:TOL``     the positions `preserve` zeroes (columns of new inputs and new units) get small random
+                  values: the new model's own initial values there, scaled down until the outputs move by
+                  at most TOL (max abs) from the preserving surgery's on random inputs whose new input units
+                  are active (standard normal, like the shared ones). A small gradient path into the new
+                  units instead of exact zeros.
+``shrink:L:S``    shrink and perturb (Ash and Adams 2020, "On warm-starting neural network training"):
+                  every weight and bias of the plan's layers becomes L * surgery value + S * the new model's
+                  own initial value (a fresh initialisation: the noise). Does not preserve the function.
+
+The result's verification is run again on the changed weights and `Result.perturbation` says what was done."""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import SurgeryError
+
+MODES = ("small", "shrink")
+
+
+def parse(spec) -> dict | None:
+    """'small:0.01' / 'shrink:0.8:0.2' (or a dict with mode and its numbers) -> dict; None/'none' -> None."""
+    if spec is None or spec == "none":
+        return None
+    if isinstance(spec, dict):
+        d = dict(spec)
+    else:
+        parts = str(spec).split(":")
+        try:
+            nums = [float(x) for x in parts[1:]]
+        except ValueError:
+            nums = None
+        if parts[0] == "small" and nums is not None and len(nums) <= 1:
+            d = {"mode": "small", "tolerance": nums[0] if nums else 0.01}
+        elif parts[0] == "shrink" and nums is not None and len(nums) <= 2:
+            d = {"mode": "shrink", "shrink": nums[0] if nums else 0.8, "noise": nums[1] if len(nums) > 1 else 0.2}
+        else:
+            raise SurgeryError(f"--perturb {spec!r}: use small[:TOL] or shrink[:SHRINK[:NOISE]] "
+                               "(e.g. small:0.01, shrink:0.8:0.2)")
+    mode = d.get("mode")
+    if mode not in MODES:
+        raise SurgeryError(f"perturb mode {mode!r}: use one of {', '.join(MODES)}")
+    for k in ("tolerance", "shrink", "noise"):
+        if k in d and not (np.isfinite(d[k]) and d[k] >= 0):
+            raise SurgeryError(f"perturb {k} {d[k]!r}: must be a finite number >= 0")
+    if mode == "small" and not d.get("tolerance", 0.0) > 0:
+        raise SurgeryError("perturb small: the tolerance must be > 0")
+    d.setdefault("tolerance", 0.01) if mode == "small" else (d.setdefault("shrink", 0.8), d.setdefault("noise", 0.2))
+    return d
+
+
+def _values(result) -> dict:
+    """The result's initializer values as arrays (new arrays: the result's own are not changed in place)."""
+    from onnx import numpy_helper
+    if result.data is not None:
+        return {k: (v.array() if hasattr(v, "array") and not isinstance(v, np.ndarray) else np.array(v))
+                for k, v in result.data.items()}
+    return {t.name: numpy_helper.to_array(t) for t in result.model.graph.initializer}
+
+
+def _store(result, values: dict) -> None:
+    if result.data is not None:
+        result.data.update(values)
+        return
+    from onnx import numpy_helper
+    for t in result.model.graph.initializer:
+        if t.name in values:
+            t.CopyFrom(numpy_helper.from_array(np.ascontiguousarray(values[t.name]).astype(
+                numpy_helper.to_array(t).dtype), t.name))
+
+
+def _outputs(result, values: dict, feeds: dict) -> list[np.ndarray]:
+    from .verify import _headers_only, session
+    model = result._model if result.data is not None else result.model
+    if result.data is None:
+        model = _headers_only(model, values)
+    return session(model, values).run(None, feeds)
+
+
+def _active_feeds(plan, samples: int, seed: int) -> dict:
+    """The verification's inputs for the new model, with its new input units drawn too."""
+    from .verify import make_feeds
+    _, feeds = make_feeds(plan.old, plan.new, samples, seed)
+    rng = np.random.default_rng(seed + 1)
+    out = {}
+    for name, value in feeds.items():
+        port = plan.new.inputs.get(name)
+        old_port = plan.old.inputs.get(port.canonical) if port is not None else None
+        if value.dtype.kind != "f" or port is None:
+            out[name] = value
+            continue
+        if old_port is None:
+            out[name] = rng.standard_normal(value.shape).astype(value.dtype)
+            continue
+        value = value.copy()
+        if port.axis is not None and port.units and old_port.units:
+            new_pos = [i for i, u in enumerate(port.units) if u not in set(old_port.units)]
+            if new_pos:
+                idx = [slice(None)] * value.ndim
+                idx[port.axis] = new_pos
+                value[tuple(idx)] = rng.standard_normal(value[tuple(idx)].shape).astype(value.dtype)
+        out[name] = value
+    return out
+
+
+def apply(result, spec, *, samples: int = 64, seed: int = 0) -> dict | None:
+    """Apply the lever `spec` (see parse) to `result`'s weights; returns (and stores as
+    result.perturbation) what was done."""
+    from .remap import sources
+    d = parse(spec)
+    if d is None:
+        return None
+    plan = result.plan
+    srcs = sources(plan)
+    values = _values(result)
+    new_gi = plan.new.gi
+    floats = [n for n in srcs if n in values and values[n].dtype.kind == "f"]
+    own = {n: np.asarray(new_gi.array(n)) for n in floats}   # the new model's own initial values
+    rng = np.random.default_rng(seed)
+    info = dict(d)
+    if d["mode"] == "shrink":
+        lam, sig = float(d["shrink"]), float(d["noise"])
+        changed = {n: (lam * values[n].astype(np.float64) + sig * own[n].astype(np.float64)).astype(values[n].dtype)
+                   for n in floats}
+        info.update(tensors=len(changed), preserves=False)
+        plan.expected_preserved = False
+        plan.reasons.append(f"shrink and perturb ({lam:g} x the surgery's weights + {sig:g} x the new model's own) "
+                            "moves the function by design")
+    else:
+        tol = float(d["tolerance"])
+        masks = {n: srcs[n].zeroed() for n in floats}
+        masks = {n: m for n, m in masks.items() if m.any()}
+        if not masks:
+            info.update(scale=0.0, max_abs_change=0.0, positions=0,
+                        note="the surgery zeroed nothing (no new inputs or units): nothing to perturb")
+            result.perturbation = info
+            result.notes.append("perturb small: nothing to perturb (no zeroed positions)")
+            return info
+        # the new model's own values there; where they are zero too (a zero init), unit normal noise
+        noise = {}
+        for n, m in masks.items():
+            base = own[n].astype(np.float64)
+            scale = float(np.std(base)) or 1.0
+            fallback = rng.standard_normal(base.shape) * scale
+            noise[n] = np.where(base != 0, base, fallback) * m
+        feeds = _active_feeds(plan, samples, seed)
+        ref = _outputs(result, values, feeds)
+
+        def change(s: float) -> float:
+            trial = dict(values)
+            for n in masks:
+                trial[n] = np.where(masks[n], s * noise[n], values[n]).astype(values[n].dtype)
+            got = _outputs(result, trial, feeds)
+            return max(float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64)))) if a.size else 0.0
+                       for a, b in zip(got, ref)), trial
+
+        s = 1.0
+        delta, trial = change(s)
+        for _ in range(60):
+            if delta <= tol or not np.isfinite(delta) and s < 1e-30:
+                break
+            s = s * min(0.5, 0.9 * tol / delta) if np.isfinite(delta) and delta > 0 else s * 0.5
+            delta, trial = change(s)
+        if not delta <= tol:
+            raise SurgeryError(f"perturb small: could not keep the outputs within {tol:g} (change {delta:.3g})")
+        changed = {n: trial[n] for n in masks}
+        info.update(scale=s, max_abs_change=delta, positions=int(sum(m.sum() for m in masks.values())),
+                    tensors=len(changed), measured_on=f"{samples} random inputs, new input units active")
+    _store(result, changed)
+    result.perturbation = info
+    result.notes.append(describe(info))
+    if result.verification is not None:
+        from .verify import verify as _verify
+        v = result.verification
+        data = dict(result.data) if result.data is not None else None
+        result.verification = _verify(plan.old, plan.new, result._model if data is not None else result.model,
+                                      samples=v.samples, seed=v.seed, atol=v.atol, rtol=v.rtol,
+                                      expected=plan.expected_preserved, data=data)
+    return info
+
+
+def describe(info: dict) -> str:
+    if info["mode"] == "shrink":
+        return (f"perturb shrink: {info['tensors']} tensor(s) = {info['shrink']:g} x the surgery's values "
+                f"+ {info['noise']:g} x the new model's own initial values (shrink and perturb; not preserving)")
+    return (f"perturb small: {info.get('positions', 0)} zeroed position(s) in {info.get('tensors', 0)} tensor(s) "
+            f"= {info.get('scale', 0):.3g} x the new model's own values; outputs moved by "
+            f"{info.get('max_abs_change', 0):.3g} <= {info['tolerance']:g} with the new inputs active")
