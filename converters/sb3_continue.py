@@ -80,14 +80,27 @@ def _named(module: torch.nn.Module) -> dict[int, str]:
 
 def _carry_optimizer(algo, old_algo, plan, new_model) -> dict:
     from . import sb3
-    from onnx_surgery.remap import sources
 
     kind = sb3._kind(algo)
-    old_mod, new_mod = sb3._module(old_algo, kind), sb3._module(algo, kind)
-    old_opt, new_opt = old_algo.policy.optimizer, algo.policy.optimizer
+    old_mod, new_mod = sb3._spec(old_algo, kind).module, sb3._spec(algo, kind).module
+    holders = list(zip(sb3.optimizer_holders(old_algo), sb3.optimizer_holders(algo)))
+    if not holders:
+        return {"carried": [], "fresh": []}
+    out: dict = {"carried": [], "fresh": []}
+    for old_h, new_h in holders:
+        part = _carry_one(old_h.optimizer, new_h.optimizer, old_mod, new_mod, plan, new_model)
+        out["carried"] += part["carried"]
+        out["fresh"] += part["fresh"]
+    return out
+
+
+def _carry_one(old_opt, new_opt, old_mod, new_mod, plan, new_model) -> dict:
+    from onnx_surgery.remap import sources
+
     if type(old_opt) is not type(new_opt):
         raise ConversionError(f"continue_from: optimiser {type(old_opt).__name__} in the old agent, "
                               f"{type(new_opt).__name__} in the new one")
+    in_opt = {id(p) for g in new_opt.param_groups for p in g["params"]}
     old_entries = C.read_param_map(plan.old.model, "torch")
     new_entries = C.read_param_map(new_model, "torch")
     old_names = _named(old_mod)
@@ -102,6 +115,8 @@ def _carry_optimizer(algo, old_algo, plan, new_model) -> dict:
     for e in new_entries:
         name, init = e["param"], e.get("initializer")
         p = new_params.get(name)
+        if p is not None and id(p) not in in_opt:   # another optimiser's (SAC: actor / critic)
+            continue
         src = srcs.get(init) if init else None
         if p is None or src is None or not src.old_tensor or src.old_tensor not in by_init:
             if p is not None:

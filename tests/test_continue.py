@@ -176,7 +176,7 @@ def carried():
 def test_continue_carries_the_adam_moments_through_the_plan(carried):
     old, new, res, done = carried
     po, pn = dict(old.q_net.named_parameters()), dict(new.q_net.named_parameters())
-    assert sorted(done["optimizer"]["carried"]) == sorted(pn)
+    assert len(done["optimizer"]["carried"]) == len(pn) == 4 and not done["optimizer"]["fresh"]
     so, sn = old.policy.optimizer.state, new.policy.optimizer.state
     for k in ("exp_avg", "exp_avg_sq"):
         a, b = so[po["q_net.0.weight"]][k], sn[pn["q_net.0.weight"]][k]
