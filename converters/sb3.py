@@ -236,27 +236,34 @@ class _ActorCritic(_Net):
 
 
 class _OffPolicyActorCritic(_Net):
-    """(obs, actions) -> actor outputs, then one output per critic."""
+    """(obs, actions) -> actor outputs, then one output per critic.
 
-    def __init__(self, policy: Any, keys: Sequence[str | None], squashed: bool,
-                 quantiles: bool) -> None:
+    Written out rather than calling actor() and critic(): with a shared features extractor the
+    features are computed once, so that its layers appear once in the graph."""
+
+    def __init__(self, policy: Any, keys: Sequence[str | None], squashed: bool) -> None:
         super().__init__(keys)
         self.actor = policy.actor
         self.critic = policy.critic
         self._squashed = squashed    # SAC/TQC: mean and log_std; TD3/DDPG: the action
-        self._quantiles = quantiles  # TQC: the critics' outputs are stacked
+        self._shared = policy.critic.features_extractor is policy.actor.features_extractor
 
     def step(self, *args: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
+
         obs, actions = self._obs(args[:-1]), args[-1]
+        actor, critic = self.actor, self.critic
+        features = actor.extract_features(obs, actor.features_extractor)
         if self._squashed:
-            mean, log_std, _ = self.actor.get_action_dist_params(obs)
-            head: tuple[torch.Tensor, ...] = (mean, log_std)
+            latent = actor.latent_pi(features)
+            log_std = torch.clamp(actor.log_std(latent), LOG_STD_MIN, LOG_STD_MAX)
+            head: tuple[torch.Tensor, ...] = (actor.mu(latent), log_std)
         else:
-            head = (self.actor(obs),)
-        q = self.critic(obs, actions)
-        if self._quantiles:
-            q = tuple(q[:, i] for i in range(q.shape[1]))
-        return (*head, *q)
+            head = (actor.mu(features),)
+        if not self._shared:
+            features = critic.extract_features(obs, critic.features_extractor)
+        q_input = torch.cat([features, actions], dim=1)
+        return (*head, *(qf(q_input) for qf in critic.q_networks))
 
 
 class _RecurrentActorCritic(_Net):
@@ -377,8 +384,7 @@ def _spec(algo: Any, kind: str | None = None) -> _Spec:
     if kind == "actor_critic":
         return _Spec(kind, _ActorCritic(policy, keys), obs, obs_names, [action, "value"])
     if kind in ("sac", "tqc", "td3"):
-        module = _OffPolicyActorCritic(policy, keys, squashed=kind != "td3",
-                                       quantiles=kind == "tqc")
+        module = _OffPolicyActorCritic(policy, keys, squashed=kind != "td3")
         head = ["action_mean", "action_log_std"] if kind != "td3" else ["action"]
         critics = [f"q{i}" for i in range(len(policy.critic.q_networks))]
         return _Spec(kind, module, obs, obs_names + ["actions"], head + critics)
@@ -532,7 +538,8 @@ def export(algo: Any, path: Any = None, *,
                            output_names=spec.output_names, dynamo=dynamo,
                            dynamic_batch=batch_axes)
     except ConversionError as exc:
-        raise ConversionError(f"{type(algo).__name__} with {type(algo.policy).__name__}: {exc} "
+        line = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))  # the exporters colour their messages
+        raise ConversionError(f"{type(algo).__name__} with {type(algo.policy).__name__}: {line} "
                               f"({_HELP})") from None
     _relabel(model, role_names(module))
     for inp in spec.obs:  # the unit axis, so that no inference behind the preprocessing is needed

@@ -29,6 +29,15 @@ warnings.filterwarnings("ignore")
 TOL = dict(rtol=1e-5, atol=1e-5)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Small nets on a shared machine train many times faster on one thread than on two."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 class FirstTwo(gym.ObservationWrapper):
     """CartPole seen through 2 of its 4 observations (cart position, pole angle)."""
 
