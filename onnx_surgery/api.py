@@ -170,7 +170,7 @@ def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
     return out, data
 
 
-def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify: bool = True, samples: int = 64,
+def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify: bool = True, samples: int | None = None,
             seed: int = 0, atol: float = 1e-5, rtol: float = 1e-5, rename: dict[str, str] | None = None,
             strict: bool = False, max_bytes: int | None = None, progress: bool | None = None, noise: float = 0.0,
             perturb=None) -> Result:
@@ -215,7 +215,7 @@ def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify
     return result
 
 
-def verify_models(old, new, *, samples: int = 64, seed: int = 0, atol: float = 1e-5, rtol: float = 1e-5, rename=None) -> Verification:
+def verify_models(old, new, *, samples: int | None = None, seed: int = 0, atol: float = 1e-5, rtol: float = 1e-5, rename=None) -> Verification:
     """Compare two models on shared unit ids, as surgery() does after applying a plan."""
     old_v, new_v = analyse_pair(old, new, rename=rename)
     return _verify(old_v, new_v, new_v.model, samples=samples, seed=seed, atol=atol, rtol=rtol)

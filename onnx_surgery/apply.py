@@ -124,12 +124,35 @@ class Applier:
             return self._init_new(lp, slot, new)
         if not lp.copy:
             return None
+        if self.data is not None:
+            same = self._unchanged(lp, slot, new)
+            if same is not None:
+                return same
         slabs = self.data is not None and new.nbytes > SLAB_BYTES and _Slabs.possible(self, lp, slot, new)
         # a tensor computed in slabs counts its NaN/Inf as the slabs read the old values (one pass, not two)
         old = self._old_array(lp, slot, new.dtype, count=not slabs)
         if slabs:
             return _Slabs.make(self, lp, slot, new, old)
         return self._remap(lp, slot, new, old)
+
+    def _unchanged(self, lp: LayerPlan, slot: SlotPlan, new: np.ndarray):
+        """The old tensor itself, as a source of bytes, when the remap maps every position to the same
+        position of an old tensor of the same shape, axes and type (a layer the change did not touch):
+        neither verification nor writing copies it in user space."""
+        if not slot.old_tensor or lp.new_outputs or slot.old_tensor not in (self.old_gi.data or ()):
+            return None
+        old = self.old_gi.array(slot.old_tensor)
+        old_roles = slot.old_roles or slot.roles
+        if old.shape != new.shape or old.dtype != new.dtype or tuple(old_roles) != tuple(slot.roles):
+            return None
+        roles, shape = _core(slot.roles, new.shape)
+        maps = [_axis_map(r, n, n, lp, slot.gates) for r, n in zip(roles, shape)]
+        if any(m is None or len(m) != n or not np.array_equal(m, np.arange(n)) for m, n in zip(maps, shape)):
+            return None
+        if np.issubdtype(old.dtype, np.floating):
+            self._old_array(lp, slot, new.dtype)   # counts its NaN/Inf
+        from .api import _Source
+        return _Source(self.old_gi, self.old_gi.inits[slot.old_tensor]), tuple(m.tobytes() for m in maps), slot.old_tensor
 
     def _count_rows(self, name: str, old: np.ndarray, ax: int, m: np.ndarray) -> None:
         """NaN/Inf in the old rows (along `ax`) a slab copies, each old row counted once."""
@@ -474,11 +497,18 @@ class _Slabs:
 
     def keep(self) -> np.ndarray:
         """Compute it whole once and keep it (verification runs on it, then it is written)."""
+        self._prefetch()
         self._whole = self.array()
+        self._release()   # the inputs' pages: the tensor is computed, they are not needed again
         return self._whole
 
     def drop(self) -> None:
         self._whole = None
+
+    def _prefetch(self) -> None:
+        self.applier.plan.new.gi.prefetch(self.slot.new_tensor)
+        if self.slot.old_tensor:
+            self.applier.old_gi.prefetch(self.slot.old_tensor)
 
     def _release(self) -> None:
         self.applier.plan.new.gi.release(self.slot.new_tensor)
@@ -493,9 +523,7 @@ class _Slabs:
                 yield flat[lo:lo + step]
             return
         step = max(1, limit // self.row_bytes)
-        self.applier.plan.new.gi.prefetch(self.slot.new_tensor)
-        if self.slot.old_tensor:
-            self.applier.old_gi.prefetch(self.slot.old_tensor)
+        self._prefetch()
         for lo in range(0, self.rows, step):
             chunk = self.slab(lo, min(self.rows, lo + step))
             yield chunk.reshape(-1)

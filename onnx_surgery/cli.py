@@ -38,7 +38,9 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 def _verify_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("verification")
-    g.add_argument("--samples", type=int, default=64, help="random samples fed to both models (default 64)")
+    g.add_argument("--samples", type=int, default=None,
+                   help="random samples (batch rows) fed to both models (default: enough that every unit sees 64 input "
+                        "vectors, counting sequence steps and image positions; at least 4)")
     g.add_argument("--seed", type=int, default=0, help="seed of the random samples (default 0)")
     g.add_argument("--atol", type=float, default=1e-5, help="absolute tolerance (default 1e-5)")
     g.add_argument("--rtol", type=float, default=1e-5, help="relative tolerance (default 1e-5)")

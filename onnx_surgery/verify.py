@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +41,7 @@ class Verification:
     outputs: list[OutputDiff] = field(default_factory=list)
     expected_preserved: bool = False
     skipped: str | None = None
+    timings: dict = field(default_factory=dict)   # seconds: session, run (both models), weights, compare
 
     @property
     def max_abs_diff(self) -> float:
@@ -57,6 +59,7 @@ class Verification:
         return {"max_abs_diff": self.max_abs_diff, "max_rel_diff": self.max_rel_diff, "preserved": self.preserved,
                 "expected_preserved": self.expected_preserved, "samples": self.samples, "seed": self.seed,
                 "atol": self.atol, "rtol": self.rtol, "skipped": self.skipped,
+                "timings": {k: round(v, 4) for k, v in self.timings.items()},
                 "outputs": [o.as_dict() for o in self.outputs]}
 
 
@@ -232,22 +235,56 @@ def _check_feed(shape: list[int], where: str, name: str) -> list[int]:
 
 
 BATCH_NAMES = {"batch", "batch_size", "N", "n"}
+VECTORS = 64    # input vectors each unit sees by default: batch rows x sequence steps x spatial positions
+MIN_ROWS = 4    # and never fewer batch rows than this
 
 
-def _concrete(shape, other_shape, samples: int) -> list[int]:
-    """Sizes for a feed: the batch gets `samples` (axis 0, or a dim named like a batch anywhere, as in a
-    recurrent state [1, batch, H]), other free dims a short sequence."""
-    out = []
+def _is_batch_name(d) -> bool:
+    return isinstance(d, str) and (d in BATCH_NAMES or d.startswith("batch"))
+
+
+def _batch_axes(shape) -> set[int]:
+    """The axes that get the sample count: dims named like a batch (as in a recurrent state [1, batch, H]
+    or a sequence-first [seq, batch, F], whose steps are then a short sequence), else a free axis 0."""
+    shape = shape or []
+    named = {i for i, d in enumerate(shape) if _is_batch_name(d)}
+    if named:
+        return named
+    return {0} if shape and not (isinstance(shape[0], int) and shape[0] > 0) else set()
+
+
+def _concrete(shape, other_shape, samples: int, sizes: dict | None = None) -> list[int]:
+    """Sizes for a feed: the batch axes get `samples`, other free dims the old model's size there or a
+    short sequence; `sizes` keeps a dim name's size the same across inputs."""
+    out, batch = [], _batch_axes(shape)
+    sizes = {} if sizes is None else sizes
     for i, d in enumerate(shape or []):
         if isinstance(d, int) and d > 0:
             out.append(d)
-        elif i == 0 or (isinstance(d, str) and (d in BATCH_NAMES or d.startswith("batch"))):
+        elif i in batch:
             out.append(samples)
+        elif isinstance(d, str) and d in sizes:
+            out.append(sizes[d])
         elif other_shape is not None and i < len(other_shape) and isinstance(other_shape[i], int):
             out.append(other_shape[i])
         else:
             out.append(SEQUENCE_LEN)
+        if isinstance(d, str) and d:
+            sizes.setdefault(d, out[-1])
     return out
+
+
+def auto_samples(view: ModelView) -> int:
+    """Batch rows enough that each unit sees VECTORS input vectors: a sample of an image or a sequence
+    brings one per position or step to every layer that slides over it (at least MIN_ROWS rows)."""
+    needs = []
+    for port in view.inputs.values():
+        if port.axis is None or not port.shape:
+            continue
+        batch, dims = _batch_axes(port.shape), _concrete(port.shape, None, 1)
+        positions = int(np.prod([n for i, n in enumerate(dims) if i not in batch and i != port.axis], dtype=np.int64))
+        needs.append(max(MIN_ROWS, -(-VECTORS // max(positions, 1))))
+    return min(VECTORS, max(needs)) if needs else VECTORS
 
 
 def _vocab(view: ModelView, name: str) -> int | None:
@@ -268,12 +305,12 @@ def _reaches(view: ModelView, src: str, dst: str) -> bool:
 
 def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
     rng = np.random.default_rng(seed)
-    feeds_new, feeds_old = {}, {}
+    feeds_new, feeds_old, sizes_new, sizes_old = {}, {}, {}, {}
     old_by_name = old.inputs
     for name, port in new.inputs.items():
         old_port = old_by_name.get(port.canonical)
         dtype = _np_type(port.elem_type)
-        shape = _check_feed(_concrete(port.shape, old_port.shape if old_port else None, samples), new.where, name)
+        shape = _check_feed(_concrete(port.shape, old_port.shape if old_port else None, samples, sizes_new), new.where, name)
         if np.issubdtype(dtype, np.integer):
             vocab = min(v for v in (_vocab(new, name), _vocab(old, old_port.name) if old_port else None, 2) if v)
             value = rng.integers(0, vocab, size=shape).astype(dtype)
@@ -288,7 +325,7 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
             feeds_new[name] = value
             feeds_old[old_port.name] = value
             continue
-        old_shape = _check_feed(_concrete(old_port.shape, shape, samples), old.where, old_port.name)
+        old_shape = _check_feed(_concrete(old_port.shape, shape, samples, sizes_old), old.where, old_port.name)
         if len(old_shape) != len(shape):
             raise SurgeryError(f"{new.where}: input {name!r} has rank {len(shape)}, but rank {len(old_shape)} in {old.where}; "
                                "the models cannot be compared on the same samples (use --no-verify)")
@@ -313,7 +350,7 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
     missing = [n for n in old.inputs if n not in feeds_old]
     for n in missing:   # an input the new model dropped: give the old model zeros
         port = old.inputs[n]
-        feeds_old[n] = np.zeros(_check_feed(_concrete(port.shape, None, samples), old.where, n), dtype=_np_type(port.elem_type))
+        feeds_old[n] = np.zeros(_check_feed(_concrete(port.shape, None, samples, sizes_old), old.where, n), dtype=_np_type(port.elem_type))
     return feeds_old, feeds_new
 
 
@@ -344,27 +381,41 @@ def _whole(data: dict, progress) -> dict:
     return out
 
 
-def verify(old: ModelView, new: ModelView, new_model: onnx.ModelProto, *, samples: int = 64, seed: int = 0,
+def verify(old: ModelView, new: ModelView, new_model: onnx.ModelProto, *, samples: int | None = None, seed: int = 0,
            atol: float = 1e-5, rtol: float = 1e-5, expected: bool = False, data: dict | None = None,
            progress=None) -> Verification:
     """`data`: values of initializers that new_model holds only the headers of (see surgery.Result);
-    memory-mapped models are run from their mapped arrays."""
-    result = Verification(samples, seed, atol, rtol, expected_preserved=expected)
+    memory-mapped models are run from their mapped arrays. samples None: auto_samples(new).
+
+    The two models run one after the other, the old one's session and pages freed before the new
+    one's weights are computed, so that the peak memory is about the larger model's weights."""
+    clock = _Clock()
+    samples = auto_samples(new) if samples is None else samples
+    result = Verification(samples, seed, atol, rtol, expected_preserved=expected, timings=clock.times)
     feeds_old, feeds_new = make_feeds(old, new, samples, seed)
     names_new = [o.name for o in new_model.graph.output]
     if data is None and new_model is new.model:
         data = _mapped_values(new)
     where = old.where
+    clock.lap("feeds")
     try:
+        _prefetch_all(old)
         sess = session(old.model, _mapped_values(old))
+        clock.lap("session")
         out_old = dict(zip([o.name for o in old.model.graph.output], sess.run(None, feeds_old)))
+        clock.lap("run")
         del sess
-        if old.gi.data is not None:   # the old model's pages are not needed any more
-            for name in old.gi.data.arrays:
-                old.gi.data.release(name)
+        _release_all(old)
         values = _whole(data, progress) if data else None
+        clock.lap("weights")
         where = f"{new.where} (with the transferred weights)"
-        out_new = dict(zip(names_new, session(new_model, values).run(None, feeds_new)))
+        _prefetch_all(new)
+        sess = session(new_model, values)
+        clock.lap("session")
+        out_new = dict(zip(names_new, sess.run(None, feeds_new)))
+        clock.lap("run")
+        del sess, values
+        _release_all(new)
     except NotPreservedError:
         raise
     except SurgeryError as exc:
@@ -398,4 +449,32 @@ def verify(old: ModelView, new: ModelView, new_model: onnx.ModelProto, *, sample
         result.outputs.append(OutputDiff(name, old_port.name, compared, max_abs, max_rel, ok))
     if not result.outputs:
         result.skipped = "the models share no output to compare"
+    clock.lap("compare")
     return result
+
+
+class _Clock:
+    """Seconds spent per step of a verification (sessions of both models, their runs, ...)."""
+
+    def __init__(self):
+        self.times: dict[str, float] = {}
+        self.t = time.perf_counter()
+
+    def lap(self, what: str):
+        now = time.perf_counter()
+        self.times[what] = self.times.get(what, 0.0) + now - self.t
+        self.t = now
+
+
+def _prefetch_all(view: ModelView) -> None:
+    """Have the kernel read a model's mapped weights ahead in large requests, not page fault by page fault."""
+    if view.gi.data is not None:
+        for name in view.gi.data.arrays:
+            view.gi.data.prefetch(name)
+
+
+def _release_all(view: ModelView) -> None:
+    """Drop a model's mapped pages from the process (they stay in the page cache for saving)."""
+    if view.gi.data is not None:
+        for name in view.gi.data.arrays:
+            view.gi.data.release(name)
