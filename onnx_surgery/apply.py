@@ -141,6 +141,8 @@ class Applier:
         neither verification nor writing copies it in user space."""
         if not slot.old_tensor or lp.new_outputs or slot.old_tensor not in (self.old_gi.data or ()):
             return None
+        if lp.share or (lp.cloned is not None and len(lp.cloned)):   # --init clone rescales or perturbs it
+            return None
         old = self.old_gi.array(slot.old_tensor)
         old_roles = slot.old_roles or slot.roles
         if old.shape != new.shape or old.dtype != new.dtype or tuple(old_roles) != tuple(slot.roles):
@@ -152,7 +154,8 @@ class Applier:
         if np.issubdtype(old.dtype, np.floating):
             self._old_array(lp, slot, new.dtype)   # counts its NaN/Inf
         from .api import _Source
-        return _Source(self.old_gi, self.old_gi.inits[slot.old_tensor]), tuple(m.tobytes() for m in maps), slot.old_tensor
+        return (_Source(self.old_gi, self.old_gi.inits[slot.old_tensor]), tuple(m.tobytes() for m in maps) + _share_key(lp, roles),
+                slot.old_tensor)
 
     def _count_rows(self, name: str, old: np.ndarray, ax: int, m: np.ndarray) -> None:
         """NaN/Inf in the old rows (along `ax`) a slab copies, each old row counted once."""
