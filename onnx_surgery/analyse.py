@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import onnx
 
+from . import attributes
 from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex, attr
@@ -71,7 +72,7 @@ def _infer_input_axis(gi: GraphIndex, layers: list[Layer], name: str, rank: int)
         for j in gi.consumers.get(tensor, []):
             node = gi.node(j)
             if node.op_type == "Transpose":
-                perm = attr(node, "perm") or list(range(len(mapping)))[::-1]
+                perm = attributes.perm(attr(node, "perm"), len(mapping), f"{gi.where}: {gi.node_label(j)}")
                 frontier.append((node.output[0], [mapping[p] for p in perm]))
             elif node.op_type in PASS_AXIS and node.input[0] == tensor:
                 frontier.append((node.output[0], mapping))

@@ -199,6 +199,7 @@ class GraphIndex:
 
 
 def attr(node: onnx.NodeProto, name: str, default=None):
+    """The attribute's value, of the type its schema gives (attributes.check_attributes checked it at load)."""
     for a in node.attribute:
         if a.name == name:
             return onnx.helper.get_attribute_value(a)

@@ -20,6 +20,7 @@ import onnx
 from google.protobuf.message import DecodeError
 from onnx import external_data_helper as ext
 
+from .attributes import check_attributes
 from .errors import SurgeryError
 
 PROTOBUF_LIMIT = 2**31 - 1
@@ -361,6 +362,7 @@ def check_header(model: onnx.ModelProto, where: str) -> None:
             for g in _subgraphs(node):
                 check_nodes(g.node, f"{scope}{node.op_type} body: ")
 
+    check_attributes(model, where)   # before onnx's checker: its messages name neither expected nor found type
     check_nodes(model.graph.node, "")
     inits = {t.name for t in model.graph.initializer}
     for kind, ports in (("input", model.graph.input), ("output", model.graph.output)):

@@ -227,9 +227,7 @@ class LayerFinder:
         shape = self._init_shape(w)
         if len(shape) < 3:
             return None
-        group = int(attr(node, "group", 1))
-        if group < 1:
-            raise SurgeryError(f"{self.gi.where}: {self.gi.node_label(k)}: group {group} must be at least 1")
+        group = attr(node, "group", 1)   # at least 1 (attributes.py)
         spatial = _kernel_roles(len(shape) - 2)
         transpose = node.op_type == "ConvTranspose"
         if transpose:
@@ -271,7 +269,7 @@ class LayerFinder:
         if hidden != w_shape[1] // gates:
             raise SurgeryError(f"{self.gi.where}: {self.gi.node_label(k)}: hidden_size {hidden!r} does not match its weights "
                                f"({w_shape[1] // gates} units)")
-        if int(attr(node, "layout", 0)) != 0:
+        if attr(node, "layout", 0) != 0:
             raise SurgeryError(f"{self.gi.where}: {self.gi.node_label(k)} uses layout=1 (batch-first); only layout 0 is supported")
         slots = {
             "weight": Slot("weight", node.input[1], ("dir", "out", "in"), gates, tuple(w_shape)),
@@ -326,7 +324,7 @@ class LayerFinder:
             size = size or (shape[0] if shape else None)
             slots[name] = Slot(name, tensor, ("out",), shape=tuple(shape))
         if op == "LayerNormalization":
-            axis = int(attr(node, "axis", -1))
+            axis = attr(node, "axis", -1)
             kind, in_axis = "layernorm", axis
         else:
             kind, in_axis = ("batchnorm" if op == "BatchNormalization" else "instancenorm"), 1
@@ -344,7 +342,7 @@ class LayerFinder:
         if not self._is_weight(table) or self._is_weight(indices) or self.gi.is_const(indices):
             return None
         shape = self._init_shape(table)
-        if len(shape) != 2 or int(attr(node, "axis", 0)) != 0:
+        if len(shape) != 2 or attr(node, "axis", 0) != 0:
             return None
         rank = len(self.gi.shape(indices) or [0])
         slots = {"table": Slot("table", table, ("vocab", "out"), shape=tuple(shape))}

@@ -10,6 +10,7 @@ from typing import Callable
 
 import numpy as np
 
+from . import attributes
 from .errors import SurgeryError
 from .ids import MAX_UNITS, check_count
 from .graph import GraphIndex, attr
@@ -194,9 +195,7 @@ def _unary(p: Propagation, k, node, ins):
 @rule("Softmax", "LogSoftmax", "Hardmax", grid=True)
 def _softmax(p: Propagation, k, node, ins):
     tu = ins[0]
-    axis = int(attr(node, "axis", -1))
-    if axis < 0:
-        axis += tu.rank
+    axis = attributes.axis(attr(node, "axis", -1), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}")
     if axis in [g[0] for g in heads.grid_of(tu)]:   # over keys in attention: no units there
         p.mixers.append((f"{node.op_type} {p.gi.node_label(k)} over the unit axis", tu.ids))
     return [tu]
@@ -211,7 +210,8 @@ def _pad(p: Propagation, k, node, ins):
         raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} pads by a computed amount over unit-carrying data")
     pads = np.asarray(pads).ravel()
     n = len(pads) // 2
-    axes = [int(a) % tu.rank for a in axes] if axes is not None else list(range(n))
+    axes = [attributes.axis(int(a), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}", "axes") for a in axes] \
+        if axes is not None else list(range(n))
     for i, a in enumerate(axes):
         if a == tu.axis and (pads[i] != 0 or pads[i + n] != 0):
             raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} pads the unit axis; pad only spatial axes")
@@ -260,7 +260,7 @@ def _elementwise(p: Propagation, k, node, ins):
 @rule("Transpose", grid=True)
 def _transpose(p: Propagation, k, node, ins):
     tu = ins[0]
-    perm = list(attr(node, "perm") or list(range(tu.rank))[::-1])
+    perm = attributes.perm(attr(node, "perm"), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}")
     if tu.grid:
         return [heads.move_axes(tu, {a: perm.index(a) for a in range(tu.rank)}, tu.rank)]
     return [TU(perm.index(tu.axis), tu.ids, tu.rank)]
@@ -270,7 +270,7 @@ def _transpose(p: Propagation, k, node, ins):
 def _concat(p: Propagation, k, node, ins):
     where = f"{p.gi.where}: {p.gi.node_label(k)}"
     rank = p.rank(node.output[0]) or next(t.rank for t in ins if t)
-    axis = int(attr(node, "axis")) % rank
+    axis = attributes.axis(attr(node, "axis"), rank, where)
     carried = [t for t in ins if t]
     if all(t.axis == axis for t in carried):
         ids: list[str] = []
@@ -302,7 +302,7 @@ def _int_list(p: Propagation, node, input_index: int, attr_name: str):
 @rule("Split", grid=True)
 def _split(p: Propagation, k, node, ins):
     tu = ins[0]
-    axis = int(attr(node, "axis", 0)) % tu.rank
+    axis = attributes.axis(attr(node, "axis", 0), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}")
     if tu.grid and axis not in [g[0] for g in tu.grid]:
         return [tu] * len(node.output)
     if axis != tu.axis:
@@ -338,7 +338,8 @@ def _slice(p: Propagation, k, node, ins):
     steps = _int_list(p, node, 4, "steps")
     if starts is None or ends is None or (len(node.input) > 3 and node.input[3] and axes is None):
         raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} slices unit-carrying data by computed bounds")
-    axes = [a % tu.rank for a in (axes if axes is not None else range(len(starts)))]
+    axes = [attributes.axis(a, tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}", "axes")
+            for a in (axes if axes is not None else range(len(starts)))]
     steps = steps or [1] * len(starts)
     if tu.grid:
         for a, s, e, st in zip(axes, starts, ends, steps):
@@ -360,7 +361,7 @@ def _gather(p: Propagation, k, node, ins):
     tu = ins[0]
     if tu is None:
         raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} uses unit-carrying values as indices")
-    axis = int(attr(node, "axis", 0)) % tu.rank
+    axis = attributes.axis(attr(node, "axis", 0), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}")
     idx = p.gi.const(node.input[1])
     idx_rank = len(p.gi.shape(node.input[1]) or ([] if idx is None else list(np.shape(idx))))
     if tu.grid:
@@ -450,7 +451,7 @@ def _matmul_activations(p: Propagation, k, node, ins):
 def _layernorm_no_weights(p: Propagation, k, node, ins):
     """A LayerNormalization without trainable tensors (elementwise_affine=False)."""
     tu = ins[0]
-    axis = int(attr(node, "axis", -1)) % tu.rank
+    axis = attributes.axis(attr(node, "axis", -1), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}")
     if tu.axis >= axis:
         p.mixers.append((f"LayerNormalization {p.gi.node_label(k)} over the unit axis", tu.ids))
     return [tu] + [None] * (len(node.output) - 1)
@@ -464,12 +465,12 @@ REDUCE = ("ReduceMean", "ReduceMax", "ReduceMin", "ReduceSum", "ReduceProd", "Re
 def _reduce(p: Propagation, k, node, ins):
     tu = ins[0]
     axes = _int_list(p, node, 1, "axes")
-    keep = int(attr(node, "keepdims", 1))
+    keep = attr(node, "keepdims", 1)
     if axes is None:
         if len(node.input) > 1 and node.input[1]:
             raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} reduces over computed axes")
         axes = [] if attr(node, "noop_with_empty_axes", 0) else list(range(tu.rank))
-    axes = sorted(a % tu.rank for a in axes)
+    axes = sorted(attributes.axis(a, tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}", "axes") for a in axes)
     if tu.grid:
         grid = heads.grid_of(tu)
         if any(g[0] in axes for g in grid):
@@ -600,7 +601,7 @@ def _reshape_concrete(p: Propagation, node, tu: TU, where: str, required: bool) 
 def _fallback_out_shape(p: Propagation, node, tu: TU, in_shape):
     op = node.op_type
     if op == "Flatten" and in_shape is not None:
-        a = int(attr(node, "axis", 1)) % max(len(in_shape), 1)
+        a = attributes.axis(attr(node, "axis", 1), len(in_shape), f"{p.gi.where}: Flatten {node.name!r}", end=True)
         return [_prod(in_shape[:a]), _prod(in_shape[a:])]
     if op in ("Squeeze", "Unsqueeze"):
         axes = _int_list(p, node, 1, "axes")

@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """A long fuzzing run of onnx-surgery: the mutations of tests/test_fuzz.py, drawn from a seeded RNG.
 
-Each case runs in a forked child (so that a crash or a hang in native code is counted, not fatal):
+Cases run in forked children, --batch of them per child (so that a crash or a hang in native code is
+counted, not fatal; the cases of a batch that died are run again one per child to find the culprit):
 the API steps (load, plan, surgery without verification, save) as in the tests, or with --cli the
 whole command with onnxruntime verification (`onnx-surgery OLD NEW -o OUT`), where the exit code must
 be 0, 2 or 3 with a one-line message, never 70 ('internal error'), a signal or a hang.
@@ -57,7 +58,7 @@ def _child_api(rng_seed: int, base: Path, w) -> None:
     except BaseException as exc:  # noqa: BLE001 - everything but SurgeryError is a finding
         report.update(ok=False, error=f"{type(exc).__name__}: {str(exc)[:300]}", place=_place(exc.__traceback__),
                       kind=type(exc).__name__)
-    os.write(w, json.dumps(report).encode())
+    os.write(w, json.dumps(report).encode() + b"\n")
 
 
 def _child_cli(rng_seed: int, base: Path, w) -> None:
@@ -85,6 +86,8 @@ def _child_cli(rng_seed: int, base: Path, w) -> None:
         bad = list(guard.bad)
     sys.stdout.flush()
     sys.stderr.flush()
+    os.close(err_fd)
+    os.close(null_fd)
     text = err_path.read_text(errors="replace").strip()
     err_path.unlink()
     report = {"folder": str(folder), "what": what, "reached": f"exit {code}"}
@@ -100,7 +103,45 @@ def _child_cli(rng_seed: int, base: Path, w) -> None:
         report.update(ok=False, kind="Escape", error=f"wrote outside: {bad[:3]}", place="escape")
     else:
         report["ok"] = True
-    os.write(w, json.dumps(report).encode())
+    os.write(w, json.dumps(report).encode() + b"\n")
+
+
+def run_batch(seeds: list[int], base: Path, use_cli: bool, timeout: float) -> list[dict]:
+    """The cases of `seeds` in one forked child, one report line each; if the child dies or stops
+    answering (`timeout` seconds without a report), the cases it did not report run one per child."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        os.close(r)
+        try:
+            for seed in seeds:
+                (_child_cli if use_cli else _child_api)(seed, base, w)
+        finally:
+            os._exit(0)
+    os.close(w)
+    reports: list[dict] = []
+    buf = b""
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            os.kill(pid, signal.SIGKILL)
+            break
+        ready, _, _ = select.select([r], [], [], left)
+        if ready:
+            chunk = os.read(r, 1 << 16)
+            if not chunk:
+                break
+            buf += chunk
+            while b"\n" in buf:
+                line, buf = buf.split(b"\n", 1)
+                reports.append(json.loads(line))
+                deadline = time.monotonic() + timeout
+    os.close(r)
+    os.waitpid(pid, 0)
+    for seed in seeds[len(reports):]:
+        reports.append(run_one(seed, base, use_cli, timeout))
+    return reports
 
 
 def run_one(rng_seed: int, base: Path, use_cli: bool, timeout: float) -> dict:
@@ -147,6 +188,7 @@ def main(argv=None) -> int:
     p.add_argument("--keep", metavar="DIR", help="copy failing cases here")
     p.add_argument("--why", action="store_true", help="also print the commonest refusals (SurgeryError messages)")
     p.add_argument("--timeout", type=float, default=fz.CASE_SECONDS + 10, help="seconds before a case is a hang")
+    p.add_argument("--batch", type=int, default=50, help="cases per forked child (default 50; 1: a child per case)")
     args = p.parse_args(argv)
     stop = time.monotonic() + args.minutes * 60
     tried = failed = 0
@@ -157,10 +199,16 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="onnx-surgery-fuzz-") as tmp:
         base = Path(tmp)
         k = 0
-        while time.monotonic() < stop and (args.cases is None or tried < args.cases):
-            seed = args.seed + k
-            k += 1
-            rep = run_one(seed, base, args.cli, args.timeout)
+        pending: list[tuple[int, dict]] = []
+        while True:
+            if not pending:
+                if time.monotonic() >= stop or (args.cases is not None and tried >= args.cases):
+                    break
+                n = args.batch if args.cases is None else max(1, min(args.batch, args.cases - tried))
+                seeds = [args.seed + k + i for i in range(n)]
+                k += n
+                pending = list(zip(seeds, run_batch(seeds, base, args.cli, args.timeout)))
+            seed, rep = pending.pop(0)
             tried += 1
             reached[rep.get("reached", "-")] = reached.get(rep.get("reached", "-"), 0) + 1
             if rep.get("refused"):

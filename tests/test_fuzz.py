@@ -11,8 +11,10 @@ Any exception other than SurgeryError is a failure, so is a case that runs over 
 and so is any file written (opened for writing, renamed, removed, linked) outside the temp folder
 (an audit hook watches). The inputs must be byte-identical afterwards.
 
-The mutations draw their choices from a `Chooser`: hypothesis here (short, ~60 s in CI, shrinks
-what it finds), a seeded random.Random in scripts/fuzz_long.py (long runs that count failures).
+The mutations draw their choices from a RandomChooser seeded per case: case k is the same case
+here and in scripts/fuzz_long.py (`--seed k --cases 1` runs it alone). CI runs a fixed set of seeds,
+so the same commit always runs the same cases (about 40 s); the long random runs are fuzz_long's,
+and each case they find is kept in the hostile corpus (tests/hostile/make_corpus.py).
 """
 from __future__ import annotations
 
@@ -23,7 +25,6 @@ import random
 import signal
 import sys
 import tempfile
-import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -61,23 +62,6 @@ class RandomChooser:
 
     def bytes(self, n: int) -> bytes:
         return bytes(self.rng.getrandbits(8) for _ in range(n))
-
-
-class DrawChooser(RandomChooser):
-    """Choices drawn from hypothesis' `data()`, so that failures shrink."""
-
-    def __init__(self, data):
-        from hypothesis import strategies as st
-        self.data, self.st = data, st
-
-    def int(self, lo, hi):
-        return self.data.draw(self.st.integers(lo, hi))
-
-    def bool(self, p=0.5):
-        return self.data.draw(self.st.integers(0, 999)) < int(p * 1000)
-
-    def bytes(self, n):
-        return self.data.draw(self.st.binary(min_size=n, max_size=n))
 
 
 INTS = [-(2**63), -(2**31), -2, -1, 0, 1, 2, 3, 4, 5, 8, 9, 16, 255, 2**31 - 1, 2**31, 2**40, 2**62, 2**63 - 1]
@@ -542,9 +526,9 @@ def one_case(c, base: Path) -> tuple[str, list[str]]:
 
 
 # --------------------------------------------------------------------------
-# the tests (short: ~60 s in all)
+# the tests: a fixed set of seeded cases
 
-FUZZ_SECONDS = float(os.environ.get("ONNX_SURGERY_FUZZ_SECONDS", "50"))
+CI_SEEDS = range(int(os.environ.get("ONNX_SURGERY_FUZZ_CASES", "3000")))   # about 40 s on 2 loaded cores
 
 
 def test_seeds_are_valid(tmp_path):
@@ -570,24 +554,21 @@ def test_guard_sees_a_write_outside(tmp_path):
 
 
 def test_fuzz_api(tmp_path):
-    """Hypothesis draws the mutations, in rounds of 20 cases until the time is up (a failure shrinks and stops it)."""
-    from hypothesis import HealthCheck, given, settings
-    from hypothesis import strategies as st
+    """Cases 0..N-1 of the mutations, each from its own seed: the same cases on every run."""
     stats: dict[str, int] = {}
-
-    @settings(max_examples=20, deadline=None, database=None, suppress_health_check=list(HealthCheck), print_blob=True)
-    @given(st.data())
-    def case(data):
-        reached, _ = one_case(DrawChooser(data), tmp_path)
+    failures = []
+    for seed in CI_SEEDS:
+        try:
+            reached, _ = one_case(RandomChooser(random.Random(seed)), tmp_path)
+        except Exception as exc:  # noqa: BLE001 - anything but SurgeryError is a finding (Hang, Escape included)
+            failures.append(f"seed {seed}: {type(exc).__name__}: {str(exc)[:300]}")
+            continue
         stats[reached] = stats.get(reached, 0) + 1
-
-    stop = time.monotonic() + FUZZ_SECONDS
-    while time.monotonic() < stop:
-        case()
     print("fuzz cases by the step they reached:", stats)
-    assert sum(stats.values()) >= 20
+    assert not failures, f"{len(failures)} of {len(CI_SEEDS)} cases failed (rerun one: scripts/fuzz_long.py --seed S " \
+                         "--cases 1 --keep DIR):\n" + "\n".join(failures[:10])
     # the mutations must not all be refused at the door: some cases get to the surgery and the save
-    assert stats.get("saved", 0) + stats.get("save", 0) + stats.get("surgery", 0) > 0
+    assert stats.get("saved", 0) > len(CI_SEEDS) // 20, stats
 
 
 if __name__ == "__main__":  # pragma: no cover

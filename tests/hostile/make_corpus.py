@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-from onnx import TensorProto, helper, numpy_helper
+from onnx import AttributeProto, TensorProto, helper, numpy_helper
 
 OPSET = 17
 
@@ -436,7 +436,78 @@ def build(dest) -> list[Case]:
     d = case("symlink_loop_as_model", old=None, pattern=r"cannot read|symbolic links")
     (d / "old.onnx").unlink()
     os.symlink("old.onnx", d / "old.onnx")
+    _fuzz_found(case, old_m, new_m)
+    _attribute_cases(case, old_m, new_m)
     return cases
+
+
+def _set_attr(model, node_index: int, attribute: AttributeProto) -> onnx.ModelProto:
+    """`model` with the attribute of that name on one node replaced (or added)."""
+    m = _copy(model)
+    n = m.graph.node[node_index]
+    keep = [a for a in n.attribute if a.name != attribute.name]
+    del n.attribute[:]
+    n.attribute.extend(keep + [attribute])
+    return m
+
+
+def _graph_value() -> onnx.GraphProto:
+    return helper.make_graph([helper.make_node("Identity", ["obs"], ["y"])], "g", [],
+                             [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)])
+
+
+def _fuzz_found(case, old_m, new_m) -> None:
+    """Every case a fuzzer (tests/test_fuzz.py, scripts/fuzz_long.py) has found, kept as a regression case."""
+    # a Gather whose axis is a GRAPH: layers.py crashed on int(GraphProto) (exit 70)
+    gather_bad = _set_attr(embed_model(), 0, helper.make_attribute("axis", _graph_value()))
+    for args, suffix in (((), ""), (("--no-verify",), "_no_verify")):
+        case(f"gather_axis_graph{suffix}", old=gather_bad, new=embed_model(12, 6, 3, seed=1), args=args,
+             pattern=r"node '/embed/Gather' \(Gather\): attribute 'axis' must be of type INT, found GRAPH")
+    # a Gemm whose transB is a GRAPH: refused only by onnxruntime, written with --no-verify (exit 0)
+    gemm_bad = _set_attr(new_m, 0, helper.make_attribute("transB", _graph_value()))
+    for args, suffix in (((), ""), (("--no-verify",), "_no_verify")):
+        case(f"gemm_transB_graph{suffix}", new=gemm_bad, bad="new", args=args,
+             pattern=r"node '/fc1/Gemm' \(Gemm\): attribute 'transB' must be of type INT, found GRAPH")
+    # Squeeze axes outside the rank of its input (propagation indexed past the shape)
+    m = lstm_model()
+    _set_init(m, "axes0", raw_data=np.array([7], np.int64).tobytes())
+    case("squeeze_axes_outside_rank", old=m, new=lstm_model(4, 6, 3, seed=1), pattern=r"axes \[7\]|rank")
+    # a Reshape target with a dimension below -1
+    m = conv_model()
+    m.graph.node[2].CopyFrom(helper.make_node("Reshape", ["r", "shape"], ["f"], name="/Reshape"))
+    m.graph.initializer.append(numpy_helper.from_array(np.array([-2, 144], np.int64), "shape"))
+    case("reshape_target_below_minus_one", old=m, new=conv_model(4, 5, 3, seed=1), pattern=r"-2|target shape|Reshape")
+    # a rename in the new model's metadata naming no port of the old model
+    m = _copy(new_m)
+    _set_meta(m, "onnx_surgery.rename.obs", "ghost")
+    case("rename_names_no_old_port", new=m, bad="both", pattern=r"no input named 'ghost'")
+
+
+def _attribute_cases(case, old_m, new_m) -> None:
+    """Attributes against the operator schema and the ranges the tool relies on (onnx_surgery/attributes.py)."""
+    a = helper.make_attribute("transB", 1)
+    a.g.CopyFrom(_graph_value())                 # declared INT, holds a graph too
+    case("attribute_holds_another_type", old=_set_attr(old_m, 0, a), pattern=r"'transB' must be of type INT, found a GRAPH value")
+    a = helper.make_attribute("transB", 1)
+    a.type = AttributeProto.UNDEFINED
+    case("attribute_type_undefined", old=_set_attr(old_m, 0, a), pattern=r"'transB' must be of type INT, found UNDEFINED \(its value is INT\)")
+    case("gemm_flag_not_0_or_1", old=_set_attr(old_m, 0, helper.make_attribute("transB", 2)), pattern=r"'transB' = 2 must be 0 or 1")
+    case("gather_axis_outside_rank", old=_set_attr(embed_model(), 0, helper.make_attribute("axis", 5)),
+         new=embed_model(12, 6, 3, seed=1), pattern=r"'axis' = 5 is outside the rank 2")
+    case("conv_group_zero", old=_set_attr(conv_model(), 0, helper.make_attribute("group", 0)), new=conv_model(4, 5, 3, seed=1),
+         pattern=r"'group' = 0 must be at least 1")
+    case("conv_pads_negative", old=_set_attr(conv_model(), 0, helper.make_attribute("pads", [1, -1, 1, 1])),
+         new=conv_model(4, 5, 3, seed=1), pattern=r"'pads' = \[1, -1, 1, 1\] must be a list of values of at least 0")
+    case("conv_strides_wrong_length", old=_set_attr(conv_model(), 0, helper.make_attribute("strides", [1, 1, 1])),
+         new=conv_model(4, 5, 3, seed=1), pattern=r"'strides' .* must be a list of 2 values")
+    case("lstm_direction_unknown", old=_set_attr(lstm_model(), 0, helper.make_attribute("direction", b"\xffsideways")),
+         new=lstm_model(4, 6, 3, seed=1), pattern=r"'direction' = .* must be one of bidirectional, forward, reverse")
+    case("lstm_hidden_size_zero", old=_set_attr(lstm_model(), 0, helper.make_attribute("hidden_size", 0)),
+         new=lstm_model(4, 6, 3, seed=1), pattern=r"'hidden_size' = 0 must be at least 1")
+    m = _copy(old_m)
+    m.graph.node.insert(0, helper.make_node("Transpose", ["obs"], ["obs_t"], name="/T", perm=[0, 0]))
+    m.graph.node[1].input[0] = "obs_t"
+    case("transpose_perm_not_a_permutation", old=m, pattern=r"'perm' = \[0, 0\] must be a permutation")
 
 
 # --------------------------------------------------------------------------
