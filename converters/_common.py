@@ -18,6 +18,8 @@ variable)::
      "shape": [8, 4],                # framework shape at export time
      "initializer": "onnx::MatMul_106",   # null when the exporter dropped it
      "copies": [],                   # further initializers holding the same data
+     "transposed_copies": [],        # (optional) initializers holding its transpose (a tied
+                                     # weight read transposed, folded by the exporter)
      "transform": "transpose"}       # how the framework tensor became the initializer
 
 Transforms:
@@ -26,6 +28,9 @@ Transforms:
     initializer == tensor.
 ``transpose``
     initializer == tensor.T (a 2-D weight read by MatMul).
+``reshape``
+    initializer == tensor reshaped (C order) to the initializer's shape; read back to the
+    entry's ``shape`` (Keras MultiHeadAttention kernels [d, heads, head_dim] -> [d, heads*head_dim]).
 ``permute`` (+ ``perm``, optional ``expand``)
     initializer == tensor.transpose(perm) (Keras Conv kernels HWIO -> OIHW); with
     ``expand`` the tensor first gets a size-1 axis there (a Keras Conv1D kernel
@@ -352,6 +357,8 @@ def to_onnx(entry: Mapping[str, Any], value: np.ndarray, current: np.ndarray) ->
         return np.array(value, dtype=current.dtype).reshape(current.shape)
     if t == "transpose":
         return np.ascontiguousarray(value.T).astype(current.dtype)
+    if t == "reshape":
+        return np.ascontiguousarray(value).reshape(current.shape).astype(current.dtype)
     if t == "permute":
         if "expand" in entry:  # Keras Conv1D run as a 2-D conv: kernel [1, W, I, O]
             value = np.expand_dims(value, entry["expand"])
@@ -395,6 +402,13 @@ def from_onnx(entry: Mapping[str, Any], arr: np.ndarray) -> np.ndarray:
                 f"{list(arr.shape)}, expected a 2-D matrix"
             )
         return np.ascontiguousarray(arr.T)
+    if t == "reshape":   # the framework shape is the entry's
+        shape = [int(d) for d in entry["shape"]]
+        if int(np.prod(shape)) != arr.size:
+            raise ConversionError(
+                f"parameter {entry['param']}: initializer {entry['initializer']} holds {arr.size} values, "
+                f"the framework tensor {shape} needs {int(np.prod(shape))}")
+        return np.ascontiguousarray(arr.reshape(shape))
     if t == "permute":
         perm = entry["perm"]
         if arr.ndim != len(perm):
@@ -509,6 +523,12 @@ def extract(entries: Sequence[Mapping[str, Any]], model: onnx.ModelProto, *,
                 f"parameter {name} does not fit: ONNX initializer '{init_name}' gives shape "
                 f"{list(value.shape)}, the {framework} model has {list(shape)}"
             )
+        for copy in entry.get("transposed_copies", []):
+            # one framework tensor: a surgery that gave its tied copies different values cannot load
+            if copy in arrays and not np.array_equal(numpy_helper.to_array(arrays[copy]).T, value):
+                raise ConversionError(
+                    f"parameter {name} is tied: initializers '{init_name}' and '{copy}' (its transpose) "
+                    f"no longer hold the same values, so they cannot be loaded into one tensor")
         values[name] = value
     if strict:
         for name in wanted:
@@ -569,6 +589,8 @@ def write_values(model: onnx.ModelProto, entries: Sequence[Mapping[str, Any]],
         for init in [entry["initializer"], *entry.get("copies", [])]:
             current = work.get(init, index.arrays[init])
             work[init] = to_onnx(entry, originals[entry["param"]], current)
+        for init in entry.get("transposed_copies", []):
+            work[init] = np.ascontiguousarray(originals[entry["param"]].T).astype(index.arrays[init].dtype)
     for init in model.graph.initializer:
         if init.name in work:
             init.CopyFrom(numpy_helper.from_array(np.ascontiguousarray(work[init.name]), init.name))

@@ -290,6 +290,57 @@ def _fold_conv1d_bias(graph: onnx.GraphProto) -> None:
         _drop_unused_initializers(graph)
 
 
+def _hoist_head_bias(graph: onnx.GraphProto) -> None:
+    """MatMul -> Reshape([.., d] -> [.., heads, head_dim]) -> Add(bias [heads, head_dim]) (a Keras
+    MultiHeadAttention projection) becomes MatMul -> Add(bias [heads*head_dim]) -> Reshape: the
+    bias of a dense layer, where the core finds it. Separate from the attention rules of the core."""
+    prod = _producers(graph)
+    cons = _consumers(graph)
+    inits = {i.name: i for i in graph.initializer}
+    before: dict[int, onnx.NodeProto] = {}   # id(Reshape) -> the Add that now runs before it
+    for add in graph.node:
+        if add.op_type != "Add" or len(add.input) != 2:
+            continue
+        for k in (0, 1):
+            bias_name, data = add.input[k], add.input[1 - k]
+            rs = prod.get(data)
+            if bias_name not in inits or rs is None or rs.op_type != "Reshape":
+                continue
+            mm = prod.get(rs.input[0])
+            if mm is None or mm.op_type != "MatMul" or mm.input[1] not in inits \
+                    or len(inits[mm.input[1]].dims) != 2 or len(cons.get(mm.output[0], [])) != 1 \
+                    or len(cons.get(rs.output[0], [])) != 1 or len(cons.get(bias_name, [])) != 1:
+                continue
+            dims = list(inits[bias_name].dims)
+            if len(dims) != 2 or dims[0] * dims[1] != inits[mm.input[1]].dims[1]:
+                continue
+            bias = numpy_helper.to_array(inits[bias_name]).reshape(-1)
+            inits[bias_name].CopyFrom(numpy_helper.from_array(bias, bias_name))
+            flat = f"{mm.output[0]}__biased"
+            add.input[:] = [mm.output[0], bias_name]
+            add.output[0], rs.output[0], rs.input[0] = flat, add.output[0], flat
+            before[id(rs)] = add
+            break
+    if not before:
+        return
+    moved = {id(a) for a in before.values()}
+    nodes = []
+    for n in graph.node:   # keep the order topological: each Add just before its Reshape
+        if id(n) in moved:
+            continue
+        if id(n) in before:
+            nodes.append(_copy_node(before[id(n)]))
+        nodes.append(_copy_node(n))
+    del graph.node[:]
+    graph.node.extend(nodes)
+
+
+def _copy_node(n: onnx.NodeProto) -> onnx.NodeProto:
+    c = onnx.NodeProto()
+    c.CopyFrom(n)
+    return c
+
+
 def _activation_name(fn: Any) -> str | None:
     try:
         name = keras.activations.serialize(fn)
@@ -509,6 +560,13 @@ def _candidates(layer: Any, v: Any, value: np.ndarray,
         out.append({"fields": {"transform": "permute", "perm": perm},
                     "expected": np.ascontiguousarray(value.transpose(perm))})
         out.append({"fields": {"transform": "depthwise"}, "expected": C._depthwise_to_onnx(value)})
+    if value.ndim >= 2:
+        # MultiHeadAttention: kernels [d, heads, head_dim] / [heads, head_dim, d] and biases
+        # [heads, head_dim], which tf2onnx folds into the 2-D MatMul weight or a flat bias
+        for shape in ((value.shape[0], -1), (-1, value.shape[-1]), (-1,)):
+            flat = value.reshape(shape)
+            if flat.shape != value.shape:
+                out.append({"fields": {"transform": "reshape"}, "expected": np.ascontiguousarray(flat)})
     if value.ndim == 3:  # Conv1D through ExpandDims + Conv2D
         out.append({"fields": {"transform": "permute", "perm": [3, 2, 0, 1], "expand": 0},
                     "expected": np.ascontiguousarray(value[None].transpose(3, 2, 0, 1))})
@@ -524,6 +582,8 @@ def _match(model: keras.Model, randoms: Mapping[str, np.ndarray],
             continue
         layer = owners.get(id(v))
         lname = layer.name if layer is not None else v.path.split("/")[0]
+        if isinstance(layer, keras.layers.MultiHeadAttention) and v.path.count("/") >= 2:
+            lname = v.path.rsplit("/", 1)[0]   # one layer per projection: mha/query, mha/key, ...
         value = randoms[v.path]
         entry: dict[str, Any] = {"param": v.path, "kind": "variable", "index": i,
                                  "module": lname, "layer": lname, "shape": list(value.shape)}
@@ -643,6 +703,7 @@ def export(model: Any, path: Any = None, *,
                     grus.append(layer.name)
         _unwrap_2d_batchnorm(onnx_model.graph)
         _fold_conv1d_bias(onnx_model.graph)
+        _hoist_head_bias(onnx_model.graph)
         loops = [n.name for n in onnx_model.graph.node if n.op_type == "Loop"]
         if loops:
             warnings.warn(

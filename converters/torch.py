@@ -73,12 +73,14 @@ _LOCK = threading.Lock()
 # --------------------------------------------------------------------------
 
 def _tensors(module: torch.nn.Module) -> dict[str, tuple[torch.Tensor, str]]:
-    """Parameters and float buffers by state_dict name."""
+    """Parameters and float buffers by state_dict name (not the non-persistent buffers, which
+    are derived, not state: HF's rotary ``inv_freq``)."""
     out: dict[str, tuple[torch.Tensor, str]] = {}
     for name, p in module.named_parameters():
         out[name] = (p, "parameter")
+    state = set(module.state_dict(keep_vars=True))
     for name, b in module.named_buffers():
-        if b is not None and b.is_floating_point():
+        if b is not None and b.is_floating_point() and name in state:
             out[name] = (b, "buffer")
     return out
 
@@ -180,15 +182,20 @@ def _batch_axes(dynamic_batch: Any, names: Sequence[str]) -> dict[str, int | Non
 def _run_exporter(module: torch.nn.Module, args: tuple, *, dynamo: bool,
                   input_names: list[str], output_names: list[str],
                   axes: dict[str, int | None], out_axes: dict[str, int],
-                  opset_version: int | None) -> onnx.ModelProto:
+                  opset_version: int | None,
+                  extra_axes: Mapping[str, Mapping[int, str]] | None = None) -> onnx.ModelProto:
+    extra_axes = extra_axes or {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         if dynamo:
             batch = torch.export.Dim("batch")
             dyn: list[Any] = []
+            dims = {name: torch.export.Dim.AUTO for spec in extra_axes.values() for name in spec.values()}
             for a, n in zip(args, input_names):
                 ax = axes.get(n)
-                dyn.append({ax: batch} if isinstance(a, torch.Tensor) and ax is not None else None)
+                spec = {ax: batch} if isinstance(a, torch.Tensor) and ax is not None else {}
+                spec.update({int(k): dims[v] for k, v in extra_axes.get(n, {}).items()})
+                dyn.append(spec or None)
             any_dynamic = any(d is not None for d in dyn)
             # torch.export specialises a batch of 1: trace with 2 rows
             targs = tuple(
@@ -211,6 +218,8 @@ def _run_exporter(module: torch.nn.Module, args: tuple, *, dynamo: bool,
         for n in input_names:
             if axes.get(n) is not None:
                 dynamic_axes[n] = {axes[n]: "batch"}
+            if n in extra_axes:
+                dynamic_axes.setdefault(n, {}).update({int(k): v for k, v in extra_axes[n].items()})
         for n, ax in out_axes.items():
             dynamic_axes[n] = {ax: "batch"}
         kwargs: dict[str, Any] = {}
@@ -297,6 +306,11 @@ def _match(module: torch.nn.Module, values: Mapping[str, np.ndarray],
            index: C.InitializerIndex, kinds: Mapping[str, str]) -> list[dict]:
     entries: list[dict] = []
     done: set[str] = set()
+    # the other names of a tied parameter (HF lm_head.weight is transformer.wte.weight)
+    by_id: dict[int, list[str]] = {}
+    for pname, p in module.named_parameters(remove_duplicate=False):
+        by_id.setdefault(id(p), []).append(pname)
+    aliases = {names[0]: names for names in by_id.values()}
     for mod_name, mod in module.named_modules():
         if isinstance(mod, _RNN_TYPES):
             rnn_entries = _match_rnn(mod_name, mod, values, index)
@@ -316,6 +330,14 @@ def _match(module: torch.nn.Module, values: Mapping[str, np.ndarray],
             transform = "transpose"
         if hits:
             entry.update(initializer=hits[0], copies=hits[1:], transform=transform)
+            if transform == "identity" and value.ndim == 2:
+                # a tied weight read transposed (HF lm_head = wte): the exporter folds the
+                # Transpose into an initializer of its own
+                tied = [h for h in index.find(np.ascontiguousarray(value.T)) if h not in hits]
+                if tied:
+                    entry["transposed_copies"] = tied
+                    others = [_owner(a)[0] for a in aliases.get(name, []) if a != name]
+                    entry["transposed_layer"] = others[0] if others else mod_name
         else:
             entry.update(initializer=None, transform="identity",
                          reason="not an initializer of the exported graph (unused, or folded "
@@ -331,6 +353,7 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
            dynamo: bool = True,
            dynamic_batch: bool | Mapping[str, int | None] = True,
            opset_version: int | None = None,
+           dynamic_axes: Mapping[str, Mapping[int, str]] | None = None,
            check: bool = True) -> onnx.ModelProto:
     """Export ``module`` to an annotated ONNX model (and save it to ``path`` if given).
 
@@ -338,7 +361,10 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
     ids per graph input/output name.  ``input_names`` default to the names of
     ``forward``'s parameters, ``output_names`` to ``output_0``, ``output_1``, ...
     ``dynamic_batch``: True (axis 0 of every input), False, or ``{input: axis}``
-    (e.g. ``{"seq": 1}`` for a sequence-first LSTM input).  ``check`` runs
+    (e.g. ``{"seq": 1}`` for a sequence-first LSTM input).  ``dynamic_axes``: further
+    dynamic axes, ``{input: {axis: dim name}}`` (``{"ids": {1: "seq"}}`` for a language
+    model: with a static sequence length the exporter folds the position-embedding lookup
+    into a constant, and the position table is lost).  ``check`` runs
     onnxruntime on the example inputs and requires the module's outputs.
     """
     if not isinstance(module, torch.nn.Module):
@@ -362,6 +388,9 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
             raise ConversionError(
                 f"{len(output_names)} output_names for {len(ref)} module outputs")
         axes = _batch_axes(dynamic_batch, input_names)
+        unknown = set(dynamic_axes or {}) - set(input_names)
+        if unknown:
+            raise ConversionError(f"dynamic_axes names {sorted(unknown)}, which are not inputs {list(input_names)}")
         out_axes: dict[str, int] = {}
         first = next(((a, axes[n]) for a, n in zip(args, input_names)
                       if isinstance(a, torch.Tensor) and axes.get(n) is not None), None)
@@ -380,7 +409,7 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
             try:
                 model = _run_exporter(module, args, dynamo=dynamo, input_names=input_names,
                                       output_names=output_names, axes=axes, out_axes=out_axes,
-                                      opset_version=opset_version)
+                                      opset_version=opset_version, extra_axes=dynamic_axes)
             except ConversionError:
                 raise
             except Exception as exc:
@@ -407,6 +436,8 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
         if e.get("initializer") is not None:
             for init in [e["initializer"], *e.get("copies", [])]:
                 init_layer.setdefault(init, e["layer"])
+            for init in e.get("transposed_copies", []):
+                init_layer.setdefault(init, e.get("transposed_layer", e["layer"]))
     C.annotate_layers(model, init_layer)
     C.write_units(model, units)
     C.write_param_map(model, "torch", entries, exporter="dynamo" if dynamo else "torchscript")

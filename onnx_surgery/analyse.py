@@ -14,6 +14,7 @@ from .layers import Layer, find_layers
 from .propagate import Propagation
 from .units import TU, UnitTable
 
+INDEX_TYPES = {onnx.TensorProto.INT64, onnx.TensorProto.INT32}
 PASS_AXIS = {"Cast", "Identity", "Dropout", "Relu", "Tanh", "Sigmoid", "Neg", "Abs", "Clip", "LeakyRelu", "Elu", "Selu"}
 
 
@@ -114,8 +115,9 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
         shape = gi.shape(vi.name)
         rank = len(shape) if shape is not None else None
         axis = idmod.declared_axis(meta, vi.name, where)
-        if axis is None and rank is not None and rank >= 2:
-            # (a rank-0 or rank-1 input, like RecurrentPPO's episode_start, is one value per sample: no units)
+        if axis is None and rank is not None and rank >= 2 and vi.type.tensor_type.elem_type not in INDEX_TYPES:
+            # (a rank-0 or rank-1 input, like RecurrentPPO's episode_start, is one value per sample: no units;
+            # integer inputs are indices, like a language model's token ids [batch, seq])
             axis = _infer_input_axis(gi, layers, vi.name, rank)
         elif axis is not None and rank is not None:
             if not -rank <= axis < rank:

@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 # mixers (ops over the unit axis) whose value is unchanged when every unit has the same number of copies
-EVEN_MIXERS = ("LayerNormalization", "ReduceMean", "ReduceMax", "ReduceMin", "GlobalMaxPool")
+EVEN_MIXERS = ("LayerNormalization", "ReduceMean", "ReduceMax", "ReduceMin", "GlobalAveragePool", "GlobalMaxPool")
 # ops between a norm and the projection it feeds that keep values position by position
-PASS = ("Identity", "Cast", "Dropout")
+PASS = ("Identity", "Cast", "Dropout", "Reshape", "Flatten", "Squeeze", "Unsqueeze")
 
 
 def clone_sources(old, new, plans) -> dict[str, str]:
@@ -142,7 +142,7 @@ def _tied_projections(new, plans) -> dict:
         layer = lp.new
         if layer is None or layer.kind == "embedding" or "weight" not in layer.slots:
             continue
-        if base(layer.slots["weight"].tensor) not in tables:
+        if base(layer.slots["weight"].tensor) not in tables and not any(_tied(gi, layer.slots["weight"], t) for t in tables):
             continue
         t, norm = layer.data_input, None
         while t in gi.producer and len(gi.consumers.get(t, [])) == 1:
@@ -150,8 +150,8 @@ def _tied_projections(new, plans) -> dict:
             node = gi.node(k)
             if k in by_node:
                 cand = by_node[k]
-                if cand.new.tied and cand.new.kind != "conv":
-                    norm = cand
+                if cand.new.kind == "layernorm" or (cand.new.kind == "scale" and cand.new.attrs["op"] == "Mul"):
+                    norm = cand   # (an RMSNorm's gain)
                 break
             if node.op_type not in PASS:
                 break
@@ -177,3 +177,14 @@ def mixer_reason(where: str, ids: list[str], old_ids: set[str], src: dict[str, s
         return (f"{where} spans units copied unevenly ({counts.min()} to {counts.max()} copies): a norm keeps its statistics "
                 "only for an integer growth factor of its width (every unit the same number of copies)")
     return None
+
+
+def _tied(gi, slot, table: str) -> bool:
+    """A dense weight that holds an embedding table's values, as [out, in] = [vocab, d]: a tied output
+    projection whose transpose the exporter folded into a tensor of its own (torch dynamo, HF lm_head)."""
+    shape = tuple(gi.weights[table].dims)
+    if sorted(slot.roles) != ["in", "out"] or len(shape) != 2 or tuple(slot.shape) not in (shape, shape[::-1]):
+        return False
+    w = gi.array(slot.tensor)
+    w = w if slot.roles == ("out", "in") else w.T
+    return w.shape == shape and bool(np.array_equal(w, gi.array(table)))

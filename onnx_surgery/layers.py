@@ -43,7 +43,8 @@ class Slot:
 @dataclass
 class Layer:
     id: str
-    kind: str                 # dense, conv, convtranspose, lstm, gru, rnn, batchnorm, layernorm, instancenorm, embedding
+    kind: str                 # dense, conv, convtranspose, lstm, gru, rnn, batchnorm, layernorm, instancenorm, embedding,
+                              # scale (Mul/Add by a per-unit vector: a norm's gain or bias exported in pieces)
     node: int                 # index of the main node
     nodes: list[int]          # main node plus the Add of a MatMul's bias
     data_input: str           # tensor carrying the input units
@@ -124,6 +125,8 @@ class LayerFinder:
                 layer = self._norm(k, node)
             elif op == "Gather":
                 layer = self._embedding(k, node)
+            elif op in ("Mul", "Add"):
+                layer = self._scale(k, node)
             elif op in ("Loop", "Scan", "If", "SequenceMap"):
                 self._refuse_weights_in_subgraph(k, node)
             if layer is not None and k not in claimed:
@@ -348,6 +351,29 @@ class LayerFinder:
         slots = {"table": Slot("table", table, ("vocab", "out"), shape=tuple(shape))}
         return Layer("", "embedding", k, [k], indices, None, [(node.output[0], rank)], slots,
                      attrs={"out_size": shape[1], "in_size": shape[0], "vocab": shape[0]})
+
+    def _scale(self, k, node) -> Layer | None:
+        """A norm's gain or bias exported in pieces (RMSNorm's `weight * x`, tf2onnx's LayerNormalization):
+        Mul or Add by a 1-D float initializer of more than one value, along the last axis."""
+        if len(node.input) != 2:
+            return None
+        consts = [i for i in node.input if self._is_weight(i) or self.gi.is_const(i)]
+        if len(consts) != 1 or consts[0] not in self.gi.inits:
+            return None
+        w = consts[0]
+        t = self.gi.inits[w]
+        shape = self._init_shape(w)
+        if len(shape) != 1 or shape[0] < 2 or t.data_type not in (onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE,
+                                                                   onnx.TensorProto.FLOAT16, onnx.TensorProto.BFLOAT16):
+            return None
+        data = node.input[1] if node.input[0] == w else node.input[0]
+        in_shape, out_shape = self.gi.shape(data), self.gi.shape(node.output[0])
+        if not in_shape or not out_shape or in_shape[-1] not in (shape[0], 1) or out_shape[-1] != shape[0]:
+            return None
+        name = "scale" if node.op_type == "Mul" else "bias"
+        return Layer("", "scale", k, [k], data, len(in_shape) - 1, [(node.output[0], len(out_shape) - 1)],
+                     {name: Slot(name, w, ("out",), shape=tuple(shape))},
+                     tied=True, attrs={"out_size": shape[0], "in_size": shape[0], "op": node.op_type})
 
     def _refuse_weights_in_subgraph(self, k, node) -> None:
         gi = self.gi

@@ -182,7 +182,7 @@ class Propagation:
 UNARY = ("Relu", "LeakyRelu", "Tanh", "Sigmoid", "Elu", "Selu", "Celu", "Softplus", "Softsign", "Gelu", "HardSigmoid",
          "HardSwish", "Mish", "ThresholdedRelu", "Clip", "Identity", "Dropout", "Cast", "CastLike", "Neg", "Abs", "Exp",
          "Log", "Sqrt", "Reciprocal", "Erf", "Floor", "Ceil", "Round", "Sign", "Sin", "Cos", "Swish",
-         "MaxPool", "AveragePool", "LpPool", "GlobalAveragePool", "GlobalMaxPool", "GlobalLpPool", "Resize", "Upsample",
+         "MaxPool", "AveragePool", "LpPool", "Resize", "Upsample",
          "LRN", "IsNaN", "IsInf")
 
 
@@ -665,3 +665,14 @@ def reshape_units(tu: TU, in_shape: list, out_shape: list) -> TU | None:
                         continue
                     return TU(b, flat_ids(tu.ids, dims, a - i0), len(out_shape))
     return None
+
+
+@rule("GlobalAveragePool", "GlobalMaxPool", "GlobalLpPool")
+def _global_pool(p: Propagation, k, node, ins):
+    """Pools over every axis after the channels: units on the channel axis pass; units on a pooled
+    axis (tf2onnx's LayerNormalization mean over [batch, tokens, features]) are mixed away."""
+    tu = ins[0]
+    if tu.axis == 1:
+        return [tu]
+    p.mixers.append((f"{node.op_type} {p.gi.node_label(k)} over the unit axis", tu.ids))
+    return [None]

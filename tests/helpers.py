@@ -171,6 +171,7 @@ def perturb(model, delta=1.0):
         if e["initializer"]:
             names.add(e["initializer"])
             names.update(e.get("copies", []))
+            names.update(e.get("transposed_copies", []))
     out = onnx.ModelProto()
     out.CopyFrom(model)
     for init in out.graph.initializer:

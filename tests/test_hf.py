@@ -1,0 +1,114 @@
+"""Hugging Face models (built from a config, random weights, no downloads) through
+converters.torch (dynamo exporter): export, load_weights round trip, and surgeries."""
+from __future__ import annotations
+
+import functools
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import transformers as T
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+from helpers import perturb, run  # noqa: E402
+
+from converters import torch as ct  # noqa: E402
+
+warnings.filterwarnings("ignore")
+SEQ = 8
+
+
+class Logits(torch.nn.Module):
+    """A HF model returning only its logits (the exporters want tensors out)."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.m = model
+
+    def forward(self, ids):
+        if isinstance(self.m, T.BertPreTrainedModel):
+            return self.m(input_ids=ids).logits
+        return self.m(input_ids=ids, use_cache=False).logits
+
+
+def gpt2(seed=0, **kw):
+    cfg = dict(n_embd=16, n_layer=2, n_head=2, vocab_size=60, n_positions=16, n_inner=32)
+    cfg.update(kw)
+    torch.manual_seed(seed)
+    return Logits(T.GPT2LMHeadModel(T.GPT2Config(**cfg))).eval()
+
+
+def llama(seed=0, **kw):
+    cfg = dict(hidden_size=32, intermediate_size=48, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2,
+               vocab_size=64, max_position_embeddings=64, tie_word_embeddings=False)
+    cfg.update(kw)
+    torch.manual_seed(seed)
+    m = T.LlamaForCausalLM(T.LlamaConfig(**cfg))
+    with torch.no_grad():   # trained-looking norms: gains away from 1
+        for name, p in m.named_parameters():
+            if "norm" in name:
+                p.add_(torch.randn_like(p) * 0.2)
+    return Logits(m).eval()
+
+
+def bert(seed=0, **kw):
+    cfg = dict(hidden_size=32, intermediate_size=48, num_hidden_layers=2, num_attention_heads=2, vocab_size=64,
+               max_position_embeddings=32)
+    cfg.update(kw)
+    torch.manual_seed(seed)
+    return Logits(T.BertForMaskedLM(T.BertConfig(**cfg))).eval()
+
+
+def ids(vocab, seed=0, batch=2):
+    return torch.from_numpy(np.random.default_rng(seed).integers(0, vocab, (batch, SEQ)))
+
+
+@functools.lru_cache(maxsize=None)
+def exported(kind, seed=0, **kw):
+    module = {"gpt2": gpt2, "llama": llama, "bert": bert}[kind](seed, **kw)
+    vocab = module.m.config.vocab_size
+    model = ct.export(module, (ids(vocab),), input_names=["ids"], output_names=["logits"],
+                      dynamic_axes={"ids": {1: "seq"}})
+    return module, model
+
+
+@pytest.mark.parametrize("kind", ["gpt2", "llama", "bert"])
+def test_export_and_round_trip(kind):
+    module, model = exported(kind)
+    vocab = module.m.config.vocab_size
+    x = ids(vocab, seed=5, batch=3)
+    # the export holds every parameter (check=True compared it with torch); another sequence length runs too
+    longer = torch.cat([x, x[:, :3]], dim=1)
+    with torch.no_grad():
+        ref = module(longer).numpy()
+    got = run(model, {"ids": longer.numpy()})["logits"]
+    np.testing.assert_allclose(got, ref, atol=1e-5, rtol=1e-4)
+    # load_weights puts every value back: a perturbed model loaded into a fresh module computes what onnxruntime does
+    shifted = perturb(model, 0.01)
+    fresh = {"gpt2": gpt2, "llama": llama, "bert": bert}[kind](seed=7)
+    ct.load_weights(fresh, shifted)
+    with torch.no_grad():
+        mine = fresh(x).numpy()
+    np.testing.assert_allclose(mine, run(shifted, {"ids": x.numpy()})["logits"], atol=1e-5, rtol=1e-5)
+
+
+def test_tied_gpt2_head_is_recorded_and_checked():
+    module, model = exported("gpt2")
+    import json
+    meta = {p.key: p.value for p in model.metadata_props}
+    entry = next(e for e in json.loads(meta["onnx_surgery.param_map"])["params"] if e["param"] == "m.transformer.wte.weight")
+    assert entry["transposed_copies"] and entry["transposed_layer"] == "m.lm_head"
+    # a model whose tied copies disagree cannot be loaded into one torch tensor
+    import onnx
+    from onnx import numpy_helper
+    broken = onnx.ModelProto()
+    broken.CopyFrom(model)
+    t = next(i for i in broken.graph.initializer if i.name == entry["transposed_copies"][0])
+    t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t) + 1, t.name))
+    with pytest.raises(ct.ConversionError, match="tied"):
+        ct.load_weights(gpt2(seed=1), broken)

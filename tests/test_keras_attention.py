@@ -1,0 +1,66 @@
+"""Keras MultiHeadAttention and LayerNormalization blocks through converters.keras (tf2onnx):
+export, load_weights round trip, and surgeries."""
+from __future__ import annotations
+
+import functools
+import os
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+import keras  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+from helpers import layer_ids, perturb, run  # noqa: E402
+
+from converters import keras as ck  # noqa: E402
+
+warnings.filterwarnings("ignore")
+TOKENS = 6
+
+
+def block(d=16, heads=2, ff=32, seed=0):
+    """A pre-norm transformer block over TOKENS entities, pooled into 3 outputs."""
+    keras.utils.set_random_seed(seed)
+    x = keras.Input((TOKENS, 4), name="obs")
+    e = keras.layers.Dense(d, name="embed")(x)
+    h = keras.layers.LayerNormalization(name="ln1")(e)
+    a = keras.layers.MultiHeadAttention(num_heads=heads, key_dim=8, name="mha")(h, h)
+    e2 = keras.layers.Add(name="res1")([e, a])
+    h2 = keras.layers.LayerNormalization(name="ln2")(e2)
+    f = keras.layers.Dense(ff, activation="relu", name="ff1")(h2)
+    f = keras.layers.Dense(d, name="ff2")(f)
+    y = keras.layers.Add(name="res2")([e2, f])
+    out = keras.layers.Dense(3, name="head")(keras.layers.GlobalAveragePooling1D(name="pool")(y))
+    model = keras.Model(x, out)
+    for v in model.weights:   # trained-looking: norms' gains and biases away from 1 and 0
+        v.assign(v.numpy() + np.random.default_rng(seed).normal(0, 0.2, v.shape).astype(np.float32))
+    return model
+
+
+@functools.lru_cache(maxsize=None)
+def exported(**kw):
+    model = block(**kw)
+    return model, ck.export(model, input_names=["obs"], output_names=["q"])
+
+
+def obs(n=5, seed=1):
+    return np.random.default_rng(seed).standard_normal((n, TOKENS, 4)).astype(np.float32)
+
+
+def test_export_and_round_trip():
+    model, onnx_model = exported()
+    ids = layer_ids(onnx_model)
+    assert {"mha/query", "mha/key", "mha/value", "mha/attention_output"} <= set(ids)
+    assert ids["mha/query"] == ["MatMul", "Add"]   # the head bias [heads, head_dim] is a dense bias
+    x = obs()
+    np.testing.assert_allclose(run(onnx_model, {"obs": x})["q"], np.asarray(model(x)), atol=1e-5, rtol=1e-5)
+    shifted = perturb(onnx_model, 0.01)
+    fresh = block(seed=3)
+    ck.load_weights(fresh, shifted)
+    np.testing.assert_allclose(np.asarray(fresh(x)), run(shifted, {"obs": x})["q"], atol=1e-5, rtol=1e-5)
