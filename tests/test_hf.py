@@ -112,3 +112,52 @@ def test_tied_gpt2_head_is_recorded_and_checked():
     t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t) + 1, t.name))
     with pytest.raises(ct.ConversionError, match="tied"):
         ct.load_weights(gpt2(seed=1), broken)
+
+
+# --------------------------------------------------------------------------- surgeries
+
+def _logits_old_tokens(old, new, vocab, seed=11, seq=SEQ):
+    """Both models on the same token ids (below the old vocabulary); the logits of the old tokens."""
+    x = np.random.default_rng(seed).integers(0, vocab, (3, seq)).astype(np.int64)
+    a = run(old, {"ids": x})["logits"]
+    b = run(new, {"ids": x})["logits"][..., :a.shape[-1]]
+    return float(np.abs(a - b).max())
+
+
+def _surgery(old, new, **kw):
+    import onnx_surgery as S
+    res = S.surgery(old, new, **kw)
+    assert res.plan.expected_preserved, res.plan.reasons
+    assert res.verification.preserved, res.verification.as_dict()
+    return res
+
+
+@pytest.mark.parametrize("change", [dict(n_inner=48), dict(vocab_size=80), dict(n_positions=32)],
+                         ids=["n_inner", "vocab", "positions"])
+def test_gpt2_surgery_preserves(change):
+    _, old = exported("gpt2")
+    new_module, new = exported("gpt2", seed=1, **change)
+    res = _surgery(old, new)
+    assert _logits_old_tokens(old, res.model, 60) < 1e-5
+    # the result loads back into the new torch module and computes what onnxruntime does
+    ct.load_weights(new_module, res.model)
+    x = ids(60, seed=4)
+    with torch.no_grad():
+        mine = new_module(x).numpy()
+    np.testing.assert_allclose(mine, run(res.model, {"ids": x.numpy()})["logits"], atol=1e-5, rtol=1e-5)
+
+
+def test_gpt2_twice_as_wide_with_clone():
+    _, old = exported("gpt2")
+    new_module, new = exported("gpt2", seed=1, n_embd=32, n_head=4, n_inner=64)   # heads cloned whole (head_dim 8)
+    import onnx_surgery as S
+    assert not S.plan(old, new).expected_preserved    # preserve: new zero units change every LayerNorm
+    res = S.surgery(old, new, init="clone", atol=1e-4, rtol=1e-4)
+    assert res.plan.expected_preserved, res.plan.reasons
+    assert res.verification.preserved
+    assert _logits_old_tokens(old, res.model, 60) < 1e-4
+    ct.load_weights(new_module, res.model)        # the tied table and lm_head still agree
+    x = ids(60, seed=4)
+    with torch.no_grad():
+        mine = new_module(x).numpy()
+    np.testing.assert_allclose(mine, run(res.model, {"ids": x.numpy()})["logits"], atol=1e-4, rtol=1e-4)
