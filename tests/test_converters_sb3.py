@@ -262,14 +262,14 @@ def test_recurrent_ppo_without_critic_lstm():
 
 # --------------------------------------------------------------------------- bad input
 
-class HerReplayBufferFree:
+class NotAnAlgorithm:
     """Not an SB3 algorithm at all."""
     policy = None
 
 
 def test_unsupported_and_mismatched():
-    her = HerReplayBufferFree()
-    with pytest.raises(ConversionError, match=r"unsupported algorithm HerReplayBufferFree; supported: A2C, PPO, DQN, SAC.*converters\.torch"):
+    her = NotAnAlgorithm()
+    with pytest.raises(ConversionError, match=r"unsupported algorithm NotAnAlgorithm; supported: A2C, PPO, DQN, SAC.*converters\.torch"):
         cs.export(her)
     with pytest.raises(ConversionError, match="unsupported algorithm"):
         cs.load_weights(her, "whatever.onnx")

@@ -519,3 +519,52 @@ def test_untraceable_features_extractor():
     with pytest.raises(ConversionError, match=r"PPO with ActorCriticPolicy: .*converters\.torch") as e:
         cs.export(algo, dynamo=True)
     assert "\n" not in str(e.value) and "\x1b" not in str(e.value)
+
+
+@pytest.mark.parametrize("name", ["DQN", "QRDQN", "PPO"])
+def test_one_more_discrete_action(name):
+    """Discrete(2) -> Discrete(3): the old actions keep their Q-values (QR-DQN: every quantile of them,
+    although the new action's quantiles sit between the old ones in the flat output)."""
+    old = build(name, "MlpPolicy", vec(3), spaces.Discrete(2), seed=0)
+    new = build(name, "MlpPolicy", vec(3), spaces.Discrete(3), seed=1)
+    old_model, new_model = cs.export(old, dynamo=False), cs.export(new, dynamo=False)
+    result = onnx_surgery.surgery(old_model, new_model)
+    assert result.verification.preserved
+    o = sample(old.observation_space, 6, np.random.default_rng(0))
+    a, b = run(old_model, {"obs": o}), run(result.model, {"obs": o})
+    cs.load_weights(new, result.model)
+    t = torch.as_tensor(o)
+    with torch.no_grad():
+        if name == "QRDQN":
+            np.testing.assert_allclose(b["quantiles"].reshape(6, 5, 3)[:, :, :2], a["quantiles"].reshape(6, 5, 2), **TOL)
+            np.testing.assert_allclose(new.policy.quantile_net(t)[:, :, :2].numpy(),
+                                       old.policy.quantile_net(t).numpy(), **TOL)
+        elif name == "DQN":
+            np.testing.assert_allclose(b["q"][:, :2], a["q"], **TOL)
+            np.testing.assert_allclose(new.q_net(t)[:, :2].numpy(), old.q_net(t).numpy(), **TOL)
+        else:
+            np.testing.assert_allclose(b["action_logits"][:, :2], a["action_logits"], **TOL)
+            np.testing.assert_allclose(b["value"], a["value"], **TOL)
+            np.testing.assert_allclose(new.policy.predict_values(t).numpy(), old.policy.predict_values(t).numpy(), **TOL)
+    new.learn(total_timesteps=16)
+
+
+def test_dict_with_an_image_key():
+    """A Dict with an image (NatureCNN inside the CombinedExtractor) that gains a channel, and a new key."""
+    old_space = spaces.Dict({"camera": image(3), "pos": vec(2)})
+    new_space = spaces.Dict({"camera": image(4), "pos": vec(2), "wind": vec(1)})
+    old = build("PPO", "MultiInputPolicy", old_space, spaces.Discrete(2), seed=0)
+    new = build("PPO", "MultiInputPolicy", new_space, spaces.Discrete(2), seed=1)
+    old_model, new_model = cs.export(old, dynamo=False), cs.export(new, dynamo=False)
+    meta = {p.key: p.value for p in new_model.metadata_props}
+    assert meta["onnx_surgery.axis.obs.camera"] == "1" and meta["onnx_surgery.axis.obs.pos"] == "1"
+    result = onnx_surgery.surgery(old_model, new_model)
+    assert result.verification.preserved
+    ports = {p["name"]: p for p in result.report()["ports"] if p["kind"] == "input"}
+    assert ports["obs.wind"]["status"] == "new" and ports["obs.camera"]["new_units"] == ["3"]
+    o_old = sample(old.observation_space, 4, np.random.default_rng(0))
+    o_new = widen(o_old, new.observation_space)
+    compare_graphs(old_model, result.model, o_old, o_new, None, None, "PPO")
+    cs.load_weights(new, result.model)
+    compare_agents(old, new, o_old, o_new, None, None)
+    new.learn(total_timesteps=16)
