@@ -34,6 +34,11 @@ sys.path.insert(0, str(ROOT))
 
 import test_fuzz as fz  # noqa: E402
 from onnx_surgery import cli  # noqa: E402
+# every module now, in the parent: the children then run the code as it was when the run started,
+# whatever is edited meanwhile (the package imports its modules lazily)
+import onnx_surgery  # noqa: E402
+for _name in sorted(p.stem for p in (ROOT / "onnx_surgery").glob("*.py") if p.stem != "__main__"):
+    __import__(f"onnx_surgery.{_name}")
 
 
 def _place(tb) -> str:
@@ -195,9 +200,11 @@ def main(argv=None) -> int:
     reached: dict[str, int] = {}
     groups: dict[tuple, list] = {}
     refusals: dict[str, int] = {}
-    keep = Path(args.keep) if args.keep else None
+    keep = Path(args.keep).absolute() if args.keep else None
     with tempfile.TemporaryDirectory(prefix="onnx-surgery-fuzz-") as tmp:
         base = Path(tmp)
+        (base / "cwd").mkdir()
+        os.chdir(base / "cwd")   # the guard reports new files in the working folder: one nothing else writes to
         k = 0
         pending: list[tuple[int, dict]] = []
         while True:
