@@ -11,7 +11,7 @@ from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex, attr
 from .layers import Layer, find_layers
-from .propagate import Propagation
+from .propagate import Propagation, size1_moves
 from .units import TU, UnitTable
 
 INDEX_TYPES = {onnx.TensorProto.INT64, onnx.TensorProto.INT32}
@@ -68,7 +68,7 @@ def _infer_input_axis(gi: GraphIndex, layers: list[Layer], name: str, rank: int)
             axis = layer.in_axis
             if axis is not None and axis < 0:
                 axis += len(mapping)
-            if axis is not None and 0 <= axis < len(mapping):
+            if axis is not None and 0 <= axis < len(mapping) and mapping[axis] is not None:
                 return mapping[axis]
         for j in gi.consumers.get(tensor, []):
             node = gi.node(j)
@@ -77,6 +77,14 @@ def _infer_input_axis(gi: GraphIndex, layers: list[Layer], name: str, rank: int)
                 frontier.append((node.output[0], [mapping[p] for p in perm]))
             elif node.op_type in PASS_AXIS and node.input[0] == tensor:
                 frontier.append((node.output[0], mapping))
+            elif node.op_type in ("Reshape", "Squeeze", "Unsqueeze") and node.input[0] == tensor:
+                # tf2onnx's NHWC-to-NCHW Reshape of a one-channel image: size-1 axes move, the others stay
+                moves = size1_moves(gi.shape(tensor) or [], gi.shape(node.output[0]) or [])
+                if moves is not None and len(gi.shape(tensor)) == len(mapping):
+                    out = [None] * len(gi.shape(node.output[0]))
+                    for i, o in moves.items():
+                        out[o] = mapping[i]
+                    frontier.append((node.output[0], out))
             elif _scales_by_constant(gi, node, tensor, len(mapping)):
                 frontier.append((node.output[0], mapping))
     return rank - 1 if rank else None

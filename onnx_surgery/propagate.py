@@ -634,9 +634,29 @@ def _fallback_out_shape(p: Propagation, node, tu: TU, in_shape):
     return None
 
 
+def size1_moves(in_shape: list, out_shape: list) -> dict[int, int] | None:
+    """For a reshape that only moves, adds or removes size-1 axes (tf2onnx's NHWC-to-NCHW Reshape of
+    one channel): input axis -> output axis for the axes that survive, else None. The other axes keep
+    their order; size-1 axes are matched in order when as many remain, otherwise they carry nothing."""
+    ins = [d if isinstance(d, int) else None for d in in_shape]
+    outs = [d if isinstance(d, int) else None for d in out_shape]
+    big_in, big_out = [i for i, d in enumerate(ins) if d != 1], [i for i, d in enumerate(outs) if d != 1]
+    if [ins[i] for i in big_in] != [outs[i] for i in big_out] or ins == outs:
+        return None
+    moves = dict(zip(big_in, big_out))
+    ones_in, ones_out = [i for i, d in enumerate(ins) if d == 1], [i for i, d in enumerate(outs) if d == 1]
+    if len(ones_in) == len(ones_out):
+        moves.update(zip(ones_in, ones_out))
+    return moves
+
+
 def reshape_units(tu: TU, in_shape: list, out_shape: list) -> TU | None:
     """Where the unit axis goes through a reshape: kept whole, or merged with neighbours (flatten)."""
     a, n = tu.axis, len(tu.ids)
+    # 0. only size-1 axes move, appear or vanish: the unit axis goes along (also a unit axis of size 1)
+    moves = size1_moves(in_shape, out_shape)
+    if moves is not None and a in moves:
+        return TU(moves[a], tu.ids, len(out_shape))
     after = _prod(in_shape[a + 1:])
     before = _prod(in_shape[:a])
     # 1. the axis survives as one axis of the same size
