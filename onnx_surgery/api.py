@@ -143,6 +143,10 @@ class _Source:
         a = self.gi.array(self.name)
         return a if dtype is None else a.astype(dtype)
 
+    def file_range(self):
+        """Where its bytes lie, when mapped: the writer copies them inside the kernel."""
+        return self.gi.file_range(self.name)
+
     def iter_chunks(self, limit: int):
         self.gi.prefetch(self.name)
         flat = np.ascontiguousarray(self.gi.array(self.name)).reshape(-1)

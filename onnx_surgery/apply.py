@@ -413,14 +413,15 @@ SLAB_BYTES = 1 << 26   # with a data dict, remapped tensors above this are compu
 
 
 def _nonfinite(a: np.ndarray, release=None) -> int:
-    """NaN and Inf values in `a`, counted slab by slab (min and max first: no temporary of a's size);
+    """NaN and Inf values in `a`, counted slab by slab (a sum first: no temporary of a's size);
     `release()` after each slab lets memory-mapped pages go."""
     flat = a.reshape(-1)
     bad = 0
     step = max(1, SLAB_BYTES // max(1, flat.itemsize))
     for lo in range(0, flat.size, step):
         s = flat[lo:lo + step]
-        if not (np.isfinite(s.min()) and np.isfinite(s.max())):
+        # NaN and Inf propagate into a sum (one pass; an overflow only leads to the exact count below)
+        if not (np.isfinite(s.sum()) if flat.itemsize >= 4 else np.isfinite(s.min()) and np.isfinite(s.max())):
             bad += int(s.size - np.count_nonzero(np.isfinite(s)))
         if release is not None:
             release()

@@ -187,6 +187,13 @@ class GraphIndex:
         if self.data is not None and src in self.data:
             self.data.prefetch(src)
 
+    def file_range(self, name: str):
+        """(file, offset, length) of a memory-mapped weight's bytes, or None."""
+        src = getattr(self, "weight_alias", {}).get(name, name)
+        if self.data is not None and src in self.data:
+            return self.data.file_range(src)
+        return None
+
     def release(self, name: str) -> None:
         """Drop the pages of a memory-mapped weight from the process (they are read again if needed)."""
         src = getattr(self, "weight_alias", {}).get(name, name)

@@ -8,6 +8,7 @@ gets a file name of its own on every write (see _publish).
 """
 from __future__ import annotations
 
+import errno
 import os
 import re
 import secrets
@@ -640,6 +641,7 @@ class MappedData:
         self.arrays: dict[str, np.ndarray] = {}
         self._maps: dict[str, _mmap.mmap] = {}
         self._where: dict[str, tuple[_mmap.mmap, int, int]] = {}
+        self._files: dict[str, tuple[Path, int, int]] = {}
 
     def _map(self, path: Path) -> _mmap.mmap:
         key = str(path)
@@ -654,6 +656,11 @@ class MappedData:
         arr = np.frombuffer(mm, dtype=dtype, count=length // dtype.itemsize, offset=offset)
         self.arrays[tensor.name] = arr.reshape(tuple(int(d) for d in tensor.dims))
         self._where[tensor.name] = (mm, offset, length)
+        self._files[tensor.name] = (Path(path), offset, length)
+
+    def file_range(self, name: str) -> tuple[Path, int, int] | None:
+        """(file, offset, length) of a mapped tensor's bytes: the writer copies them inside the kernel."""
+        return self._files.get(name)
 
     def __contains__(self, name) -> bool:
         return name in self.arrays
@@ -856,6 +863,74 @@ def _chunks(value, limit: int):
         yield flat[lo:lo + step]
 
 
+class _Copier:
+    """Writes a value whose bytes lie in a file as they are (an untouched tensor of either model) inside
+    the kernel: os.copy_file_range, else os.sendfile; False when neither is possible (the caller then
+    writes the value's chunks)."""
+
+    STEP = 1 << 30
+
+    def __init__(self):
+        self.fds: dict[Path, int] = {}
+        self.ok = hasattr(os, "copy_file_range") or hasattr(os, "sendfile")
+
+    def copy(self, fh, value, wb, progress) -> bool:
+        where = getattr(value, "file_range", None)
+        where = where() if where is not None and self.ok else None
+        if where is None:
+            return False
+        path, offset, length = where
+        if length != _value_nbytes(value):
+            return False
+        if path not in self.fds:
+            self.fds[path] = os.open(path, os.O_RDONLY)
+        src, dst = self.fds[path], fh.fileno()
+        start, done = os.lseek(dst, 0, os.SEEK_CUR), 0
+        try:
+            while done < length:
+                n = self._step(src, dst, offset + done, min(self.STEP, length - done))
+                if n <= 0:
+                    raise OSError("no progress")
+                done += n
+                wb.wrote(n)
+                if progress is not None:
+                    progress.advance(n)
+        except OSError:   # another file system, an old kernel: write from user space instead
+            if progress is not None and done:
+                progress.advance(-done)
+            os.lseek(dst, start, os.SEEK_SET)
+            os.ftruncate(dst, start)
+            self.ok = False
+            return False
+        return True
+
+    @staticmethod
+    def _step(src: int, dst: int, offset: int, count: int) -> int:
+        if hasattr(os, "copy_file_range"):
+            try:
+                return os.copy_file_range(src, dst, count, offset)
+            except OSError as exc:
+                if exc.errno not in (errno.EXDEV, errno.ENOSYS, errno.EOPNOTSUPP, errno.EINVAL) or not hasattr(os, "sendfile"):
+                    raise
+        return os.sendfile(dst, src, offset, count)
+
+    def close(self) -> None:
+        for fd in self.fds.values():
+            os.close(fd)
+        self.fds.clear()
+
+
+def _write_value(fh, value, wb, progress, copier: _Copier) -> None:
+    """One tensor's bytes at the file's position: copied inside the kernel when they lie in a file."""
+    if copier.copy(fh, value, wb, progress):
+        return
+    for chunk in _chunks(value, CHUNK_BYTES):
+        _write_all(fh, chunk)
+        wb.wrote(chunk.nbytes)
+        if progress is not None:
+            progress.advance(chunk.nbytes)
+
+
 def _value_nbytes(value) -> int:
     return int(value.nbytes)
 
@@ -914,6 +989,7 @@ def _save_streaming(model: onnx.ModelProto, out: Path, folder: Path, data: dict,
     if progress is not None:
         progress.start("writing", total, len(data))
     tmp_model = tmp_data = None
+    copier = _Copier()
     try:
         if external:
             fd, tmp_data = tempfile.mkstemp(prefix=".onnx-surgery-", suffix=".data.tmp", dir=folder)
@@ -935,11 +1011,7 @@ def _save_streaming(model: onnx.ModelProto, out: Path, folder: Path, data: dict,
                         fh.write(b"\0" * pad)
                         offset += pad
                         wb.wrote(pad)
-                    for chunk in _chunks(value, CHUNK_BYTES):
-                        _write_all(fh, chunk)
-                        wb.wrote(chunk.nbytes)
-                        if progress is not None:
-                            progress.advance(chunk.nbytes)
+                    _write_value(fh, value, wb, progress, copier)
                     _set_external(h, data_name, offset, n)
                     headers[i] = h
                     offset += n
@@ -968,17 +1040,14 @@ def _save_streaming(model: onnx.ModelProto, out: Path, folder: Path, data: dict,
                 _write_all(fh, np.frombuffer(prefix, np.uint8))
                 if name is None:
                     continue
-                for chunk in _chunks(data[name], CHUNK_BYTES):
-                    _write_all(fh, chunk)
-                    wb.wrote(chunk.nbytes)
-                    if progress is not None:
-                        progress.advance(chunk.nbytes)
+                _write_value(fh, data[name], wb, progress, copier)
                 if progress is not None:
                     progress.tensor_done(name)
             os.fsync(fh.fileno())
         _publish(out, folder, tmp_model, tmp_data, data_name, inputs)
         tmp_model = tmp_data = None
     finally:
+        copier.close()
         if progress is not None:
             progress.finish()
         for leftover in (tmp_model, tmp_data):
