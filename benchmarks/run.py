@@ -175,6 +175,8 @@ def measure_pair(name: str, old: Path, new: Path, work: Path, repeat: int, verif
             rep = json.loads(report.read_text())
             r["preserved"] = rep["verification"]["preserved"]
             r["max_abs_diff"] = rep["verification"]["max_abs_diff"]
+            r["samples"] = rep["verification"]["samples"]
+            r["steps"] = rep["verification"].get("timings", {})
             r["timings"] = rep["timings"]
             runs["verify"].append(r)
             remove_model(out)
@@ -191,7 +193,12 @@ def measure_pair(name: str, old: Path, new: Path, work: Path, repeat: int, verif
         result["verify"]["preserved"] = all(r["preserved"] for r in runs["verify"])
         result["verify"]["max_abs_diff"] = max(r["max_abs_diff"] for r in runs["verify"])
         result["verify"]["onnxruntime"] = statistics.median(r["timings"].get("verify", 0) for r in runs["verify"])
+        result["verify"]["samples"] = runs["verify"][0]["samples"]
+        steps = {k for r in runs["verify"] for k in r["steps"]}
+        result["verify"]["steps"] = {k: statistics.median(r["steps"].get(k, 0) for r in runs["verify"]) for k in steps}
+        result["verify"]["save"] = statistics.median(r["timings"].get("save", 0) for r in runs["verify"])
     result["timings"] = {k: statistics.median(t.get(k, 0) for t in timings) for k in timings[0]}
+    result["load"] = os.getloadavg()[0]   # the machine's load while it ran (1-minute average at the end)
     return result
 
 
@@ -255,33 +262,51 @@ def wr(x) -> str:
 
 def pair_table(results: list[dict]) -> str:
     rows = ["| pair | params | old + new on disk | floor | floor + fsync | surgery --no-verify | (diagnostic: same, fsync off) "
-            "| surgery with verification | planning |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+            "| surgery with verification | planning | load average |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         fl, su, ve = r["floor"], r["surgery"], r["verify"]
         rows.append(f"| {r['title']} | {r['params'] / 1e6:.1f}M | {gb(r['old_bytes'] + r['new_bytes'])} | "
                     f"{wr(fl)} | {wr(r.get('durable'))} | {wr(su)} | {wr(r.get('nofsync'))} | "
-                    + (f"{s(ve['wall'])}, {gib(ve['rss'])} (onnxruntime {s(ve['onnxruntime'])}; "
+                    + (f"{s(ve['wall'])}, {gib(ve['rss'])} (verification {s(ve['onnxruntime'])}; "
                        f"{'preserved' if ve['preserved'] else 'DIFFERS'}, max diff {ve['max_abs_diff']:.2g})" if ve else "-")
-                    + f" | {s(r['timings'].get('plan'))} |")
+                    + f" | {s(r['timings'].get('plan'))} | {r.get('load', 0):.1f} |")
     return "\n".join(rows)
 
 
 def goals_table(byname: dict) -> str:
     rows = ["| goal | figure | verdict |", "| --- | --- | --- |"]
-    five = byname.get("five")
+
+    def ratio_row(label, num, den, limit, what=("", "")):
+        ratio = num / den
+        rows.append(f"| {label} | {s(num)}{what[0]} vs {s(den)}{what[1]}: {ratio:.2f}x | {ok(ratio <= limit)} |")
+
+    five, cnn, ext = byname.get("five"), byname.get("cnn"), byname.get("ext")
+    for key, limit in (("five", 2.5), ("cnn", 2.0)):
+        r = byname.get(key)
+        if r and r.get("verify"):
+            ratio_row(f"{r['title']}: surgery with verification <= {limit}x without", r["verify"]["wall"],
+                      r["surgery"]["wall"], limit)
+    if ext:
+        ratio_row("external-data pair: surgery --no-verify <= 1.2x the copy of the data files", ext["surgery"]["wall"],
+                  ext["floor"]["wall"], 1.2)
+        if ext.get("durable"):
+            ratio_row("(the same against the copy + fsync)", ext["surgery"]["wall"], ext["durable"]["wall"], 1.2)
+        if ext.get("nofsync"):
+            ratio_row("(diagnostic: the tool with fsync off against the copy)", ext["nofsync"]["wall"], ext["floor"]["wall"], 1.2)
+        if ext.get("verify"):
+            rss, size = ext["verify"]["rss"], ext["new_bytes"]
+            rows.append(f"| external-data pair: peak memory with verification <= 1.2x the new model on disk ({gb(1.2 * size)}) | "
+                        f"{gb(rss)} ({gib(rss)}) = {rss / size:.2f}x | {ok(rss <= 1.2 * size)} |")
+        rss = ext["surgery"]["rss"]
+        rows.append(f"| external-data pair: peak memory < 1 GiB (--no-verify) | {gib(rss)} | {ok(rss < GiB)} |")
     if five:
-        ratio = five["surgery"]["wall"] / five["floor"]["wall"]
-        rows.append(f"| 159M pair: surgery time <= 1.5x the floor | {s(five['surgery']['wall'])} vs floor "
-                    f"{s(five['floor']['wall'])}: {ratio:.2f}x | {ok(ratio <= 1.5)} |")
+        ratio_row("159M pair: surgery time <= 1.5x the floor", five["surgery"]["wall"], five["floor"]["wall"], 1.5)
         if five.get("durable"):
-            ratio = five["surgery"]["wall"] / five["durable"]["wall"]
-            rows.append(f"| (the same against the floor + fsync) | {s(five['surgery']['wall'])} vs "
-                        f"{s(five['durable']['wall'])}: {ratio:.2f}x | {ok(ratio <= 1.5)} |")
+            ratio_row("(the same against the floor + fsync)", five["surgery"]["wall"], five["durable"]["wall"], 1.5)
         plan = five["timings"]["plan"]
         rows.append(f"| 159M pair: planning < 1 s | {s(plan)} | {ok(plan < 1)} |")
-    for key in ("five", "cnn"):
-        r = byname.get(key)
+    for r in (five, cnn):
         if not r:
             continue
         inputs = r["old_bytes"] + r["new_bytes"]
@@ -290,21 +315,23 @@ def goals_table(byname: dict) -> str:
                 rss = r[mode]["rss"]
                 rows.append(f"| {r['title']}: peak memory <= 2x the two inputs ({gb(2 * inputs)}), {label} | "
                             f"{gb(rss)} = {rss / inputs:.2f}x the inputs | {ok(rss <= 2 * inputs)} |")
-    ext = byname.get("ext")
-    if ext:
-        rss = ext["surgery"]["rss"]
-        rows.append(f"| external-data pair: peak memory < 1 GiB (--no-verify) | {gib(rss)} | {ok(rss < GiB)} |")
-        ratio = ext["surgery"]["wall"] / ext["floor"]["wall"]
-        rows.append(f"| external-data pair: time <= 2x the copy | {s(ext['surgery']['wall'])} vs copy "
-                    f"{s(ext['floor']['wall'])}: {ratio:.2f}x | {ok(ratio <= 2)} |")
-        if ext.get("durable"):
-            ratio = ext["surgery"]["wall"] / ext["durable"]["wall"]
-            rows.append(f"| (the same against the copy + fsync) | {s(ext['surgery']['wall'])} vs "
-                        f"{s(ext['durable']['wall'])}: {ratio:.2f}x | {ok(ratio <= 2)} |")
-        if ext.get("nofsync"):
-            ratio = ext["nofsync"]["wall"] / ext["floor"]["wall"]
-            rows.append(f"| (diagnostic: the tool with fsync off against the copy) | {s(ext['nofsync']['wall'])} vs "
-                        f"{s(ext['floor']['wall'])}: {ratio:.2f}x | {ok(ratio <= 2)} |")
+    return "\n".join(rows)
+
+
+def verify_table(results: list[dict]) -> str:
+    """Where a verification's time goes (the command's --report timings, median, seconds)."""
+    keys = [("feeds", "samples built"), ("session", "sessions (both)"), ("run", "runs (both)"),
+            ("weights", "remapped tensors computed"), ("compare", "comparison")]
+    rows = ["| pair | samples | " + " | ".join(k[1] for k in keys) + " | verification | save | process: with / without |",
+            "| --- | --- |" + " --- |" * (len(keys) + 3)]
+    for r in results:
+        ve = r.get("verify")
+        if not ve or "steps" not in ve:
+            continue
+        st = ve["steps"]
+        rows.append(f"| {r['title']} | {ve['samples']} | " + " | ".join(s(st.get(k)) for k, _ in keys)
+                    + f" | {s(ve['onnxruntime'])} | {s(ve['save'])} | {s(ve['wall'])} / {s(r['surgery']['wall'])} "
+                      f"= {ve['wall'] / r['surgery']['wall']:.2f}x |")
     return "\n".join(rows)
 
 
@@ -379,7 +406,7 @@ TEMPLATE = """# onnx-surgery at scale
 
 Generated by `python benchmarks/run.py{args}` on {date} ({machine}).
 Every model is built by the benchmark (`benchmarks/models.py`, onnx.helper + numpy); every figure
-is the median of {repeat} run(s) (the external-data pair and the two largest scaling points: fewer),
+is the median of {repeat} run(s) (the two largest scaling points: fewer),
 each a separate process measured from outside (wall time; peak RSS from `/usr/bin/time`), the floor
 and the tool alternating on the same files; dirty pages are written back (`sync`) before each run
 so that no run pays for the previous one's writes. The machine is shared with other work (its load
@@ -404,7 +431,8 @@ costs on this machine's disk.
 
 - **OpenAI-Five-scale** ({five_params}): an input MLP (obs -> 4096 -> 4096), a 4096-unit LSTM and two dense
   heads (policy, value); the new model has 16 more observation features and 2 more actions. Verification
-  runs 64 time steps of 5 sequences through both LSTMs.
+  runs 13 sequences of 5 steps through both LSTMs (until issue 15 the free sequence axis, axis 0, took
+  the sample count: 64 steps of 64 sequences).
 - **Deep CNN** ({cnn_params}, ResNet-50's size): a plain stack of 19 3x3 convolutions with BatchNorm and
   ReLU, a 1x1 expansion to 2048 channels and a 1000-way classifier; the new model's third stage is
   320 channels wide instead of 256.
@@ -415,6 +443,19 @@ Planning is the command's own figure (`--report` timings): reading layers, propa
 through both graphs and pairing; loading is not part of it. Breakdown of the surgery (median, seconds):
 
 {breakdown}
+
+## Verification
+
+{verify}
+
+The command's own figures (`--report`: `timings.verify` and `verification.timings`), medians of the
+same runs as the pair table. *Sessions* is building both onnxruntime sessions (the weights are graph
+inputs fed from the mapped or computed arrays, so no weight is parsed or copied into a session);
+*runs* is both models run on the samples; *remapped tensors computed* is the remaps verification
+needs whole before the new model can run (work that saving does anyway: with verification those
+tensors are written from the computed arrays, not computed again). *Samples* is the batch rows fed:
+by default as many as give every unit 64 input vectors, sequence steps and image positions counting,
+at least 4 (the LSTM pair: 13 sequences of 5 steps; the CNN: 4 images of 32x32).
 
 ## Scaling
 
@@ -548,7 +589,7 @@ def main(argv=None) -> int:
         log(f"building the external-data pair (width {width})")
         old, new = models.mlp_pair(work / "ext", width, depth=EXT_DEPTH, widen=width // 16, external=True, name="ext")
         r = done_pair("ext", "external data, 16384-wide MLP" if not smoke else "external data (smoke)", old, new,
-                      1 if smoke else (args.repeat or 2), verify=not smoke)
+                      1 if smoke else rep, verify=not smoke)
         ext_point = r
         if "loaders" in only and not smoke:
             loads["16384-wide MLP (external data)" if not smoke else "MLP (external data)"] = measure_loaders(old, work, 1)
@@ -594,6 +635,7 @@ def main(argv=None) -> int:
         ext_params=f"{byname['ext']['params'] / 1e6:.0f}M parameters, {gb(byname['ext']['new_bytes'])} new model"
         if "ext" in byname else "-",
         breakdown=breakdown_table(results) if results else "(not run)",
+        verify=verify_table(results) if results else "(not run)",
         scaling=scaling_table(points) if points else "(not run)",
         loaders=loaders_table(loads) if loads else "(not run)", discussion=DISCUSSION)
     out_md.write_text(text)
