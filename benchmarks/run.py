@@ -457,6 +457,10 @@ tensors are written from the computed arrays, not computed again). *Samples* is 
 by default as many as give every unit 64 input vectors, sequence steps and image positions counting,
 at least 4 (the LSTM pair: 13 sequences of 5 steps; the CNN: 4 images of 32x32).
 
+## GPT-2 grown to twice its width (`--init clone`)
+
+{gpt2}
+
 ## Scaling
 
 ![time and memory against model size](scaling.png)
@@ -500,7 +504,7 @@ DISCUSSION = """### What the core does, and why
   only where its values are kept (positions some axis does not map); contiguous runs of units are
   copied as slices, not through `np.ix_` gathers.
 - **Writing tensor by tensor.** `io.save(model, path, data=...)` writes the protobuf framing itself and
-  streams each tensor's bytes into it (or into `<name>.data`, 4 KiB aligned, above 2 GB or when the new
+  streams each tensor's bytes into it (or into `<name>.<16 hex>.data`, 4 KiB aligned, above 2 GB or when the new
   model used external data), so no serialised copy of the model is ever built. Remapped tensors over
   64 MiB are computed in slabs of rows as they are written, and the pages of the mapped inputs are
   dropped after each slab (`madvise(MADV_DONTNEED)`), so the peak memory does not grow with the model.
@@ -510,18 +514,43 @@ DISCUSSION = """### What the core does, and why
 - **Verification without copies.** onnxruntime gets the graph with the large weights turned into graph
   inputs, fed from the mapped (or computed) arrays on each run: no serialised model, no second parse of
   the weights, no copy (`SessionOptions.add_external_initializers` copies every tensor in onnxruntime
-  1.32; it remains the fallback for an op that insists on a constant). The old model's session is
-  freed, and its pages dropped, before the new one runs. What verification still costs in memory is
-  the new model's changed tensors, computed whole, and onnxruntime's own buffers.
-- **What limits the external-data pair.** Its surgery reads the old data through page faults of the
-  mapping and writes every byte of the output from user space (a slab copy, then `write`), where the
-  floor's `shutil.copyfile` moves the new data file
-  inside the kernel (`sendfile`) and reads the old one with large `read`s. With 8.7 GB of inputs and a
-  4.4 GB output, the working set (13 GB) is also more than this shared machine keeps in its page cache
-  while other jobs run, so some reads go to the disk, and through a mapping they go in small requests.
-  In a development run on a quieter machine, a 3.4 GB version of this pair took 14.4 s against a
-  10.8 s copy (1.3x); under a load average of 6-8 it is 2-2.5x. The next steps would be `os.copy_file_range` for tensors the plan leaves alone (half of
-  this output) and `MADV_SEQUENTIAL`/larger prefetch windows for the mapped reads.
+  1.32; it remains the fallback for an op that insists on a constant), so building a session takes
+  milliseconds and graph optimisation has nothing to fold (it stays off: with the weights as inputs
+  the levels above `ORT_DISABLE_ALL` measured no faster for these models; `ORT_ENABLE_ALL` with
+  constant weights makes the CNN's convolutions NCHWc, about 2x faster on 64 images, but its session
+  takes 0.4 s to build and copies the weights, which on 4 images costs more than it saves).
+- **Verification that costs what the comparison needs.** What is left is the two runs, and a run costs
+  what its samples cost: 64 images of 32x32 through the CNN are 100 GFLOP, 64 steps of 64 sequences
+  through the 4096-unit LSTM 1.3 TFLOP. The samples are now chosen by what the comparison needs:
+  every unit should see many independent input vectors, and a sequence step or an image position is
+  one, so the default batch is as many rows as give 64 vectors (at least 4 rows): the CNN runs 4
+  images (every 3x3 filter still sees at least 4 x 4 x 4 = 64 positions, the classifier 4 pooled
+  vectors), the LSTM 13 sequences of 5 steps (a sequence-first input `[seq, batch, F]` used to get the
+  sample count on its sequence axis as well as its batch axis), the MLPs 64 rows as before. The
+  same shared outputs are compared with the same tolerances; `tests/test_verify_cost.py` checks that a
+  wrong copy (two units' weights exchanged, in a dense layer, a recurrence and a convolution) is still
+  caught with these samples, by the tool and by the test's own onnxruntime comparison. `--samples N`
+  still sets the rows.
+- **Untouched tensors are neither copied nor computed.** A layer the change does not touch (same
+  shape, every unit in its place) gets the old tensor itself, as a byte range of the old file: the
+  new session runs on the old mapping and the writer copies it inside the kernel
+  (`os.copy_file_range`, else `sendfile`, else from user space as before), like the new model's own
+  tensors that the plan leaves alone. Their NaN/Inf are still counted, in one pass over the old bytes
+  (a sum per slab; the exact count only where a sum is not finite).
+- **Memory of a verification.** The models run one after the other: the old session is freed and the
+  old model's pages dropped from the process (`madvise(MADV_DONTNEED)`; they stay in the page cache)
+  before the new model's remapped tensors are computed, and the pages a remap read are dropped as
+  soon as it is computed. So the peak is about the new model's weights: the untouched ones mapped,
+  the remapped ones computed whole (onnxruntime needs them whole), plus onnxruntime's activations.
+- **What limits the external-data pair.** Its output is 4.4 GB: fc3 and fc4 (2.1 GB) are old tensors
+  copied inside the kernel, fc1 and fc2 (2.3 GB) are remaps computed slab by slab from the mapped
+  inputs and written with 32 MiB `write`s, and everything is `fsync`ed before the rename. The floor
+  (`shutil.copyfile`, i.e. `sendfile`, of the new data file) leaves its 4.4 GB dirty in the page cache:
+  "the copy + fsync" is the comparison with the same durability. The remaining gap is the remapped
+  half: a widened matrix is a strided mix of old rows and new (or zero) columns, so its bytes pass
+  through user space (read through the mapping, assembled, written), and the old data must be read
+  for its NaN/Inf count in any case. Not done: slabs whose rows are whole old rows (fc1's first 16384
+  rows) could also be copied in the kernel, with the NaN count still read through the mapping.
 - **Progress.** When stderr is a terminal and the work lasts more than half a second, a bar per tensor
   with bytes (verification and writing); nothing with `--quiet` or when stderr is not a terminal.
 """
@@ -536,13 +565,22 @@ def breakdown_table(results: list[dict]) -> str:
     return "\n".join(rows)
 
 
+def _gpt2_text(r: dict | None) -> str:
+    if not r:
+        return "(not run)"
+    import gpt2_clone
+    return (gpt2_clone.table(r) + f"\n\nMedian of {r.get('repeat', 1)} run(s) (verification: one run); load average "
+            f"{r.get('load', 0):.1f} when it ended. Built by `benchmarks/gpt2_clone.py` (see its docstring); the "
+            "floor is the same as for the external-data pair.")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--smoke", action="store_true", help="tiny models, under a minute")
     ap.add_argument("--work", type=Path, default=None, help="where models are built (default benchmarks/work/)")
     ap.add_argument("--out", type=Path, default=None, help="the report (default benchmarks/RESULTS.md; smoke: in --work)")
     ap.add_argument("--repeat", type=int, default=None, help="runs per measurement (default 3, large pairs 1-2)")
-    ap.add_argument("--only", default="five,cnn,ext,scaling,loaders", help="comma-separated parts to run")
+    ap.add_argument("--only", default="five,cnn,ext,gpt2,scaling,loaders", help="comma-separated parts to run")
     ap.add_argument("--keep", action="store_true", help="keep the built models")
     ap.add_argument("--merge", action="store_true",
                     help="keep the figures of the parts not run from the report's .json (re-run one part, e.g. --only ext)")
@@ -583,6 +621,13 @@ def main(argv=None) -> int:
         done_pair("cnn", "deep CNN", old, new, rep, verify=not smoke)
         if not args.keep:
             shutil.rmtree(work / "cnn")
+    gpt2 = None
+    if "gpt2" in only:
+        import gpt2_clone
+        log("GPT-2 grown to twice its width (--init clone)")
+        gpt2 = gpt2_clone.gpt2_clone(work, smoke=smoke, repeat=rep, keep=args.keep)
+        gpt2["load"], gpt2["repeat"] = os.getloadavg()[0], rep
+        log(f"GPT-2 clone: floor {s(gpt2['floor']['wall'])}; surgery {s(gpt2['surgery']['wall'])} {gib(gpt2['surgery']['rss'])}")
     ext_point = None
     if "ext" in only:
         width = 256 if smoke else 16384
@@ -625,6 +670,7 @@ def main(argv=None) -> int:
             points.sort(key=lambda p: p["params"])
             plot(points, png)
         loads = {**old["loaders"], **loads}
+        gpt2 = gpt2 or old.get("gpt2")
     import datetime
     text = TEMPLATE.format(
         args=" --smoke" if smoke else "", date=datetime.date.today().isoformat(), machine=machine(), repeat=rep,
@@ -637,10 +683,11 @@ def main(argv=None) -> int:
         breakdown=breakdown_table(results) if results else "(not run)",
         verify=verify_table(results) if results else "(not run)",
         scaling=scaling_table(points) if points else "(not run)",
-        loaders=loaders_table(loads) if loads else "(not run)", discussion=DISCUSSION)
+        loaders=loaders_table(loads) if loads else "(not run)", discussion=DISCUSSION,
+        gpt2=_gpt2_text(gpt2))
     out_md.write_text(text)
     (out_md.parent / (out_md.stem + ".json")).write_text(json.dumps(
-        {"pairs": results, "scaling": points, "loaders": loads}, indent=1, default=str))
+        {"pairs": results, "scaling": points, "loaders": loads, "gpt2": gpt2}, indent=1, default=str))
     log(f"wrote {out_md}")
     return 0
 
