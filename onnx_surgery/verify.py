@@ -313,6 +313,8 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
         shape = _check_feed(_concrete(port.shape, old_port.shape if old_port else None, samples, sizes_new), new.where, name)
         if np.issubdtype(dtype, np.integer):
             vocab = min(v for v in (_vocab(new, name), _vocab(old, old_port.name) if old_port else None, 2) if v)
+            if dtype == np.uint8 and port.axis is not None:
+                vocab = 256   # an image with a unit (channel) axis, not indices: every pixel value
             value = rng.integers(0, vocab, size=shape).astype(dtype)
         elif dtype == np.bool_:
             value = rng.random(shape) < 0.5
