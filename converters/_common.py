@@ -61,6 +61,8 @@ from onnx import numpy_helper
 from . import ConversionError
 
 LAYER_ID_KEY = "onnx_surgery.layer_id"
+# the id is the framework's layer name: evidence for pairing, not a user's id (onnx_surgery/pairing.py)
+LAYER_ID_FROM_KEY = "onnx_surgery.layer_id_from"
 UNITS_PREFIX = "onnx_surgery.units."
 PARAM_MAP_KEY = "onnx_surgery.param_map"
 PARAM_MAP_FORMAT = 1
@@ -311,6 +313,7 @@ def annotate_layers(model: onnx.ModelProto, init_layer: Mapping[str, str]) -> in
         if layer is None:
             continue
         set_meta(node.metadata_props, LAYER_ID_KEY, layer)
+        set_meta(node.metadata_props, LAYER_ID_FROM_KEY, "name")
         count += 1
         if node.op_type == "MatMul":
             for nxt in consumers.get(node.output[0], []):
@@ -319,6 +322,7 @@ def annotate_layers(model: onnx.ModelProto, init_layer: Mapping[str, str]) -> in
                 other = [n for n in nxt.input if n != node.output[0]]
                 if other and other[0] in init_layer and init_layer[other[0]] == layer:
                     set_meta(nxt.metadata_props, LAYER_ID_KEY, layer)
+                    set_meta(nxt.metadata_props, LAYER_ID_FROM_KEY, "name")
                     count += 1
     return count
 

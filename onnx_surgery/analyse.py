@@ -44,6 +44,7 @@ class ModelView:
     prop: Propagation
     where: str
     layer_by_id: dict[str, Layer] = field(default_factory=dict)
+    pairing: object = None      # pairing.Pairing of the new model's layers with the old model's
 
     def resolve(self, ids):
         return None if ids is None else self.table.resolve(ids)
@@ -105,10 +106,12 @@ def _scales_by_constant(gi: GraphIndex, node, tensor: str, rank: int) -> bool:
 
 
 def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None = None,
-            new_layers_of: set[str] | None = None, data=None) -> ModelView:
+            new_layers_of: set[str] | None = None, data=None, pair=None) -> ModelView:
     """Read one model. For the new model, `rename` maps its port names to the old model's and
     `new_layers_of` is the old model's layer ids (layers missing there may become identities).
-    `data`: the memory-mapped values of the model's large tensors (io.MappedData), if it was loaded so."""
+    `data`: the memory-mapped values of the model's large tensors (io.MappedData), if it was loaded so.
+    `pair(gi, layers)`: pairs the new model's layers with the old model's (a pairing.Pairing); it replaces
+    `new_layers_of`, and each layer's hidden units are named after its partner."""
     gi = GraphIndex(model, where, data)
     layers = find_layers(gi)
     meta = idmod.props(model)
@@ -151,8 +154,16 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
             seeds[vi.name] = None
         inputs[vi.name] = port
 
+    pairing = pair(gi, layers) if pair is not None else None
+    if pairing is not None:
+        from .pairing import units_key
+        for layer in layers:
+            layer.units_key = units_key(layer.id, pairing)
+        for layer in layers:
+            if layer.id not in pairing.pairs:
+                layer.identity = identity_possible(gi, layer)
     # new layers that can start as an identity pass their input units through
-    if new_layers_of is not None:
+    elif new_layers_of is not None:
         for layer in layers:
             if layer.id not in new_layers_of:
                 layer.identity = identity_possible(gi, layer)
@@ -182,7 +193,7 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
     for layer in layers:
         layer.in_ids = table.resolve(layer.in_ids) if layer.in_ids is not None else None
         layer.out_ids = table.resolve(layer.out_ids) if layer.out_ids is not None else None
-    view = ModelView(model, gi, layers, inputs, outputs, table, prop, where)
+    view = ModelView(model, gi, layers, inputs, outputs, table, prop, where, pairing=pairing)
     view.layer_by_id = {layer.id: layer for layer in layers}
     return view
 

@@ -97,8 +97,9 @@ def _load_mapped(source, what: str, max_bytes):
 
 
 def analyse_pair(old, new, *, rename: dict[str, str] | None = None, max_bytes: int | None = None,
-                 timings: dict | None = None):
-    """Load and read both models: (old view, new view)."""
+                 timings: dict | None = None, pairing: str | None = "auto", pairs: dict[str, str] | None = None):
+    """Load and read both models: (old view, new view). pairing: ids, names or auto (see pairing.py;
+    None: by layer id only, for a comparison that needs no pairs); pairs: old layer id -> new layer id."""
     start = time.perf_counter()
     old_m, old_d = _load_mapped(old, "old", max_bytes)
     new_m, new_d = _load_mapped(new, "new", max_bytes)
@@ -114,17 +115,30 @@ def analyse_pair(old, new, *, rename: dict[str, str] | None = None, max_bytes: i
         outputs = pair_ports(list(old_v.outputs), [o.name for o in new_m.graph.output], explicit, "output")
     except SurgeryError as exc:   # a rename (--rename or the new model's metadata) that names no old port
         raise SurgeryError(f"{_name(new, 'new')}: {exc} ({_name(old, 'old')})") from None
-    new_v = analyse(new_m, _name(new, "new"), rename={**inputs, **outputs}, new_layers_of=set(old_v.layer_by_id),
-                    data=new_d)
+    ports = {**inputs, **outputs}
+    pair = None
+    if pairing is not None:
+        from .pairing import check_mode, pair_graphs
+        check_mode(pairing)
+        pair = lambda gi, layers: pair_graphs(old_v.gi, old_v.layers, gi, layers, ports,  # noqa: E731
+                                              mode=pairing, manual=pairs)
+    elif pairs:
+        raise SurgeryError("pairs= needs a pairing mode (ids, names or auto)")
+    new_v = analyse(new_m, _name(new, "new"), rename=ports, new_layers_of=set(old_v.layer_by_id),
+                    data=new_d, pair=pair)
     if timings is not None:
         timings["analyse"] = time.perf_counter() - start
     return old_v, new_v
 
 
 def plan(old, new, *, init: str = "preserve", new_units: str = "keep", rename=None, max_bytes=None,
-         timings: dict | None = None, noise: float = 0.0) -> Plan:
+         timings: dict | None = None, noise: float = 0.0, pairing: str = "auto",
+         pairs: dict[str, str] | None = None) -> Plan:
+    """The plan of a surgery. pairing: how layers pair (ids, names, auto: ids, then names, then the
+    structure of both graphs); pairs: old layer id -> new layer id, set by hand (--pair OLD=NEW)."""
     timings = {} if timings is None else timings
-    old_v, new_v = analyse_pair(old, new, rename=rename, max_bytes=max_bytes, timings=timings)
+    old_v, new_v = analyse_pair(old, new, rename=rename, max_bytes=max_bytes, timings=timings, pairing=pairing,
+                                pairs=pairs)
     start = time.perf_counter()
     p = make_plan(old_v, new_v, init=init, new_units=new_units, noise=noise)
     # planning: reading layers, propagating unit ids through both graphs, pairing (not loading)
@@ -177,7 +191,7 @@ def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
 def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify: bool = True, samples: int | None = None,
             seed: int = 0, atol: float = 1e-5, rtol: float = 1e-5, rename: dict[str, str] | None = None,
             strict: bool = False, max_bytes: int | None = None, progress: bool | None = None, noise: float = 0.0,
-            perturb=None) -> Result:
+            perturb=None, pairing: str = "auto", pairs: dict[str, str] | None = None) -> Result:
     """Carry the old model's weights into the new model.
 
     old, new: paths or onnx.ModelProto (never modified). Returns a Result whose `model` is the new
@@ -191,13 +205,17 @@ def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify
     by tensor as Result.save() writes it (see Result).
 
     perturb: an init lever on top of the plan (onnx_surgery.perturb): "small:TOL" (the zeroed columns of new
-    inputs and units get random values moving the outputs by at most TOL) or "shrink:L:S" (shrink and perturb)."""
+    inputs and units get random values moving the outputs by at most TOL) or "shrink:L:S" (shrink and perturb).
+
+    pairing: ids, names or auto (default: explicit ids, then names, then the structure of both graphs
+    where names leave layers unpaired or contradict it); pairs: old layer id -> new layer id by hand."""
     from . import perturb as _perturb
     lever = _perturb.parse(perturb)   # a bad spec fails before any work
     if lever is not None and lever["mode"] == "small":   # the stated tolerance is what "preserved" means then
         atol = max(atol, lever["tolerance"])
     timings: dict = {}
-    p = plan(old, new, init=init, new_units=new_units, rename=rename, max_bytes=max_bytes, timings=timings, noise=noise)
+    p = plan(old, new, init=init, new_units=new_units, rename=rename, max_bytes=max_bytes, timings=timings, noise=noise,
+             pairing=pairing, pairs=pairs)
     start = time.perf_counter()
     out, data = _output_model(p.new)
     notes = apply_plan(p, out, data)
@@ -221,7 +239,7 @@ def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify
 
 def verify_models(old, new, *, samples: int | None = None, seed: int = 0, atol: float = 1e-5, rtol: float = 1e-5, rename=None) -> Verification:
     """Compare two models on shared unit ids, as surgery() does after applying a plan."""
-    old_v, new_v = analyse_pair(old, new, rename=rename)
+    old_v, new_v = analyse_pair(old, new, rename=rename, pairing=None)
     return _verify(old_v, new_v, new_v.model, samples=samples, seed=seed, atol=atol, rtol=rtol)
 
 
@@ -270,5 +288,8 @@ def annotate(model, *, units: dict[str, list[str]] | None = None, layers: dict[s
             raise SurgeryError(f"--layer {target}={lid}: no node or weight named {target!r}")
         for n in hits:
             idmod.set_prop(n, idmod.LAYER_ID, lid)
+            keep = [p for p in n.metadata_props if p.key != idmod.LAYER_ID_FROM]  # a user's id is an id, not a name
+            del n.metadata_props[:]
+            n.metadata_props.extend(keep)
     analyse(out, _name(model, "annotated"))  # the annotations must make sense: fail now, not at surgery time
     return out

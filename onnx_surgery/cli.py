@@ -14,8 +14,8 @@ from .errors import NotPreservedError, SurgeryError
 MAIN_HELP = """\
 Carry the trained weights of OLD into the changed architecture NEW.
 
-Layers are paired by id (node metadata onnx_surgery.layer_id, else the exporter's
-module or layer name); features, channels, hidden units and actions are paired by
+Layers are paired by id (node metadata onnx_surgery.layer_id), then by the exporter's
+module or layer name, then by their place in the graph (--pairing, --pair); features, channels, hidden units and actions are paired by
 unit id (model metadata onnx_surgery.units.<tensor>, else positional "0", "1", ...).
 The output is NEW with its weights replaced, checked with onnxruntime against OLD.
 
@@ -79,6 +79,12 @@ def main_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", "-q", action="store_true", help="print only errors")
     p.add_argument("--max-bytes", type=int, default=None, help="refuse models whose tensors need more bytes (default: 80%% of memory)")
     _rename_arg(p)
+    p.add_argument("--pairing", choices=["ids", "names", "auto"], default="auto",
+                   help="how layers pair: ids (onnx_surgery.layer_id only), names (ids, then equal names), "
+                        "auto (default: ids, then names, then the structure of both graphs where names leave "
+                        "layers unpaired or contradict it)")
+    p.add_argument("--pair", action="append", default=[], metavar="OLD=NEW",
+                   help="pair the old model's layer OLD with the new model's layer NEW by hand (repeatable)")
     _verify_args(p)
     _common(p)
     p.add_argument("--version", action="version", version=f"onnx-surgery {__version__}")
@@ -142,9 +148,10 @@ def run_main(args) -> int:
     from .report import plan_table, result_text
     from .api import plan as make_plan, surgery
     rename = _pairs(args.rename, "--rename")
+    pairs = _pairs(args.pair, "--pair")
     if args.dry_run:
         p = make_plan(args.old, args.new, init=args.init, new_units=args.new_units, rename=rename, max_bytes=args.max_bytes,
-                      noise=args.noise)
+                      noise=args.noise, pairing=args.pairing, pairs=pairs)
         if args.picture:
             _picture(p, args.picture, [args.old, args.new])
         if not args.quiet:
@@ -161,7 +168,7 @@ def run_main(args) -> int:
         result = surgery(args.old, args.new, init=args.init, new_units=args.new_units, verify=not args.no_verify,
                          samples=args.samples, seed=args.seed, atol=args.atol, rtol=args.rtol, rename=rename,
                          strict=not args.force, max_bytes=args.max_bytes, progress=False if args.quiet else None,
-                         noise=args.noise, perturb=args.perturb)
+                         noise=args.noise, perturb=args.perturb, pairing=args.pairing, pairs=pairs)
     except NotPreservedError as exc:
         if not args.quiet and exc.result is not None:
             print(result_text(exc.result))

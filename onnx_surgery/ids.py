@@ -1,6 +1,7 @@
 """The annotation contract: metadata keys, readers, writers and defaults.
 
 - layer id:   node.metadata_props["onnx_surgery.layer_id"]
+              (with "onnx_surgery.layer_id_from" = "name" when a converter copied the framework's name)
 - unit ids:   model.metadata_props["onnx_surgery.units.<tensor>"]  (JSON list of strings)
 - unit axis:  model.metadata_props["onnx_surgery.axis.<tensor>"]   (an integer)
 - out units:  node.metadata_props["onnx_surgery.out_units"]        (JSON list of strings)
@@ -15,6 +16,9 @@ import re
 from .errors import SurgeryError
 
 LAYER_ID = "onnx_surgery.layer_id"
+# "name": the layer id is the framework's own layer name, written by a converter: evidence for
+# pairing, not a user's id (see pairing.py)
+LAYER_ID_FROM = "onnx_surgery.layer_id_from"
 OUT_UNITS = "onnx_surgery.out_units"
 UNITS_PREFIX = "onnx_surgery.units."
 AXIS_PREFIX = "onnx_surgery.axis."

@@ -58,6 +58,11 @@ class Layer:
     in_ids: list[str] | None = None
     out_ids: list[str] | None = None
     identity: bool = False    # a new layer initialised as identity (its output units are its input units)
+    units_key: str | None = None  # what its hidden unit ids are named after (its old partner's id); default: id
+
+    @property
+    def key(self) -> str:
+        return self.units_key or self.id
 
     @property
     def out_size(self) -> int:

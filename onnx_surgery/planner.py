@@ -78,10 +78,13 @@ class LayerPlan:
     copy: bool = True
     share: dict[str, np.ndarray] = field(default_factory=dict)   # --init clone: role -> divisor per position
     cloned: np.ndarray | None = None                              # --init clone: out positions that are copies
+    paired_by: str | None = None    # manual | id | name | structure (pairing.py); None: no partner
+    pairing_why: str = ""
 
     def as_dict(self):
         d = {"id": self.id, "kind": self.kind, "status": self.status,
              "source": self.old.id if (self.old is not None and self.status == "transferred") else None,
+             "paired_by": self.paired_by, "pairing": self.pairing_why,
              "units": {k: v.as_dict() for k, v in self.units.items()},
              "tensors": [{"slot": s.name, "new": s.new_tensor or None, "old": s.old_tensor or None, "created": s.create}
                          for s in self.slots],
@@ -118,9 +121,10 @@ class Plan:
     old: ModelView
     new: ModelView
     noise: float = 0.0          # --init clone --noise: relative size of the noise on the copies
+    pairing: str = "auto"
 
     def to_dict(self) -> dict:
-        return {"init": self.init, "new_units": self.new_units, "noise": self.noise,
+        return {"init": self.init, "new_units": self.new_units, "noise": self.noise, "pairing": self.pairing,
                 "layers": [lp.as_dict() for lp in self.layers],
                 "ports": [p.as_dict() for p in self.ports],
                 "expected_preserved": self.expected_preserved,
@@ -207,14 +211,17 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
     ports = _plan_ports(old, new, port_map or {}, reasons)
 
     plans: list[LayerPlan] = []
-    partner = _partners(old, new)
+    pairing = _pairing(old, new)
+    partner = {nid: old.layer_by_id[p.old] for nid, p in pairing.pairs.items()}
     for layer in new.layers:
         src = partner.get(layer.id)
         if src is None:
             lp = LayerPlan(layer.id, layer.kind, "new", layer, None)
+            lp.pairing_why = pairing.unpaired.get(layer.id, "")
             _plan_new_layer(new, lp, reasons)
         else:
             lp = LayerPlan(layer.id, layer.kind, "transferred", layer, src)
+            lp.paired_by, lp.pairing_why = pairing.pairs[layer.id].how, pairing.pairs[layer.id].why
             _plan_pair(lp, mode, copy_id, old, new, reasons)
         plans.append(lp)
     shared = {src.id for src in partner.values()}
@@ -226,7 +233,9 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
             reasons.append(f"layer {layer.id!r} of the old model is not in the new model")
     if not any(lp.old is not None and lp.new is not None for lp in plans):
         raise SurgeryError(f"{old.where} and {new.where} have no layer in common (old: {', '.join(old.layer_by_id)}; "
-                           f"new: {', '.join(new.layer_by_id)}); give paired layers the same onnx_surgery.layer_id")
+                           f"new: {', '.join(new.layer_by_id)}); give paired layers the same onnx_surgery.layer_id "
+                           f"or pair them with --pair OLD=NEW" + ("" if pairing.mode == "auto" else
+                                                                  f" (pairing {pairing.mode}; --pairing auto also pairs by structure)"))
 
     # operations that mix every unit of an axis change old outputs as soon as a unit is added there
     old_ids = set()
@@ -248,23 +257,19 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
         if fresh:
             reasons.append(f"{where} now also spans {len(fresh)} new unit(s), which changes the old units' values")
     notes += _streams(new, plans)
+    notes += pairing.notes
     expected = not reasons
-    return Plan(init, new_units, plans, ports, expected, list(dict.fromkeys(reasons)), notes, old, new, noise)
+    return Plan(init, new_units, plans, ports, expected, list(dict.fromkeys(reasons)), notes, old, new, noise,
+                pairing=pairing.mode)
 
 
-def _partners(old: ModelView, new: ModelView) -> dict[str, Layer]:
-    """new layer id -> old layer: equal ids, and a one-layer recurrent `X` with the first layer `X.l0`
-    of a stacked one (converters name the layers of a multi-layer torch LSTM `lstm.l0`, `lstm.l1`)."""
-    out = {lid: old.layer_by_id[lid] for lid in new.layer_by_id if lid in old.layer_by_id}
-    taken = {layer.id for layer in out.values()}
-    for lid in new.layer_by_id:
-        if lid in out:
-            continue
-        alt = lid[:-3] if lid.endswith(".l0") else lid + ".l0"
-        if alt in old.layer_by_id and alt not in taken and alt not in new.layer_by_id:
-            out[lid] = old.layer_by_id[alt]
-            taken.add(alt)
-    return out
+def _pairing(old: ModelView, new: ModelView):
+    """The new view's pairing (api.analyse_pair makes it); for views read without one, by name."""
+    if new.pairing is not None:
+        return new.pairing
+    from .pairing import pair_graphs
+    return pair_graphs(old.gi, old.layers, new.gi, new.layers, {p.name: p.canonical for p in
+                       list(new.inputs.values()) + list(new.outputs.values())}, mode="names")
 
 
 def _streams(new: ModelView, plans: list[LayerPlan]) -> list[str]:

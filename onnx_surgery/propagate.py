@@ -141,7 +141,7 @@ class Propagation:
                 axis += rank
                 layer.in_axis = axis
             if tu is None:
-                layer.in_ids = self.new_ids(f"{layer.id}.in", layer.attrs["in_size"])
+                layer.in_ids = self.new_ids(f"{layer.key}.in", layer.attrs["in_size"])
             else:
                 if tu.grid:
                     raise SurgeryError(f"{where} reads units spread over several axes (attention heads not merged back)")
@@ -158,9 +158,9 @@ class Propagation:
         elif layer.out_units_override is not None:
             if len(layer.out_units_override) != layer.out_size:
                 raise SurgeryError(f"{where}: out_units lists {len(layer.out_units_override)} ids for {layer.out_size} units")
-            out = [self.table.add(f"{layer.id}:{u}") for u in layer.out_units_override]
+            out = [self.table.add(f"{layer.key}:{u}") for u in layer.out_units_override]
         else:
-            out = self.new_ids(layer.id, layer.out_size)
+            out = self.new_ids(layer.key, layer.out_size)
         layer.out_ids = out
         if layer.kind == "layernorm":
             self.mixers.append((f"LayerNormalization of layer {layer.id!r}", out))

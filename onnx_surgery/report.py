@@ -26,8 +26,12 @@ def plan_table(plan) -> str:
         if lp.status == "new" and lp.new is not None and lp.new.identity:
             status = "new (identity)"
         inn = lp.units.get("in") or lp.units.get("vocab")
-        rows.append([lp.id, lp.kind, status, _units(inn), _units(lp.units.get("out"))])
-    out = [_table(rows, ["layer", "kind", "status", "input units", "output units"])]
+        rows.append([lp.id, lp.kind, status, _paired(lp), _units(inn), _units(lp.units.get("out"))])
+    out = [_table(rows, ["layer", "kind", "status", "paired by", "input units", "output units"])]
+    why = [f"  {lp.id} <- {lp.old.id} ({lp.paired_by}): {lp.pairing_why}" for lp in plan.layers
+           if lp.paired_by in ("structure", "manual") or (lp.paired_by and lp.old.id != lp.id)]
+    if why:
+        out.append(f"pairing ({getattr(plan, 'pairing', 'auto')}):\n" + "\n".join(why))
     port_lines = []
     for p in plan.ports:
         if p.status == "paired":
@@ -50,6 +54,13 @@ def plan_table(plan) -> str:
         out.append(f"init {plan.init}: not expected to preserve the old function, because\n" +
                    "\n".join(f"  - {r}" for r in plan.reasons))
     return "\n\n".join(out)
+
+
+def _paired(lp) -> str:
+    """How a layer found its old partner, and the partner when its name differs."""
+    if not lp.paired_by:
+        return "-"
+    return lp.paired_by if lp.old.id == lp.id else f"{lp.paired_by} ({lp.old.id})"
 
 
 def _short(ids, n=4) -> str:

@@ -155,8 +155,9 @@ def test_duplicate_unit_ids_are_an_error():
 
 
 def test_no_layer_in_common():
+    # by name alone nothing pairs; auto pairing places them by structure (tests/test_pairing.py)
     with pytest.raises(S.SurgeryError, match="no layer in common"):
-        S.plan(dense_model([3, 4, 2], names=["a", "b"]), dense_model([3, 4, 2], names=["c", "d"]))
+        S.plan(dense_model([3, 4, 2], names=["a", "b"]), dense_model([3, 4, 2], names=["c", "d"]), pairing="names")
 
 
 def test_gemm_scaling_change_is_initialised_not_copied():

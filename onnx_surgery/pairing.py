@@ -1,0 +1,454 @@
+"""Which old layer each new layer continues.
+
+Evidence, strongest first:
+
+  manual     ``--pair OLD=NEW`` (``pairs=`` in the API)
+  id         both layers carry the same ``onnx_surgery.layer_id`` set by a user (annotate --layer)
+  name       the same default name (exporter scope, weight name, or an id a converter wrote from the
+             framework's layer name, tagged ``onnx_surgery.layer_id_from = name``)
+  structure  the place of the layer in the graph: the graph inputs and outputs it depends on and
+             feeds (ports pair by name, as the verification pairs them), whether it reads an input
+             or writes an output directly, its kind and its sizes
+
+Names are evidence, not law: an ``nn.Sequential`` renumbers its layers when one is inserted, so a
+name can pair the old output layer with a new hidden one. In ``auto`` mode layers are grouped by
+the ports they depend on and feed, and each group's old and new layer sequences (in graph order)
+are aligned like a diff (Needleman-Wunsch): an inserted layer is a gap, a renamed one a match, and
+a shared name is a bonus that a contradiction with the ports or sizes outweighs. Where two optimal
+alignments pair a layer with two parallel, interchangeable layers, nothing tells them apart: stop
+and say how to settle it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from . import ids as idmod
+from .errors import SurgeryError
+from .graph import GraphIndex
+from .layers import Layer
+
+
+def exact_identity_possible(gi, layer) -> bool:
+    """Could this layer, were it new, start as an identity that changes nothing where it stands?"""
+    from types import SimpleNamespace
+
+    from .analyse import identity_possible   # analyse imports this module when it pairs
+    from .planner import _identity_is_exact
+    return identity_possible(gi, layer) and _identity_is_exact(SimpleNamespace(gi=gi), layer)
+
+MODES = ("ids", "names", "auto")
+HOW = ("manual", "id", "name", "structure")
+
+# ops whose outputs are shapes, not data: a path through them does not make a layer read a tensor
+_SHAPE_OPS = {"Shape", "Size", "ConstantOfShape", "EyeLike"}
+
+# Alignment scores: a match of the same kind, plus agreements (see _score). Sizes: equal, grown (a
+# widening keeps every old unit) or shrunk (units dropped). A new layer left unpaired that cannot
+# start as an identity costs _GAP: of two readings of an edit, prefer the one that can preserve
+# the old function (an inserted layer that is an identity, a layer that keeps its units).
+_MATCH, _PORT, _NAME, _GAP, _FIXED = 4.0, 4.0, 3.0, 10.0, 1000.0
+_EQUAL, _GROWN, _SHRUNK = 2.0, 1.0, -4.0
+
+
+@dataclass
+class Pair:
+    old: str
+    new: str
+    how: str            # manual | id | name | structure
+    why: str
+
+    def as_dict(self):
+        return {"old": self.old, "new": self.new, "paired_by": self.how, "why": self.why}
+
+
+@dataclass
+class Pairing:
+    mode: str
+    pairs: dict[str, Pair] = field(default_factory=dict)      # new layer id -> pair
+    notes: list[str] = field(default_factory=list)
+    old_ids: set[str] = field(default_factory=set)
+    unpaired: dict[str, str] = field(default_factory=dict)    # new layer id -> why no old layer fits
+
+
+@dataclass
+class _Info:
+    """A layer's place in its graph."""
+    layer: Layer
+    idx: int
+    explicit: bool                 # a user-given onnx_surgery.layer_id (not a converter's copy of a name)
+    label: str                     # the weight or node name, for `annotate --layer`
+    reads: frozenset = frozenset()     # shared graph inputs read with no layer in between
+    writes: frozenset = frozenset()    # shared graph outputs written with no layer in between
+    ins: frozenset = frozenset()       # shared graph inputs it depends on
+    outs: frozenset = frozenset()      # shared graph outputs it feeds
+    can_identity: bool = False         # could start as an exact identity if it were new
+    preds: set = field(default_factory=set)
+    anc: set = field(default_factory=set)
+
+    @property
+    def sig(self):
+        return (self.ins, self.outs)
+
+    def shape(self) -> str:
+        a = self.layer.attrs
+        if "in_size" in a and "out_size" in a:
+            return f"{self.layer.kind} {a['in_size']}->{a['out_size']}"
+        return self.layer.kind
+
+    def place(self) -> str:
+        parts = []
+        if self.reads:
+            parts.append("reads " + ", ".join(repr(p) for p in sorted(self.reads)))
+        if self.writes:
+            parts.append("writes " + ", ".join(repr(p) for p in sorted(self.writes)))
+        return " and ".join(parts) if parts else "hidden"
+
+
+def check_mode(mode: str) -> None:
+    if mode not in MODES:
+        raise SurgeryError(f"--pairing {mode!r}: choose ids, names or auto")
+
+
+def structure(gi: GraphIndex, layers: list[Layer], canonical: dict[str, str], shared: set[str]) -> list[_Info]:
+    """Each layer's ports and neighbours. `canonical` maps a port name of this graph to the name it
+    pairs with; `shared` is the set of canonical port names present in both models."""
+    layer_of = {k: i for i, layer in enumerate(layers) for k in layer.nodes}
+    outputs = set(gi.output_names)
+    infos = []
+    for i, layer in enumerate(layers):
+        node = gi.node(layer.node)
+        meta = idmod.props(node)
+        explicit = idmod.LAYER_ID in meta and meta.get(idmod.LAYER_ID_FROM) != "name"
+        w = layer.slots.get("weight") or layer.slots.get("table") or layer.slots.get("scale")
+        infos.append(_Info(layer, i, explicit, (w.tensor if w and w.tensor else node.name) or layer.id,
+                           can_identity=exact_identity_possible(gi, layer)))
+
+    def walk(start: list[str], own: int | None):
+        """Layers and graph outputs reached from `start` without passing through another layer."""
+        found, ports, seen, stack = set(), set(), set(), list(start)
+        while stack:
+            t = stack.pop()
+            if t in seen:
+                continue
+            seen.add(t)
+            if t in outputs:
+                ports.add(t)
+            for j in gi.consumers.get(t, ()):
+                i = layer_of.get(j)
+                if i is not None:
+                    if i != own:
+                        found.add(i)
+                    continue
+                node = gi.node(j)
+                if node.op_type in _SHAPE_OPS:
+                    continue
+                stack.extend(o for o in node.output if o)
+        return found, ports
+
+    def shared_name(name):
+        c = canonical.get(name, name)
+        return c if c in shared else None
+
+    for name in gi.input_names:
+        c = shared_name(name)
+        found, _ = walk([name], None)
+        for i in found:
+            if c is not None:
+                infos[i].reads |= {c}
+    for i, layer in enumerate(layers):
+        start = [o for k in layer.nodes for o in gi.node(k).output if o]
+        found, ports = walk(start, i)
+        infos[i].writes = frozenset(c for c in map(shared_name, ports) if c is not None)
+        for j in found:
+            infos[j].preds.add(i)
+    # layers come in graph (topological) order: ancestors and port sets accumulate forward and back
+    for info in infos:
+        ins = set(info.reads)
+        for p in info.preds:
+            info.anc |= infos[p].anc | {p}
+            ins |= infos[p].ins
+        info.ins = frozenset(ins)
+    succs: dict[int, set[int]] = {i: set() for i in range(len(infos))}
+    for info in infos:
+        for p in info.preds:
+            succs[p].add(info.idx)
+    for info in reversed(infos):
+        outs = set(info.writes)
+        for s in succs[info.idx]:
+            outs |= infos[s].outs
+        info.outs = frozenset(outs)
+    return infos
+
+
+def _same_name(a: str, b: str) -> bool:
+    """Equal names, or a one-layer recurrent `X` and the first layer `X.l0` of a stacked one
+    (converters name the layers of a multi-layer torch LSTM `lstm.l0`, `lstm.l1`)."""
+    return a == b or a == b + ".l0" or b == a + ".l0"
+
+
+def _compatible(o: Layer, n: Layer) -> bool:
+    if o.kind != n.kind:
+        return False
+    if o.kind in ("conv", "convtranspose") and len(o.attrs.get("kernel", ())) != len(n.attrs.get("kernel", ())):
+        return False
+    return True
+
+
+def _score(o: _Info, n: _Info) -> float | None:
+    if o.sig != n.sig or not _compatible(o.layer, n.layer):
+        return None
+    a, b = o.layer.attrs, n.layer.attrs
+    s = _MATCH
+    for key in ("in_size", "out_size"):
+        x, y = a.get(key), b.get(key)
+        if x is not None and y is not None:
+            s += _EQUAL if x == y else _GROWN if y > x else _SHRUNK
+    s += _PORT * (o.reads == n.reads) + _PORT * (o.writes == n.writes)
+    s += _NAME * _same_name(o.layer.id, n.layer.id)
+    return s
+
+
+def _align(olds: list[_Info], news: list[_Info], fixed: dict[int, int]):
+    """Needleman-Wunsch with free gaps: (best score, [(old, new) index pairs in the group])."""
+    m, n = len(olds), len(news)
+    fixed_new = set(fixed.values())
+    sc = [[None] * n for _ in range(m)]
+    for i, o in enumerate(olds):
+        for j, nw in enumerate(news):
+            if o.idx in fixed or nw.idx in fixed_new or o.explicit or nw.explicit:
+                if fixed.get(o.idx) == nw.idx:
+                    sc[i][j] = _FIXED
+                continue
+            sc[i][j] = _score(o, nw)
+    gap = [0.0 if nw.can_identity else _GAP for nw in news]
+    F = [[0.0] * (n + 1) for _ in range(m + 1)]
+    for j in range(1, n + 1):
+        F[0][j] = F[0][j - 1] - gap[j - 1]
+    for i in range(1, m + 1):
+        row, prev = F[i], F[i - 1]
+        for j in range(1, n + 1):
+            best = max(prev[j], row[j - 1] - gap[j - 1])
+            s = sc[i - 1][j - 1]
+            if s is not None and prev[j - 1] + s > best:
+                best = prev[j - 1] + s
+            row[j] = best
+    pairs, i, j = [], m, n
+    while i > 0 and j > 0:
+        s = sc[i - 1][j - 1]
+        if s is not None and F[i][j] == F[i - 1][j - 1] + s:
+            pairs.append((i - 1, j - 1))
+            i, j = i - 1, j - 1
+        elif F[i][j] == F[i - 1][j]:
+            i -= 1
+        else:
+            j -= 1
+    return F[m][n], pairs[::-1]
+
+
+def pair_layers(old_infos: list[_Info], new_infos: list[_Info], *, mode: str = "auto",
+                manual: dict[str, str] | None = None) -> Pairing:
+    """Pair the layers of two graphs (see the module docstring). manual: old id -> new id."""
+    check_mode(mode)
+    res = Pairing(mode, old_ids={i.layer.id for i in old_infos})
+    old_by = {i.layer.id: i for i in old_infos}
+    new_by = {i.layer.id: i for i in new_infos}
+    taken_old: dict[str, str] = {}   # old id -> new id
+
+    def add(o: _Info, n: _Info, how: str, why: str):
+        res.pairs[n.layer.id] = Pair(o.layer.id, n.layer.id, how, why)
+        taken_old[o.layer.id] = n.layer.id
+
+    for old_id, new_id in (manual or {}).items():
+        if old_id not in old_by:
+            raise SurgeryError(f"--pair {old_id}={new_id}: the old model has no layer {old_id!r} "
+                               f"(its layers: {', '.join(old_by)})")
+        if new_id not in new_by:
+            raise SurgeryError(f"--pair {old_id}={new_id}: the new model has no layer {new_id!r} "
+                               f"(its layers: {', '.join(new_by)})")
+        if old_id in taken_old or new_id in res.pairs:
+            raise SurgeryError(f"--pair {old_id}={new_id}: {old_id if old_id in taken_old else new_id!r} "
+                               "is already paired by another --pair")
+        add(old_by[old_id], new_by[new_id], "manual", f"--pair {old_id}={new_id}")
+
+    # a user's id is law both ways: it pairs with the same id only, and never by name or structure
+    for n in new_infos:
+        o = old_by.get(n.layer.id)
+        if o is None:   # the recurrent `X` <-> `X.l0` rule, for ids as for names
+            alt = n.layer.id[:-3] if n.layer.id.endswith(".l0") else n.layer.id + ".l0"
+            o = old_by.get(alt) if alt not in new_by else None
+        if n.layer.id in res.pairs or o is None or o.layer.id in taken_old or not (o.explicit or n.explicit):
+            continue
+        add(o, n, "id", f"onnx_surgery.layer_id {n.layer.id!r}" + (" in both models" if o.explicit and n.explicit else
+                                                                    f" in the {'old' if o.explicit else 'new'} model, "
+                                                                    "the same name in the other"))
+
+    if mode == "ids":
+        _finish(res, old_infos, new_infos, taken_old)
+        return res
+    if mode == "names":
+        for n in new_infos:
+            if n.layer.id in res.pairs:
+                continue
+            o = _name_partner(n, old_infos, taken_old, new_by)
+            if o is not None:
+                add(o, n, "name", f"same name {o.layer.id!r}" if o.layer.id == n.layer.id else
+                    f"recurrent {o.layer.id!r} continues as {n.layer.id!r}")
+        _finish(res, old_infos, new_infos, taken_old)
+        return res
+
+    # auto: align each group of layers with the same ports; names and fixed pairs count in the score
+    fixed = {old_by[p.old].idx: new_by[p.new].idx for p in res.pairs.values()}
+    groups: dict[tuple, tuple[list[_Info], list[_Info]]] = {}
+    for o in old_infos:
+        groups.setdefault(o.sig, ([], []))[0].append(o)
+    for n in new_infos:
+        groups.setdefault(n.sig, ([], []))[1].append(n)
+    for sig, (olds, news) in groups.items():
+        if not olds or not news:
+            continue
+        free_o = [o for o in olds if o.layer.id not in taken_old]
+        free_n = [n for n in news if n.layer.id not in res.pairs]
+        if not free_o or not free_n:
+            continue
+        if _names_agree(free_o, free_n):
+            for o, n in zip(free_o, free_n):
+                add(o, n, "name", _name_why(o, n))
+            continue
+        _, pairs = _align(olds, news, fixed)
+        for i, j in pairs:
+            o, n = olds[i], news[j]
+            if n.layer.id in res.pairs or o.layer.id in taken_old:
+                continue
+            if _same_name(o.layer.id, n.layer.id):
+                add(o, n, "name", _name_why(o, n))
+                continue
+            add(o, n, "structure", _structure_why(o, n, old_by, new_by))
+    _check_parallel(res, old_infos, new_infos)
+
+    # names the structure could not place (their ports differ) still pair, and say so
+    for n in new_infos:
+        if n.layer.id in res.pairs:
+            continue
+        o = _name_partner(n, old_infos, taken_old, new_by)
+        if o is not None:
+            add(o, n, "name", f"same name {o.layer.id!r}; the structure does not place it (old: depends on "
+                f"{_ports(o.ins)}, feeds {_ports(o.outs)}; new: depends on {_ports(n.ins)}, feeds {_ports(n.outs)})")
+    _finish(res, old_infos, new_infos, taken_old)
+    return res
+
+
+def _ports(ps) -> str:
+    return ", ".join(repr(p) for p in sorted(ps)) or "no shared port"
+
+
+def _name_partner(n: _Info, old_infos, taken_old, new_by) -> _Info | None:
+    if n.explicit:
+        return None
+    for o in old_infos:
+        if o.layer.id in taken_old or o.explicit or not _compatible_name(o, n, new_by):
+            continue
+        return o
+    return None
+
+
+def _compatible_name(o: _Info, n: _Info, new_by) -> bool:
+    if o.layer.id == n.layer.id:
+        return True
+    alt = n.layer.id[:-3] if n.layer.id.endswith(".l0") else n.layer.id + ".l0"
+    return o.layer.id == alt and alt not in new_by
+
+
+def _names_agree(olds: list[_Info], news: list[_Info]) -> bool:
+    """The quick path: the same names in the same order, each pair of one kind with the same ports."""
+    return len(olds) == len(news) and all(
+        o.layer.id == n.layer.id and not o.explicit and not n.explicit and _compatible(o.layer, n.layer) and o.reads == n.reads and o.writes == n.writes
+        for o, n in zip(olds, news))
+
+
+def _name_why(o: _Info, n: _Info) -> str:
+    return f"same name {o.layer.id!r}; kind and place agree ({n.place()})"
+
+
+def _structure_why(o: _Info, n: _Info, old_by, new_by) -> str:
+    why = f"same place in the graph: {n.shape()} ({o.shape()} in the old model), {n.place()}"
+    same = new_by.get(o.layer.id)
+    if same is not None and same is not n:
+        why += (f"; the new layer named {o.layer.id!r} is {same.shape()}, {same.place()}, "
+                "so the name does not pair them")
+    return why
+
+
+def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
+    """Refuse a structural pair when a parallel layer (neither feeds the other) fits as well: swapping
+    the two would score the same, so nothing in names, ports or sizes tells them apart."""
+    old_by = {i.layer.id: i for i in old_infos}
+    new_by = {i.layer.id: i for i in new_infos}
+    partner_of_old = {p.old: p.new for p in res.pairs.values()}
+    fixed = ("manual", "id")
+    for p in list(res.pairs.values()):
+        if p.how != "structure":
+            continue
+        o, n = old_by[p.old], new_by[p.new]
+        here = _score(o, n)
+        for n2 in new_infos:
+            if n2 is n or n2.sig != n.sig or not _parallel(n, n2):
+                continue
+            q = res.pairs.get(n2.layer.id)
+            if q is not None and q.how in fixed:
+                continue
+            o2 = old_by[q.old] if q is not None else None
+            s1 = _score(o, n2)
+            if s1 is None:
+                continue
+            if o2 is None and s1 >= here or o2 is not None and (s2 := _score(o2, n)) is not None \
+                    and s1 + s2 >= here + _score(o2, n2):
+                raise SurgeryError(
+                    f"ambiguous pairing: old layer {o.layer.id!r} ({o.shape()}) fits new layers {n.layer.id!r} and "
+                    f"{n2.layer.id!r} equally (parallel, same kind, sizes and ports; nothing tells them apart); settle it "
+                    f"with --pair {o.layer.id}={n.layer.id} or --pair {o.layer.id}={n2.layer.id}, or give both models "
+                    f"the same ids with onnx-surgery annotate NEW --layer {n.label}={o.layer.id}")
+        for o2 in old_infos:
+            if o2 is o or o2.sig != o.sig or not _parallel(o, o2) or o2.layer.id in partner_of_old:
+                continue
+            s2 = _score(o2, n)
+            if s2 is not None and s2 >= here:
+                raise SurgeryError(
+                    f"ambiguous pairing: new layer {n.layer.id!r} ({n.shape()}) fits old layers {o.layer.id!r} and "
+                    f"{o2.layer.id!r} equally (parallel, same kind, sizes and ports; nothing tells them apart); settle it "
+                    f"with --pair {o.layer.id}={n.layer.id} or --pair {o2.layer.id}={n.layer.id}, or give both models "
+                    f"the same ids with onnx-surgery annotate NEW --layer {n.label}={o.layer.id}")
+
+
+def _parallel(a: _Info, b: _Info) -> bool:
+    return a.idx != b.idx and a.idx not in b.anc and b.idx not in a.anc
+
+
+def _finish(res: Pairing, old_infos, new_infos, taken_old) -> None:
+    for n in new_infos:
+        if n.layer.id not in res.pairs:
+            res.unpaired[n.layer.id] = {"ids": "no old layer carries the same onnx_surgery.layer_id",
+                                        "names": "no old layer has this name"}.get(
+                res.mode, "no old layer of this kind fits its place in the graph")
+
+
+def pair_graphs(old_gi: GraphIndex, old_layers: list[Layer], new_gi: GraphIndex, new_layers: list[Layer],
+                rename: dict[str, str], *, mode: str = "auto", manual: dict[str, str] | None = None) -> Pairing:
+    """Pair two graphs' layers; `rename` maps the new model's port names to the old model's."""
+    old_ports = set(old_gi.input_names) | set(old_gi.output_names)
+    new_canon = {p: rename.get(p, p) for p in list(new_gi.input_names) + list(new_gi.output_names)}
+    shared = old_ports & set(new_canon.values())
+    old_infos = structure(old_gi, old_layers, {}, shared)
+    new_infos = structure(new_gi, new_layers, new_canon, shared)
+    return pair_layers(old_infos, new_infos, mode=mode, manual=manual)
+
+
+def units_key(layer_id: str, pairing: Pairing) -> str:
+    """The name a new layer's hidden unit ids are made from: its partner's, so that the units of a
+    pair are one set; an unpaired layer gets a name no old layer has."""
+    p = pairing.pairs.get(layer_id)
+    if p is not None:
+        return p.old
+    key = layer_id
+    while key in pairing.old_ids:
+        key += "'"
+    return key
