@@ -24,7 +24,7 @@ def available() -> tuple[bool, str]:
 
 
 def transfer(old_path: str | Path, new_path: str | Path, strategy: str, out_path: str | Path,
-             new_units: str = "keep") -> dict:
+             new_units: str = "keep", pairing: str = "auto") -> dict:
     """Surgery from the trained ``old_path`` onto the untrained ``new_path``.
 
     ``strategy`` is the variant name: ``transfer`` (onnx-surgery's default
@@ -33,7 +33,7 @@ def transfer(old_path: str | Path, new_path: str | Path, strategy: str, out_path
     import onnx_surgery
 
     init = STRATEGIES[strategy]
-    res = onnx_surgery.surgery(str(old_path), str(new_path), init=init, new_units=new_units)
+    res = onnx_surgery.surgery(str(old_path), str(new_path), init=init, new_units=new_units, pairing=pairing)
     res.save(str(out_path))
     ver = res.verification
     out = {"init": init, "new_units": new_units}
