@@ -391,9 +391,14 @@ def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
         o, n = old_by[p.old], new_by[p.new]
         here = _score(o, n)
         for n2 in new_infos:
-            if n2 is n or n2.sig != n.sig or not _parallel(n, n2):
+            if n2 is n or n2.sig != n.sig:
                 continue
             q = res.pairs.get(n2.layer.id)
+            if not _parallel(n, n2):
+                s1 = _score(o, n2)
+                if q is None and s1 is not None and s1 >= here:   # a tie along one path: say so
+                    p.why += f"; new layer {n2.layer.id!r} ({n2.shape()}) fits as well and is the one left new"
+                continue
             if q is not None and q.how in fixed:
                 continue
             o2 = old_by[q.old] if q is not None else None
