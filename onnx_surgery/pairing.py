@@ -34,6 +34,8 @@ def exact_identity_possible(gi, layer) -> bool:
 
     from .analyse import identity_possible   # analyse imports this module when it pairs
     from .planner import _identity_is_exact
+    if not all(gi.node(k).output and gi.node(k).output[0] for k in layer.nodes):
+        return False
     return identity_possible(gi, layer) and _identity_is_exact(SimpleNamespace(gi=gi), layer)
 
 MODES = ("ids", "names", "auto")

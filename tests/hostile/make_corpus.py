@@ -354,7 +354,8 @@ def build(dest) -> list[Case]:
     case("units_not_a_list", new=mlp(4, 8, 3, seed=1, units={"obs": '{"a": 1}'}), bad="new", pattern=r"JSON list")
     case("units_output_wrong_length", new=mlp(4, 8, 3, seed=1, units={"q": ["a", "b"]}), bad="new", pattern=r"unit list has 2 ids")
     case("duplicate_layer_id", old=mlp(2, 8, 2, layer_ids={"fc1": "enc", "fc2": "enc"}), pattern=r"given to two layers")
-    case("no_layer_in_common", new=mlp(4, 8, 3, seed=1, layers=("dense_a", "dense_b")), bad="both",
+    # ids of their own (a user's, not default names, which structural pairing would pair)
+    case("no_layer_in_common", new=mlp(4, 8, 3, seed=1, layer_ids={"fc1": "dense_a", "fc2": "dense_b"}), bad="both",
          pattern=r"no layer in common")
     case("no_dense_layer", old=_no_layer_model(), pattern=r"no layer")
 
