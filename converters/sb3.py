@@ -148,11 +148,12 @@ def _obs_inputs(algo: Any) -> list[_ObsInput]:
     return [one("obs", None, space)]
 
 
-def _example_obs(algo: Any, inputs: list[_ObsInput], batch: int = 2) -> tuple[torch.Tensor, ...]:
+def _example_obs(algo: Any, inputs: list[_ObsInput], batch: int = 2,
+                 seed: int = 0) -> tuple[torch.Tensor, ...]:
     out = []
     for i, inp in enumerate(inputs):
         space = copy.deepcopy(inp.space)  # do not touch the algo's RNG
-        space.seed(i)
+        space.seed(seed * 1000 + i)
         obs = np.stack([np.asarray(space.sample()) for _ in range(batch)])
         out.append(torch.as_tensor(obs, device=algo.device))
     return tuple(out)
@@ -501,25 +502,13 @@ def export(algo: Any, path: Any = None, *,
     if len(spec.input_names) > MAX_INPUTS:
         raise ConversionError(f"{type(algo).__name__}: {len(spec.input_names)} graph inputs, "
                               f"more than the {MAX_INPUTS} this converter exports ({_HELP})")
-    obs = _example_obs(algo, spec.obs)
     units = _obs_unit_lists(spec, obs_units)
     actions = list(action_units) if action_units is not None else _default_units(algo.action_space)
-    batch = obs[0].shape[0]
-    inputs: tuple = obs
+    inputs = _example_inputs(algo, spec)
     batch_axes: dict[str, int] = {o.name: 0 for o in spec.obs}
     if kind in ("sac", "tqc", "td3"):
-        gen = torch.Generator().manual_seed(0)
-        width = int(np.prod(algo.action_space.shape))
-        inputs += (torch.rand(batch, width, generator=gen).to(algo.device) * 2 - 1,)
         batch_axes["actions"] = 0
     elif kind == "recurrent":
-        layers, _, hidden = algo.policy.lstm_hidden_state_shape
-        gen = torch.Generator().manual_seed(0)
-        state = lambda: torch.randn(layers, batch, hidden, generator=gen).to(algo.device)  # noqa: E731
-        n_states = 4 if module.has_vf_states else 2
-        inputs += tuple(state() for _ in range(n_states))
-        inputs += (torch.tensor([0.0, 1.0][:batch] + [0.0] * max(0, batch - 2),
-                                device=algo.device),)
         batch_axes.update({n: 1 for n in spec.input_names[len(spec.obs):-1]})
         batch_axes["episode_start"] = 0
     if actions is not None:
@@ -541,12 +530,62 @@ def export(algo: Any, path: Any = None, *,
         line = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))  # the exporters colour their messages
         raise ConversionError(f"{type(algo).__name__} with {type(algo.policy).__name__}: {line} "
                               f"({_HELP})") from None
+    _check_other_inputs(algo, spec, model)
     _relabel(model, role_names(module))
     for inp in spec.obs:  # the unit axis, so that no inference behind the preprocessing is needed
         C.set_meta(model.metadata_props, f"onnx_surgery.axis.{inp.name}", str(inp.axis))
     if path is not None:
         C.save_model(model, path)
     return model
+
+
+def _example_inputs(algo: Any, spec: _Spec, batch: int = 2, seed: int = 0) -> tuple:
+    """Observations (and actions, or LSTM states and episode starts) for one run of the graph."""
+    inputs: tuple = _example_obs(algo, spec.obs, batch, seed)
+    gen = torch.Generator().manual_seed(seed)
+    if spec.kind in ("sac", "tqc", "td3"):
+        width = int(np.prod(algo.action_space.shape))
+        inputs += (torch.rand(batch, width, generator=gen).to(algo.device) * 2 - 1,)
+    elif spec.kind == "recurrent":
+        layers, _, hidden = algo.policy.lstm_hidden_state_shape
+        n_states = 4 if spec.module.has_vf_states else 2
+        inputs += tuple(torch.randn(layers, batch, hidden, generator=gen).to(algo.device)
+                        for _ in range(n_states))
+        inputs += (torch.tensor([float((seed + i) % 2) for i in range(batch)], device=algo.device),)
+    return inputs
+
+
+def _check_other_inputs(algo: Any, spec: _Spec, model: onnx.ModelProto) -> None:
+    """The graph must be the policy's function on other observations than the traced ones too:
+    the legacy exporter keeps one branch of a custom extractor's control flow on values."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    sess = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+    module = spec.module
+    was_training = {m: m.training for m in module.modules()}
+    module.eval()
+    try:
+        for seed in (1, 2, 3):
+            inputs = _example_inputs(algo, spec, batch=3, seed=seed)
+            if seed == 3:  # all-zero observations too
+                inputs = tuple(torch.zeros_like(t) if i < len(spec.obs) else t
+                               for i, t in enumerate(inputs))
+            with torch.no_grad():
+                ref = [r.detach().cpu().numpy() for r in _ct._flatten(module(*inputs))]
+            got = sess.run(None, {n: t.detach().cpu().numpy() for n, t in zip(spec.input_names, inputs)})
+            try:
+                C.compare_outputs(ref, got, spec.output_names, f"{type(algo).__name__} export")
+            except ConversionError:
+                raise ConversionError(
+                    f"{type(algo).__name__} with {type(algo.policy).__name__}: the exported graph "
+                    f"differs from the policy on other observations than the traced ones (control "
+                    f"flow on values in a custom features extractor?); try dynamo=True, or {_HELP}"
+                ) from None
+    finally:
+        for m, flag in was_training.items():
+            m.train(flag)
 
 
 # --------------------------------------------------------------------------

@@ -519,6 +519,10 @@ def test_untraceable_features_extractor():
     with pytest.raises(ConversionError, match=r"PPO with ActorCriticPolicy: .*converters\.torch") as e:
         cs.export(algo, dynamo=True)
     assert "\n" not in str(e.value) and "\x1b" not in str(e.value)
+    # the legacy exporter traces one branch: caught by running the graph on other observations
+    with pytest.raises(ConversionError, match=r"differs from the policy on other observations.*converters\.torch") as e:
+        cs.export(algo, dynamo=False)
+    assert "\n" not in str(e.value)
 
 
 @pytest.mark.parametrize("name", ["DQN", "QRDQN", "PPO"])
