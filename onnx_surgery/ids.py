@@ -96,6 +96,8 @@ def positional(n: int, where: str = "model") -> list[str]:
 
 
 _KERAS_OP = re.compile(r"^[A-Za-z0-9_.]+$")
+_DYNAMO_CALL = re.compile(r"^node_([A-Za-z_][A-Za-z0-9_]*?)__\d+$")
+RECURRENT_OPS = ("LSTM", "GRU", "RNN")
 
 
 def _scope_from_torch(text: str) -> str | None:
@@ -136,6 +138,12 @@ def default_layer_id(node, weight_name: str | None, neighbour_names: list[str]) 
     scope = _scope_from_name(node.name)
     if scope:
         return scope
+    # torch's dynamo exporter names a fused recurrent node after the call: 'node_lstm__2' (call 'lstm',
+    # one of the nodes it became). Without the name scopes (dropped when it converts to an older opset)
+    # the call's name is the module's nearest trace; the '__2' would change with the decomposition.
+    call = _DYNAMO_CALL.match(node.name) if node.op_type in RECURRENT_OPS else None
+    if call:
+        return call.group(1)
     # tf2onnx names fused LSTM nodes 'LSTM__72': take the Keras layer of a neighbour ('sequential/lstm/transpose').
     for other in neighbour_names:
         scope = _scope_from_name(other)
