@@ -1,4 +1,4 @@
-"""Reproductions of the seed paper's experiments (Canal and Taschin 2020,
+"""Reproductions of the experiments of Canal and Taschin (2020,
 "Neural Network Surgery in Deep Reinforcement Learning") with onnx-surgery's
 public API.
 

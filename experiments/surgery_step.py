@@ -28,7 +28,7 @@ def transfer(old_path: str | Path, new_path: str | Path, strategy: str, out_path
     """Surgery from the trained ``old_path`` onto the untrained ``new_path``.
 
     ``strategy`` is the variant name: ``transfer`` (onnx-surgery's default
-    ``preserve``) or ``keep`` (the seed paper's).  Writes the result to
+    ``preserve``) or ``keep`` (Canal and Taschin's, 2020).  Writes the result to
     ``out_path`` and returns a JSON-able summary of the plan and verification."""
     import onnx_surgery
 

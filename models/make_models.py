@@ -41,7 +41,7 @@ class MLP(nn.Module):
 
 
 class MnistNet(nn.Module):
-    """The seed paper's MNIST network."""
+    """The MNIST network of Canal and Taschin (2020)."""
 
     def __init__(self, n_classes: int):
         super().__init__()

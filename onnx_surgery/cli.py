@@ -59,7 +59,7 @@ def main_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", metavar="OUT", help="where to write the result (default: NEW's stem + .surgery.onnx beside NEW)")
     p.add_argument("--init", choices=["preserve", "keep", "clone"], default="preserve",
                    help="preserve (default): new inputs and new units start with zero influence, new layers as identity; "
-                        "keep: only copy, everything else keeps the new model's initialisation (the seed paper); "
+                        "keep: only copy, everything else keeps the new model's initialisation (Canal and Taschin 2020); "
                         "clone: new hidden units copy old units and the weights that read them are shared between "
                         "the copies (Net2WiderNet; exact through norms for an integer growth factor)")
     p.add_argument("--noise", type=float, default=0.0, metavar="S",
