@@ -31,9 +31,13 @@ import torch
 from . import ConversionError
 from . import _common as C
 
-# The recipe the study in experiments/ chose (experiments/RESULTS.md, "recipe against scratch").
-RECIPE = {"optimizer": False, "exploration": True, "counters": False, "replay_buffer": True}
-# ... and the surgery it was measured with: onnx_surgery.surgery(old, new, **RECIPE_SURGERY).
+# The recipe the study in experiments/ chose (experiments/RESULTS.md, "Continuing to train"): on the
+# tuning seeds, every candidate that carried the replay buffer (and so trained from step 0 on it) or
+# skipped the exploration restart did worse than carrying nothing, so by default nothing is carried:
+# the new agent restarts its exploration on an empty buffer, as after a plain load_weights.
+RECIPE = {"optimizer": False, "exploration": False, "counters": False, "replay_buffer": False}
+# ... and the surgery it was measured with: onnx_surgery.surgery(old, new, **RECIPE_SURGERY) (the
+# paper's keep: the new inputs' and units' own initialisation, not preserve's zeros).
 RECIPE_SURGERY = {"init": "keep", "perturb": None}
 PARTS = tuple(RECIPE)
 

@@ -41,6 +41,9 @@ CONTINUE_VARIANTS = {
     "cand_small": dict(init="preserve", perturb="small:0.1", carry=_NO_RESTART),
     "cand_shrink": dict(init="preserve", perturb="shrink:0.8:0.2", carry=_NO_RESTART),
     "cand_keep_opt": dict(init="keep", perturb=None, carry=dict(_NO_RESTART, optimizer=True)),
+    # one part at a time: the buffer with the exploration restart, the exploration without the buffer
+    "cand_keep_buffer": dict(init="keep", perturb=None, carry=dict(_NO_RESTART, exploration=False)),
+    "cand_keep_explore": dict(init="keep", perturb=None, carry=dict(_NO_RESTART, replay_buffer=False)),
 }
 
 
@@ -52,9 +55,15 @@ def continue_config(variant: str) -> dict | None:
     return CONTINUE_VARIANTS.get(variant)
 
 
-VARIANT_LABEL.update({v: f"continue: {c['init']}{' + ' + c['perturb'] if c['perturb'] else ''}"
-                      f"{' + optimiser' if c['carry'].get('optimizer') else ''}, no restart, old buffer"
-                      for v, c in CONTINUE_VARIANTS.items()})
+def _label(c: dict) -> str:
+    k = c["carry"]
+    parts = [c["init"] + (f" + {c['perturb']}" if c["perturb"] else "")]
+    parts += [t for key, t in (("optimizer", "optimiser"), ("exploration", "no restart"),
+                               ("replay_buffer", "old buffer"), ("counters", "counters")) if k.get(key)]
+    return "continue: " + ", ".join(parts)
+
+
+VARIANT_LABEL.update({v: _label(c) for v, c in CONTINUE_VARIANTS.items()})
 VARIANT_LABEL["recipe"] = "recipe (continue path's default)"
 
 
@@ -329,14 +338,15 @@ def run_rl(exp: RLExp, variant: str, seed: int, scale: float, tag: str) -> dict:
         if exp.algo != "dqn":
             raise ValueError(f"{variant}: the continue variants are for DQN experiments")
         old = surgery_step.load_old_dqn(mdir, rl.make_env(exp.env_id, exp.old))
-        for p in ("old.onnx",):
-            if not (mdir / p).exists():
-                raise FileNotFoundError(f"{mdir / p}: run the old variant first")
-        new_path = mdir / f"new_{variant}.onnx"
+        # both exported now, by the same converter (an old.onnx of an earlier version may name
+        # its layers otherwise)
+        old_path, new_path = mdir / f"old_{variant}.onnx", mdir / f"new_{variant}.onnx"
+        surgery_step.export_sb3(old, old_path, exp.old.obs_units(exp.env_id),
+                                exp.old.action_units(exp.env_id), _layer_ids(exp, exp.old))
         surgery_step.export_sb3(model, new_path, side.obs_units(exp.env_id),
                                 side.action_units(exp.env_id))
         extra["surgery"], extra["carried"] = surgery_step.continue_from(
-            mdir / "old.onnx", new_path, cont, model, old, new_units=exp.new_units)
+            old_path, new_path, cont, model, old, new_units=exp.new_units)
         extra["check"] = _q_check(old, model, exp.old, exp.new)
         extra["old_final_eval"] = rl.greedy_eval(old, exp.env_id, exp.old, n_eval)
     elif needs_old(variant):

@@ -13,7 +13,8 @@ from .common import HERE, fmt_ci, mean_ci, read_json, results_root
 COLORS = {"old": "tab:red", "transfer": "tab:green", "scratch": "tab:blue",
           "keep": "tab:orange", "naive": "tab:purple", "recipe": "black",
           "cand_preserve": "tab:olive", "cand_keep": "tab:brown", "cand_small": "tab:pink",
-          "cand_shrink": "tab:cyan", "cand_keep_opt": "tab:gray"}
+          "cand_shrink": "tab:cyan", "cand_keep_opt": "tab:gray", "cand_keep_buffer": "gold",
+          "cand_keep_explore": "navy"}
 
 
 def load_runs(name: str, tag: str, variants=None) -> dict[str, list[dict]]:
@@ -427,7 +428,7 @@ def write_report(scale: float = 1.0, argv_for_report=None) -> Path:
     cpu_seconds, cpu_runs, n_runs = 0.0, 0, 0
     index = ["## Summary", "", "| experiment | seeds | transfer against scratch |", "|---|---|---|"]
     body = []
-    study_index, study_body = [], []
+    study_index, study_body, study_missing = [], [], []
     for name, exp in EXPERIMENTS.items():
         runs = load_runs(name, tag, variants=list(exp.variants))
         if not runs:
@@ -438,6 +439,8 @@ def write_report(scale: float = 1.0, argv_for_report=None) -> Path:
         if st is not None:
             study_index.append(st[0])
             study_body += st[1]
+        elif exp.family == "rl":
+            study_missing.append(name)
         for rs in runs.values():
             total_seconds += sum(r.get("seconds", 0.0) for r in rs)
             n_runs += len(rs)
@@ -470,7 +473,11 @@ def write_report(scale: float = 1.0, argv_for_report=None) -> Path:
     if study_index:
         from .study import study_intro
 
-        md += study_intro() + study_index + [""] + study_body
+        md += study_intro() + study_index + [""]
+        if study_missing:
+            md += [f"Not run (neither tuning nor confirmation; no time on the shared machine): "
+                   f"{', '.join(study_missing)}. The recipe is measured on the experiments above only.", ""]
+        md += study_body
     md += body
     search_md = root / "dqn_search.md"
     md += ["## DQN hyper-parameters: how they were chosen", ""]

@@ -15,8 +15,9 @@ METRICS = [("mean_all", "greedy, area under the curve"), ("mean_last20", "greedy
 COMPARED = ("recipe", "scratch", "keep")
 # How the recipe is chosen on the tuning seeds: the candidate with the largest mean, over the tuning
 # experiments that ran, of its difference to scratch in greedy area plus training-episode area.
-RULE = ("the candidate with the largest mean (over the tuning experiments that ran) of "
-        "(greedy area - scratch's) + (training-episode area - scratch's), seeds 0-9")
+RULE = ("the candidate (the cand_* and the plain transfer and keep, which carry nothing) with the "
+        "largest mean, over the tuning experiments and seeds that ran, of (greedy area - scratch's) + "
+        "(training-episode area - scratch's)")
 
 
 def study_intro() -> list[str]:
@@ -27,10 +28,10 @@ def study_intro() -> list[str]:
     return [
         "## Continuing to train: the recipe (issue 14)", "",
         "Candidates for how to continue after the surgery (`cand_*`, all DQN, through "
-        "`converters.sb3.load_weights(new, result, continue_from=old, ...)`) ran on the tuning seeds "
-        f"{TUNING_SEEDS[0]}-{TUNING_SEEDS[-1]}; the recipe was chosen by one rule: {RULE}. The recipe "
-        f"then ran, with scratch and the paper's keep, on the confirmation seeds {CONFIRM_SEEDS[0]}-"
-        f"{CONFIRM_SEEDS[-1]}, which the choice never saw.", "",
+        "`converters.sb3.load_weights(new, result, continue_from=old, ...)`) are run on tuning seeds "
+        f"(planned {TUNING_SEEDS[0]}-{TUNING_SEEDS[-1]}; the tables say which ran); the recipe is chosen by "
+        f"one rule: {RULE}. The recipe then runs, with scratch and the paper's keep, on confirmation seeds "
+        f"(planned {CONFIRM_SEEDS[0]}-{CONFIRM_SEEDS[-1]}), which the choice never saw.", "",
         f"The recipe (the continue path's default, `converters/sb3_continue.py`): surgery "
         f"`{RECIPE_SURGERY}`; carried from the old agent: {carried}; not carried: {not_carried}.", "",
         "Area under the curve = the mean return over all evaluation points (greedy) or all training "
@@ -66,6 +67,11 @@ def _ci(vals, d=1):
     return fmt_ci(m, h, d)
 
 
+# transfer and keep are candidates too: the continue path carrying nothing (exploration restarts at
+# 1.0 on an empty buffer), with init preserve and keep
+PLAIN = ("transfer", "keep")
+
+
 def candidates(runs) -> list[str]:
     return sorted(v for v in runs if v.startswith("cand_"))
 
@@ -74,7 +80,7 @@ def tuning_scores(exp, runs) -> dict[str, tuple[float, int]]:
     """Candidate -> (score of the rule on this experiment, seeds)."""
     sc = _by_seed(runs, "scratch", TUNING_SEEDS, exp.threshold)
     out = {}
-    for v in candidates(runs):
+    for v in candidates(runs) + [p for p in PLAIN if p in runs]:
         m = _by_seed(runs, v, TUNING_SEEDS, exp.threshold)
         seeds = sorted(set(m) & set(sc))
         if seeds:
@@ -83,12 +89,26 @@ def tuning_scores(exp, runs) -> dict[str, tuple[float, int]]:
     return out
 
 
+def recipe_alias() -> str | None:
+    """The plain variant the recipe is, when it carries nothing and adds no lever: the same surgery and
+    the same training as that variant, so the study uses that variant's runs for it."""
+    from .definitions import continue_config
+
+    cfg = continue_config("recipe")
+    if cfg["perturb"] is None and not any(cfg["carry"].values()):
+        return {"keep": "keep", "preserve": "transfer"}.get(cfg["init"])
+    return None
+
+
 def study_section(exp, runs: dict, root, tag: str):
     """(index line, body lines) for one experiment, or None when it has no study runs."""
     from .definitions import VARIANT_LABEL, continue_config
 
     if exp.family != "rl" or not (candidates(runs) or "recipe" in runs):
         return None
+    alias = recipe_alias()
+    if alias is not None and alias in runs:
+        runs = dict(runs, recipe=runs[alias])
     body = [f"### {exp.name}: continuing to train", ""]
     # tuning
     cands = candidates(runs)
@@ -123,10 +143,16 @@ def study_section(exp, runs: dict, root, tag: str):
             if (a, b) == ("recipe", "scratch"):
                 diff_txt = (_ci(d[0]), _ci(d[2]))
         wins = sum(cm["recipe"][s]["mean_all"] > cm["scratch"][s]["mean_all"] for s in cseeds)
-        body += ["", f"The recipe's greedy area beat scratch's in {wins} of {len(cseeds)} seeds.", ""]
+        twins = sum(cm["recipe"][s]["train_mean_all"] > cm["scratch"][s]["train_mean_all"] for s in cseeds)
+        body += ["", f"The recipe's area beat scratch's in {wins} of {len(cseeds)} seeds (greedy) and "
+                     f"{twins} of {len(cseeds)} (training episodes).", ""]
+        if alias is not None:
+            body += [f"The recipe carries nothing and adds no lever, so it is the plain `{alias}` variant "
+                     f"(the same surgery and training): its rows are `{alias}`'s runs, and recipe - {alias} "
+                     "is zero by construction.", ""]
         png = root / f"{exp.name}{tag}_recipe.png"
         try:
-            _plot(exp, runs, cseeds, png)
+            _plot(exp, runs, cseeds, png, alias)
             body += [f"![{exp.name} recipe](results/{png.name})", ""]
         except Exception as e:  # a plot must not stop the report
             body += [f"(plot failed: {e!r})", ""]
@@ -134,15 +160,16 @@ def study_section(exp, runs: dict, root, tag: str):
         body += ["No confirmation seed has all of recipe, scratch and keep: the confirmation did not run "
                  "for this experiment.", ""]
     cfg = continue_config("recipe")
+    conf = "scratch,keep" if alias == "keep" else f"recipe,scratch,keep{',' + alias if alias else ''}"
     body += [f"Commands: `python -m experiments --only {exp.name} --seeds 10 --variant {','.join(cands) or 'cand_keep'}` "
              f"(tuning), `python -m experiments --only {exp.name} --first-seed 10 --seeds 20 --variant "
-             f"recipe,scratch,keep` (confirmation). Recipe: `{cfg}`.", ""]
+             f"{conf}` (confirmation). Recipe: `{cfg}`.", ""]
     index = (f"| [{exp.name}](#{exp.name}-continuing-to-train) | {_seeds_txt(tseeds) if cands else 'none'} | "
              f"{_seeds_txt(cseeds)} | {diff_txt[0]} | {diff_txt[1]} |")
     return index, body
 
 
-def _plot(exp, runs, seeds, path) -> None:
+def _plot(exp, runs, seeds, path, alias=None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -152,6 +179,9 @@ def _plot(exp, runs, seeds, path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
     for v in ("scratch", "keep", "recipe"):
+        if v == alias:   # drawn as the recipe
+            continue
+        label = f"recipe (= {alias})" if v == "recipe" and alias else v
         rs = [r for r in _ok(runs.get(v, [])) if r["seed"] in seeds]
         if not rs:
             continue
@@ -160,7 +190,7 @@ def _plot(exp, runs, seeds, path) -> None:
         ys = [y for y in ys if len(y) == len(steps)]
         m = np.mean(ys, axis=0)
         h = 1.96 * np.std(ys, axis=0, ddof=1) / math.sqrt(len(ys)) if len(ys) > 1 else 0 * m
-        axes[0].plot(steps, m, color=COLORS[v], lw=2.2, label=f"{v} (n={len(ys)})")
+        axes[0].plot(steps, m, color=COLORS[v], lw=2.2, label=f"{label} (n={len(ys)})")
         axes[0].fill_between(steps, m - h, m + h, color=COLORS[v], alpha=0.15)
         grid = np.linspace(0, steps[-1], 41)[1:]
         g = []
@@ -172,7 +202,7 @@ def _plot(exp, runs, seeds, path) -> None:
 
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                axes[1].plot(grid, np.nanmean(g, axis=0), color=COLORS[v], lw=2.2, label=v)
+                axes[1].plot(grid, np.nanmean(g, axis=0), color=COLORS[v], lw=2.2, label=label)
     axes[0].set_title("greedy return, confirmation seeds (mean, 95% band)")
     axes[1].set_title("training episodes (mean of last 10)")
     for ax in axes:

@@ -266,8 +266,8 @@ def test_continue_path_end_to_end_smoke(tmp_path):
         from experiments.report import write_report
 
         lines: list[str] = []
-        results = run_all(["cartpole_obs"], [10], 0.05, jobs=1, variants=["recipe", "scratch", "keep"],
-                          log=lines.append)
+        results = run_all(["cartpole_obs"], [10], 0.05, jobs=1,
+                          variants=["recipe", "cand_keep_opt", "scratch", "keep"], log=lines.append)
         report = Path(write_report(0.05)).read_text()
     finally:
         if saved is None:
@@ -275,11 +275,16 @@ def test_continue_path_end_to_end_smoke(tmp_path):
         else:
             os.environ["ONNX_SURGERY_EXPERIMENTS_RESULTS"] = saved
     by = {r["variant"]: r for r in results}
-    assert set(by) == {"old", "recipe", "scratch", "keep"} and all(r["status"] == "ok" for r in by.values()), \
-        {v: r.get("error") for v, r in by.items()}
-    rec = by["recipe"]
-    assert rec["carried"]["replay_buffer"]["transitions"] > 0 and rec["carried"]["exploration"]["start"] < 1.0
-    # keep's init is not preserving, but the greedy start of the recipe is a trained policy's, not a fresh one's
-    assert rec["check"]["q_max_abs_diff_shared"] >= 0 and len(rec["eval_returns"]) == len(by["scratch"]["eval_returns"])
+    assert set(by) == {"old", "recipe", "cand_keep_opt", "scratch", "keep"} and \
+        all(r["status"] == "ok" for r in by.values()), {v: r.get("error") for v, r in by.items()}
+    from converters.sb3_continue import RECIPE
+
+    # the recipe carries what RECIPE says; the candidate carries every part but the counters
+    assert set(by["recipe"]["carried"]) == {k for k, v in RECIPE.items() if v}
+    full = by["cand_keep_opt"]["carried"]
+    assert full["replay_buffer"]["transitions"] > 0 and full["exploration"]["start"] < 1.0
+    assert full["optimizer"]["carried"] and not full["optimizer"]["fresh"]
+    for v in ("recipe", "cand_keep_opt"):
+        assert by[v]["surgery"]["init"] == "keep" and len(by[v]["eval_returns"]) == len(by["scratch"]["eval_returns"])
     assert "Recipe against scratch, 1 confirmation seeds" in report
     assert (tmp_path / "cartpole_obs@scale0.05_recipe.png").exists()
