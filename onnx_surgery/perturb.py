@@ -104,14 +104,16 @@ def _active_feeds(plan, samples: int, seed: int) -> dict:
     return out
 
 
-def apply(result, spec, *, samples: int = 64, seed: int = 0) -> dict | None:
+def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | None:
     """Apply the lever `spec` (see parse) to `result`'s weights; returns (and stores as
-    result.perturbation) what was done."""
+    result.perturbation) what was done. samples None: at least 64, as many as the verification uses."""
     from .remap import sources
+    from .verify import auto_samples
     d = parse(spec)
     if d is None:
         return None
     plan = result.plan
+    samples = max(64, auto_samples(plan.new)) if samples is None else samples
     srcs = sources(plan)
     values = _values(result)
     new_gi = plan.new.gi

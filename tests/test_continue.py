@@ -243,7 +243,7 @@ def test_continue_drops_transitions_of_removed_actions():
     mo = cs.export(old, None, obs_units=obs, action_units=["neg", "zero", "pos"], dynamo=False)
     mn = cs.export(new, None, obs_units=obs, action_units=["pos", "neg"], dynamo=False)
     res = onnx_surgery.surgery(mo, mn)
-    done = cs.load_weights(new, res, continue_from=old)
+    done = cs.load_weights(new, res, continue_from=old, replay_buffer=True)
     a_old = old.replay_buffer.actions[:200, 0, 0].astype(int)
     kept = a_old != 1
     assert done["replay_buffer"]["dropped_actions"] == int((~kept).sum()) > 0
