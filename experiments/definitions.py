@@ -342,7 +342,7 @@ def run_rl(exp: RLExp, variant: str, seed: int, scale: float, tag: str) -> dict:
         # its layers otherwise)
         old_path, new_path = mdir / f"old_{variant}.onnx", mdir / f"new_{variant}.onnx"
         surgery_step.export_sb3(old, old_path, exp.old.obs_units(exp.env_id),
-                                exp.old.action_units(exp.env_id), _layer_ids(exp, exp.old))
+                                exp.old.action_units(exp.env_id))
         surgery_step.export_sb3(model, new_path, side.obs_units(exp.env_id),
                                 side.action_units(exp.env_id))
         extra["surgery"], extra["carried"] = surgery_step.continue_from(
