@@ -222,7 +222,7 @@ def gpt2_clone(work: Path, smoke: bool = False, repeat: int = 1, verify: bool = 
         surgeries.append(r)
         timings.append(json.loads(report.read_text())["timings"])
         bench.remove_model(out)
-    result = {"name": "gpt2_clone", "smoke": smoke, "build_s": round(built, 1),
+    result = {"name": "gpt2_clone", "smoke": smoke, "build_s": round(built, 1), "repeat": repeat,
               "old_bytes": files_bytes(old), "new_bytes": files_bytes(new), "external": external,
               "old_params": _params(old), "new_params": _params(new)}
     med = lambda rs, k: sorted(x[k] for x in rs)[len(rs) // 2]  # noqa: E731
@@ -238,6 +238,8 @@ def gpt2_clone(work: Path, smoke: bool = False, repeat: int = 1, verify: bool = 
                             "max_abs_diff": rep["verification"]["max_abs_diff"],
                             "expected": rep["expected_preserved"]}
         bench.remove_model(out)
+    import os
+    result["load"] = os.getloadavg()[0]
     inputs = result["old_bytes"] + result["new_bytes"]
     result["time_ratio"] = result["surgery"]["wall"] / result["floor"]["wall"]
     result["memory_ratio"] = result["surgery"]["rss"] / inputs

@@ -290,6 +290,31 @@ def _fold_conv1d_bias(graph: onnx.GraphProto) -> None:
         _drop_unused_initializers(graph)
 
 
+def _gain_last(graph: onnx.GraphProto) -> None:
+    """tf2onnx's LayerNormalization computes `x_centred * (rsqrt(var) * gamma)`; make it
+    `(x_centred * rsqrt(var)) * gamma`, so that the gain multiplies the features themselves (a per-unit
+    layer for the core, like RMSNorm's weight)."""
+    prod = _producers(graph)
+    cons = _consumers(graph)
+    inits = {i.name: i for i in graph.initializer}
+    for outer in graph.node:
+        if outer.op_type != "Mul" or len(outer.input) != 2:
+            continue
+        for k in (0, 1):
+            inner = prod.get(outer.input[k])
+            if inner is None or inner.op_type != "Mul" or len(cons.get(inner.output[0], [])) != 1:
+                continue
+            gains = [i for i in inner.input if i in inits and len(inits[i].dims) == 1 and inits[i].dims[0] > 1]
+            if len(gains) != 1 or inner.input[0] == inner.input[1]:
+                continue
+            scale = inner.input[1] if inner.input[0] == gains[0] else inner.input[0]
+            data = outer.input[1 - k]
+            # inner: data * scale -> t ; outer: t * gain (same names, same order in the graph)
+            inner.input[:] = [data, scale]
+            outer.input[:] = [inner.output[0], gains[0]]
+            break
+
+
 def _hoist_head_bias(graph: onnx.GraphProto) -> None:
     """MatMul -> Reshape([.., d] -> [.., heads, head_dim]) -> Add(bias [heads, head_dim]) (a Keras
     MultiHeadAttention projection) becomes MatMul -> Add(bias [heads*head_dim]) -> Reshape: the
@@ -704,6 +729,7 @@ def export(model: Any, path: Any = None, *,
         _unwrap_2d_batchnorm(onnx_model.graph)
         _fold_conv1d_bias(onnx_model.graph)
         _hoist_head_bias(onnx_model.graph)
+        _gain_last(onnx_model.graph)
         loops = [n.name for n in onnx_model.graph.node if n.op_type == "Loop"]
         if loops:
             warnings.warn(

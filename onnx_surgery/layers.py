@@ -359,7 +359,7 @@ class LayerFinder:
 
     def _scale(self, k, node) -> Layer | None:
         """A norm's gain or bias exported in pieces (RMSNorm's `weight * x`, tf2onnx's LayerNormalization):
-        Mul or Add by a 1-D float initializer of more than one value, along the last axis."""
+        Mul or Add of a tensor whose last axis has n values by a 1-D float initializer of n > 1 values."""
         if len(node.input) != 2:
             return None
         consts = [i for i in node.input if self._is_weight(i) or self.gi.is_const(i)]
@@ -373,7 +373,8 @@ class LayerFinder:
             return None
         data = node.input[1] if node.input[0] == w else node.input[0]
         in_shape, out_shape = self.gi.shape(data), self.gi.shape(node.output[0])
-        if not in_shape or not out_shape or in_shape[-1] not in (shape[0], 1) or out_shape[-1] != shape[0]:
+        # the data must hold the units already (not broadcast from 1: rotary `positions * inv_freq` is no norm)
+        if not in_shape or not out_shape or in_shape[-1] != shape[0] or out_shape[-1] != shape[0]:
             return None
         name = "scale" if node.op_type == "Mul" else "bias"
         return Layer("", "scale", k, [k], data, len(in_shape) - 1, [(node.output[0], len(out_shape) - 1)],

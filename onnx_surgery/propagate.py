@@ -696,3 +696,104 @@ def _global_pool(p: Propagation, k, node, ins):
         return [tu]
     p.mixers.append((f"{node.op_type} {p.gi.node_label(k)} over the unit axis", tu.ids))
     return [None]
+
+
+# -- Hugging Face transformers as exported -----------------------------------------------------
+
+_CONCAT = RULES["Concat"]
+
+
+@rule("Concat", grid=True)
+def _concat_or_rotate_half(p: Propagation, k, node, ins):
+    """Rotary embeddings' rotate_half, `cat(-x[..., n/2:], x[..., :n/2])` over head_dim: the result
+    keeps x's units position by position (head_dim is the same in both models; heads can still be
+    added, removed or cloned whole). Any other Concat: the plain rule (no heads)."""
+    source = _halves_of(p, node)
+    if source is not None:
+        return [p.units[source]]
+    if any(t is not None and t.grid for t in ins):
+        raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} (Concat) reads attention heads (units spread over several "
+                           "axes) and onnx-surgery has no rule for this op on them")
+    return _CONCAT(p, k, node, ins)
+
+
+def _halves_of(p: Propagation, node) -> str | None:
+    """The tensor whose Slices (each maybe negated) along the concat axis this Concat puts back
+    together in another order, covering it whole; else None."""
+    gi = p.gi
+    src, pieces = None, []
+    for name in node.input:
+        t = name
+        if t in gi.producer and gi.node(gi.producer[t]).op_type == "Neg":
+            t = gi.node(gi.producer[t]).input[0]
+        if t not in gi.producer or gi.node(gi.producer[t]).op_type != "Slice":
+            return None
+        sl = gi.node(gi.producer[t])
+        starts, ends = _int_list(p, sl, 1, "starts"), _int_list(p, sl, 2, "ends")
+        axes, steps = _int_list(p, sl, 3, "axes"), _int_list(p, sl, 4, "steps")
+        if starts is None or ends is None or len(starts) != 1 or (steps and steps != [1]) or (src not in (None, sl.input[0])):
+            return None
+        src = sl.input[0]
+        pieces.append((axes[0] if axes else 0, starts[0], ends[0]))
+    tu = p.units.get(src) if src else None
+    shape = gi.shape(src) if src else None
+    if tu is None or not shape or len(pieces) < 2:
+        return None
+    rank = len(shape)
+    axis = int(attr(node, "axis")) % rank
+    n = shape[axis]
+    if not isinstance(n, int) or any(a % rank != axis for a, _, _ in pieces):
+        return None
+    spans = sorted((r.start, len(r)) for r in (range(*slice(s, e).indices(n)) for _, s, e in pieces))
+    pos = 0
+    for start, size in spans:
+        if start != pos:
+            return None
+        pos += size
+    return src if pos == n and (tu.grid or tu.axis == axis) else None
+
+
+_RESHAPE = RULES["Reshape"]
+
+
+@rule("Reshape", grid=True)
+def _reshape_or_repeat_kv(p: Propagation, k, node, ins):
+    """Grouped-query attention's repeat_kv, `reshape(expand(unsqueeze(kv, a)), heads axis a-1 times n_rep)`:
+    each key/value head is repeated n_rep times to meet its group of query heads. The copies get ids
+    of their own (`<id>~rep<r>`), so a query head pairs with its copy of the key head and the key
+    projection's units stay one set. Any other Reshape: the general rule."""
+    moved = _repeat_kv(p, node)
+    return [moved] if moved is not None else _RESHAPE(p, k, node, ins)
+
+
+def _repeat_kv(p: Propagation, node) -> TU | None:
+    gi = p.gi
+    ex = gi.node(gi.producer[node.input[0]]) if node.input[0] in gi.producer else None
+    if ex is None or ex.op_type != "Expand" or ex.input[0] not in gi.producer:
+        return None
+    un = gi.node(gi.producer[ex.input[0]])
+    if un.op_type != "Unsqueeze":
+        return None
+    src = un.input[0]
+    tu = p.units.get(src)
+    axes = _int_list(p, un, 1, "axes")
+    s_in, s_ex, s_out = gi.shape(src), gi.shape(ex.output[0]), gi.shape(node.output[0])
+    if tu is None or not tu.grid or axes is None or len(axes) != 1 or not s_in or not s_ex or not s_out:
+        return None
+    a = axes[0] % (len(s_in) + 1)
+    digits = [i for i, g in enumerate(tu.grid) if g[0] == a - 1]
+    if a == 0 or len(digits) != 1 or len(s_out) != len(s_in) or not isinstance(s_ex[a], int):
+        return None
+    g = digits[0]
+    axis, n, inner, whole = tu.grid[g]
+    rep = s_ex[a]
+    if inner != 1 or not whole or s_out[a - 1] != n * rep:
+        return None
+    sizes = [d[1] for d in tu.grid]
+    cells = np.arange(len(tu.ids)).reshape(sizes)
+    cells = np.repeat(np.expand_dims(cells, g + 1), rep, axis=g + 1)   # head h, copy r -> head h*rep + r
+    reps = np.broadcast_to(np.arange(rep).reshape([1] * (g + 1) + [rep] + [1] * (len(sizes) - g - 1)), cells.shape)
+    ids = [p.table.add(f"{tu.ids[c]}~rep{r}") for c, r in zip(cells.ravel(), reps.ravel())]
+    grid = list(tu.grid)
+    grid[g] = (axis, n * rep, 1, True)
+    return heads.make_tu(grid, ids, tu.rank)

@@ -161,3 +161,22 @@ def test_gpt2_twice_as_wide_with_clone():
     with torch.no_grad():
         mine = new_module(x).numpy()
     np.testing.assert_allclose(mine, run(res.model, {"ids": x.numpy()})["logits"], atol=1e-4, rtol=1e-4)
+
+
+def test_llama_twice_as_wide_with_clone():
+    """RMSNorm (Pow/ReduceMean/Sqrt/Reciprocal/Mul by its weight), rotary embeddings (rotate_half's
+    Slice/Neg/Concat over head_dim) and grouped-query attention (repeat_kv's Unsqueeze/Expand/Reshape):
+    query and key/value heads cloned whole, an integer factor everywhere, so it is exact."""
+    _, old = exported("llama")
+    new_module, new = exported("llama", seed=1, hidden_size=64, num_attention_heads=8, num_key_value_heads=4,
+                               intermediate_size=96)
+    import onnx_surgery as S
+    res = S.surgery(old, new, init="clone", atol=1e-4, rtol=1e-4)
+    assert res.plan.expected_preserved, res.plan.reasons
+    assert res.verification.preserved
+    assert _logits_old_tokens(old, res.model, 64) < 1e-5
+    ct.load_weights(new_module, res.model)
+    x = ids(64, seed=4)
+    with torch.no_grad():
+        mine = new_module(x).numpy()
+    np.testing.assert_allclose(mine, run(res.model, {"ids": x.numpy()})["logits"], atol=1e-5, rtol=1e-5)
