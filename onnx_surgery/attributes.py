@@ -31,8 +31,8 @@ REDUCE = ("ReduceMean", "ReduceMax", "ReduceMin", "ReduceSum", "ReduceProd", "Re
           "ReduceLogSum", "ReduceLogSumExp", "ReduceSumSquare")
 FLAGS = {"transA": ("Gemm",), "transB": ("Gemm",), "layout": RECURRENT, "linear_before_reset": ("GRU",),
          "input_forget": ("LSTM",), "keepdims": REDUCE, "noop_with_empty_axes": REDUCE}
-STRINGS = {"auto_pad": {b"NOTSET", b"SAME_UPPER", b"SAME_LOWER", b"VALID"},
-           "direction": {b"forward", b"reverse", b"bidirectional"}}
+STRINGS = {"auto_pad": (CONV + POOL, {b"NOTSET", b"SAME_UPPER", b"SAME_LOWER", b"VALID"}),
+           "direction": (RECURRENT, {b"forward", b"reverse", b"bidirectional"})}
 # ops whose `axis` (one axis of input 0) the tool follows; Flatten's axis may also equal the rank
 AXIS_OPS = ("Gather", "Softmax", "LogSoftmax", "Hardmax", "Concat", "Split", "LayerNormalization", "Flatten")
 
@@ -143,8 +143,8 @@ def _check_values(node, label: str, ranks: dict[str, int]) -> None:
         v = _get(node, name) if op in ops else None
         if v is not None and v not in (0, 1):
             bad(name, v, "0 or 1")
-    for name, allowed in STRINGS.items():
-        v = _get(node, name)
+    for name, (ops, allowed) in STRINGS.items():
+        v = _get(node, name) if op in ops else None
         if v is not None and v not in allowed:
             bad(name, v[:40], "one of " + ", ".join(s.decode() for s in sorted(allowed)))
     if op in CONV + POOL:
