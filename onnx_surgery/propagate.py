@@ -294,6 +294,9 @@ def _concat(p: Propagation, k, node, ins):
 def _int_list(p: Propagation, node, input_index: int, attr_name: str):
     if len(node.input) > input_index and node.input[input_index]:
         v = p.gi.const(node.input[input_index])
+        if v is not None and not np.issubdtype(np.asarray(v).dtype, np.integer):   # (the checker leaves input types alone)
+            raise SurgeryError(f"{p.gi.where}: {node.op_type} {node.name!r}: its input {node.input[input_index]!r} "
+                               f"({attr_name}) holds {np.asarray(v).dtype} values; {node.op_type} takes integers there")
         return None if v is None else [int(x) for x in np.asarray(v).ravel()]
     v = attr(node, attr_name)
     return None if v is None else [int(x) for x in v]
@@ -341,6 +344,8 @@ def _slice(p: Propagation, k, node, ins):
     axes = [attributes.axis(a, tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}", "axes")
             for a in (axes if axes is not None else range(len(starts)))]
     steps = steps or [1] * len(starts)
+    if 0 in steps:
+        raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)}: a slice step of 0")
     if tu.grid:
         for a, s, e, st in zip(axes, starts, ends, steps):
             on = [g for g in tu.grid if g[0] == a]

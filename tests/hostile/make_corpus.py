@@ -478,6 +478,14 @@ def _fuzz_found(case, old_m, new_m) -> None:
     m.graph.node[2].CopyFrom(helper.make_node("Reshape", ["r", "shape"], ["f"], name="/Reshape"))
     m.graph.initializer.append(numpy_helper.from_array(np.array([-2, 144], np.int64), "shape"))
     case("reshape_target_below_minus_one", old=m, new=conv_model(4, 5, 3, seed=1), pattern=r"-2|target shape|Reshape")
+    # a Slice whose bounds are float tensors (fuzz_long seed 1112192: int(0.65) made a step of 0)
+    m = embed_model()
+    m.graph.node[1].op_type = "Slice"
+    case("slice_float_bounds", old=m, new=embed_model(12, 6, 3, seed=1), pattern=r"holds float32 values; Slice takes integers")
+    m = embed_model()
+    m.graph.node[1].CopyFrom(helper.make_node("Slice", ["e", "s0", "s4", "s1", "s0"], ["n"], name="/slice"))
+    m.graph.initializer.extend([numpy_helper.from_array(np.array([v], np.int64), f"s{v}") for v in (0, 1, 4)])
+    case("slice_step_zero", old=m, new=embed_model(12, 6, 3, seed=1), pattern=r"slice step of 0")
     # a rename in the new model's metadata naming no port of the old model
     m = _copy(new_m)
     _set_meta(m, "onnx_surgery.rename.obs", "ghost")
