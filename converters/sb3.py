@@ -679,7 +679,7 @@ def remap_vecnormalize(old: Any, result: Any, new_env: Any) -> Any:
         src = old
     else:
         try:
-            with open(old, "rb") as fh:
+            with open(old, "rb") as fh:  # a pickle: a file the user trusts, as for SB3's own load
                 src = pickle.load(fh)  # what VecNormalize.load does, without its shape check
         except (OSError, pickle.UnpicklingError, EOFError, TypeError) as exc:
             raise ConversionError(f"cannot read a saved VecNormalize from {old!r}: {exc}") from None
