@@ -89,6 +89,12 @@ class RuntimeShapes:
             import onnxruntime as ort
             model = onnx.ModelProto()
             model.CopyFrom(gi.model)
+            for t in model.graph.initializer:   # tensors memory-mapped from the model's file hold only headers here
+                if gi.data is not None and t.name in gi.data:
+                    arr = np.ascontiguousarray(gi.array(t.name))
+                    del t.external_data[:]
+                    t.data_location = onnx.TensorProto.DEFAULT
+                    t.raw_data = arr.tobytes()
             have = {o.name for o in model.graph.output}
             wanted = [n for k in gi.order for n in gi.node(k).output if n and n not in have]
             for name in wanted:
