@@ -268,15 +268,17 @@ def test_surgery_preserves_and_the_agent_trains_on(name, policy):
     new.learn(total_timesteps=16)
 
 
-def test_box_actions_for_on_policy_algorithms():
-    """PPO with a Box action space: one more action dimension (log_std stays the new agent's own)."""
-    old = build("PPO", "MlpPolicy", vec(3), vec(1), seed=0)
-    new = build("PPO", "MlpPolicy", vec(4), vec(2), seed=1)
+@pytest.mark.parametrize("name", ["PPO", "A2C", "RecurrentPPO"])
+def test_box_actions_for_on_policy_algorithms(name):
+    """A Box action space: one more action dimension (log_std stays the new agent's own)."""
+    old = build(name, "MlpPolicy", vec(3), vec(1), seed=0)
+    new = build(name, "MlpPolicy", vec(4), vec(2), seed=1)
     result = onnx_surgery.surgery(cs.export(old, dynamo=False), cs.export(new, dynamo=False))
     assert result.verification.preserved
+    assert [o.name for o in result.model.graph.output][:2] == ["action_mean", "value"]
     o_old = sample(old.observation_space, 6, np.random.default_rng(0))
     o_new = widen(o_old, new.observation_space)
-    compare_graphs(cs.export(old, dynamo=False), result.model, o_old, o_new, None, None, "PPO")
+    compare_graphs(cs.export(old, dynamo=False), result.model, o_old, o_new, None, None, name)
     cs.load_weights(new, result.model)
     compare_agents(old, new, o_old, o_new, None, None)
     new.learn(total_timesteps=16)
