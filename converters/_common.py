@@ -277,6 +277,29 @@ class InitializerIndex:
         arr = np.ascontiguousarray(arr)
         return (arr.dtype.str, arr.shape, arr.tobytes())
 
+    def find_rows(self, value: np.ndarray) -> list[dict]:
+        """Initializers holding a block of rows of ``value`` (``value[a:b]``, or its transpose for a
+        2-D block): a packed attention in_proj cut into q/kv blocks, a position table sliced to the
+        sequence length. Returns parts ``{"initializer", "start", "stop", "transpose"}`` by start."""
+        if value.ndim == 0 or not value.size:
+            return []
+        rows = {}
+        for name, arr in self.arrays.items():
+            if arr.dtype != value.dtype or arr.ndim != value.ndim or not arr.size:
+                continue
+            if arr.shape[1:] == value.shape[1:]:
+                rows.setdefault(np.ascontiguousarray(arr[0]).tobytes(), []).append((name, False))
+            if arr.ndim == 2 and arr.shape[0] == value.shape[1]:
+                rows.setdefault(np.ascontiguousarray(arr[:, 0]).tobytes(), []).append((name, True))
+        parts = []
+        for a in range(value.shape[0]):
+            for name, transposed in rows.get(np.ascontiguousarray(value[a]).tobytes(), ()):
+                arr = self.arrays[name].T if transposed else self.arrays[name]
+                b = a + arr.shape[0]
+                if b <= value.shape[0] and np.array_equal(arr, value[a:b]):
+                    parts.append({"initializer": name, "start": a, "stop": b, "transpose": transposed})
+        return parts
+
     def find(self, expected: np.ndarray) -> list[str]:
         for dtype in (None, np.float32):
             arr = expected if dtype is None else expected.astype(dtype)
@@ -481,9 +504,27 @@ def _depthwise_from_onnx(arr: np.ndarray, entry: Mapping[str, Any]) -> np.ndarra
     return np.ascontiguousarray(flat.reshape(*flat.shape[:-1], i_new, m))
 
 
+def rows_value(entry: Mapping[str, Any], arrays: Mapping[str, Any], current: np.ndarray) -> np.ndarray:
+    """A framework tensor assembled from the row blocks (``transform: rows``) an export cut it into;
+    rows no block covers (a position table's tail) keep ``current``."""
+    out = np.array(current, copy=True)
+    for part in entry["parts"]:
+        if part["initializer"] not in arrays:
+            raise ConversionError(f"parameter {entry['param']}: initializer '{part['initializer']}' is not in the ONNX model")
+        arr = numpy_helper.to_array(arrays[part["initializer"]])
+        arr = arr.T if part.get("transpose") else arr
+        a = int(part["start"])
+        if arr.shape[1:] != out.shape[1:] or a + arr.shape[0] > out.shape[0]:
+            raise ConversionError(
+                f"parameter {entry['param']} does not fit: ONNX initializer '{part['initializer']}' gives rows "
+                f"{a}:{a + arr.shape[0]} of shape {list(arr.shape)}, the model has {list(out.shape)}")
+        out[a:a + arr.shape[0]] = arr
+    return out
+
+
 def extract(entries: Sequence[Mapping[str, Any]], model: onnx.ModelProto, *,
             wanted: Mapping[str, tuple[int, ...]], strict: bool,
-            framework: str) -> dict[str, np.ndarray]:
+            framework: str, currents: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Framework values for the entries, validated against ``wanted`` shapes.
 
     ``wanted`` maps param name -> framework shape of the model being loaded.  Raises
@@ -518,6 +559,11 @@ def extract(entries: Sequence[Mapping[str, Any]], model: onnx.ModelProto, *,
                 raise ConversionError(
                     f"parameter {name}: initializer '{init_name}' is not in the ONNX model"
                 )
+            continue
+        if entry.get("transform") == "rows":
+            if currents is None or name not in currents:
+                raise ConversionError(f"parameter {name} is held in row blocks; this converter cannot load it")
+            values[name] = rows_value(entry, arrays, currents[name])
             continue
         arr = numpy_helper.to_array(arrays[init_name])
         value = from_onnx(entry, arr)
@@ -590,6 +636,13 @@ def write_values(model: onnx.ModelProto, entries: Sequence[Mapping[str, Any]],
     for entry in entries:
         if entry.get("initializer") is None:
             continue
+        if entry.get("transform") == "rows":
+            value = originals[entry["param"]]
+            for part in entry["parts"]:
+                block = value[part["start"]:part["stop"]]
+                work[part["initializer"]] = np.ascontiguousarray(block.T if part["transpose"] else block).astype(
+                    index.arrays[part["initializer"]].dtype)
+            continue
         for init in [entry["initializer"], *entry.get("copies", [])]:
             current = work.get(init, index.arrays[init])
             work[init] = to_onnx(entry, originals[entry["param"]], current)
@@ -598,3 +651,141 @@ def write_values(model: onnx.ModelProto, entries: Sequence[Mapping[str, Any]],
     for init in model.graph.initializer:
         if init.name in work:
             init.CopyFrom(numpy_helper.from_array(np.ascontiguousarray(work[init.name]), init.name))
+
+
+# --------------------------------------------------------------------------
+# parameters sliced at run time (a packed attention in_proj_weight split into q / kv blocks)
+# --------------------------------------------------------------------------
+
+def _constant_values(graph: onnx.GraphProto, names: Sequence[str], shapes: Mapping[str, list] | None = None
+                     ) -> dict[str, np.ndarray] | None:
+    """Values of tensors computed from initializers, Constants and the static part of shapes
+    (onnx's reference evaluator on that subgraph; a Shape is evaluated with each symbolic dim at
+    two values, and the result must not depend on it), or None when it depends on data."""
+    from onnx.reference import ReferenceEvaluator
+
+    producer = {o: n for n in graph.node for o in n.output}
+    inits = {i.name: i for i in graph.initializer}
+    need, nodes, seen, shaped = list(names), [], set(), {}
+    while need:
+        name = need.pop()
+        if not name or name in seen or name in inits:
+            continue
+        seen.add(name)
+        node = producer.get(name)
+        if node is None:
+            return None
+        if node.op_type == "Shape" and shapes is not None and shapes.get(node.input[0]) is not None \
+                and len(node.input) == 1 and not node.attribute:
+            shaped[name] = shapes[node.input[0]]
+            continue
+        if node not in nodes:
+            nodes.append(node)
+            need.extend(node.input)
+    order = [n for n in graph.node if n in nodes]
+    used = {i for n in order for i in n.input} | set(names)
+    results = []
+    for v in (3, 5):
+        feeds = [numpy_helper.from_array(np.array([d if isinstance(d, int) else v for d in dims], dtype=np.int64), n)
+                 for n, dims in shaped.items()]
+        sub = onnx.helper.make_graph(order, "fold", [], [onnx.helper.make_tensor_value_info(n, 0, None) for n in names],
+                                     [inits[i] for i in used if i in inits] + feeds)
+        model = onnx.helper.make_model(sub, opset_imports=[onnx.helper.make_opsetid("", 18)])
+        try:
+            results.append(ReferenceEvaluator(model).run(None, {}))
+        except Exception:
+            return None
+        if not shaped:
+            break
+    if any(not np.array_equal(a, b) for a, b in zip(results[0], results[-1])):
+        return None
+    return dict(zip(names, results[0]))
+
+
+def _static_shapes(model: onnx.ModelProto) -> dict[str, list]:
+    try:
+        inferred = onnx.shape_inference.infer_shapes(model)
+    except Exception:
+        inferred = model
+    out = {}
+    for vi in list(inferred.graph.input) + list(inferred.graph.value_info) + list(inferred.graph.output):
+        t = vi.type.tensor_type
+        if t.HasField("shape"):
+            out[vi.name] = [int(d.dim_value) if d.HasField("dim_value") else "?" for d in t.shape.dim]
+    return out
+
+
+def fold_weight_slices(model: onnx.ModelProto, params: set[str]) -> dict[str, list[dict]]:
+    """Replace Slice/Split of a parameter initializer on its first axis (torch's packed
+    ``in_proj_weight`` cut into q and kv blocks for cross-attention), and a Transpose of such a
+    block, by initializers of their own, so that each projection is a layer. Returns, per source
+    initializer, its parts: ``{"initializer", "start", "stop", "transpose"}``."""
+    graph = model.graph
+    inits = {i.name: i for i in graph.initializer}
+    parts: dict[str, list[dict]] = {}
+    drop: set[int] = set()
+    rename: dict[str, str] = {}
+    shapes = None
+    for k, node in enumerate(graph.node):
+        if node.op_type not in ("Slice", "Split") or not node.input or node.input[0] not in params \
+                or node.input[0] not in inits:
+            continue
+        src = numpy_helper.to_array(inits[node.input[0]])
+        shapes = shapes if shapes is not None else _static_shapes(model)
+        bounds = _constant_values(graph, [i for i in node.input[1:] if i], shapes)
+        if bounds is None and any(node.input[1:]):
+            continue
+        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
+        if node.op_type == "Split":
+            if int(attrs.get("axis", 0)) % src.ndim:
+                continue
+            sizes = bounds[node.input[1]].tolist() if len(node.input) > 1 and node.input[1] else attrs.get("split")
+            if sizes is None:
+                sizes = [src.shape[0] // len(node.output)] * len(node.output)
+            starts = np.cumsum([0] + list(sizes[:-1])).tolist()
+            pieces = [(o, int(a), int(a) + int(s)) for o, a, s in zip(node.output, starts, sizes)]
+        else:
+            ins = list(node.input) + [""] * (5 - len(node.input))
+            axes = bounds[ins[3]].tolist() if ins[3] else [0]
+            steps = bounds[ins[4]].tolist() if ins[4] else [1]
+            if [a % src.ndim for a in axes] != [0] or steps != [1]:
+                continue
+            a, b, _ = slice(int(bounds[ins[1]][0]), int(bounds[ins[2]][0])).indices(src.shape[0])
+            pieces = [(node.output[0], a, b)]
+        drop.add(k)
+        for out, a, b in pieces:
+            name = f"{node.input[0]}[{a}:{b}]"
+            graph.initializer.append(numpy_helper.from_array(np.ascontiguousarray(src[a:b]), name))
+            rename[out] = name
+            parts.setdefault(node.input[0], []).append({"initializer": name, "start": a, "stop": b, "transpose": False})
+    if not parts:
+        return {}
+    for node in graph.node:
+        for i, name in enumerate(node.input):
+            if name in rename:
+                node.input[i] = rename[name]
+    # a block read through Transpose (x @ w.T): the transposed block is the initializer
+    inits = {i.name: i for i in graph.initializer}
+    by_name = {p["initializer"]: p for ps in parts.values() for p in ps}
+    for k, node in enumerate(graph.node):
+        if node.op_type == "Transpose" and node.input[0] in by_name and inits[node.input[0]].dims.__len__() == 2:
+            users = [n for n in graph.node if node.input[0] in n.input]
+            if len(users) != 1:
+                continue
+            part = by_name[node.input[0]]
+            t = inits[node.input[0]]
+            t.CopyFrom(numpy_helper.from_array(np.ascontiguousarray(numpy_helper.to_array(t).T), t.name))
+            part["transpose"] = True
+            drop.add(k)
+            for other in graph.node:
+                for i, name in enumerate(other.input):
+                    if name == node.output[0]:
+                        other.input[i] = t.name
+    keep = [n for k, n in enumerate(graph.node) if k not in drop]
+    del graph.node[:]
+    graph.node.extend(keep)
+    used = {i for n in graph.node for i in n.input} | {o.name for o in graph.output}
+    for name in list(parts):
+        if name not in used:
+            graph.initializer.remove(next(i for i in graph.initializer if i.name == name))
+    return parts

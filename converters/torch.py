@@ -164,6 +164,23 @@ def _keep_batchnorm() -> Iterator[None]:
         rw._DEFAULT_REWRITE_RULES = saved
 
 
+@contextlib.contextmanager
+def _no_fused_attention() -> Iterator[None]:
+    """nn.TransformerEncoderLayer / nn.MultiheadAttention take a fused kernel in eval mode under
+    no_grad (aten::_transformer_encoder_layer_fwd, _native_multi_head_attention) that has no ONNX
+    export: export the plain ops instead."""
+    mha = getattr(torch.backends, "mha", None)
+    if mha is None:  # pragma: no cover - older torch
+        yield
+        return
+    before = mha.get_fastpath_enabled()
+    mha.set_fastpath_enabled(False)
+    try:
+        yield
+    finally:
+        mha.set_fastpath_enabled(before)
+
+
 def _batch_axes(dynamic_batch: Any, names: Sequence[str]) -> dict[str, int | None]:
     if dynamic_batch is True:
         return {n: 0 for n in names}
@@ -328,6 +345,7 @@ def _match(module: torch.nn.Module, values: Mapping[str, np.ndarray],
         if not hits and value.ndim == 2:
             hits = index.find(np.ascontiguousarray(value.T))
             transform = "transpose"
+        parts = [] if hits else index.find_rows(value)
         if hits:
             entry.update(initializer=hits[0], copies=hits[1:], transform=transform)
             if transform == "identity" and value.ndim == 2:
@@ -338,12 +356,28 @@ def _match(module: torch.nn.Module, values: Mapping[str, np.ndarray],
                     entry["transposed_copies"] = tied
                     others = [_owner(a)[0] for a in aliases.get(name, []) if a != name]
                     entry["transposed_layer"] = others[0] if others else mod_name
+        elif parts:
+            entry.update(initializer=parts[0]["initializer"], copies=[], transform="rows", parts=parts)
         else:
             entry.update(initializer=None, transform="identity",
                          reason="not an initializer of the exported graph (unused, or folded "
                                 "into a constant by the exporter)")
         entries.append(entry)
     return entries
+
+
+def _block_layer(entry: Mapping[str, Any], part: Mapping[str, Any]) -> str:
+    """Layer id of one row block: `attn.q`, `attn.kv` for nn.MultiheadAttention's packed in_proj
+    (weight [3E, E], bias [3E]); a single block keeps the module's id (a position table's rows)."""
+    if len(entry["parts"]) == 1:
+        return entry["layer"]
+    a, b = part["start"], part["stop"]
+    rows = entry["shape"][0]
+    if entry["param"].rsplit(".", 1)[-1] in ("in_proj_weight", "in_proj_bias") and rows % 3 == 0:
+        e = rows // 3
+        if a % e == 0 and b % e == 0:
+            return f"{entry['layer']}.{'qkv'[a // e:b // e]}"
+    return f"{entry['layer']}.rows{a}-{b}"
 
 
 def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
@@ -407,9 +441,10 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
         kinds = {n: k for n, (_, k) in tensors.items()}
         with _LOCK, _randomized(module) as randoms:
             try:
-                model = _run_exporter(module, args, dynamo=dynamo, input_names=input_names,
-                                      output_names=output_names, axes=axes, out_axes=out_axes,
-                                      opset_version=opset_version, extra_axes=dynamic_axes)
+                with _no_fused_attention():
+                    model = _run_exporter(module, args, dynamo=dynamo, input_names=input_names,
+                                          output_names=output_names, axes=axes, out_axes=out_axes,
+                                          opset_version=opset_version, extra_axes=dynamic_axes)
             except ConversionError:
                 raise
             except Exception as exc:
@@ -418,6 +453,11 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
                     f"torch.onnx.export (dynamo={dynamo}) failed for {type(module).__name__}: "
                     f"{type(exc).__name__}: {line[:300]} (try dynamo={not dynamo})") from exc
             index = C.InitializerIndex(model)
+            # a parameter sliced at run time (nn.MultiheadAttention's in_proj_weight cut into q and kv
+            # blocks for cross-attention) gets one initializer per block, so each projection is a layer
+            held = {h for v in randoms.values() for h in index.find(v)}
+            if C.fold_weight_slices(model, held):
+                index = C.InitializerIndex(model)
             entries = _match(module, randoms, index, kinds)
     finally:
         for m, flag in was_training.items():
@@ -433,7 +473,10 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
             C.set_batch_dim(vi, ax)
     init_layer: dict[str, str] = {}
     for e in entries:
-        if e.get("initializer") is not None:
+        if e.get("transform") == "rows":
+            for part in e["parts"]:
+                init_layer.setdefault(part["initializer"], _block_layer(e, part))
+        elif e.get("initializer") is not None:
             for init in [e["initializer"], *e.get("copies", [])]:
                 init_layer.setdefault(init, e["layer"])
             for init in e.get("transposed_copies", []):
@@ -476,7 +519,8 @@ def load_weights(module: torch.nn.Module, path_or_model: Any, *, strict: bool = 
     entries = C.read_param_map(model, "torch", param_map)
     tensors = _tensors(module)
     wanted = {n: tuple(t.shape) for n, (t, _) in tensors.items()}
-    values = C.extract(entries, model, wanted=wanted, strict=strict, framework="torch")
+    values = C.extract(entries, model, wanted=wanted, strict=strict, framework="torch",
+                       currents={n: _np(t) for n, (t, _) in tensors.items()})
     with torch.no_grad():
         for name, value in values.items():
             t = tensors[name][0]

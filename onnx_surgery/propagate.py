@@ -420,6 +420,12 @@ def _matmul_activations(p: Propagation, k, node, ins):
             for b in {heads.base(u) for u in p.table.resolve(tu.ids)}:
                 p.head_dims[b] = hd
     elif len(cons) == 1:
+        j = sides.index(cons[0])
+        src = _weight_source(p, node.input[1 - j])
+        if src is not None:
+            raise SurgeryError(f"{where} multiplies units by a weight computed at run time from initializer {src!r} "
+                               "(a packed projection cut by Slice/Split); export with converters.torch.export, which "
+                               "gives each block its own initializer")
         p.mixers.append((f"MatMul {p.gi.node_label(k)} sums over units with a computed operand", cons[0][0].ids))
     # one attention head has no head axis: name its units as head 0 of a split (as a model with more heads does)
     for j, s in enumerate(sides):
@@ -450,6 +456,24 @@ def _matmul_activations(p: Propagation, k, node, ins):
             return [heads.make_tu(s[2], s[0].ids, r)]
     n = int(np.prod([d[1] for d in out_digits]))
     return [heads.make_tu(out_digits, p.new_ids(f"{node.name or k}.heads", n), r)]
+
+
+def _weight_source(p: Propagation, name: str) -> str | None:
+    """The weight a tensor is computed from when it depends on no graph input, else None."""
+    seen, todo, found = set(), [name], None
+    while todo:
+        t = todo.pop()
+        if t in seen or not t:
+            continue
+        seen.add(t)
+        if t in p.gi.weights:
+            if len(p.gi.weights[t].dims) >= 2:
+                found = found or t
+            continue
+        if t in p.gi.input_names or t not in p.gi.producer or len(seen) > 64:
+            return None
+        todo.extend(p.gi.node(p.gi.producer[t]).input)
+    return found
 
 
 @rule("LayerNormalization", grid=False)
