@@ -80,6 +80,7 @@ TRAINABLE_OPS = {
     "LayerNormalization": (1, 2),
     "InstanceNormalization": (1, 2),
     "Gather": (0,),
+    "Add": (0, 1),          # a learned table added to activations (positions)
 }
 
 # torch gate order i,f,g,o -> ONNX i,o,f,c ; Keras i,f,c,o -> ONNX i,o,f,c

@@ -198,8 +198,32 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
     return view
 
 
+SHAPE_ONLY = {"Reshape", "Transpose", "Identity", "Dropout", "Squeeze", "Unsqueeze", "Cast", "Flatten"}
+
+
+def writes_residual(gi: GraphIndex, layer: Layer) -> bool:
+    """Does the layer's output go (through reshapes only) into an Add with another computed tensor:
+    the last projection of a block `x + f(x)`? Such a new layer starts at zero, not as an identity."""
+    if layer.kind not in ("dense", "conv"):
+        return False
+    t = gi.node(layer.nodes[-1]).output[0]
+    while True:
+        users = [j for j in gi.consumers.get(t, []) if gi.node(j).op_type != "Shape"]
+        if len(users) != 1:
+            return False
+        node = gi.node(users[0])
+        if node.op_type in ("Add", "Sum"):
+            others = [i for i in node.input if i and i != t]
+            return bool(others) and all(not gi.is_const(i) for i in others)
+        if node.op_type not in SHAPE_ONLY:
+            return False
+        t = node.output[0]
+
+
 def identity_possible(gi: GraphIndex, layer: Layer) -> bool:
     """Can this new layer be initialised so that it computes its input unchanged?"""
+    if writes_residual(gi, layer):
+        return False
     a = layer.attrs
     if layer.kind == "dense":
         return a["in_size"] == a["out_size"] and a.get("alpha", 1.0) == 1.0

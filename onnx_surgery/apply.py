@@ -264,6 +264,9 @@ class Applier:
     def _init_new(self, lp: LayerPlan, slot: SlotPlan, new: np.ndarray):
         layer = lp.new
         out = np.array(new, copy=True)
+        if lp.zero:   # the last projection of a new residual block: it adds nothing
+            out[...] = 0
+            return out, ("zero",), ""
         if not layer.identity:
             return None
         if layer.kind in ("dense", "conv"):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import onnx
 
 from . import ids as idmod
@@ -131,7 +132,7 @@ class LayerFinder:
             elif op == "Gather":
                 layer = self._embedding(k, node)
             elif op in ("Mul", "Add"):
-                layer = self._scale(k, node)
+                layer = (self._table(k, node) if op == "Add" else None) or self._scale(k, node)
             elif op in ("Loop", "Scan", "If", "SequenceMap"):
                 self._refuse_weights_in_subgraph(k, node)
             if layer is not None and k not in claimed:
@@ -380,6 +381,33 @@ class LayerFinder:
         return Layer("", "scale", k, [k], data, len(in_shape) - 1, [(node.output[0], len(out_shape) - 1)],
                      {name: Slot(name, w, ("out",), shape=tuple(shape))},
                      tied=True, attrs={"out_size": shape[0], "in_size": shape[0], "op": node.op_type})
+
+    def _table(self, k, node) -> Layer | None:
+        """A learned table added to activations: position embeddings [T, d] (an exporter folds
+        `pos.weight[:T]` or `pos(arange(T))` into such a constant). Rows are positions, copied where
+        both tables have them; columns are the units of the stream it is added to."""
+        if len(node.input) != 2:
+            return None
+        for j in (0, 1):
+            w, x = node.input[j], node.input[1 - j]
+            if not self._is_weight(w) or self._is_weight(x) or self.gi.is_const(x):
+                continue
+            shape = self._init_shape(w)
+            if len(shape) not in (2, 3) or shape[-2] < 2 or (len(shape) == 3 and shape[0] != 1):
+                continue
+            values = self.gi.array(w) if np.prod(shape) <= 1 << 20 else None
+            # a float mask (0 / -inf) added to attention scores is not a table
+            if values is None or not np.isfinite(values).all() or np.all((values == 0) | (values <= -1e4)):
+                continue
+            x_shape = self.gi.shape(x)
+            if not x_shape or x_shape[-1] != shape[-1]:
+                continue
+            rank = len(x_shape)
+            roles = ("none",) * (len(shape) - 1) + ("out",)
+            return Layer("", "table", k, [k], x, rank - 1, [(node.output[0], rank - 1)],
+                         {"table": Slot("table", w, roles, shape=tuple(shape))}, tied=True,
+                         attrs={"out_size": shape[-1], "in_size": shape[-1], "rows": shape[-2]})
+        return None
 
     def _refuse_weights_in_subgraph(self, k, node) -> None:
         gi = self.gi

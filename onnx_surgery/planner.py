@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .analyse import ModelView
+from .analyse import ModelView, writes_residual
 from .clone import mixer_reason, plan_clones
 from .errors import SurgeryError
 from .layers import Layer
@@ -75,6 +75,7 @@ class LayerPlan:
     out_map: np.ndarray | None = None
     new_outputs: list[int] = field(default_factory=list)   # out positions that are new graph-output units
     exact_identity: bool = False
+    zero: bool = False          # a new layer writing into a residual stream: starts at zero
     copy: bool = True
     share: dict[str, np.ndarray] = field(default_factory=dict)   # --init clone: role -> divisor per position
     cloned: np.ndarray | None = None                              # --init clone: out positions that are copies
@@ -90,7 +91,7 @@ class LayerPlan:
                          for s in self.slots],
              "notes": self.notes}
         if self.status == "new":
-            d["init"] = "identity" if self.new is not None and self.new.identity else "new model's own"
+            d["init"] = "zero" if self.zero else "identity" if self.new is not None and self.new.identity else "new model's own"
         return d
 
 
@@ -213,12 +214,13 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
     plans: list[LayerPlan] = []
     pairing = _pairing(old, new)
     partner = {nid: old.layer_by_id[p.old] for nid, p in pairing.pairs.items()}
+    zero = {layer.id for layer in new.layers if layer.id not in partner and writes_residual(new.gi, layer)}
     for layer in new.layers:
         src = partner.get(layer.id)
         if src is None:
             lp = LayerPlan(layer.id, layer.kind, "new", layer, None)
             lp.pairing_why = pairing.unpaired.get(layer.id, "")
-            _plan_new_layer(new, lp, reasons)
+            _plan_new_layer(new, lp, reasons, zero)
         else:
             lp = LayerPlan(layer.id, layer.kind, "transferred", layer, src)
             lp.paired_by, lp.pairing_why = pairing.pairs[layer.id].how, pairing.pairs[layer.id].why
@@ -258,6 +260,11 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
             reasons.append(f"{where} now also spans {len(fresh)} new unit(s), which changes the old units' values")
     notes += _streams(new, plans)
     notes += pairing.notes
+    for lid, hd in new.prop.head_dims.items():
+        old_hd = old.prop.head_dims.get(lid)
+        if old_hd is not None and old_hd != hd:
+            reasons.append(f"attention over the units of {lid!r}: head_dim changed ({old_hd} -> {hd}); each head's dot "
+                           "products and the 1/sqrt(head_dim) scale change, so only the overlap of each head is copied")
     expected = not reasons
     return Plan(init, new_units, plans, ports, expected, list(dict.fromkeys(reasons)), notes, old, new, noise,
                 pairing=pairing.mode)
@@ -320,11 +327,48 @@ def _plan_ports(old: ModelView, new: ModelView, port_map: dict[str, str], reason
     return out
 
 
-def _plan_new_layer(new: ModelView, lp: LayerPlan, reasons: list[str]) -> None:
+def _behind_zero(view: ModelView, layer: Layer, zero: set[str]) -> list[str]:
+    """The zero-initialised layers every path from this layer to a graph output goes through
+    ([] when some path avoids them): a new block's inner layers behind its zeroed last projections."""
+    gi = view.gi
+    node_layer = {k: lyr.id for lyr in view.layers if lyr.id in zero for k in lyr.nodes}
+    outputs = set(gi.output_names)
+    todo = [o for o in gi.node(layer.nodes[-1]).output if o]
+    seen, through = set(), set()
+    while todo:
+        t = todo.pop()
+        if t in seen:
+            continue
+        seen.add(t)
+        if t in outputs:
+            return []
+        for j in gi.consumers.get(t, []):
+            if j in node_layer:
+                through.add(node_layer[j])
+                continue
+            if gi.node(j).op_type in ("Shape", "Size"):   # reads no values
+                continue
+            todo.extend(o for o in gi.node(j).output if o)
+    return sorted(through)
+
+
+def _plan_new_layer(new: ModelView, lp: LayerPlan, reasons: list[str], zero: set[str] = frozenset()) -> None:
     layer = lp.new
     n_in = len(layer.in_ids or [])
     lp.units = {"in": Units(0, n_in, 0), "out": Units(0, len(layer.out_ids or []), 0)}
     lp.slots = [SlotPlan(s.name, s.tensor, "", s.roles, (), s.gates) for s in layer.slots.values() if s.tensor]
+    if layer.id in zero or layer.kind == "table":
+        lp.zero = True
+        if layer.kind == "table":
+            lp.notes.append("new table added to a stream: starts at zero, so it adds nothing")
+            return
+        lp.notes.append("new layer writing into a residual stream: starts at zero (weights and bias), so its block adds nothing")
+        return
+    behind = _behind_zero(new, layer, zero) if zero else []
+    if behind and not layer.identity:
+        lp.notes.append(f"new layer, keeps the new model's initialisation: it reaches the outputs only through "
+                        f"zero-initialised layer(s) {', '.join(behind)}")
+        return
     if layer.identity:
         lp.exact_identity = _identity_is_exact(new, layer)
         lp.notes.append("new layer, initialised as identity" + ("" if lp.exact_identity else
@@ -338,6 +382,9 @@ def _plan_new_layer(new: ModelView, lp: LayerPlan, reasons: list[str]) -> None:
             if layer.kind in ("dense", "conv"):
                 why = "its input and output sizes differ, so it cannot start as an identity" if layer.attrs["in_size"] != layer.attrs["out_size"] \
                     else "it cannot start as an identity (stride, padding, groups or an even kernel)"
+            elif layer.kind == "layernorm":
+                why = ("a new LayerNormalization on the path to the outputs normalises the residual stream (a post-norm "
+                       "block), so it cannot start as an identity")
             else:
                 why = f"a new {layer.kind} layer cannot start as an identity"
         lp.notes.append(f"new layer, keeps the new model's initialisation: {why}")

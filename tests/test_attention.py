@@ -25,15 +25,19 @@ def _no_fastpath():
 class Encoder(nn.Module):
     """Entities as tokens: a Linear embedding, a TransformerEncoder, mean pooling, a Q head."""
 
-    def __init__(self, nf=NF, d=8, heads=2, ff=16, layers=1, norm_first=True, actions=2):
+    def __init__(self, nf=NF, d=8, heads=2, ff=16, layers=1, norm_first=True, actions=2, positions=None):
         super().__init__()
         self.emb = nn.Linear(nf, d)
+        self.pos = nn.Embedding(positions, d) if positions else None
         block = nn.TransformerEncoderLayer(d, heads, ff, dropout=0.0, batch_first=True, norm_first=norm_first)
         self.enc = nn.TransformerEncoder(block, layers, enable_nested_tensor=False)
         self.head = nn.Linear(d, actions)
 
     def forward(self, obs):
-        return self.head(self.enc(self.emb(obs)).mean(1))
+        x = self.emb(obs)
+        if self.pos is not None:   # learned positions, as many as the sequence has
+            x = x + self.pos.weight[: obs.shape[1]]
+        return self.head(self.enc(x).mean(1))
 
 
 class EntityAttention(nn.Module):
