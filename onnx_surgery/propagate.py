@@ -571,6 +571,8 @@ def _reshape(p: Propagation, k, node, ins):
         moved = reshape_units(tu, in_shape, out_shape)
     except SurgeryError as exc:
         raise SurgeryError(f"{where}: {exc}") from None
+    if moved is None and static:   # the unit axis cut in two (heads): follow it on concrete shapes
+        moved = _reshape_concrete(p, node, tu, where, required=False)
     if moved is None:
         if not out_shape or not isinstance(out_shape[-1], int):
             raise SurgeryError(f"{where}: reshape from {in_shape} to {list(out_shape)} mixes the unit axis (axis {tu.axis}) "

@@ -97,3 +97,210 @@ def test_more_heads_same_head_dim(dynamo):
 def test_one_head_to_two(dynamo):
     torch.manual_seed(3)
     _exact(EntityAttention(d=8, heads=1), EntityAttention(d=16, heads=2), dynamo)
+
+
+# -- through converters.torch (unique values at export, module names as layer ids) -------------
+
+from converters import torch as ct  # noqa: E402
+
+
+def _ct_pair(old, new, args_old, args_new, dynamo, **kw):
+    o = ct.export(old, args_old, dynamo=dynamo, **kw)
+    n = ct.export(new, args_new, dynamo=dynamo, **kw)
+    return o, n
+
+
+@pytest.mark.parametrize("dynamo", [False, True])
+def test_block_added_to_pre_norm_stack_starts_at_zero(dynamo):
+    torch.manual_seed(4)
+    old, new = Encoder(layers=1), Encoder(layers=2)
+    x = torch.randn(2, T, NF)
+    o, n = _ct_pair(old, new, (x,), (x,), dynamo, output_names=["q"])
+    res = onnx_surgery.surgery(o, n)
+    assert res.plan.expected_preserved, res.plan.reasons
+    assert res.verification.max_abs_diff <= 1e-5
+    by_id = {lp.id: lp for lp in res.plan.layers}
+    assert by_id["enc.layers.1.self_attn.out_proj"].zero and by_id["enc.layers.1.linear2"].zero
+    assert not by_id["enc.layers.1.linear1"].zero
+    assert compare_shared(o, res.model, old_units=list("0123"), new_units=list("0123"), shape_rest=(T, NF)) <= 1e-5
+    ct.load_weights(new, res.model)
+    assert float(new.enc.layers[1].linear2.weight.abs().max()) == 0.0
+    assert float(new.enc.layers[1].self_attn.out_proj.weight.abs().max()) == 0.0
+    with torch.no_grad():
+        assert float((new.eval()(x) - old.eval()(x)).abs().max()) <= 1e-5
+
+
+def test_block_added_to_post_norm_stack_is_not_an_identity(tmp_path):
+    import subprocess
+    import sys
+    torch.manual_seed(5)
+    x = torch.randn(2, T, NF)
+    ct.export(Encoder(layers=1, norm_first=False), (x,), tmp_path / "old.onnx", dynamo=False, output_names=["q"])
+    ct.export(Encoder(layers=2, norm_first=False), (x,), tmp_path / "new.onnx", dynamo=False, output_names=["q"])
+    run = subprocess.run([sys.executable, "-m", "onnx_surgery", str(tmp_path / "old.onnx"), str(tmp_path / "new.onnx"),
+                          "-o", str(tmp_path / "out.onnx")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "not expected to preserve" in run.stdout
+    assert "post-norm" in run.stdout and "enc.layers.1.norm1" in run.stdout
+
+
+@pytest.mark.parametrize("dynamo", [False, True])
+def test_more_features_more_actions_longer_positions(dynamo):
+    torch.manual_seed(6)
+    old = Encoder(nf=4, actions=2, positions=T)
+    new = Encoder(nf=6, actions=3, positions=T + 3)
+    xo, xn = torch.randn(2, T, 4), torch.randn(2, T, 6)
+    units = {"obs": ["x", "v", "theta", "omega"], "q": ["left", "right"]}
+    units_new = {"obs": ["x", "v", "theta", "omega", "wind", "slope"], "q": ["left", "right", "stay"]}
+    o = ct.export(old, (xo,), dynamo=dynamo, output_names=["q"], units=units)
+    n = ct.export(new, (xn,), dynamo=dynamo, output_names=["q"], units=units_new)
+    res = onnx_surgery.surgery(o, n)
+    assert res.plan.expected_preserved, res.plan.reasons
+    assert res.verification.max_abs_diff <= 1e-5
+    pos = next(lp for lp in res.plan.layers if lp.id == "pos")
+    assert pos.kind == "table" and pos.status == "transferred"
+    diff = compare_shared(o, res.model, old_units=units["obs"], new_units=units_new["obs"], shape_rest=(T, 4),
+                          out_old_units=units["q"], out_new_units=units_new["q"])
+    assert diff <= 1e-5, diff
+    ct.load_weights(new, res.model)
+    assert torch.equal(new.pos.weight[:T], old.pos.weight)   # the old rows; rows T.. keep their init
+    with torch.no_grad():
+        xz = torch.zeros(2, T, 6)
+        xz[..., :4] = xo
+        assert float((new.eval()(xz)[:, :2] - old.eval()(xo)).abs().max()) <= 1e-5
+
+
+class CrossAttention(nn.Module):
+    """Queries from one input, keys and values from another: torch cuts the packed in_proj in q / kv."""
+
+    def __init__(self, d=8, heads=2):
+        super().__init__()
+        self.attn = nn.MultiheadAttention(d, heads, batch_first=True)
+
+    def forward(self, query, memory):
+        return self.attn(query, memory, memory)[0]
+
+
+class Seq2Seq(nn.Module):
+    """nn.Transformer (encoder + decoder, causal target mask, cross-attention) with an output head."""
+
+    def __init__(self, d=8, heads=2, ff=16, act="relu"):
+        super().__init__()
+        self.tr = nn.Transformer(d, heads, 1, 1, ff, dropout=0.0, batch_first=True, activation=act)
+        self.out = nn.Linear(d, 3)
+
+    def forward(self, src, tgt):
+        mask = nn.Transformer.generate_square_subsequent_mask(tgt.shape[1])
+        return self.out(self.tr(src, tgt, tgt_mask=mask, tgt_is_causal=True))
+
+
+@pytest.mark.parametrize("dynamo", [False, True])
+def test_converter_round_trip(dynamo):
+    """export, then load_weights into a fresh module: the same forward within 1e-5."""
+    torch.manual_seed(7)
+    cases = [(CrossAttention(), CrossAttention(), (torch.randn(2, 3, 8), torch.randn(2, T, 8))),
+             (Encoder(norm_first=False, layers=2), Encoder(norm_first=False, layers=2), (torch.randn(2, T, NF),)),
+             (Seq2Seq(act="gelu"), Seq2Seq(act="gelu"), (torch.randn(2, T, 8), torch.randn(2, 4, 8)))]
+    for trained, fresh, args in cases:
+        model = ct.export(trained, args, dynamo=dynamo)
+        ct.load_weights(fresh, model)
+        with torch.no_grad():
+            assert float((fresh.eval()(*args) - trained.eval()(*args)).abs().max()) <= 1e-5
+
+
+@pytest.mark.parametrize("dynamo", [False, True])
+def test_cross_attention_more_heads_and_decoder_wider_ffn(dynamo):
+    torch.manual_seed(8)
+    q, m = torch.randn(2, 3, 8), torch.randn(2, T, 8)
+    o, n = _ct_pair(CrossAttention(8, 2), CrossAttention(12, 3), (q, m), (torch.randn(2, 3, 12), torch.randn(2, T, 12)), dynamo)
+    res = onnx_surgery.surgery(o, n)
+    assert {"attn.q", "attn.kv", "attn.out_proj"} <= {lp.id for lp in res.plan.layers}
+    assert res.plan.expected_preserved and res.verification.max_abs_diff <= 1e-5
+    args = (torch.randn(2, T, 8), torch.randn(2, 4, 8))
+    o, n = _ct_pair(Seq2Seq(), Seq2Seq(ff=32), args, args, dynamo)
+    res = onnx_surgery.surgery(o, n)
+    assert res.plan.expected_preserved and res.verification.max_abs_diff <= 1e-5
+
+
+def test_head_dim_changed_is_a_plan_line():
+    torch.manual_seed(9)
+    o, n = _pair(EntityAttention(d=8, heads=2), EntityAttention(d=12, heads=2), dynamo=False)
+    res = onnx_surgery.surgery(o, n)
+    assert not res.plan.expected_preserved
+    assert any("head_dim changed (4 -> 6)" in r for r in res.plan.reasons), res.plan.reasons
+
+
+def test_entity_attention_example_pair(tmp_path):
+    """models/entity_attn_old.onnx -> entity_attn_new.onnx (one more token feature, 3 heads instead of 2,
+    a feed-forward layer twice as wide) through the CLI, then our own onnxruntime comparison."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import onnx
+    models = Path(__file__).resolve().parent.parent / "models"
+    out = tmp_path / "trained.onnx"
+    run = subprocess.run([sys.executable, "-m", "onnx_surgery", str(models / "entity_attn_old.onnx"),
+                          str(models / "entity_attn_new.onnx"), "-o", str(out)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "PRESERVED" in run.stdout
+    old = onnx.load(str(models / "entity_attn_old.onnx"))
+    meta = {p.key: p.value for p in onnx.load(str(models / "entity_attn_new.onnx")).metadata_props}
+    old_units = json.loads({p.key: p.value for p in old.metadata_props}["onnx_surgery.units.obs"])
+    new_units = json.loads(meta["onnx_surgery.units.obs"])
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((16, 4, len(old_units))).astype(np.float32)
+    x[:, :, 1:5] = np.eye(4, dtype=np.float32)     # the one-hot token ids, as the policy saw them
+    xn = np.zeros((16, 4, len(new_units)), dtype=np.float32)
+    xn[..., :len(old_units)] = x
+    from helpers import run as ort_run
+    diff = np.abs(ort_run(old, {"obs": x})["q"] - ort_run(onnx.load(str(out)), {"obs": xn})["q"]).max()
+    assert diff <= 1e-5, diff
+
+
+def _heads_graph(tail_op: str, reshape_to, n=6, static_batch=None):
+    """x [N, n] -> MatMul (a layer) -> Reshape(reshape_to) -> tail_op -> ... -> Gemm: hand-made graphs for bad input."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+    rng = np.random.default_rng(0)
+    batch = static_batch or "N"
+    inits = [numpy_helper.from_array(rng.standard_normal((n, n)).astype(np.float32), "w"),
+             numpy_helper.from_array(np.array(reshape_to, dtype=np.int64), "shape"),
+             numpy_helper.from_array(np.array([-1, n], dtype=np.int64), "back"),
+             numpy_helper.from_array(rng.standard_normal((2, n)).astype(np.float32), "head.w")]
+    nodes = [helper.make_node("MatMul", ["x", "w"], ["p"], name="proj"),
+             helper.make_node("Reshape", ["p", "shape"], ["h"], name="split_heads")]
+    if tail_op == "Concat":
+        nodes.append(helper.make_node("Concat", ["h", "h"], ["t"], name="odd_op", axis=0))
+    else:
+        nodes.append(helper.make_node(tail_op, ["h"], ["t"], name="odd_op"))
+    nodes += [helper.make_node("Reshape", ["t", "back"], ["m"], name="merge"),
+              helper.make_node("Gemm", ["m", "head.w"], ["q"], name="head", transB=1)]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [batch, n])],
+                              [helper.make_tensor_value_info("q", TensorProto.FLOAT, None)], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    return model
+
+
+def test_unknown_op_on_heads_is_a_one_line_error():
+    model = _heads_graph("Concat", [-1, 2, 3])
+    with pytest.raises(onnx_surgery.SurgeryError) as exc:
+        onnx_surgery.plan(model, model)
+    text = str(exc.value)
+    assert "Concat" in text and "odd_op" in text and "\n" not in text
+
+
+def test_heads_that_do_not_divide_exit_2(tmp_path):
+    import subprocess
+    import sys
+
+    import onnx
+    model = _heads_graph("Identity", [3, 4], n=6, static_batch=2)   # 2 x 6 -> 3 x 4 cuts the 6 units
+    onnx.save(model, tmp_path / "m.onnx")
+    run = subprocess.run([sys.executable, "-m", "onnx_surgery", str(tmp_path / "m.onnx"), str(tmp_path / "m.onnx"),
+                          "--dry-run"], capture_output=True, text=True)
+    assert run.returncode == 2, (run.stdout, run.stderr)
+    assert "split_heads" in run.stderr and "does not divide" in run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1 and "Traceback" not in run.stderr
