@@ -390,6 +390,10 @@ class LayerFinder:
             return None
         for j in (0, 1):
             w, x = node.input[j], node.input[1 - j]
+            nodes = [k]
+            sliced = self._leading_rows(w)   # `pos.weight[:T]` with T read from the input's shape
+            if sliced is not None:
+                nodes, w = [self.gi.producer[w], k], sliced
             if not self._is_weight(w) or self._is_weight(x) or self.gi.is_const(x):
                 continue
             shape = self._init_shape(w)
@@ -404,10 +408,28 @@ class LayerFinder:
                 continue
             rank = len(x_shape)
             roles = ("none",) * (len(shape) - 1) + ("out",)
-            return Layer("", "table", k, [k], x, rank - 1, [(node.output[0], rank - 1)],
+            return Layer("", "table", k, nodes, x, rank - 1, [(node.output[0], rank - 1)],
                          {"table": Slot("table", w, roles, shape=tuple(shape))}, tied=True,
                          attrs={"out_size": shape[-1], "in_size": shape[-1], "rows": shape[-2]})
         return None
+
+    def _leading_rows(self, name: str) -> str | None:
+        """The 2-D weight of which `name` is the first rows (a Slice from 0 on axis 0, to a length
+        computed at run time), else None."""
+        gi = self.gi
+        if name not in gi.producer:
+            return None
+        node = gi.node(gi.producer[name])
+        if node.op_type != "Slice" or len(node.input) < 3 or not self._is_weight(node.input[0]):
+            return None
+        starts = gi.const(node.input[1])
+        axes = gi.const(node.input[3]) if len(node.input) > 3 and node.input[3] else np.array([0])
+        steps = gi.const(node.input[4]) if len(node.input) > 4 and node.input[4] else np.array([1])
+        if starts is None or axes is None or steps is None or len(self._init_shape(node.input[0])) != 2:
+            return None
+        if np.ravel(starts).tolist() != [0] or np.ravel(axes).tolist() not in ([0], [-2]) or np.ravel(steps).tolist() != [1]:
+            return None
+        return node.input[0]
 
     def _refuse_weights_in_subgraph(self, k, node) -> None:
         gi = self.gi

@@ -128,9 +128,9 @@ class Propagation:
     # -- layers ----------------------------------------------------------------
     def _layer(self, k, node, layer: Layer, ins) -> list:
         where = f"{self.gi.where}: layer {layer.id!r} ({self.gi.node_label(k)})"
-        if k != layer.node:  # the bias Add of a MatMul: units pass
-            data = next(t for t in ins if t)
-            return [data]
+        if k != layer.node:  # the bias Add of a MatMul: units pass (a table's Slice: none yet)
+            data = next((t for t in ins if t), None)
+            return [data] + [None] * (len(node.output) - 1)
         if layer.kind == "embedding":
             layer.in_ids = None
         else:
@@ -456,6 +456,37 @@ def _matmul_activations(p: Propagation, k, node, ins):
             return [heads.make_tu(s[2], s[0].ids, r)]
     n = int(np.prod([d[1] for d in out_digits]))
     return [heads.make_tu(out_digits, p.new_ids(f"{node.name or k}.heads", n), r)]
+
+
+@rule("Attention", grid=True)
+def _attention(p: Propagation, k, node, ins):
+    """The ONNX Attention op (opset 23): Y carries V's units (its heads and their dims); Q and K
+    contract their head dims. 3-D inputs [batch, seq, heads*head_dim] are split by q_num_heads."""
+    where = f"{p.gi.where}: {p.gi.node_label(k)}"
+    q, kk, v = (list(ins) + [None] * 3)[:3]
+    if v is None:
+        raise SurgeryError(f"{where}: its values carry no units but its queries or keys do")
+    if q is not None and kk is not None:
+        if [g[1:3] for g in heads.grid_of(q)][-1:] != [g[1:3] for g in heads.grid_of(kk)][-1:]:
+            raise SurgeryError(f"{where}: queries and keys carry different head dims")
+        hd = heads.grid_of(q)[-1][1]
+        for tu in (q, kk):
+            for b in {heads.base(u) for u in p.table.resolve(tu.ids)}:
+                p.head_dims[b] = hd
+    if v.rank == 3 and not v.grid:
+        nq, nkv = int(attr(node, "q_num_heads", 0)), int(attr(node, "kv_num_heads", 0))
+        if not nq or nq != nkv or len(v.ids) % nkv:
+            raise SurgeryError(f"{where}: 3-D attention with {nq} query heads and {nkv} key/value heads over "
+                               f"{len(v.ids)} value units; onnx-surgery follows equal head counts only")
+        for tu in (q, kk, v):
+            if tu is not None:
+                p.rename(heads.split_names(p.table.resolve(tu.ids), heads.grid_of(tu), 0, [nkv, len(tu.ids) // nkv]))
+    outs = [v]
+    if len(node.output) > 1:
+        outs.append(kk)
+    if len(node.output) > 2:
+        outs.append(v)
+    return (outs + [None] * len(node.output))[:len(node.output)]
 
 
 def _weight_source(p: Propagation, name: str) -> str | None:

@@ -304,3 +304,45 @@ def test_heads_that_do_not_divide_exit_2(tmp_path):
     assert run.returncode == 2, (run.stdout, run.stderr)
     assert "split_heads" in run.stderr and "does not divide" in run.stderr
     assert len(run.stderr.strip().splitlines()) == 1 and "Traceback" not in run.stderr
+
+
+def test_onnx_attention_op_opset23():
+    """torch's dynamo exporter at opset 23 emits the ONNX Attention op: more heads through it."""
+    import tempfile
+    from pathlib import Path
+
+    import onnx
+    torch.manual_seed(10)
+    models = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, m in enumerate((EntityAttention(d=8, heads=2), EntityAttention(d=12, heads=3))):
+            path = Path(tmp) / f"m{i}.onnx"
+            torch.onnx.export(m.eval(), (torch.randn(2, T, NF),), str(path), dynamo=True, opset_version=23,
+                              input_names=["obs"], output_names=["q"],
+                              dynamic_shapes=({0: torch.export.Dim("batch", min=1, max=64)},))
+            models.append(onnx.load(str(path)))
+    assert any(n.op_type == "Attention" for n in models[1].graph.node)
+    res = onnx_surgery.surgery(*models)
+    assert res.plan.expected_preserved, res.plan.reasons
+    assert res.verification.max_abs_diff <= 1e-5
+    assert compare_shared(models[0], res.model, old_units=list("0123"), new_units=list("0123"), shape_rest=(T, NF)) <= 1e-5
+
+
+def test_position_table_sliced_at_run_time():
+    """The legacy exporter slices `pos.weight[:T]` with T read from the input's shape: the whole
+    table is the layer, its first rows are copied, the longer table's new rows keep their init."""
+    torch.manual_seed(11)
+    res = _exact(Encoder(positions=T), Encoder(positions=T + 3), dynamo=False)
+    pos = res.plan.new.layer_by_id["pos"]
+    assert pos.kind == "table" and pos.attrs["rows"] == T + 3
+
+
+def test_raw_cross_attention_export_says_how_to_export():
+    """A raw export of cross-attention cuts the packed in_proj at run time: a one-line error, not a silent
+    'new model's values'."""
+    torch.manual_seed(12)
+    model = torch_export(CrossAttention().eval(), (torch.randn(2, 3, 8), torch.randn(2, T, 8)), dynamo=True,
+                         inputs=("query", "memory"), outputs=("out",))
+    with pytest.raises(onnx_surgery.SurgeryError) as exc:
+        onnx_surgery.plan(model, model)
+    assert "converters.torch.export" in str(exc.value) and "\n" not in str(exc.value)
