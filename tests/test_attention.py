@@ -348,3 +348,25 @@ def test_raw_cross_attention_export_says_how_to_export():
     with pytest.raises(onnx_surgery.SurgeryError) as exc:
         onnx_surgery.plan(model, model)
     assert "converters.torch.export" in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_head_grid_arithmetic():
+    """heads.py on its own: a projection of 8 units cut into 2 heads of 4 merged into the batch axis
+    ([T, B, 8] -> [T, B*2, 4]), moved, split out again ([B*2, T, 4] -> [B, 2, T, 4]) and merged back."""
+    from onnx_surgery import heads
+    from onnx_surgery.units import TU
+    ids = [f"q:{k}" for k in range(8)]
+    grid, pieces = heads.reshape_grid(TU(2, ids, 3), [5, 3, 8], [5, 6, 4])
+    assert grid == [(1, 2, 1, False), (2, 4, 1, True)] and pieces == [[2, 4]]
+    names = heads.split_names(ids, heads.grid_of(TU(2, ids, 3)), 0, [2, 4])
+    assert names["q:5"] == "q:1.1"
+    tu = heads.move_axes(heads.make_tu(grid, ids, 3), {0: 1, 1: 0, 2: 2}, 3)        # [B*2, T, 4]
+    grid, _ = heads.reshape_grid(tu, [6, 5, 4], [3, 2, 5, 4])                      # [B, 2, T, 4]
+    assert grid == [(1, 2, 1, True), (3, 4, 1, True)]
+    back = heads.make_tu(grid, ids, 4)
+    merged = heads.move_axes(back, {0: 1, 1: 2, 2: 0, 3: 3}, 4)                      # [T, B, 2, 4]
+    grid, _ = heads.reshape_grid(merged, [5, 3, 2, 4], [15, 8])
+    flat = heads.make_tu(grid, merged.ids, 2)
+    assert flat.grid is None and flat.axis == 1 and flat.ids == ids               # the output projection's input
+    with pytest.raises(onnx_surgery.SurgeryError):
+        heads.reshape_grid(TU(1, ids[:6], 2), [2, 6], [3, 4])
