@@ -95,8 +95,8 @@ def _const(name, values, dtype=np.int64):
 
 
 def write_gpt2(path: Path, *, n_embd, n_layer, n_head, vocab, n_positions, n_inner=None, seed=0,
-               external=True) -> Path:
-    """A GPT-2 LM head model's ONNX graph (inputs ids [batch, seq] int64, output logits)."""
+               external=True, seq=16) -> Path:
+    """A GPT-2 LM head model's ONNX graph (input ids [batch, seq] int64, seq static; output logits)."""
     d, H = n_embd, n_head
     hd, ff = d // H, n_inner or 4 * n_embd
     w = _Writer(path, external, seed)
@@ -117,8 +117,7 @@ def write_gpt2(path: Path, *, n_embd, n_layer, n_head, vocab, n_positions, n_inn
         return out
 
     small += [_const("heads_shape", [0, 0, H, hd]), _const("merge_shape", [0, 0, d]), _const("split3", [d, d, d]),
-              _const("zero1", [0]), _const("one1", [1]), _const("axes23", [2, 3]),
-              _const("zeros2", [0, 0]),
+              _const("zero1", [0]), helper.make_tensor("seq", TensorProto.INT64, [], [seq]),
               helper.make_tensor("scale", F32, [], [1.0 / np.sqrt(hd)]),
               helper.make_tensor("half", F32, [], [0.5]), helper.make_tensor("three", F32, [], [3.0]),
               helper.make_tensor("c044", F32, [], [0.044715]), helper.make_tensor("c079", F32, [], [0.7978845608]),
@@ -128,17 +127,13 @@ def write_gpt2(path: Path, *, n_embd, n_layer, n_head, vocab, n_positions, n_inn
     wte = w.values((vocab, d), 0.02)
     w.add("transformer.wte.weight", wte)
     w.add("transformer.wpe.weight", w.values((n_positions, d), 0.01))
-    w.add("causal", np.triu(np.full((n_positions, n_positions), -1e9, dtype=np.float32), k=1)[None, None])
-    nodes += [helper.make_node("Shape", ["ids"], ["ids_shape"], name="shape"),
-              helper.make_node("Gather", ["ids_shape", "one1"], ["seq1"], name="seq1", axis=0),
-              helper.make_node("Squeeze", ["seq1"], ["seq"], name="seq"),
-              helper.make_node("Range", ["start0", "seq", "step1"], ["pos"], name="positions"),
+    # a static sequence length: shape inference then knows every shape (no model run to find the head splits)
+    w.add("mask", np.triu(np.full((seq, seq), -1e9, dtype=np.float32), k=1)[None, None])
+    nodes += [helper.make_node("Range", ["start0", "seq", "step1"], ["pos"], name="positions"),
               helper.make_node("Unsqueeze", ["pos", "zero1"], ["pos2"], name="pos2"),
               tag(helper.make_node("Gather", ["transformer.wte.weight", "ids"], ["tok"], name="wte/Gather"), "transformer.wte"),
               tag(helper.make_node("Gather", ["transformer.wpe.weight", "pos2"], ["posemb"], name="wpe/Gather"), "transformer.wpe"),
-              helper.make_node("Add", ["tok", "posemb"], ["x0"], name="embed/Add"),
-              helper.make_node("Concat", ["seq1", "seq1"], ["seqseq"], name="seqseq", axis=0),
-              helper.make_node("Slice", ["causal", "zeros2", "seqseq", "axes23"], ["mask"], name="mask")]
+              helper.make_node("Add", ["tok", "posemb"], ["x0"], name="embed/Add")]
     x = "x0"
     for i in range(n_layer):
         p = f"transformer.h.{i}"
@@ -175,8 +170,8 @@ def write_gpt2(path: Path, *, n_embd, n_layer, n_head, vocab, n_positions, n_inn
     w.add("lm_head.weight", np.ascontiguousarray(wte.T))
     nodes.append(tag(helper.make_node("MatMul", [hf, "lm_head.weight"], ["logits"], name="lm_head/MatMul"), "lm_head"))
     w.close()
-    graph = helper.make_graph(nodes, "gpt2", [helper.make_tensor_value_info("ids", TensorProto.INT64, ["batch", "seq"])],
-                              [helper.make_tensor_value_info("logits", F32, ["batch", "seq", vocab])],
+    graph = helper.make_graph(nodes, "gpt2", [helper.make_tensor_value_info("ids", TensorProto.INT64, ["batch", seq])],
+                              [helper.make_tensor_value_info("logits", F32, ["batch", seq, vocab])],
                               initializer=w.inits + small)
     m = helper.make_model(graph, opset_imports=[helper.make_operatorsetid("", 17)], producer_name="onnx-surgery-bench")
     m.ir_version = 8

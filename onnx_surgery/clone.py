@@ -26,7 +26,8 @@ def clone_sources(old, new, plans) -> dict[str, str]:
         layer = lp.new
         if lp.status != "transferred" or not lp.copy or layer.tied or layer.identity or not layer.out_ids:
             continue
-        survivors = [u for u in lp.old.out_ids if u in set(layer.out_ids)]
+        mine = set(layer.out_ids)
+        survivors = [u for u in lp.old.out_ids if u in mine]
         fresh = [u for u in layer.out_ids if u not in old_ids and u not in src and not table.is_fixed(u)]
         for t, u in enumerate(fresh):
             if survivors:

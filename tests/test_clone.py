@@ -174,3 +174,17 @@ def test_cli_clone_and_noise(tmp_path):
         r = subprocess.run(cmd[:-1] + [str(out2)] + bad, capture_output=True, text=True)
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--noise" in r.stderr, (bad, r.stderr)
         assert not out2.exists()
+
+
+def test_gpt2_clone_benchmark_smoke(tmp_path):
+    """benchmarks/gpt2_clone.py --smoke: its GPT-2 graph (onnx.helper) grown twice as wide, exact."""
+    import json
+    from pathlib import Path
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "gpt2_clone.py"
+    out = tmp_path / "r.json"
+    r = subprocess.run([sys.executable, str(script), "--smoke", "--work", str(tmp_path), "--json", str(out)],
+                       capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert res["verify"]["expected"] and res["verify"]["preserved"] and res["verify"]["max_abs_diff"] < 1e-4
+    assert res["new_params"] > 3 * res["old_params"] and res["surgery"]["wall"] > 0 and res["floor"]["rss"] > 0
