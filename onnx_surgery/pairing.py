@@ -28,28 +28,19 @@ from .graph import GraphIndex
 from .layers import Layer
 
 
-def exact_identity_possible(gi, layer) -> bool:
-    """Could this layer, were it new, start as an identity that changes nothing where it stands?"""
-    from types import SimpleNamespace
-
-    from .analyse import identity_possible   # analyse imports this module when it pairs
-    from .planner import _identity_is_exact
-    if not all(gi.node(k).output and gi.node(k).output[0] for k in layer.nodes):
-        return False
-    return identity_possible(gi, layer) and _identity_is_exact(SimpleNamespace(gi=gi), layer)
-
 MODES = ("ids", "names", "auto")
-HOW = ("manual", "id", "name", "structure")
+HOW = ("manual", "id", "name", "structure")   # how a pair was made, strongest first
 
 # ops whose outputs are shapes, not data: a path through them does not make a layer read a tensor
 _SHAPE_OPS = {"Shape", "Size", "ConstantOfShape", "EyeLike"}
 
 # Alignment scores: a match of the same kind, plus agreements (see _score). Sizes: equal, grown (a
 # widening keeps every old unit) or shrunk (units dropped). A new layer left unpaired that cannot
-# start as an identity costs _GAP: of two readings of an edit, prefer the one that can preserve
-# the old function (an inserted layer that is an identity, a layer that keeps its units).
+# start as an identity costs _GAP, a shrunk size as much: of two readings of an edit, prefer the
+# one that can preserve the old function (an inserted layer that is an identity, a layer that
+# keeps its units) over two agreeing names.
 _MATCH, _PORT, _NAME, _GAP, _FIXED = 4.0, 4.0, 3.0, 10.0, 1000.0
-_EQUAL, _GROWN, _SHRUNK = 2.0, 1.0, -4.0
+_EQUAL, _GROWN, _SHRUNK = 2.0, 1.0, -10.0
 
 
 @dataclass
@@ -104,6 +95,17 @@ class _Info:
         if self.writes:
             parts.append("writes " + ", ".join(repr(p) for p in sorted(self.writes)))
         return " and ".join(parts) if parts else "hidden"
+
+
+def exact_identity_possible(gi, layer) -> bool:
+    """Could this layer, were it new, start as an identity that changes nothing where it stands?"""
+    from types import SimpleNamespace
+
+    from .analyse import identity_possible   # analyse imports this module when it pairs
+    from .planner import _identity_is_exact
+    if not all(gi.node(k).output and gi.node(k).output[0] for k in layer.nodes):
+        return False
+    return identity_possible(gi, layer) and _identity_is_exact(SimpleNamespace(gi=gi), layer)
 
 
 def check_mode(mode: str) -> None:
@@ -326,6 +328,8 @@ def pair_layers(old_infos: list[_Info], new_infos: list[_Info], *, mode: str = "
                 continue
             add(o, n, "structure", _structure_why(o, n, old_by, new_by))
     _check_parallel(res, old_infos, new_infos)
+    taken_old.clear()
+    taken_old.update({p.old: p.new for p in res.pairs.values()})
 
     # names the structure could not place (their ports differ) still pair, and say so
     for n in new_infos:
@@ -333,8 +337,13 @@ def pair_layers(old_infos: list[_Info], new_infos: list[_Info], *, mode: str = "
             continue
         o = _name_partner(n, old_infos, taken_old, new_by)
         if o is not None:
-            add(o, n, "name", f"same name {o.layer.id!r}; the structure does not place it (old: depends on "
-                f"{_ports(o.ins)}, feeds {_ports(o.outs)}; new: depends on {_ports(n.ins)}, feeds {_ports(n.outs)})")
+            why = f"same name {o.layer.id!r}; the structure does not place it"
+            if o.sig != n.sig:
+                why += (f" (old: depends on {_ports(o.ins)}, feeds {_ports(o.outs)}; new: depends on {_ports(n.ins)}, "
+                        f"feeds {_ports(n.outs)})")
+            elif _score(o, n) is not None:
+                why += f" ({o.shape()} -> {n.shape()})"
+            add(o, n, "name", why)
     _finish(res, old_infos, new_infos, taken_old)
     return res
 
@@ -363,8 +372,8 @@ def _compatible_name(o: _Info, n: _Info, new_by) -> bool:
 def _names_agree(olds: list[_Info], news: list[_Info]) -> bool:
     """The quick path: the same names in the same order, each pair of one kind with the same ports."""
     return len(olds) == len(news) and all(
-        o.layer.id == n.layer.id and not o.explicit and not n.explicit and _compatible(o.layer, n.layer) and o.reads == n.reads and o.writes == n.writes
-        for o, n in zip(olds, news))
+        o.layer.id == n.layer.id and not o.explicit and not n.explicit and _compatible(o.layer, n.layer)
+        and o.reads == n.reads and o.writes == n.writes for o, n in zip(olds, news))
 
 
 def _name_why(o: _Info, n: _Info) -> str:
@@ -381,12 +390,15 @@ def _structure_why(o: _Info, n: _Info, old_by, new_by) -> str:
 
 
 def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
-    """Refuse a structural pair when a parallel layer (neither feeds the other) fits as well: swapping
-    the two would score the same, so nothing in names, ports or sizes tells them apart."""
+    """Parallel layers (neither feeds the other) have no order, so the alignment's graph order
+    between them means nothing: swap a structural pair with a parallel one where the swap scores
+    better (names decide), and refuse where it scores the same (nothing tells them apart)."""
     old_by = {i.layer.id: i for i in old_infos}
     new_by = {i.layer.id: i for i in new_infos}
+    for _ in range(4 * len(new_infos) + 1):
+        if not _swap_once(res, old_infos, new_infos, old_by, new_by):
+            break
     partner_of_old = {p.old: p.new for p in res.pairs.values()}
-    fixed = ("manual", "id")
     for p in list(res.pairs.values()):
         if p.how != "structure":
             continue
@@ -396,19 +408,15 @@ def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
             if n2 is n or n2.sig != n.sig:
                 continue
             q = res.pairs.get(n2.layer.id)
+            s1 = _score(o, n2)
+            if s1 is None or q is not None and q.how in ("manual", "id"):
+                continue
             if not _parallel(n, n2):
-                s1 = _score(o, n2)
-                if q is None and s1 is not None and s1 >= here:   # a tie along one path: say so
+                if q is None and s1 >= here:   # a tie along one path: say so
                     p.why += f"; new layer {n2.layer.id!r} ({n2.shape()}) fits as well and is the one left new"
                 continue
-            if q is not None and q.how in fixed:
-                continue
             o2 = old_by[q.old] if q is not None else None
-            s1 = _score(o, n2)
-            if s1 is None:
-                continue
-            if o2 is None and s1 >= here or o2 is not None and (s2 := _score(o2, n)) is not None \
-                    and s1 + s2 >= here + _score(o2, n2):
+            if o2 is None and s1 >= here or o2 is not None and _gain(o, n, o2, n2) >= 0:
                 raise SurgeryError(
                     f"ambiguous pairing: old layer {o.layer.id!r} ({o.shape()}) fits new layers {n.layer.id!r} and "
                     f"{n2.layer.id!r} equally (parallel, same kind, sizes and ports; nothing tells them apart); settle it "
@@ -426,6 +434,52 @@ def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
                     f"the same ids with onnx-surgery annotate NEW --layer {n.label}={o.layer.id}")
 
 
+def _gain(o, n, o2, n2) -> float:
+    """How much better o-n2 and o2-n score than o-n and o2-n2 (None scores: no swap)."""
+    s1, s2 = _score(o, n2), _score(o2, n)
+    if s1 is None or s2 is None:
+        return float("-inf")
+    return s1 + s2 - _score(o, n) - _score(o2, n2)
+
+
+def _swap_once(res: Pairing, old_infos, new_infos, old_by, new_by) -> bool:
+    """One improving swap of a structural pair with a parallel pair (or an unpaired parallel layer)."""
+    taken = {p.old for p in res.pairs.values()}
+    for p in list(res.pairs.values()):
+        if p.how != "structure":
+            continue
+        o, n = old_by[p.old], new_by[p.new]
+        for n2 in new_infos:
+            if n2 is n or n2.sig != n.sig or not _parallel(n, n2):
+                continue
+            q = res.pairs.get(n2.layer.id)
+            if q is not None and q.how in ("manual", "id"):
+                continue
+            o2 = old_by[q.old] if q is not None else None
+            better = (_score(o, n2) or float("-inf")) > _score(o, n) if o2 is None else _gain(o, n, o2, n2) > 0
+            if better:
+                del res.pairs[n.layer.id]
+                res.pairs.pop(n2.layer.id, None)
+                _repair(res, o, n2, old_by, new_by)
+                if o2 is not None:
+                    _repair(res, o2, n, old_by, new_by)
+                return True
+        for o2 in old_infos:
+            if o2 is o or o2.sig != o.sig or not _parallel(o, o2) or o2.layer.id in taken or o2.explicit:
+                continue
+            if (_score(o2, n) or float("-inf")) > _score(o, n):
+                del res.pairs[n.layer.id]
+                _repair(res, o2, n, old_by, new_by)
+                return True
+    return False
+
+
+def _repair(res: Pairing, o: _Info, n: _Info, old_by, new_by) -> None:
+    how, why = ("name", _name_why(o, n)) if _same_name(o.layer.id, n.layer.id) else \
+        ("structure", _structure_why(o, n, old_by, new_by) + "; parallel layers, paired by the better fit")
+    res.pairs[n.layer.id] = Pair(o.layer.id, n.layer.id, how, why)
+
+
 def _parallel(a: _Info, b: _Info) -> bool:
     return a.idx != b.idx and a.idx not in b.anc and b.idx not in a.anc
 
@@ -435,7 +489,7 @@ def _finish(res: Pairing, old_infos, new_infos, taken_old) -> None:
         if n.layer.id not in res.pairs:
             res.unpaired[n.layer.id] = {"ids": "no old layer carries the same onnx_surgery.layer_id",
                                         "names": "no old layer has this name"}.get(
-                res.mode, "no old layer of this kind fits its place in the graph")
+                res.mode, "no unpaired old layer of its kind fits its place in the graph")
 
 
 def pair_graphs(old_gi: GraphIndex, old_layers: list[Layer], new_gi: GraphIndex, new_layers: list[Layer],

@@ -4,7 +4,8 @@
 
 Each case: a random ReLU dense or conv stack (onnx.helper), one or two random edits (insert a layer,
 widen, remove, rename) and a random naming scheme (kept, nn.Sequential numbering, Keras numbering,
-fresh, shuffled), no id annotation. Our own onnxruntime comparison decides:
+fresh, shuffled), no id annotation; or two parallel dense branches into a Concat and a head, a
+branch widened or grown by a layer, names kept, fresh or swapped between the branches. Our own onnxruntime comparison decides:
   preserved  the result computes the old function (max abs diff < 1e-4)
   refused    the tool stopped with a one-line error
   changed    a non-preservable edit (a removal), reported as not preserved
@@ -38,11 +39,11 @@ def main(n: int = 2000, seed: int = 0) -> int:
             wrong.append((c, got))
             got = "wrong"
         counts[got] += 1
-        by_edit["preservable" if c.preservable else "not preservable"][got] += 1
+        by_edit[f"{c.kind}, {'preservable' if c.preservable else 'not preservable'}"][got] += 1
     print(f"{n} cases (seed {seed}) in {time.perf_counter() - start:.1f} s")
     for key in ("preserved", "refused", "changed", "wrong"):
         print(f"  {key:10s} {counts[key]}")
-    for key, cnt in by_edit.items():
+    for key, cnt in sorted(by_edit.items()):
         print(f"  {key}: " + ", ".join(f"{k} {v}" for k, v in sorted(cnt.items())))
     for c, why in wrong[:10]:
         print("  WRONG:", c, why)

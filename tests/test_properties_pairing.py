@@ -1,5 +1,5 @@
-"""Property tests for pairing (issue 12): a random dense or conv stack, layers inserted, removed,
-widened and renamed at random, no id annotation anywhere; `auto` pairing must either preserve the
+"""Property tests for pairing (issue 12): a random dense or conv stack (or two parallel branches),
+layers inserted, removed, widened and renamed at random, no id annotation anywhere; `auto` pairing must either preserve the
 old function (checked by our own onnxruntime comparison) or refuse, never return a
 non-preserving result for a preservable edit. scripts/pairing_property_run.py counts a larger run."""
 from __future__ import annotations
@@ -38,11 +38,68 @@ class Case:
     new_names: list[str]
     edits: list[str] = field(default_factory=list)
     preservable: bool = True
+    chains: tuple = ()              # branch: the widths of each branch, old then new
+
+
+def make_branch_case(pick) -> Case:
+    """Two parallel dense branches read the input and are concatenated into a head: a branch may
+    be widened or grow a layer, names are kept, fresh or swapped between the branches."""
+    n_in, out = pick([3, 4]), pick([2, 3])
+    old = [[n_in, pick([4, 6, 8])], [n_in, pick([4, 6, 8])]]
+    new = [list(c) for c in old]
+    origin = [[0], [0]]
+    edits = []
+    for _ in range(pick([1, 2])):
+        what, b = pick(["widen", "insert", "rename"]), pick([0, 1])
+        if what == "widen":
+            new[b][-1] += pick([1, 2, 4])
+        elif what == "insert":      # behind the branch's ReLU, followed by one
+            new[b].append(new[b][-1])
+            origin[b].append(None)
+        edits.append(f"{what} {'ab'[b]}" if what != "rename" else "rename")
+    naming = pick(["keep", "fresh", "swap"])
+    old_names = ["a0", "b0", "head"]
+    tag = {"keep": ("a", "b"), "fresh": ("x", "y"), "swap": ("b", "a")}[naming]
+    new_names = [f"{tag[b]}{p}" if o is not None else f"{'ab'[b]}_new{p}" for b in (0, 1)
+                 for p, o in enumerate(origin[b])] + ["head" if naming != "fresh" else "out"]
+    edits.append(f"names {naming}")
+    square = all(new[b][p] == new[b][p + 1] for b in (0, 1) for p, o in enumerate(origin[b]) if o is None)
+    return Case("branch", [n_in, out], [n_in, out], old_names, new_names, edits, square, (old, new))
+
+
+def build_branches(n_in: int, chains: list[list[int]], out: int, names: list[str], seed: int):
+    """obs -> two ReLU dense chains -> Concat -> head -> q, with onnx.helper."""
+    rng = np.random.default_rng(seed)
+    nodes, inits, ends, k = [], [], [], 0
+    for chain in chains:
+        x = "obs"
+        for a, b in zip(chain, chain[1:]):
+            nm = names[k]
+            k += 1
+            inits += [numpy_helper.from_array((rng.standard_normal((b, a)) / np.sqrt(a)).astype(np.float32), f"{nm}.weight"),
+                      numpy_helper.from_array((rng.standard_normal(b) * 0.3).astype(np.float32), f"{nm}.bias")]
+            nodes += [helper.make_node("Gemm", [x, f"{nm}.weight", f"{nm}.bias"], [f"{nm}.y"], name=f"/{nm}/Gemm", transB=1),
+                      helper.make_node("Relu", [f"{nm}.y"], [f"{nm}.r"], name=f"/{nm}/Relu")]
+            x = f"{nm}.r"
+        ends.append(x)
+    nodes.append(helper.make_node("Concat", ends, ["cat"], name="cat", axis=1))
+    width = sum(c[-1] for c in chains)
+    nm = names[k]
+    inits += [numpy_helper.from_array((rng.standard_normal((out, width)) / np.sqrt(width)).astype(np.float32), f"{nm}.weight"),
+              numpy_helper.from_array((rng.standard_normal(out) * 0.3).astype(np.float32), f"{nm}.bias")]
+    nodes.append(helper.make_node("Gemm", ["cat", f"{nm}.weight", f"{nm}.bias"], ["q"], name=f"/{nm}/Gemm", transB=1))
+    graph = helper.make_graph(nodes, "branches", [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", n_in])],
+                              [helper.make_tensor_value_info("q", TensorProto.FLOAT, ["N", out])], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    return model
 
 
 def make_case(pick) -> Case:
     """A random stack and a random edit; pick(options) chooses one of a list."""
-    kind = pick(["dense", "conv"])
+    kind = pick(["dense", "conv", "branch"])
+    if kind == "branch":
+        return make_branch_case(pick)
     depth = pick([2, 3, 4])
     widths = [pick([3, 4])] + [pick([4, 6, 8]) for _ in range(depth - 1)] + [pick([2, 3])]
     new = list(widths)
@@ -154,6 +211,10 @@ def outcome(old, new, kind: str, n_in: int, preservable: bool) -> str:
 
 
 def check_case(c: Case, seed: int) -> str:
+    if c.kind == "branch":
+        old = build_branches(c.old[0], c.chains[0], c.old[1], c.old_names, seed)
+        new = build_branches(c.new[0], c.chains[1], c.new[1], c.new_names, seed + 1)
+        return outcome(old, new, "dense", c.old[0], c.preservable)
     old = build(c.kind, c.old, c.old_names, seed)
     new = build(c.kind, c.new, c.new_names, seed + 1)
     return outcome(old, new, c.kind, c.old[0], c.preservable)
@@ -165,8 +226,8 @@ def test_helper_stacks(data, seed):
     c = make_case(lambda opts: data.draw(st.sampled_from(opts)))
     got = check_case(c, seed)
     assert not got.startswith("wrong"), (c, got)
-    if c.preservable:
-        assert got in ("preserved", "refused"), c
+    if c.preservable:   # only parallel branches can be ambiguous: a chain always has a reading
+        assert got == "preserved" or c.kind == "branch" and got == "refused", (c, got)
 
 
 # -- a few torch ones: nn.Sequential with its own numbering, both names shifted by the edit ------
@@ -195,10 +256,10 @@ def test_torch_sequential_random_insert(seed):
     rng = random.Random(seed)
     conv = seed % 2 == 1
     c = make_case(rng.choice)
-    while not c.preservable or any(e.startswith("widen") for e in c.edits) and conv:
+    while not c.preservable or c.kind == "branch" or any(e.startswith("widen") for e in c.edits) and conv:
         c = make_case(rng.choice)
     old_m, new_m = _torch_seq(c.old, seed, conv), _torch_seq(c.new, seed + 1, conv)
     x = torch.zeros(2, c.old[0], 5, 5) if conv else torch.zeros(2, c.old[0])
     old, new = torch_export(old_m, (x,), dynamo=False), torch_export(new_m, (x,), dynamo=False)
     got = outcome(old, new, "conv" if conv else "dense", c.old[0], True)
-    assert got in ("preserved", "refused"), (c, got)
+    assert got == "preserved", (c, got)
