@@ -196,3 +196,11 @@ def test_cli_clone_on_files(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "tied projection 'm.lm_head'" in r.stdout and "PRESERVED" in r.stdout
     assert _logits_old_tokens(old, onnx.load(out), 60) < 1e-4
+
+
+def test_bert_wider_ffn_and_vocab():
+    """A post-norm encoder: a wider intermediate layer and a larger (tied) vocabulary are exact."""
+    _, old = exported("bert")
+    _, new = exported("bert", seed=1, intermediate_size=64, vocab_size=80)
+    res = _surgery(old, new)
+    assert _logits_old_tokens(old, res.model, 64) < 1e-5
