@@ -440,7 +440,8 @@ def write_report(scale: float = 1.0, argv_for_report=None) -> Path:
             study_index.append(st[0])
             study_body += st[1]
         elif exp.family == "rl":
-            study_missing.append(name)
+            study_missing.append(name if exp.algo == "dqn" else f"{name} (RecurrentPPO: no continue variants "
+                                 "defined; its optimiser and the init levers apply, nothing was measured)")
         for rs in runs.values():
             total_seconds += sum(r.get("seconds", 0.0) for r in rs)
             n_runs += len(rs)
@@ -475,8 +476,9 @@ def write_report(scale: float = 1.0, argv_for_report=None) -> Path:
 
         md += study_intro() + study_index + [""]
         if study_missing:
-            md += [f"Not run (neither tuning nor confirmation; no time on the shared machine): "
-                   f"{', '.join(study_missing)}. The recipe is measured on the experiments above only.", ""]
+            md += [f"Not run (neither tuning nor confirmation, for lack of time on the shared 2-core machine): "
+                   f"{', '.join(study_missing)}. The recipe is measured on the experiments in the table only; "
+                   "LunarLander at 200,000 steps x 5 seeds and a longer RecurrentPPO budget did not run either.", ""]
         md += study_body
     md += body
     search_md = root / "dqn_search.md"

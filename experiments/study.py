@@ -104,11 +104,14 @@ def study_section(exp, runs: dict, root, tag: str):
     """(index line, body lines) for one experiment, or None when it has no study runs."""
     from .definitions import VARIANT_LABEL, continue_config
 
-    if exp.family != "rl" or not (candidates(runs) or "recipe" in runs):
+    if exp.family != "rl":
         return None
     alias = recipe_alias()
     if alias is not None and alias in runs:
         runs = dict(runs, recipe=runs[alias])
+    confirmed = any(r["seed"] in CONFIRM_SEEDS for r in _ok(runs.get("recipe", [])))
+    if not (candidates(runs) or confirmed):
+        return None
     body = [f"### {exp.name}: continuing to train", ""]
     # tuning
     cands = candidates(runs)
