@@ -542,15 +542,22 @@ DISCUSSION = """### What the core does, and why
   before the new model's remapped tensors are computed, and the pages a remap read are dropped as
   soon as it is computed. So the peak is about the new model's weights: the untouched ones mapped,
   the remapped ones computed whole (onnxruntime needs them whole), plus onnxruntime's activations.
-- **What limits the external-data pair.** Its output is 4.4 GB: fc3 and fc4 (2.1 GB) are old tensors
-  copied inside the kernel, fc1 and fc2 (2.3 GB) are remaps computed slab by slab from the mapped
-  inputs and written with 32 MiB `write`s, and everything is `fsync`ed before the rename. The floor
-  (`shutil.copyfile`, i.e. `sendfile`, of the new data file) leaves its 4.4 GB dirty in the page cache:
-  "the copy + fsync" is the comparison with the same durability. The remaining gap is the remapped
-  half: a widened matrix is a strided mix of old rows and new (or zero) columns, so its bytes pass
-  through user space (read through the mapping, assembled, written), and the old data must be read
-  for its NaN/Inf count in any case. Not done: slabs whose rows are whole old rows (fc1's first 16384
-  rows) could also be copied in the kernel, with the NaN count still read through the mapping.
+- **What limits the external-data pair.** Its output is 4.4 GB: fc3 and fc4 (2.2 GB with the small
+  tensors) are old tensors copied inside the kernel, fc1 and fc2 (2.3 GB) are remaps computed slab by
+  slab from the mapped inputs and written with 32 MiB `write`s, and everything is `fsync`ed before the
+  rename. The floor (`shutil.copyfile`, i.e. `sendfile`, of the new data file) leaves its 4.4 GB dirty
+  in the page cache; "the copy + fsync" is the comparison with the same durability. Measured in a
+  separate diagnostic run of the same pair (in process, load average 2.5, `--no-verify`, save 7.5-9.7 s
+  of a 8.1-10.1 s surgery): the 2.16 GB copied in the kernel took 1.9-2.1 s (about 1.1 GB/s), the
+  2.28 GB of remapped tensors 5.6-7.6 s (0.3-0.4 GB/s): assembling the slabs from the mapped old
+  tensor (`_block_copy`, page faults on both the mapping and the fresh slab, 3.9 s in a profile) and
+  `write` into the page cache (4.1 s), with 1.3 s of `posix_fadvise` starting the writeback that the
+  final `fsync` would otherwise wait for. So the remapped half bounds the ratio: a widened matrix is
+  a strided mix of old rows and new (or zero) columns whose bytes pass through user space, and the old
+  values must be read for their NaN/Inf count in any case. The ratio moves with the load: in the
+  same diagnostic session, quiet, the floor took 3.9 s (5.0 s with fsync) and the command 10.4 s.
+  Not done: slabs that are whole old rows (fc1's first 16384 rows) could be copied in the kernel too,
+  and slabs could be read with `preadv` into one reused buffer instead of through page faults.
 - **Progress.** When stderr is a terminal and the work lasts more than half a second, a bar per tensor
   with bytes (verification and writing); nothing with `--quiet` or when stderr is not a terminal.
 """
