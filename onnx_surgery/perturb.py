@@ -95,7 +95,8 @@ def _active_feeds(plan, samples: int, seed: int) -> dict:
             continue
         value = value.copy()
         if port.axis is not None and port.units and old_port.units:
-            new_pos = [i for i, u in enumerate(port.units) if u not in set(old_port.units)]
+            old_units = set(old_port.units)
+            new_pos = [i for i, u in enumerate(port.units) if u not in old_units]
             if new_pos:
                 idx = [slice(None)] * value.ndim
                 idx[port.axis] = new_pos

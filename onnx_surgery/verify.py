@@ -312,7 +312,8 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
         dtype = _np_type(port.elem_type)
         shape = _check_feed(_concrete(port.shape, old_port.shape if old_port else None, samples, sizes_new), new.where, name)
         if np.issubdtype(dtype, np.integer):
-            vocab = min(v for v in (_vocab(new, name), _vocab(old, old_port.name) if old_port else None, 2) if v)
+            # every token id both tables hold (2 where no embedding reads the input)
+            vocab = min([v for v in (_vocab(new, name), _vocab(old, old_port.name) if old_port else None) if v] or [2])
             if dtype == np.uint8 and port.axis is not None:
                 vocab = 256   # an image with a unit (channel) axis, not indices: every pixel value
             value = rng.integers(0, vocab, size=shape).astype(dtype)
@@ -430,7 +431,8 @@ def verify(old: ModelView, new: ModelView, new_model: onnx.ModelProto, *, sample
             continue
         a, b = out_new[name], out_old[old_port.name]
         if port.axis is not None and port.units and old_port.units:
-            shared = [u for u in old_port.units if u in set(port.units)]
+            new_units = set(port.units)
+            shared = [u for u in old_port.units if u in new_units]
             a, b = _select(a, port, shared), _select(b, old_port, shared)
             compared = len(shared)
         else:
