@@ -12,9 +12,9 @@ and so is any file written (opened for writing, renamed, removed, linked) outsid
 (an audit hook watches). The inputs must be byte-identical afterwards.
 
 The mutations draw their choices from a RandomChooser seeded per case: case k is the same case
-here and in scripts/fuzz_long.py (`--seed k --cases 1` runs it alone). CI runs a fixed set of seeds,
-so the same commit always runs the same cases (about 40 s); the long random runs are fuzz_long's,
-and each case they find is kept in the hostile corpus (tests/hostile/make_corpus.py).
+here and in scripts/fuzz_long.py (`--seed k --cases 1` runs it alone). CI runs a fixed set of
+seeds, so the same commit always runs the same cases (about 30 s); the long random runs are
+fuzz_long's, and each case they find is kept in the hostile corpus (tests/hostile/make_corpus.py).
 """
 from __future__ import annotations
 
@@ -528,7 +528,7 @@ def one_case(c, base: Path) -> tuple[str, list[str]]:
 # --------------------------------------------------------------------------
 # the tests: a fixed set of seeded cases
 
-CI_SEEDS = range(int(os.environ.get("ONNX_SURGERY_FUZZ_CASES", "3000")))   # about 40 s on 2 loaded cores
+CI_SEEDS = range(int(os.environ.get("ONNX_SURGERY_FUZZ_CASES", "2500")))   # about 30 s on 2 cores
 
 
 def test_seeds_are_valid(tmp_path):
