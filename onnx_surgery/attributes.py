@@ -37,14 +37,19 @@ STRINGS = {"auto_pad": (CONV + POOL, {b"NOTSET", b"SAME_UPPER", b"SAME_LOWER", b
 AXIS_OPS = ("Gather", "Softmax", "LogSoftmax", "Hardmax", "Concat", "Split", "LayerNormalization", "Flatten")
 
 
+CHECKED_OPS = set(CONV + POOL + RECURRENT + REDUCE + AXIS_OPS + ("Gemm", "Transpose", "Squeeze", "Unsqueeze", "Slice"))
+
+
 def type_name(t: int) -> str:
     return TYPE_NAMES.get(t, str(t))
 
 
+_VALUE_FIELDS = {**_SCALAR_FIELDS, **_LIST_FIELDS}
+
+
 def _held(a: _A) -> list[int]:
     """The attribute types whose field holds a value in `a`."""
-    out = [t for f, t in _SCALAR_FIELDS.items() if a.HasField(f)]
-    return out + [t for f, t in _LIST_FIELDS.items() if len(getattr(a, f))]
+    return [_VALUE_FIELDS[fd.name] for fd, _ in a.ListFields() if fd.name in _VALUE_FIELDS]
 
 
 def _label(where: str, node, scope: str = "") -> str:
@@ -85,37 +90,42 @@ def check_attributes(model: onnx.ModelProto, where: str) -> None:
         return   # refused by io.check_header
     ranks = _ranks(model)
     funcs = {(f.domain, f.name) for f in model.functions}
+    specs: dict[str, dict[str, int] | None] = {}   # op -> attribute name -> type (pybind copies schema.attributes)
 
     def walk(nodes, scope: str, top: bool) -> None:
         for node in nodes:
             if node.domain not in ("", "ai.onnx") or (node.domain, node.op_type) in funcs:
                 continue   # other domains and local functions: no ONNX schema (their weights are refused by name)
-            try:
-                schema = onnx.defs.get_schema(node.op_type, opset, "")
-            except Exception:  # noqa: BLE001 - an unknown operator: refused by io.check_header
+            if node.op_type not in specs:
+                try:
+                    schema = onnx.defs.get_schema(node.op_type, opset, "")
+                    specs[node.op_type] = {k: int(v.type) for k, v in schema.attributes.items()}
+                except Exception:  # noqa: BLE001 - an unknown operator: refused by io.check_header
+                    specs[node.op_type] = None
+            spec = specs[node.op_type]
+            if spec is None:
                 continue
-            label = _label(where, node, scope)
             for a in node.attribute:
-                _check_type(a, schema, label, opset)
+                want = spec.get(a.name)
+                if want is None or a.type != want or a.ref_attr_name or _held(a) not in ([], [want]):
+                    _check_type(a, want, _label(where, node, scope), opset)
                 if a.type == _A.GRAPH:
                     walk(a.g.node, f"{scope}{node.op_type} body: ", False)
                 elif a.type == _A.GRAPHS:
                     for g in a.graphs:
                         walk(g.node, f"{scope}{node.op_type} body: ", False)
-            if top:
-                _check_values(node, label, ranks)
+            if top and node.op_type in CHECKED_OPS:
+                _check_values(node, _label(where, node, scope), ranks)
 
     walk(model.graph.node, "", True)
 
 
-def _check_type(a: _A, schema, label: str, opset: int) -> None:
+def _check_type(a: _A, want: int | None, label: str, opset: int) -> None:
     name = a.name[:80]
     if a.ref_attr_name:
         raise SurgeryError(f"{label}: attribute {name!r} refers to a function attribute outside a function")
-    spec = schema.attributes.get(a.name)
-    if spec is None:
-        raise SurgeryError(f"{label}: {a.name[:80]!r} is not an attribute of {schema.name} at opset {opset}")
-    want = int(spec.type)
+    if want is None:
+        raise SurgeryError(f"{label}: {name!r} is not an attribute of this operator at opset {opset}")
     held = _held(a)
     if a.type != want:
         found = type_name(a.type) + (f" (its value is {type_name(held[0])})" if held and a.type not in held else "")
