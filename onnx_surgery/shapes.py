@@ -108,7 +108,8 @@ class RuntimeShapes:
             for v in SAMPLES:
                 feeds = {}
                 for i in sess.get_inputs():
-                    dims = [d if isinstance(d, int) else v for d in i.shape]
+                    # (a declared 0, or less, is free as in verify.py: onnxruntime's LSTM aborts the process on an empty batch)
+                    dims = [d if isinstance(d, int) and d > 0 else v for d in i.shape]
                     if "int" in i.type:
                         feeds[i.name] = np.zeros(dims, dtype=np.int64 if "64" in i.type else np.int32)
                     elif "bool" in i.type:

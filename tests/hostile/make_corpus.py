@@ -486,6 +486,14 @@ def _fuzz_found(case, old_m, new_m) -> None:
     m.graph.node[1].CopyFrom(helper.make_node("Slice", ["e", "s0", "s4", "s1", "s0"], ["n"], name="/slice"))
     m.graph.initializer.extend([numpy_helper.from_array(np.array([v], np.int64), f"s{v}") for v in (0, 1, 4)])
     case("slice_step_zero", old=m, new=embed_model(12, 6, 3, seed=1), pattern=r"slice step of 0")
+    # an input declared with a batch of 0 and nodes out of order (shape inference gives up, so the planner runs
+    # the model for its shapes): onnxruntime's LSTM aborted the process on the empty batch (fuzz_long --cli seed 2035603)
+    m = lstm_model(4, 6, 3, seed=1)
+    m.graph.input[0].type.tensor_type.shape.dim[1].dim_value = 0
+    nodes = list(m.graph.node)
+    del m.graph.node[:]
+    m.graph.node.extend([nodes[1], nodes[0], nodes[2]])
+    case("lstm_empty_batch_run_for_shapes", old=lstm_model(), new=m, bad="new", pattern=r"differ beyond the unit axis|cannot tell")
     # a rename in the new model's metadata naming no port of the old model
     m = _copy(new_m)
     _set_meta(m, "onnx_surgery.rename.obs", "ghost")
