@@ -164,8 +164,9 @@ def study_section(exp, runs: dict, root, tag: str):
                  "for this experiment.", ""]
     cfg = continue_config("recipe")
     conf = "scratch,keep" if alias == "keep" else f"recipe,scratch,keep{',' + alias if alias else ''}"
-    body += [f"Commands: `python -m experiments --only {exp.name} --seeds 10 --variant {','.join(cands) or 'cand_keep'}` "
-             f"(tuning), `python -m experiments --only {exp.name} --first-seed 10 --seeds 20 --variant "
+    tune = (f"`python -m experiments --only {exp.name} --seeds 10 --variant {','.join(cands)}` (tuning)"
+            if cands else "tuning: not run for this experiment (the recipe was chosen on others)")
+    body += [f"Commands: {tune}, `python -m experiments --only {exp.name} --first-seed 10 --seeds 20 --variant "
              f"{conf}` (confirmation). Recipe: `{cfg}`.", ""]
     index = (f"| [{exp.name}](#{exp.name}-continuing-to-train) | {_seeds_txt(tseeds) if cands else 'none'} | "
              f"{_seeds_txt(cseeds)} | {diff_txt[0]} | {diff_txt[1]} |")
