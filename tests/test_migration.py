@@ -28,6 +28,7 @@ from converters import torch as ct  # noqa: E402
 
 warnings.filterwarnings("ignore")
 TOL = dict(rtol=1e-5, atol=1e-5)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 L = keras.layers
 
 
