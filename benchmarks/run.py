@@ -680,7 +680,8 @@ def main(argv=None) -> int:
         gpt2 = gpt2 or old.get("gpt2")
     import datetime
     text = TEMPLATE.format(
-        args=" --smoke" if smoke else "", date=datetime.date.today().isoformat(), machine=machine(), repeat=rep,
+        args=(" --smoke" if smoke else "") + (f" --only {args.only} --merge` over an earlier full `python benchmarks/run.py"
+                                                if args.merge else ""), date=datetime.date.today().isoformat(), machine=machine(), repeat=rep,
         load=f"{os.getloadavg()[0]:.1f}",
         goals=goals_table(byname), pairs=pair_table(results) if results else "(not run)",
         five_params=f"{byname['five']['params'] / 1e6:.1f}M parameters" if "five" in byname else "-",
