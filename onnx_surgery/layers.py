@@ -182,6 +182,11 @@ class LayerFinder:
             return None, None
         j = users[0]
         node = gi.node(j)
+        if node.op_type == "Reshape" and node.input[0] == out and len(gi.consumers.get(node.output[0], [])) == 1 \
+                and (gi.shape(node.output[0]) or [None])[-1] == size:
+            # tf2onnx's Tensordot (a Keras Dense on a 3-D input): MatMul on [N*T, in], Reshape back, then the bias
+            out, j = node.output[0], gi.consumers[node.output[0]][0]
+            node = gi.node(j)
         if node.op_type != "Add" or len(node.input) != 2:
             return None, None
         other = node.input[1] if node.input[0] == out else node.input[0]
@@ -226,7 +231,8 @@ class LayerFinder:
         nodes = [k] if j is None else [k, j]
         out = node.output[0] if j is None else self.gi.node(j).output[0]
         slots = _dense_slots(b, shape, False, bias or "", self._init_shape(bias) if bias else [])
-        return Layer("", "dense", k, nodes, a, in_rank - 1, [(out, in_rank - 1)], slots,
+        out_rank = len(self.gi.shape(out) or [0] * in_rank)   # a Tensordot's Reshape sits between MatMul and bias
+        return Layer("", "dense", k, nodes, a, in_rank - 1, [(out, out_rank - 1)], slots,
                      attrs={"out_size": shape[1], "in_size": shape[0], "op": "MatMul", "bias_node": j})
 
     def _conv(self, k, node) -> Layer | None:

@@ -167,7 +167,7 @@ class Propagation:
         result = []
         by_name = dict(layer.out_tensors)
         if layer.attrs.get("bias_node") is not None:  # MatMul then Add: the MatMul's output carries the units too
-            by_name[node.output[0]] = layer.out_tensors[0][1]
+            by_name[node.output[0]] = self.rank(node.output[0], layer.in_axis + 1) - 1
         for name in node.output:
             if name in by_name:
                 rank = self.rank(name, by_name[name] + 1)
@@ -624,7 +624,7 @@ def _reshape_concrete(p: Propagation, node, tu: TU, where: str, required: bool) 
         a, b = p.shapes.get(node.input[0]), p.shapes.get(node.output[0])
         if a is None or b is None:
             return None
-    results = []
+    results, plain = [], []
     for in_s, out_s in zip(a, b):
         if len(in_s) != tu.rank:
             raise SurgeryError(f"{where}: its input has shape {in_s} but carries units of rank {tu.rank}")
@@ -633,14 +633,20 @@ def _reshape_concrete(p: Propagation, node, tu: TU, where: str, required: bool) 
                 raise SurgeryError(f"{where}: its input has {in_s[tu.axis]} positions on axis {tu.axis}, which carries "
                                    f"{len(tu.ids)} units")
             moved = reshape_units(tu, in_s, out_s)
-            if moved is not None:
-                results.append(("plain", moved.axis, tuple(moved.ids), moved.rank))
-                continue
-        try:
-            grid, pieces = heads.reshape_grid(tu, in_s, out_s)
-        except SurgeryError as exc:
-            raise SurgeryError(f"{where}: {exc}") from None
-        results.append(("grid", tuple(g[:3] for g in grid), tuple(map(tuple, pieces)), tuple(g[3] for g in grid)))
+            plain.append(None if moved is None else ("plain", moved.axis, tuple(moved.ids), moved.rank))
+    if plain and None not in plain and plain[0] == plain[1]:
+        results = plain
+    else:
+        # a plain axis merged with the batch reads as batch-dependent ids: it is a head axis merged into
+        # the batch (tf2onnx's attention einsums: [B, heads, T, T] -> [B*heads, T, T]), a grid digit
+        for in_s, out_s in zip(a, b):
+            try:
+                grid, pieces = heads.reshape_grid(tu, in_s, out_s)
+            except SurgeryError as exc:
+                if plain and None not in plain and not required:
+                    return None
+                raise SurgeryError(f"{where}: {exc}") from None
+            results.append(("grid", tuple(g[:3] for g in grid), tuple(map(tuple, pieces)), tuple(g[3] for g in grid)))
     first, second = results
     if first[:3] != second[:3]:
         if not required:

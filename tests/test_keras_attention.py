@@ -64,3 +64,26 @@ def test_export_and_round_trip():
     fresh = block(seed=3)
     ck.load_weights(fresh, shifted)
     np.testing.assert_allclose(np.asarray(fresh(x)), run(shifted, {"obs": x})["q"], atol=1e-5, rtol=1e-5)
+
+
+def _exact_surgery(**new_kw):
+    """The old block's weights carried into a changed block: the tool verifies, and so does this test."""
+    import onnx_surgery
+    _, old = exported()
+    _, new = exported(seed=5, **new_kw)
+    x = obs(n=7, seed=4)
+    q_old = run(old, {"obs": x})["q"]
+    assert np.abs(run(new, {"obs": x})["q"] - q_old).max() > 1e-2   # the fresh model is another function
+    res = onnx_surgery.surgery(old, new)
+    assert res.plan.expected_preserved, res.plan.reasons
+    assert res.verification.preserved and res.verification.max_abs_diff <= 1e-5
+    np.testing.assert_allclose(run(res.model, {"obs": x})["q"], q_old, atol=1e-5, rtol=1e-5)
+
+
+def test_wider_feedforward():
+    _exact_surgery(ff=48)
+
+
+def test_more_heads_same_head_dim():
+    # 2 -> 3 heads of key_dim 8: the attention width grows from 16 to 24 (tf2onnx merges heads into the batch axis)
+    _exact_surgery(heads=3)
