@@ -143,6 +143,13 @@ class Propagation:
             if tu is None:
                 layer.in_ids = self.new_ids(f"{layer.key}.in", layer.attrs["in_size"])
             else:
+                if tu.grid and axis != 0 and all(g[0] == 0 for g in tu.grid):
+                    # units a reshape folded into the samples and never took out again (channels into the
+                    # batch axis): they cannot be followed, so what reads them is initialised, not copied
+                    self.notes.append(f"{where}: its input mixes the unit axis with the batch axis (a reshape folded "
+                                      "the units into the samples); its inputs have no partner and are initialised, "
+                                      "not copied")
+                    tu = TU(axis, self.new_ids(f"?{self.gi.where}:{layer.key}.in", layer.attrs["in_size"]), rank)
                 if tu.grid:
                     raise SurgeryError(f"{where} reads units spread over several axes (attention heads not merged back)")
                 if tu.axis != axis:
