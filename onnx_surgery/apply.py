@@ -8,7 +8,6 @@ import onnx
 from onnx import helper, numpy_helper
 
 from .errors import SurgeryError
-from .graph import tensor_array
 from .init import eye_, zeros_
 from .planner import LayerPlan, Plan, SlotPlan, centred_map, gated, overlap_map
 

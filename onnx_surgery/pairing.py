@@ -58,7 +58,6 @@ class Pair:
 class Pairing:
     mode: str
     pairs: dict[str, Pair] = field(default_factory=dict)      # new layer id -> pair
-    notes: list[str] = field(default_factory=list)
     old_ids: set[str] = field(default_factory=set)
     unpaired: dict[str, str] = field(default_factory=dict)    # new layer id -> why no old layer fits
 

@@ -259,7 +259,6 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
         if fresh:
             reasons.append(f"{where} now also spans {len(fresh)} new unit(s), which changes the old units' values")
     notes += _streams(new, plans)
-    notes += pairing.notes
     for lid, hd in new.prop.head_dims.items():
         old_hd = old.prop.head_dims.get(lid)
         if old_hd is not None and old_hd != hd:
