@@ -19,13 +19,15 @@ def scale_tag(scale: float) -> str:
 
 
 def cached(name: str, variant: str, seed: int, tag: str) -> dict | None:
+    from .definitions import same_settings
+
     p = run_path(name, variant, seed, tag)
     if p.exists():
         try:
             r = read_json(p)
         except Exception:
             return None
-        if r.get("status") == "ok":
+        if r.get("status") == "ok" and same_settings(name, r):
             return r
     return None
 

@@ -462,8 +462,8 @@ def _experiments() -> dict[str, Any]:
         ),
         RLExp(
             "lunar_actions", "LunarLander, two more actions (left/right engines -> all 4)",
-            "LunarLander-v3", Side([64, 64], actions=[1, 3]), Side([64, 64]), steps=30_000,
-            hp=DQN_LUNAR, threshold=0.0, n_eval=3, n_evals=10, new_units="mean", default_seeds=2,
+            "LunarLander-v3", Side([64, 64], actions=[1, 3]), Side([64, 64]), steps=200_000,
+            hp=DQN_LUNAR, threshold=0.0, n_eval=5, n_evals=20, new_units="mean", default_seeds=5,
             paper="Old Q network with two actions (left and right engines) -> four actions; "
                   "'the transplant technique proved superior to training from scratch'.",
             notes="Our budget is 30000 steps per model with a 64+64 Q network and RL-Zoo-like "
@@ -479,8 +479,8 @@ def _experiments() -> dict[str, Any]:
         ),
         RLExp(
             "cartpole_lstm", "CartPole, RecurrentPPO: velocities added and LSTM widened (16 -> 32)",
-            "CartPole-v1", Side([64], obs=[0, 2], lstm=16), Side([64], lstm=32), steps=20_000,
-            hp=RPPO_CARTPOLE, threshold=195.0, algo="rppo", n_evals=8, default_seeds=2,
+            "CartPole-v1", Side([64], obs=[0, 2], lstm=16), Side([64], lstm=32), steps=100_000,
+            hp=RPPO_CARTPOLE, threshold=195.0, algo="rppo", n_evals=10, default_seeds=5,
             paper="Not in the paper (an OpenAI-Five-style surgery: new inputs and a wider LSTM).",
             notes="RecurrentPPO (sb3-contrib MlpLstmPolicy, separate actor and critic LSTMs); the "
                   "old agent sees cart position and pole angle only and must infer velocities. "
@@ -511,3 +511,13 @@ def run_one(name: str, variant: str, seed: int, scale: float = 1.0, tag: str = "
     except Exception as e:  # recorded, shown in RESULTS.md
         return dict(meta, status="error", seconds=time.time() - t0, error=repr(e),
                     traceback=traceback.format_exc())
+
+
+def same_settings(name: str, r: dict) -> bool:
+    """Whether a stored run ran with the experiment's current settings (budget, evaluation,
+    hyper-parameters): a changed definition re-runs it, and the report leaves it out, instead of
+    mixing budgets in one table."""
+    import json
+
+    want = json.loads(json.dumps(EXPERIMENTS[name].hparams()))
+    return "hparams" not in r or r["hparams"] == want

@@ -18,6 +18,8 @@ COLORS = {"old": "tab:red", "transfer": "tab:green", "scratch": "tab:blue",
 
 
 def load_runs(name: str, tag: str, variants=None) -> dict[str, list[dict]]:
+    from .definitions import same_settings
+
     root = results_root() / "runs" / f"{name}{tag}"
     out: dict[str, list[dict]] = {}
     if not root.exists():
@@ -31,7 +33,8 @@ def load_runs(name: str, tag: str, variants=None) -> dict[str, list[dict]]:
                 r = read_json(p)
             except Exception:
                 continue
-            runs.append(r)
+            if same_settings(name, r):
+                runs.append(r)
         if runs and (variants is None or variants == "all" or vdir.name in variants):
             out[vdir.name] = runs
     if variants == "all":
@@ -415,7 +418,7 @@ def write_report(scale: float = 1.0, argv_for_report=None) -> Path:
         "## Commands",
         "",
         "```",
-        f"python -m experiments                       # all, {DEFAULT_SEEDS} seeds (0..{DEFAULT_SEEDS - 1}; 2 for "
+        f"python -m experiments                       # all, {DEFAULT_SEEDS} seeds (0..{DEFAULT_SEEDS - 1}; 5 for "
         f"lunar_actions and cartpole_lstm), 2 jobs",
         "python -m experiments --only cartpole_obs --seeds 20",
         "python -m experiments --smoke               # tiny budgets, cached apart",
@@ -474,11 +477,24 @@ def write_report(scale: float = 1.0, argv_for_report=None) -> Path:
     if study_index:
         from .study import study_intro
 
+        from .study import choose, config_of, recipe_alias
+
         md += study_intro() + study_index + [""]
         if study_missing:
-            md += [f"Not run (neither tuning nor confirmation, for lack of time on the shared 2-core machine): "
-                   f"{', '.join(study_missing)}. The recipe is measured on the experiments in the table only; "
-                   "LunarLander at 200,000 steps x 5 seeds and a longer RecurrentPPO budget did not run either.", ""]
+            md += [f"Not run (neither tuning nor confirmation): {', '.join(study_missing)}. The recipe is "
+                   "measured on the experiments in the table only.", ""]
+        winner, lines = choose({n: load_runs(n, tag, variants="all") for n, e in EXPERIMENTS.items()
+                                if e.family == "rl"})
+        if winner is not None:
+            from .definitions import continue_config
+
+            md += lines
+            follows = config_of(winner) == continue_config("recipe")
+            md += [f"The rule picks `{winner}`; the continue path's default "
+                   + ("is that configuration." if follows else
+                      f"is NOT that configuration (it is `{continue_config('recipe')}`, "
+                      f"{'the plain `' + recipe_alias() + '`' if recipe_alias() else 'no plain variant'}): "
+                      "the study and the default disagree."), ""]
         md += study_body
     md += body
     search_md = root / "dqn_search.md"

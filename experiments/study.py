@@ -54,12 +54,23 @@ def _by_seed(runs, v, seeds, threshold):
 
 
 def _seeds_txt(seeds) -> str:
-    seeds = sorted(seeds)
     if not seeds:
         return "none"
-    if seeds == list(range(seeds[0], seeds[-1] + 1)):
-        return f"{seeds[0]}-{seeds[-1]} ({len(seeds)})"
-    return f"{', '.join(map(str, seeds))} ({len(seeds)})"
+    return ", ".join(f"{a}-{b}" if b > a else f"{a}" for a, b in _ranges(seeds)) + f" ({len(seeds)})"
+
+
+def _ranges(seeds) -> list[tuple[int, int]]:
+    out: list[list[int]] = []
+    for s in sorted(seeds):
+        if out and s == out[-1][1] + 1:
+            out[-1][1] = s
+        else:
+            out.append([s, s])
+    return [(a, b) for a, b in out]
+
+
+def _seed_args(a: int, b: int) -> str:
+    return (f" --first-seed {a}" if a else "") + f" --seeds {b - a + 1}"
 
 
 def _ci(vals, d=1):
@@ -89,6 +100,48 @@ def tuning_scores(exp, runs) -> dict[str, tuple[float, int]]:
     return out
 
 
+def choose(all_runs: dict) -> tuple[str | None, list[str]]:
+    """The rule applied across the tuning experiments: (the winning variant, table lines).
+    ``all_runs``: experiment -> its runs (load_runs(..., "all")).  Each experiment's score is the mean
+    over its tuning seeds; the overall score is the mean over the experiments that tuned."""
+    from .definitions import EXPERIMENTS, VARIANT_LABEL
+
+    per_exp = {}
+    for name, runs in all_runs.items():
+        if candidates(runs):
+            tvars = candidates(runs) + [v for v in PLAIN + ("scratch",) if v in runs]
+            seeds = set(TUNING_SEEDS)
+            for v in tvars:
+                seeds &= {r["seed"] for r in _ok(runs[v])}
+            per_exp[name] = tuning_scores(EXPERIMENTS[name], {v: [r for r in runs[v] if r["seed"] in seeds]
+                                                              for v in tvars})
+    if not per_exp:
+        return None, []
+    names = list(per_exp)
+    variants = sorted(set.intersection(*[set(sc) for sc in per_exp.values()]))
+    overall = {v: float(np.mean([per_exp[n][v][0] for n in names])) for v in variants}
+    winner = max(overall, key=overall.get)
+    lines = ["Rule scores on the tuning seeds, by experiment (seeds in brackets), and their mean:", "",
+             "| variant | " + " | ".join(names) + " | mean |", "|---|" + "---|" * (len(names) + 1)]
+    for v in sorted(variants, key=lambda v: -overall[v]):
+        cells = [f"{per_exp[n][v][0]:+.1f} ({per_exp[n][v][1]})" for n in names]
+        mark = "**" if v == winner else ""
+        lines.append(f"| {mark}{VARIANT_LABEL.get(v, v)} (`{v}`){mark} | " + " | ".join(cells)
+                     + f" | {mark}{overall[v]:+.1f}{mark} |")
+    return winner, lines + [""]
+
+
+def config_of(variant: str) -> dict | None:
+    """The continue configuration a study variant stands for (the plain ones carry nothing)."""
+    from .definitions import continue_config
+
+    nothing = {k: False for k in ("optimizer", "exploration", "counters", "replay_buffer")}
+    if variant in PLAIN:
+        return dict(init={"transfer": "preserve", "keep": "keep"}[variant], perturb=None, carry=nothing)
+    cfg = continue_config(variant)
+    return None if cfg is None else dict(cfg, carry=dict(nothing, **cfg["carry"]))
+
+
 def recipe_alias() -> str | None:
     """The plain variant the recipe is, when it carries nothing and adds no lever: the same surgery and
     the same training as that variant, so the study uses that variant's runs for it."""
@@ -109,8 +162,7 @@ def study_section(exp, runs: dict, root, tag: str):
     alias = recipe_alias()
     if alias is not None and alias in runs:
         runs = dict(runs, recipe=runs[alias])
-    confirmed = any(r["seed"] in CONFIRM_SEEDS for r in _ok(runs.get("recipe", [])))
-    if not (candidates(runs) or confirmed):
+    if not (candidates(runs) or _ok(runs.get("recipe", []))):
         return None
     body = [f"### {exp.name}: continuing to train", ""]
     # tuning
@@ -129,13 +181,17 @@ def study_section(exp, runs: dict, root, tag: str):
             body.append(f"| {VARIANT_LABEL.get(v, v)} (`{v}`) | " + " | ".join(_ci(x) for x in vals)
                         + f" | {score} |")
         body.append("")
-    # confirmation
-    cm = {v: _by_seed(runs, v, CONFIRM_SEEDS, exp.threshold) for v in COMPARED}
+    # confirmation: on a tuning experiment the seeds the choice never saw; on an experiment that did
+    # not tune (held out), every seed, since the choice never saw the experiment at all
+    held_out = not cands
+    pool = sorted({r["seed"] for r in _ok(runs.get("recipe", []))}) if held_out else CONFIRM_SEEDS
+    cm = {v: _by_seed(runs, v, pool, exp.threshold) for v in COMPARED}
     cseeds = sorted(set.intersection(*[set(m) for m in cm.values()]))
     diff_txt = ("n/a", "n/a")
     if cseeds:
-        full = len(cseeds) == len(CONFIRM_SEEDS)
-        body += [f"**Recipe against scratch, {len(cseeds)} confirmation seeds** ({_seeds_txt(cseeds)}"
+        full = held_out or len(cseeds) == len(CONFIRM_SEEDS)
+        what = "seeds of an experiment the choice never saw" if held_out else "confirmation seeds"
+        body += [f"**Recipe against scratch, {len(cseeds)} {what}** ({_seeds_txt(cseeds)}"
                  f"{'' if full else f'; of the planned {CONFIRM_SEEDS[0]}-{CONFIRM_SEEDS[-1]}, the others did not run'}):",
                  "", "| | " + " | ".join(t for _, t in METRICS) + " |", "|---|" + "---|" * len(METRICS)]
         for v in COMPARED:
@@ -164,11 +220,14 @@ def study_section(exp, runs: dict, root, tag: str):
                  "for this experiment.", ""]
     cfg = continue_config("recipe")
     conf = "scratch,keep" if alias == "keep" else f"recipe,scratch,keep{',' + alias if alias else ''}"
-    tune = (f"`python -m experiments --only {exp.name} --seeds 10 --variant {','.join(cands)}` (tuning)"
+    tune = (f"`python -m experiments --only {exp.name} --seeds 10 --variant "
+            f"{','.join(cands + [v for v in PLAIN + ('scratch',) if v in runs])}` (tuning)"
             if cands else "tuning: not run for this experiment (the recipe was chosen on others)")
-    body += [f"Commands: {tune}, `python -m experiments --only {exp.name} --first-seed 10 --seeds 20 --variant "
-             f"{conf}` (confirmation). Recipe: `{cfg}`.", ""]
-    index = (f"| [{exp.name}](#{exp.name}-continuing-to-train) | {_seeds_txt(tseeds) if cands else 'none'} | "
+    confirm = [f"`python -m experiments --only {exp.name}{_seed_args(a, b)} --variant {conf}`"
+               for a, b in _ranges(cseeds or ([] if held_out else CONFIRM_SEEDS))]
+    body += [f"Commands: {tune}, {', '.join(confirm) or 'none'} (confirmation). Recipe: `{cfg}`.", ""]
+    index = (f"| [{exp.name}](#{exp.name}-continuing-to-train) | "
+             f"{_seeds_txt(tseeds) if cands else 'none (held out)'} | "
              f"{_seeds_txt(cseeds)} | {diff_txt[0]} | {diff_txt[1]} |")
     return index, body
 
