@@ -310,6 +310,8 @@ def run_rl(exp: RLExp, variant: str, seed: int, scale: float, tag: str) -> dict:
     from . import rl
 
     steps = max(200, int(round(exp.steps * scale)))
+    if scale < 0.25:   # a smoke run checks the plumbing: the long budgets (LunarLander 200k) capped
+        steps = min(steps, 4000)
     n_evals = exp.n_evals if scale >= 0.25 else 4
     eval_freq = max(1, steps // n_evals)
     n_eval = exp.n_eval if scale >= 0.25 else 2
