@@ -14,13 +14,34 @@ weights, then carries, each part switchable:
     ``num_timesteps``, ``_n_updates``, ``_n_calls``, ``_episode_num`` (they survive ``learn`` only with
     ``reset_num_timesteps=False``).
 ``replay_buffer``
-    off-policy agents: the old transitions in the new spaces, oldest first; observation features the
-    new agent has and the old one had not are zero (what ``preserve`` assumes), a transition whose
-    action the new agent lacks is dropped. The new agent's ``learning_starts`` is lowered by the
-    number of transitions carried (the buffer is not empty, so learning need not wait for it to fill).
+    off-policy agents (``ReplayBuffer``, ``DictReplayBuffer``): the old transitions in the new spaces,
+    oldest first, every array mapped along its unit axis by the unit ids of its ONNX port:
+
+    - observations (``obs``; a Dict key ``<key>``: the graph input ``obs.<key>``): features, or an
+      image's channels, the new agent has and the old one had not are zero (what ``preserve``
+      assumes), removed ones dropped; an unchanged key (an image) is copied as it is; a new Dict key
+      is zeros, a removed one dropped;
+    - Discrete actions (``q``, ``quantiles``, ``action_logits``): renumbered, a transition whose
+      action the new agent lacks is dropped;
+    - Box actions (SAC ``action_mean``, TD3/DDPG ``action``): column by column; a new action
+      dimension is 0 in the old transitions (SB3 stores a squashed policy's actions scaled to
+      [-1, 1]: 0 is the middle of the range; the old agent had no such actuator), a removed one's
+      column is dropped and the transition stays.
+
+    The new agent's ``learning_starts`` is lowered by the number of transitions carried (the buffer
+    is not empty, so learning need not wait for it to fill).  Refused, one line and before anything
+    is loaded: a space that changed size with no paired port whose unit ids map it, a shape that
+    changed beyond the unit axis (an image's height or width), a change between a Dict and a Box or
+    between Discrete and Box actions, ``HerReplayBuffer``, ``optimize_memory_usage``.
+
+Always, not a part: PPO/A2C with Box actions keep ``policy.log_std`` outside the graph; the old
+entries of the action units that survived (matched by the ids of ``action_mean``) are copied, new
+units keep the new agent's init (with the ``optimizer`` part, its Adam moments follow the same way).
+With gSDE (``log_std`` [features, actions]) only when the number of features is unchanged; else it is
+left at the new agent's init and the returned ``log_std`` says so.
 
 Needs the surgery's Result (``onnx_surgery.surgery(...)``: it holds the plan); the spaces are matched
-by the unit ids of the ONNX ports (``obs`` and the action output)."""
+by the unit ids of the ONNX ports (the observation inputs and the action output)."""
 from __future__ import annotations
 
 from typing import Any
@@ -58,9 +79,17 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
         raise ConversionError(f"continue_from: the old agent is a {type(old_algo).__name__}, "
                               f"the new one a {type(algo).__name__}")
     want = dict(RECIPE, **{k: bool(v) for k, v in parts.items()})
+    # every check that can refuse runs before anything is loaded: a refusal leaves algo as it was
+    carry_buffer = want["replay_buffer"] and getattr(old_algo, "replay_buffer", None) is not None
+    buffer = _prepare_buffer(algo, old_algo, plan) if carry_buffer else None
+    log_std = _prepare_log_std(algo, old_algo, plan)
+    if want["optimizer"]:
+        _check_optimizers(algo, old_algo)
     model = result.model
     loaded = sb3.load_weights(algo, model, strict=strict, reset_optimizer=True)
     done: dict[str, Any] = {"loaded": list(loaded)}
+    if log_std is not None:   # part of the weights (outside the graph), not a switchable part
+        done["log_std"] = _carry_log_std(algo, old_algo, log_std, moments=want["optimizer"])
     if want["optimizer"]:
         done["optimizer"] = _carry_optimizer(algo, old_algo, plan, model)
     if want["exploration"] and hasattr(algo, "exploration_schedule"):
@@ -70,9 +99,64 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
             if hasattr(old_algo, name):
                 setattr(algo, name, getattr(old_algo, name))
         done["counters"] = {"num_timesteps": algo.num_timesteps, "_n_updates": getattr(algo, "_n_updates", 0)}
-    if want["replay_buffer"] and getattr(old_algo, "replay_buffer", None) is not None:
-        done["replay_buffer"] = _carry_buffer(algo, old_algo, plan)
+    if buffer is not None:
+        done["replay_buffer"] = _carry_buffer(algo, old_algo, buffer)
     return done
+
+
+# ---------------------------------------------------------------- log_std
+
+
+def _prepare_log_std(algo, old_algo, plan) -> dict | None:
+    """PPO/A2C with Box actions keep ``policy.log_std`` outside the graph: [actions], or with gSDE
+    [features, actions] ([features, 1] without full_std).  Which old entry each new one takes, or
+    why it is left at the new agent's init; None when either agent has none."""
+    old_p, new_p = getattr(old_algo.policy, "log_std", None), getattr(algo.policy, "log_std", None)
+    if not (isinstance(old_p, torch.nn.Parameter) and isinstance(new_p, torch.nn.Parameter)):
+        return None
+    n_new = int(new_p.shape[-1])
+    if old_p.dim() != new_p.dim():
+        return {"left": "gSDE in one agent only: the new agent's init kept", "new": n_new}
+    if old_p.dim() == 2 and old_p.shape[0] != new_p.shape[0]:
+        return {"left": f"the gSDE features changed ({old_p.shape[0]} -> {new_p.shape[0]}): the new agent's "
+                        "init kept", "new": n_new}
+    if old_p.dim() == 2 and 1 in (old_p.shape[1], new_p.shape[1]):   # full_std=False: one column
+        if old_p.shape[1] != new_p.shape[1]:
+            return {"left": "gSDE full_std differs: the new agent's init kept", "new": n_new}
+        return {"index": np.zeros(1, dtype=np.int64)}
+    a_old, a_new = _port_units(plan, "output", "action_mean")
+    if (a_old is None or a_new is None) and old_p.shape[-1] != n_new:
+        return {"left": "the actions changed and the surgery paired no action_mean with unit ids: the new "
+                        "agent's init kept", "new": n_new}
+    return {"index": _index(a_old, a_new, int(old_p.shape[-1]), n_new, "action space")}
+
+
+def _carry_log_std(algo, old_algo, prep: dict, *, moments: bool) -> dict:
+    """Surviving action units keep the old log_std (and, with the optimiser part, its Adam moments);
+    new ones the new agent's init."""
+    if "index" not in prep:
+        return {"carried": 0, "new": prep["new"], "left": prep["left"]}
+    idx = prep["index"]
+    sel = np.flatnonzero(idx >= 0)
+    old_p, new_p = old_algo.policy.log_std, algo.policy.log_std
+    src = torch.as_tensor(idx[sel], device=old_p.device)
+    dst = torch.as_tensor(sel, device=new_p.device)
+    with torch.no_grad():
+        new_p[..., dst] = old_p[..., src].to(new_p.device, new_p.dtype)
+    out = {"carried": int(len(sel)), "new": int(len(idx) - len(sel))}
+    old_state = old_algo.policy.optimizer.state.get(old_p) if moments else None
+    if old_state:
+        state = {}
+        for k, v in old_state.items():
+            if torch.is_tensor(v) and v.shape == old_p.shape:
+                moved = torch.zeros_like(new_p.detach())
+                moved[..., dst] = v[..., src].to(moved.device, moved.dtype)
+                state[k] = moved
+            else:   # step
+                state[k] = v.clone() if torch.is_tensor(v) else v
+        algo.policy.optimizer.state[new_p] = state
+        out["moments"] = True
+    return out
 
 
 # ---------------------------------------------------------------- optimiser
@@ -98,12 +182,19 @@ def _carry_optimizer(algo, old_algo, plan, new_model) -> dict:
     return out
 
 
+def _check_optimizers(algo, old_algo) -> None:
+    from . import sb3
+
+    for old_h, new_h in zip(sb3.optimizer_holders(old_algo), sb3.optimizer_holders(algo)):
+        old_opt, new_opt = old_h.optimizer, new_h.optimizer
+        if type(old_opt) is not type(new_opt):
+            raise ConversionError(f"continue_from: optimiser {type(old_opt).__name__} in the old agent, "
+                                  f"{type(new_opt).__name__} in the new one")
+
+
 def _carry_one(old_opt, new_opt, old_mod, new_mod, plan, new_model) -> dict:
     from onnx_surgery.remap import sources
 
-    if type(old_opt) is not type(new_opt):
-        raise ConversionError(f"continue_from: optimiser {type(old_opt).__name__} in the old agent, "
-                              f"{type(new_opt).__name__} in the new one")
     in_opt = {id(p) for g in new_opt.param_groups for p in g["params"]}
     old_entries = C.read_param_map(plan.old.model, "torch")
     new_entries = C.read_param_map(new_model, "torch")
@@ -170,7 +261,8 @@ def _carry_exploration(algo, old_algo) -> dict:
 
 
 def _port_units(plan, kind: str, name: str | None = None):
-    """(old unit ids, new unit ids) of the first input (kind "input") or of output `name`."""
+    """(old unit ids, new unit ids) of the first paired input (kind "input") or output, or of the
+    port `name` (its name in the new model)."""
     for p in plan.ports:
         if p.kind == kind and p.status == "paired" and (name is None or p.name == name):
             side_new = plan.new.inputs if kind == "input" else plan.new.outputs
@@ -184,56 +276,145 @@ def _index(old_units, new_units, n_old: int, n_new: int, what: str) -> np.ndarra
     if old_units is None or new_units is None:
         if n_old != n_new:
             raise ConversionError(f"continue_from: the {what} changed size ({n_old} -> {n_new}) and the "
-                                  "surgery's ports carry no unit ids to match them")
+                                  "surgery paired no port with unit ids to match them by")
         return np.arange(n_new)
     where = {u: i for i, u in enumerate(old_units)}
     return np.array([where.get(u, -1) for u in new_units], dtype=np.int64)
 
 
-def _carry_buffer(algo, old_algo, plan) -> dict:
+def _take_units(x: np.ndarray, idx: np.ndarray, axis: int, shape, dtype) -> np.ndarray:
+    """x [N, *old shape] -> [N, *shape]: position j of `axis` (of a sample) is old position idx[j],
+    zero where idx[j] is -1."""
+    out = np.zeros((len(x), *shape), dtype=dtype)
+    sel = np.flatnonzero(idx >= 0)
+    put = [slice(None)] * out.ndim
+    put[axis + 1] = sel
+    out[tuple(put)] = np.take(x, idx[sel], axis=axis + 1)
+    return out
+
+
+def _obs_maps(plan, old_b, new_b) -> tuple[dict, list]:
+    """For each new observation key (None for a plain Box): (old key, index along the unit axis,
+    unit axis) or None (a new key: zeros); and the old keys no new key reads.  A plain Box is
+    mapped as a Dict of one key, through the graph input ``obs`` (a Dict key: ``obs.<key>``)."""
+    old_dict, new_dict = isinstance(old_b.obs_shape, dict), isinstance(new_b.obs_shape, dict)
+    if old_dict != new_dict:
+        raise ConversionError("continue_from: the observation space changed between a Dict and a Box; "
+                              "the replay buffer cannot be carried")
+    old_shapes = dict(old_b.obs_shape) if old_dict else {None: tuple(old_b.obs_shape)}
+    new_shapes = dict(new_b.obs_shape) if new_dict else {None: tuple(new_b.obs_shape)}
+    key_of = {_obs_port(k): k for k in old_shapes}
+    ports = {p.name: p for p in plan.ports if p.kind == "input" and p.status != "removed"}
+    maps: dict = {}
+    for key, shape in new_shapes.items():
+        name = _obs_port(key)
+        p = ports.get(name)
+        old_key = key_of.get(p.old_name if p is not None else name, "<none>")
+        if (p is not None and p.status == "new") or old_key not in old_shapes:
+            maps[key] = None
+            continue
+        old_shape = tuple(old_shapes[old_key])
+        old_port = plan.old.inputs.get(_obs_port(old_key))
+        new_port = plan.new.inputs.get(name)
+        axis = new_port.axis - 1 if new_port is not None and new_port.axis else None  # no batch axis
+        if axis is None or old_port is None or old_port.axis != new_port.axis:
+            if old_shape != tuple(shape):
+                raise ConversionError(f"continue_from: observation {name!r} changed shape {list(old_shape)} -> "
+                                      f"{list(shape)} and has no unit axis to map it by")
+            maps[key] = (old_key, np.arange(shape[0]) if shape else np.zeros(0, np.int64), 0)
+            continue
+        rest = lambda s: s[:axis] + s[axis + 1:]  # noqa: E731
+        if len(old_shape) != len(shape) or rest(old_shape) != rest(tuple(shape)):
+            raise ConversionError(f"continue_from: observation {name!r} changed shape {list(old_shape)} -> "
+                                  f"{list(shape)} beyond its unit axis {axis}; the replay buffer cannot be carried")
+        idx = _index(old_port.units, new_port.units, old_shape[axis], shape[axis], f"observation {name!r}")
+        maps[key] = (old_key, idx, axis)
+    read = {m[0] for m in maps.values() if m is not None}
+    return maps, [_obs_port(k) for k in old_shapes if k not in read]
+
+
+def _action_index(plan, old_b, new_b) -> tuple[str, np.ndarray]:
+    """("discrete", new action of each old one or -1) or ("box", old column of each new one or -1)."""
     import gymnasium as gym
+
+    old_s, new_s = old_b.action_space, new_b.action_space
+    port = _action_port(plan)
+    a_old, a_new = _port_units(plan, "output", port)
+    if port == "quantiles" and a_old is not None and a_new is not None:   # "<action>:q0" come first
+        a_old = [u.rsplit(":q", 1)[0] for u in a_old[:int(old_s.n)]]
+        a_new = [u.rsplit(":q", 1)[0] for u in a_new[:int(new_s.n)]]
+    if isinstance(new_s, gym.spaces.Discrete) and isinstance(old_s, gym.spaces.Discrete):
+        a_idx = _index(a_old, a_new, int(old_s.n), int(new_s.n), "action space")
+        to_new = np.full(int(old_s.n), -1, dtype=np.int64)
+        to_new[a_idx[a_idx >= 0]] = np.flatnonzero(a_idx >= 0)
+        return "discrete", to_new
+    if isinstance(new_s, gym.spaces.Box) and isinstance(old_s, gym.spaces.Box):
+        return "box", _index(a_old, a_new, old_b.action_dim, new_b.action_dim, "action space")
+    raise ConversionError(f"continue_from: the action space changed from {type(old_s).__name__} to "
+                          f"{type(new_s).__name__}; the replay buffer cannot be carried")
+
+
+def _prepare_buffer(algo, old_algo, plan) -> dict:
+    """Every check and index of the buffer's carry, before anything is loaded (nothing half-done)."""
+    from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 
     old_b, new_b = old_algo.replay_buffer, algo.replay_buffer
     if new_b is None:
         raise ConversionError("continue_from: the new agent has no replay buffer")
-    if not isinstance(new_b.observation_space, gym.spaces.Box) or len(new_b.obs_shape) != 1:
-        raise ConversionError("continue_from: the replay buffer can be carried for 1-D Box observations only")
+    for b in (old_b, new_b):   # HerReplayBuffer also keeps episode bounds: not mapped here
+        if type(b) not in (ReplayBuffer, DictReplayBuffer):
+            raise ConversionError(f"continue_from: a {type(b).__name__} cannot be carried (a ReplayBuffer "
+                                  "or DictReplayBuffer can)")
     if getattr(old_b, "optimize_memory_usage", False) or getattr(new_b, "optimize_memory_usage", False):
         raise ConversionError("continue_from: replay buffers with optimize_memory_usage are not supported")
+    maps, dropped_keys = _obs_maps(plan, old_b, new_b)
+    kind, index = _action_index(plan, old_b, new_b)
+    return {"maps": maps, "dropped_keys": dropped_keys, "actions": (kind, index)}
+
+
+def _carry_buffer(algo, old_algo, prep: dict) -> dict:
+    old_b, new_b = old_algo.replay_buffer, algo.replay_buffer
+    maps = prep["maps"]
     n = old_b.buffer_size if old_b.full else old_b.pos
     order = np.concatenate([np.arange(old_b.pos, old_b.buffer_size), np.arange(old_b.pos)]) if old_b.full \
         else np.arange(n)
     flat = lambda a: a[order].reshape(n * old_b.n_envs, *a.shape[2:])  # noqa: E731  oldest first
-    obs, nxt = flat(old_b.observations), flat(old_b.next_observations)
+    as_dict = lambda o: o if isinstance(o, dict) else {None: o}  # noqa: E731
     act, rew, done = flat(old_b.actions), flat(old_b.rewards), flat(old_b.dones)
     tout = flat(old_b.timeouts) if getattr(old_b, "timeouts", None) is not None else np.zeros_like(done)
-    o_old, o_new = _port_units(plan, "input")
-    obs_idx = _index(o_old, o_new, obs.shape[-1], new_b.obs_shape[0], "observation")
-    keep = np.ones(len(act), dtype=bool)
-    if isinstance(new_b.action_space, gym.spaces.Discrete):
-        a_old, a_new = _port_units(plan, "output", _action_port(plan))
-        a_idx = _index(a_old, a_new, int(old_b.action_space.n), int(new_b.action_space.n), "action space")
-        to_new = np.full(int(old_b.action_space.n), -1, dtype=np.int64)
-        to_new[a_idx[a_idx >= 0]] = np.flatnonzero(a_idx >= 0)
-        a = act.reshape(-1).astype(np.int64)
-        mapped = to_new[a]
-        keep &= mapped >= 0
+    kind, index = prep["actions"]
+    info: dict = {}
+    if kind == "discrete":
+        mapped = index[act.reshape(-1).astype(np.int64)]
+        keep = mapped >= 0
         act = mapped.reshape(act.shape).astype(new_b.actions.dtype)
-    elif act.shape[1:] != new_b.actions.shape[2:]:
-        raise ConversionError("continue_from: a changed Box action space cannot be carried in the buffer")
+    else:
+        # column j of the new action is old column index[j]; a new actuator gets 0: the actions are
+        # stored as the policy gives them, scaled to [-1, 1] for squashed policies, where 0 is the middle
+        keep = np.ones(len(act), dtype=bool)
+        act = _take_units(act, index, 0, (new_b.action_dim,), new_b.actions.dtype)
+        info["action_columns"] = {"carried": int((index >= 0).sum()), "new": int((index < 0).sum()),
+                                  "dropped": int(old_b.action_dim - len(set(index[index >= 0].tolist())))}
+    new_shapes = as_dict(new_b.obs_shape)
+    dtypes = {k: v.dtype for k, v in as_dict(new_b.observations).items()}
 
-    def map_obs(x):
-        out = np.zeros((len(x), new_b.obs_shape[0]), dtype=new_b.observations.dtype)
-        sel = obs_idx >= 0
-        out[:, sel] = x[:, obs_idx[sel]]
+    def map_obs(stored) -> dict:
+        old, out = as_dict(stored), {}
+        for key, m in maps.items():
+            if m is None:   # a new key: zeros, as a new feature
+                out[key] = np.zeros((int(keep.sum()), *new_shapes[key]), dtype=dtypes[key])
+            else:
+                out[key] = _take_units(flat(old[m[0]])[keep], m[1], m[2], new_shapes[key], dtypes[key])
         return out
-    obs, nxt, act, rew, done, tout = map_obs(obs[keep]), map_obs(nxt[keep]), act[keep], rew[keep], done[keep], tout[keep]
+    obs, nxt = map_obs(old_b.observations), map_obs(old_b.next_observations)
+    act, rew, done, tout = act[keep], rew[keep], done[keep], tout[keep]
     k = new_b.n_envs
-    rows = min(len(obs) // k, new_b.buffer_size)
-    take = slice(len(obs) - rows * k, len(obs))   # the most recent that fill whole rows
+    rows = min(len(act) // k, new_b.buffer_size)
+    take = slice(len(act) - rows * k, len(act))   # the most recent that fill whole rows
     shape = lambda a: a[take].reshape(rows, k, *a.shape[1:])  # noqa: E731
-    new_b.observations[:rows] = shape(obs)
-    new_b.next_observations[:rows] = shape(nxt)
+    for key in maps:
+        as_dict(new_b.observations)[key][:rows] = shape(obs[key])
+        as_dict(new_b.next_observations)[key][:rows] = shape(nxt[key])
     new_b.actions[:rows] = shape(act).reshape(rows, k, *new_b.actions.shape[2:])
     new_b.rewards[:rows] = shape(rew)
     new_b.dones[:rows] = shape(done)
@@ -244,13 +425,22 @@ def _carry_buffer(algo, old_algo, plan) -> dict:
     carried = rows * k
     if hasattr(algo, "learning_starts"):
         algo.learning_starts = max(0, int(algo.learning_starts) - carried)
+    units = {_obs_port(key): ({"carried": 0, "new": int(new_shapes[key][0])} if m is None else
+                              {"carried": int((m[1] >= 0).sum()), "new": int((m[1] < 0).sum())})
+             for key, m in maps.items()}
     return {"transitions": carried, "dropped_actions": int((~keep).sum()), "old": int(n * old_b.n_envs),
-            "learning_starts": int(getattr(algo, "learning_starts", 0))}
+            "learning_starts": int(getattr(algo, "learning_starts", 0)), "observations": units,
+            "dropped_keys": prep["dropped_keys"], **info}
+
+
+def _obs_port(key: str | None) -> str:
+    """The graph input of an observation key (None: a plain Box), as converters.sb3 names it."""
+    return "obs" if key is None else f"obs.{key}"
 
 
 def _action_port(plan) -> str | None:
     names = [o for o in plan.new.outputs]
-    for n in ("q", "action_logits", "action_mean"):
+    for n in ("q", "quantiles", "action_logits", "action_mean", "action"):
         if n in names:
             return n
     return names[0] if names else None
