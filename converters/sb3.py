@@ -12,8 +12,9 @@ is the policy's own function of what the environment returns:
     features extractor(s), ``mlp_extractor``, ``action_net`` and ``value_net``:
     outputs ``action_logits`` (``action_mean`` for a Box action space; the
     masks of MaskablePPO are applied outside the network) and ``value``.  A
-    Box policy's ``log_std`` is a free parameter, not part of the graph: it is
-    left as the new agent has it.
+    Box policy's ``log_std`` is a free parameter, not part of the graph: a plain
+    ``load_weights`` leaves it as the new agent has it, ``continue_from`` copies
+    the old values of the surviving action units (``converters.sb3_continue``).
 ``SAC``, ``TQC``
     the actor and every critic: inputs ``obs`` and ``actions`` (what the
     critics read beside the observation, so a new action dimension is a new

@@ -267,3 +267,36 @@ def test_qrdqn_actions_mapped_through_the_quantile_ids():
     np.testing.assert_array_equal(new.replay_buffer.actions[:k, 0, 0].astype(int), np.where(a_old[kept] == 2, 0, 1))
     np.testing.assert_array_equal(new.replay_buffer.observations[:k], old.replay_buffer.observations[:60][kept])
     new.learn(10, reset_num_timesteps=False)
+
+
+class Goal(Toy):
+    """A goal-conditioned Toy for HerReplayBuffer: reward -|achieved - desired|."""
+
+    def __init__(self):
+        super().__init__(spaces.Dict({k: vec(2) for k in ("observation", "achieved_goal", "desired_goal")}),
+                         spaces.Discrete(2))
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        return -np.abs(np.asarray(achieved_goal) - np.asarray(desired_goal)).sum(-1)
+
+
+def test_buffers_that_cannot_be_carried_are_refused():
+    from stable_baselines3 import HerReplayBuffer
+
+    hp = dict(OFF, learning_starts=10_000, policy_kwargs=dict(net_arch=[8]))
+    her = dict(replay_buffer_class=HerReplayBuffer, replay_buffer_kwargs=dict(n_sampled_goal=2))
+    old = DQN("MultiInputPolicy", Goal(), seed=0, **hp, **her)
+    old.learn(16)
+    new = DQN("MultiInputPolicy", Goal(), seed=1, **hp, **her)
+    with pytest.raises(ConversionError, match=r"^continue_from: a HerReplayBuffer cannot be carried "
+                                              r"\(a ReplayBuffer or DictReplayBuffer can\)$"):
+        cs.load_weights(new, surgery(old, new, {}, {}), continue_from=old, replay_buffer=True)
+    assert new.replay_buffer.pos == 0
+    small = dict(hp, optimize_memory_usage=True, replay_buffer_kwargs=dict(handle_timeout_termination=False))
+    old = DQN("MlpPolicy", Toy(vec(2), spaces.Discrete(2)), seed=0, **small)
+    old.learn(16)
+    new = DQN("MlpPolicy", Toy(vec(3), spaces.Discrete(2)), seed=1, **small)
+    with pytest.raises(ConversionError, match=r"^continue_from: replay buffers with optimize_memory_usage are "
+                                              r"not supported$"):
+        cs.load_weights(new, surgery(old, new, {}, {}), continue_from=old, replay_buffer=True)
+    assert new.replay_buffer.pos == 0
