@@ -113,12 +113,13 @@ def choose(all_runs: dict) -> tuple[str | None, list[str]]:
             seeds = set(TUNING_SEEDS)
             for v in tvars:
                 seeds &= {r["seed"] for r in _ok(runs[v])}
-            per_exp[name] = tuning_scores(EXPERIMENTS[name], {v: [r for r in runs[v] if r["seed"] in seeds]
-                                                              for v in tvars})
-    if not per_exp:
+            sc = tuning_scores(EXPERIMENTS[name], {v: [r for r in runs[v] if r["seed"] in seeds] for v in tvars})
+            if sc:   # candidates that ran on confirmation seeds only do not tune
+                per_exp[name] = sc
+    variants = sorted(set.intersection(*[set(sc) for sc in per_exp.values()])) if per_exp else []
+    if not variants:
         return None, []
     names = list(per_exp)
-    variants = sorted(set.intersection(*[set(sc) for sc in per_exp.values()]))
     overall = {v: float(np.mean([per_exp[n][v][0] for n in names])) for v in variants}
     winner = max(overall, key=overall.get)
     lines = ["Rule scores on the tuning seeds, by experiment (seeds in brackets), and their mean:", "",
