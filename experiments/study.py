@@ -143,13 +143,19 @@ def config_of(variant: str) -> dict | None:
     return None if cfg is None else dict(cfg, carry=dict(nothing, **cfg["carry"]))
 
 
-def recipe_alias() -> str | None:
-    """The plain variant the recipe is, when it carries nothing and adds no lever: the same surgery and
-    the same training as that variant, so the study uses that variant's runs for it."""
+# The parts of the continue path that act on an algorithm: an on-policy agent has no replay buffer
+# and no exploration schedule, so carrying them changes nothing there.
+APPLIES = {"dqn": ("optimizer", "exploration", "counters", "replay_buffer"), "rppo": ("optimizer", "counters")}
+
+
+def recipe_alias(algo: str = "dqn") -> str | None:
+    """The plain variant the recipe is on an experiment of ``algo``, when it carries nothing that acts
+    there and adds no lever: the same surgery and the same training as that variant, so the study
+    uses that variant's runs for it."""
     from .definitions import continue_config
 
     cfg = continue_config("recipe")
-    if cfg["perturb"] is None and not any(cfg["carry"].values()):
+    if cfg["perturb"] is None and not any(v for k, v in cfg["carry"].items() if k in APPLIES[algo]):
         return {"keep": "keep", "preserve": "transfer"}.get(cfg["init"])
     return None
 
@@ -160,7 +166,7 @@ def study_section(exp, runs: dict, root, tag: str):
 
     if exp.family != "rl":
         return None
-    alias = recipe_alias()
+    alias = recipe_alias(exp.algo)
     if alias is not None and alias in runs:
         runs = dict(runs, recipe=runs[alias])
     if not (candidates(runs) or _ok(runs.get("recipe", []))):
@@ -207,9 +213,9 @@ def study_section(exp, runs: dict, root, tag: str):
         body += ["", f"The recipe's area beat scratch's in {wins} of {len(cseeds)} seeds (greedy) and "
                      f"{twins} of {len(cseeds)} (training episodes).", ""]
         if alias is not None:
-            body += [f"The recipe carries nothing and adds no lever, so it is the plain `{alias}` variant "
-                     f"(the same surgery and training): its rows are `{alias}`'s runs, and recipe - {alias} "
-                     "is zero by construction.", ""]
+            body += [f"The recipe carries nothing that acts on {exp.algo.upper()} and adds no lever, so here it is "
+                     f"the plain `{alias}` variant (the same surgery and training): its rows are `{alias}`'s runs, "
+                     f"and recipe - {alias} is zero by construction.", ""]
         png = root / f"{exp.name}{tag}_recipe.png"
         try:
             _plot(exp, runs, cseeds, png, alias)
