@@ -2,6 +2,7 @@
 
     python benchmarks/gpt2_clone.py            # GPT-2 small (124M) -> twice the width (~4x, ~2 GB, external data)
     python benchmarks/gpt2_clone.py --smoke    # a tiny GPT-2, seconds (CI: tests/test_benchmarks_smoke.py)
+    python benchmarks/gpt2_clone.py --size n_embd=256,n_layer=4,n_head=4   # GPT-2 small with these changed (profiling)
 
 The models are built with onnx.helper and numpy, not exported: the graph is the one torch's
 exporters give for HF GPT2LMHeadModel (pre-norm blocks of LayerNormalization, MatMul+Add
@@ -180,8 +181,8 @@ def write_gpt2(path: Path, *, n_embd, n_layer, n_head, vocab, n_positions, n_inn
     return path
 
 
-def gpt2_pair(folder: Path, smoke: bool = False) -> tuple[Path, Path]:
-    cfg = SMOKE if smoke else SMALL
+def gpt2_pair(folder: Path, smoke: bool = False, size: dict | None = None) -> tuple[Path, Path]:
+    cfg = dict(SMOKE if smoke else SMALL, **(size or {}))
     folder.mkdir(parents=True, exist_ok=True)
     old = write_gpt2(folder / "gpt2_old.onnx", **cfg, seed=1, external=not smoke)
     wide = dict(cfg, n_embd=2 * cfg["n_embd"], n_head=2 * cfg["n_head"])
@@ -194,13 +195,14 @@ def clone_cmd(old: Path, new: Path, out: Path, verify: bool, report: Path) -> li
             "--report", str(report), "--samples", "2", "--atol", "1e-4", "--rtol", "1e-4"] + ([] if verify else ["--no-verify"])
 
 
-def gpt2_clone(work: Path, smoke: bool = False, repeat: int = 1, verify: bool = True, keep: bool = False) -> dict:
+def gpt2_clone(work: Path, smoke: bool = False, repeat: int = 1, verify: bool = True, keep: bool = False,
+               size: dict | None = None) -> dict:
     """Build the pair, measure floor and surgery (and once with verification); the figures as a dict."""
     import run as bench
     from models import files_bytes
     folder = work / "gpt2"
     start = time.perf_counter()
-    old, new = gpt2_pair(folder, smoke)
+    old, new = gpt2_pair(folder, smoke, size)
     built = time.perf_counter() - start
     out, report = folder / "gpt2_out.onnx", folder / "gpt2.report.json"
     external = Path(str(new) + ".data").exists()
@@ -266,6 +268,16 @@ def table(r: dict) -> str:
     return "\n".join(lines)
 
 
+def _size(text: str) -> dict:
+    out = {}
+    for item in text.split(","):
+        key, _, value = item.partition("=")
+        if key not in SMALL or not value.isdigit() or int(value) < 1:
+            raise argparse.ArgumentTypeError(f"{item!r}: expected KEY=N with KEY one of {', '.join(SMALL)}")
+        out[key] = int(value)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--smoke", action="store_true", help="a tiny GPT-2, seconds")
@@ -274,9 +286,11 @@ def main(argv=None) -> int:
     ap.add_argument("--no-verify", action="store_true")
     ap.add_argument("--keep", action="store_true", help="keep the built models")
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
+    ap.add_argument("--size", type=_size, default=None, metavar="KEY=N,...",
+                    help=f"change the old model's config (keys {', '.join(SMALL)}; the new one doubles n_embd and n_head)")
     args = ap.parse_args(argv)
     work = args.work or (HERE / "work" / ("smoke" if args.smoke else "full"))
-    r = gpt2_clone(work, smoke=args.smoke, repeat=args.repeat, verify=not args.no_verify, keep=args.keep)
+    r = gpt2_clone(work, smoke=args.smoke, repeat=args.repeat, verify=not args.no_verify, keep=args.keep, size=args.size)
     print(table(r))
     if args.json:
         args.json.write_text(json.dumps(r, indent=2))

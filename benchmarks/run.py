@@ -501,15 +501,19 @@ DISCUSSION = """### What the core does, and why
   remapped tensor into it as `raw_data` (three copies per tensor). The output is now the new model's
   graph with tensor headers only, plus a dict of values: the new model's own mapped arrays where the
   plan leaves a tensor alone, and remaps computed when they are written. A remap reads the new tensor
-  only where its values are kept (positions some axis does not map); contiguous runs of units are
-  copied as slices, not through `np.ix_` gathers.
+  only where its values are kept (positions some axis does not map); an axis whose positions form a
+  few runs (units added at the end, a width cloned n times: [0..k, 0..k]) is copied run by run as
+  slices, not through `np.ix_` gathers.
 - **Writing tensor by tensor.** `io.save(model, path, data=...)` writes the protobuf framing itself and
   streams each tensor's bytes into it (or into `<name>.<16 hex>.data`, 4 KiB aligned, above 2 GB or when the new
   model used external data), so no serialised copy of the model is ever built. Remapped tensors over
   64 MiB are computed in slabs of rows as they are written, and the pages of the mapped inputs are
   dropped after each slab (`madvise(MADV_DONTNEED)`), so the peak memory does not grow with the model.
   Such a tensor counts the NaN/Inf of the old values it copies as it reads them (one pass over the old
-  data, not two; the note reaches the result as the tensor is written). Every 256 MiB written, the
+  data, not two; the note reaches the result as the tensor is written). Remapped tensors over 1 MiB
+  are computed in slabs when written too (counted when the plan is applied), in buffers the allocator
+  reuses, unless their slabs would not add up to the whole (`--noise`): computed whole by apply, GPT-2's
+  1.4 GB of remapped blocks were as many fresh pages, each a page fault. Every 256 MiB written, the
   writer asks the kernel to start writing back (`posix_fadvise`), so the final `fsync` has little left.
 - **Verification without copies.** onnxruntime gets the graph with the large weights turned into graph
   inputs, fed from the mapped (or computed) arrays on each run: no serialised model, no second parse of

@@ -1,6 +1,8 @@
 """Applying a plan: numpy remaps with index arrays, and the init strategies."""
 from __future__ import annotations
 
+import itertools
+import math
 import zlib
 
 import numpy as np
@@ -127,11 +129,17 @@ class Applier:
             same = self._unchanged(lp, slot, new)
             if same is not None:
                 return same
-        slabs = self.data is not None and new.nbytes > SLAB_BYTES and _Slabs.possible(self, lp, slot, new)
-        # a tensor computed in slabs counts its NaN/Inf as the slabs read the old values (one pass, not two)
-        old = self._old_array(lp, slot, new.dtype, count=not slabs)
+        big = new.nbytes > SLAB_BYTES
+        # a tensor is computed when it is written, slab by slab in a buffer the allocator reuses: a large one
+        # must be (memory), a smaller one gains too (each new page of a whole tensor costs a page fault), unless
+        # its slabs would not add up to the whole (clone noise is drawn per slab)
+        lazy = self.data is not None and (big or (new.nbytes >= LAZY_BYTES and not (self.plan.noise and lp.cloned is not None)))
+        slabs = lazy and _Slabs.possible(self, lp, slot, new)
+        # a large tensor counts its NaN/Inf as the slabs read the old values (one pass, not two); a smaller one
+        # now, so that its note is there before it is written, keeping its pages mapped for the slabs
+        old = self._old_array(lp, slot, new.dtype, count=not (slabs and big), release=not slabs)
         if slabs:
-            return _Slabs.make(self, lp, slot, new, old)
+            return _Slabs.make(self, lp, slot, new, old, counted=not big)
         return self._remap(lp, slot, new, old)
 
     def _unchanged(self, lp: LayerPlan, slot: SlotPlan, new: np.ndarray):
@@ -175,11 +183,11 @@ class Applier:
                 self.notes_out[:] = [n for n in self.notes_out if not n.startswith(prefix)]
                 self.notes_out.append(note)
 
-    def _old_array(self, lp: LayerPlan, slot: SlotPlan, dtype, count: bool = True) -> np.ndarray:
+    def _old_array(self, lp: LayerPlan, slot: SlotPlan, dtype, count: bool = True, release: bool = True) -> np.ndarray:
         if slot.old_tensor:
             old = self.old_gi.array(slot.old_tensor)
             if count and np.issubdtype(old.dtype, np.floating):
-                bad = _nonfinite(old, lambda: self.old_gi.release(slot.old_tensor))
+                bad = _nonfinite(old, (lambda: self.old_gi.release(slot.old_tensor)) if release else None)
                 if bad:
                     self.nan_counts[slot.old_tensor] = bad
         else:  # the old model has no such tensor (a zero bias an exporter dropped): it is zero
@@ -191,9 +199,10 @@ class Applier:
             old = old.astype(dtype)
         return old
 
-    def _remap(self, lp: LayerPlan, slot: SlotPlan, new: np.ndarray, old: np.ndarray, rows=None):
+    def _remap(self, lp: LayerPlan, slot: SlotPlan, new: np.ndarray, old: np.ndarray, rows=None, count: bool = True):
         """The new tensor with the old values moved in; with rows=(lo, hi), only those rows of its
-        first axis longer than 1 (_slab_axis), as (rows, maps key, old tensor)."""
+        first axis longer than 1 (_slab_axis), as (rows, maps key, old tensor), counting the NaN/Inf
+        of the old rows they copy unless count is False (counted before)."""
         roles, new_shape = _core(slot.roles, new.shape)
         old_roles_full = slot.old_roles if slot.old_tensor else slot.roles
         old_roles, old_shape = _core(old_roles_full, old.shape)
@@ -243,7 +252,7 @@ class Applier:
         if lp.share or (self.plan.noise and lp.cloned is not None):
             _share_and_perturb(out, roles, lp, slot, self.plan.noise, None if rows is None else (ax, lo))
         if rows is not None:
-            if slot.old_tensor and np.issubdtype(old.dtype, np.floating):
+            if count and slot.old_tensor and np.issubdtype(old.dtype, np.floating):
                 self._count_rows(slot.old_tensor, old, ax, maps[ax])
             return out, key, slot.old_tensor
         return out.reshape(new.shape), tuple(m.tobytes() for m in maps) + _share_key(lp, roles), slot.old_tensor
@@ -412,6 +421,7 @@ def _nan_note(name: str, n: int) -> str:
 
 
 SLAB_BYTES = 1 << 26   # with a data dict, remapped tensors above this are computed slab by slab when written
+LAZY_BYTES = 1 << 20   # and those above this too, when their slabs add up to the whole (see Applier._compute)
 
 
 def _nonfinite(a: np.ndarray, release=None) -> int:
@@ -438,22 +448,40 @@ def _run(sel: np.ndarray):
 
 
 def _block_copy(out: np.ndarray, old: np.ndarray, sel_new: list, sel_old: list) -> None:
-    """out[np.ix_(*sel_new)] = old[np.ix_(*sel_old)]; axes whose positions are runs on both sides are
-    sliced, so that the usual case (units added or removed at the end) is a plain strided copy."""
-    idx_new, idx_old, fancy = [], [], 0
-    for sn, so in zip(sel_new, sel_old):
-        rn, ro = _run(sn), _run(so)
-        if rn is not None and ro is not None:
-            idx_new.append(rn)
-            idx_old.append(ro)
-        else:
-            idx_new.append(sn)
-            idx_old.append(so)
-            fancy += 1
-    if fancy <= 1:   # one index array among slices keeps its axis in place on both sides
-        out[tuple(idx_new)] = old[tuple(idx_old)]
-    else:
-        out[np.ix_(*sel_new)] = old[np.ix_(*sel_old)]
+    """out[np.ix_(*sel_new)] = old[np.ix_(*sel_old)], as strided copies of blocks: an axis whose
+    positions are a few runs on both sides (units added at the end, or a width cloned n times:
+    [0..k, 0..k]) is cut into those runs, so that only an axis of scattered positions is gathered."""
+    pieces = [_runs(sn, so) for sn, so in zip(sel_new, sel_old)]
+    while math.prod(len(p) for p in pieces if p is not None) > MAX_BLOCKS:   # the most cut axis is gathered
+        pieces[max((a for a, p in enumerate(pieces) if p is not None), key=lambda a: len(pieces[a]))] = None
+    fancy = [a for a, p in enumerate(pieces) if p is None]
+    for a in fancy:
+        pieces[a] = [(sel_new[a], sel_old[a])]
+    if len(fancy) > 1:   # scattered on several axes: an outer product of index arrays (np.ix_)
+        for k, a in enumerate(fancy):
+            shape = [1] * len(fancy)
+            shape[k] = -1
+            pieces[a] = [(sel_new[a].reshape(shape), sel_old[a].reshape(shape))]
+    # the same index structure on both sides: broadcast axes of several index arrays move alike
+    for combo in itertools.product(*pieces):
+        out[tuple(c[0] for c in combo)] = old[tuple(c[1] for c in combo)]
+
+
+MAX_RUNS = 16     # an axis cut into more runs than this is gathered whole instead
+MAX_BLOCKS = 64   # and at most this many blocks per copy
+
+
+def _runs(sn: np.ndarray, so: np.ndarray):
+    """The (new slice, old slice) pairs of the maximal runs where both step by one; None when there
+    are more than MAX_RUNS of them."""
+    if not len(sn):
+        return None
+    breaks = np.flatnonzero((np.diff(sn) != 1) | (np.diff(so) != 1)) + 1
+    if len(breaks) >= MAX_RUNS:
+        return None
+    bounds = [0, *breaks.tolist(), len(sn)]
+    return [(slice(int(sn[lo]), int(sn[lo]) + hi - lo), slice(int(so[lo]), int(so[lo]) + hi - lo))
+            for lo, hi in zip(bounds[:-1], bounds[1:])]
 
 
 def _slab_axis(shape) -> int:
@@ -465,8 +493,10 @@ class _Slabs:
     """A remapped tensor computed when it is written, in slabs of rows of its first axis, so that
     a tensor larger than memory is never whole; array() computes it whole (verification, Result.model)."""
 
-    def __init__(self, applier: Applier, lp: LayerPlan, slot: SlotPlan, new: np.ndarray, old: np.ndarray):
+    def __init__(self, applier: Applier, lp: LayerPlan, slot: SlotPlan, new: np.ndarray, old: np.ndarray,
+                 counted: bool = False):
         self.applier, self.lp, self.slot, self.new, self.old = applier, lp, slot, new, old
+        self.count = not counted   # the old values' NaN/Inf are counted by the slabs unless counted before
         self.shape, self.dtype, self.nbytes = new.shape, new.dtype, new.nbytes
         core = _core(slot.roles, new.shape)[1]
         self.rows = core[_slab_axis(core)]
@@ -483,14 +513,14 @@ class _Slabs:
         return not (lp.new_outputs and "out" in roles and (roles[ax] == "out" or applier.plan.new_units == "mean"))
 
     @classmethod
-    def make(cls, applier, lp, slot, new, old):
+    def make(cls, applier, lp, slot, new, old, counted: bool = False):
         first = applier._remap(lp, slot, new, old, rows=(0, 0))   # checks the layout, gives the key
         if first is None:
             return None
-        return cls(applier, lp, slot, new, old), first[1], first[2]
+        return cls(applier, lp, slot, new, old, counted), first[1], first[2]
 
     def slab(self, lo: int, hi: int) -> np.ndarray:
-        return self.applier._remap(self.lp, self.slot, self.new, self.old, rows=(lo, hi))[0]
+        return self.applier._remap(self.lp, self.slot, self.new, self.old, rows=(lo, hi), count=self.count)[0]
 
     def array(self) -> np.ndarray:
         if self._whole is not None:

@@ -260,6 +260,34 @@ def test_nan_in_a_slabbed_tensor_is_noted_when_written(tmp_path):
     assert np.isnan(got[5, 7]) and np.isinf(got[60, 1])
 
 
+@pytest.mark.parametrize("init", ["preserve", "clone"])
+def test_remaps_computed_when_written_equal_those_computed_whole(tmp_path, monkeypatch, init):
+    """Remaps between LAZY_BYTES and SLAB_BYTES are computed slab by slab as they are written: the same
+    bytes as computed whole by apply, and the NaN/Inf of their old values noted before anything is written."""
+    old_m, new_m = mlp([4, WIDTH, WIDTH, 3], 1), mlp([6, WIDTH, WIDTH + 8, 3], 2)
+    w = old_m.graph.initializer[0]                     # fc0.weight, 1.5 KiB: between the two thresholds below
+    a = numpy_helper.to_array(w).copy()
+    a[3, 1], a[50, 2] = np.nan, -np.inf
+    w.CopyFrom(numpy_helper.from_array(a, w.name))
+    old = save_external(old_m, tmp_path / "o" / "old.onnx")
+    new = save_external(new_m, tmp_path / "n" / "new.onnx")
+    outs = []
+    for lazy in (1 << 40, 1024):
+        monkeypatch.setattr(apply_mod, "LAZY_BYTES", lazy)
+        r = onnx_surgery.surgery(str(old), str(new), init=init, verify=False)
+        assert any("'fc0.weight' holds 2 NaN or Inf" in n for n in r.notes), r.notes
+        pending = [k for k, v in r.data.items() if isinstance(v, apply_mod._Slabs)]
+        assert ("fc0.weight" in pending) == (lazy == 1024), pending
+        outs.append(arrays(r.save(tmp_path / f"out{lazy}.onnx")))
+    assert outs[0].keys() == outs[1].keys()
+    for k in outs[0]:
+        assert outs[0][k].tobytes() == outs[1][k].tobytes(), k
+    got, old_w = outs[1]["fc0.weight"], a
+    assert np.isnan(got[3, 1]) and got[50, 2] == -np.inf
+    np.testing.assert_array_equal(got[:WIDTH, :4], old_w)   # the old columns, copied (NaN where NaN)
+    assert not got[:WIDTH, 4:].any()                       # the new observations start with no influence
+
+
 def test_each_write_names_its_own_data_file_and_drops_the_earlier_one(pair, tmp_path):
     """Writing over an output with external data: the new data file gets a new name, the model names
     it, and the earlier data file (also the older `<output>.data` naming) is gone only afterwards."""
