@@ -188,4 +188,9 @@ def _tied(gi, slot, table: str) -> bool:
         return False
     w = gi.array(slot.tensor)
     w = w if slot.roles == ("out", "in") else w.T
-    return w.shape == shape and bool(np.array_equal(w, gi.array(table)))
+    if w.shape != shape:
+        return False
+    t = gi.array(table)
+    # block by block: no temporary the size of the table (fresh pages), a transposed read that stays in cache
+    step = max(1, (1 << 22) // max(1, shape[1]))
+    return all(np.array_equal(w[lo:lo + step], t[lo:lo + step]) for lo in range(0, shape[0], step))

@@ -92,12 +92,17 @@ def split_names(ids: list[str], grid, g: int, cut: list[int]) -> dict[str, str] 
     if len(cut) < 2:
         return None
     pos = np.unravel_index(np.arange(len(ids)), sizes(grid))[g]
+    total = int(np.prod(cut))
+    # every position's new digits at once (one numpy call per unit was most of the planning of a wide model)
+    digits = zip(*(d.tolist() for d in np.unravel_index(np.minimum(pos, total - 1), cut)))
     out = {}
-    for uid, p in zip(ids, pos):
+    for uid, p, d in zip(ids, pos.tolist(), digits):
         m = _TAIL.match(uid)
-        if m is None or int(m.group(3)) != int(p):
+        if m is None or int(m.group(3)) != p:
             return None
-        out[uid] = m.group(1) + m.group(2) + ".".join(str(int(x)) for x in np.unravel_index(int(p), cut))
+        if p >= total:
+            np.unravel_index(p, cut)   # raises, as for any position the cut does not hold
+        out[uid] = m.group(1) + m.group(2) + ".".join(map(str, d))
     return out
 
 

@@ -35,9 +35,9 @@ class UnitTable:
 
     def find(self, uid: str) -> str:
         parent = self.parent
-        if uid not in parent:
+        root = parent.get(uid)
+        if root is None or root == uid:   # unknown, or a representative: most calls
             return uid
-        root = uid
         while parent[root] != root:
             root = parent[root]
         while parent[uid] != root:
@@ -49,7 +49,12 @@ class UnitTable:
 
     def union(self, a: str, b: str) -> bool:
         """Join two classes; False when both are fixed (declared) ids that differ."""
-        ra, rb = self.find(self.add(a)), self.find(self.add(b))
+        parent = self.parent
+        if a not in parent:
+            self.add(a)
+        if b not in parent:
+            self.add(b)
+        ra, rb = self.find(a), self.find(b)
         if ra == rb:
             return True
         fa, fb = ra in self.fixed, rb in self.fixed
@@ -83,7 +88,8 @@ class UnitTable:
         return True
 
     def resolve(self, ids: list[str]) -> list[str]:
-        return [self.find(u) for u in ids]
+        find = self.find
+        return [find(u) for u in ids]
 
 
 def _short(ids: list[str], n: int = 6) -> str:
