@@ -46,19 +46,20 @@ class Source:
 
     def copied(self) -> np.ndarray:
         """Boolean mask of the new tensor: True where a value comes from the old tensor."""
+        if self.maps is None:   # no source (a new layer): new_core is not set
+            return np.zeros(self.new_shape, dtype=bool)
         mask = np.zeros(self.new_core, dtype=bool)
-        if self.maps is not None:
-            sel = [np.flatnonzero(m >= 0) for m in self.maps]
-            if all(len(s) for s in sel):
-                mask[np.ix_(*sel)] = True
+        sel = [np.flatnonzero(m >= 0) for m in self.maps]
+        if all(len(s) for s in sel):
+            mask[np.ix_(*sel)] = True
         return mask.reshape(self.new_shape)
 
     def zeroed(self) -> np.ndarray:
         """Positions `preserve` zeroes: a weight's columns (kernel taps) of new inputs, so that the
         new inputs and new units start with no influence."""
+        if self.maps is None or self.slot not in WEIGHT_SLOTS:   # a new layer's init is its own
+            return np.zeros(self.new_shape, dtype=bool)
         mask = np.zeros(self.new_core, dtype=bool)
-        if self.maps is None or self.slot not in WEIGHT_SLOTS:
-            return mask.reshape(self.new_shape)
         for axis, role in enumerate(self.roles):
             if role in ("in", "self") or role.startswith("k"):
                 idx = [slice(None)] * len(self.roles)

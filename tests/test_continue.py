@@ -68,6 +68,28 @@ def test_small_random_moves_the_function_within_the_tolerance():
     assert res.report()["perturbation"]["mode"] == "small"
 
 
+def test_small_random_with_an_inserted_layer():
+    """A new layer has no source tensor: its init is its own (identity under preserve), nothing of it
+    is zeroed; perturb small used to fail reshaping its empty mask (cartpole_layer's cand_small)."""
+    old, new = onnx.load(ROOT / "models" / "cartpole_layers1.onnx"), onnx.load(ROOT / "models" / "cartpole_layers2.onnx")
+    base = onnx_surgery.surgery(old, new)
+    res = onnx_surgery.surgery(old, new, perturb="small:0.1")
+    assert res.perturbation["mode"] == "small" and res.perturbation["max_abs_change"] <= 0.1
+    assert res.verification.preserved
+    a, b = inits(base.model), inits(res.model)
+    from onnx_surgery.remap import sources
+
+    srcs = sources(res.plan)
+    fresh = [n for n, s in srcs.items() if not s.old_tensor]
+    assert fresh, "the pair should have a new layer"
+    for n in fresh:   # the inserted layer keeps the surgery's init
+        assert np.array_equal(a[n], b[n]) and not srcs[n].zeroed().any() and not srcs[n].copied().any()
+    name = old.graph.input[0].name
+    x = np.random.default_rng(0).standard_normal((32, 4)).astype(np.float32)
+    out = old.graph.output[0].name
+    np.testing.assert_allclose(run(res.model, {name: x})[out], run(old, {name: x})[out], atol=1e-5)
+
+
 def test_shrink_and_perturb_is_a_mix_of_the_copy_and_the_new_init():
     old, new = mlp_pair()
     base = inits(onnx_surgery.surgery(old, new).model)
