@@ -1,7 +1,11 @@
 """Continuing to train after a surgery: carry the old SB3 agent's training state into the new one.
 
 ``converters.sb3.load_weights(new_algo, result, continue_from=old_algo, ...)`` loads the surgery's
-weights, then carries, each part switchable:
+weights, then carries, each part switchable. Unspecified parts follow ``RECIPE``, the study's
+choice (below: the exploration rate and the replay buffer on, the optimiser and the counters off);
+a part the recipe turns on that cannot be carried here (an on-policy agent, a buffer kind that is
+refused below) is skipped and named under ``skipped`` in the result, while a part asked for
+explicitly is refused in one line:
 
 ``optimizer``
     the optimiser state (Adam's ``exp_avg``/``exp_avg_sq`` and ``step``), remapped by the surgery's plan
@@ -52,14 +56,16 @@ import torch
 from . import ConversionError
 from . import _common as C
 
-# The recipe the study in experiments/ chose (experiments/RESULTS.md, "Continuing to train"): on the
-# tuning seeds, every candidate that carried the replay buffer (and so trained from step 0 on it) or
-# skipped the exploration restart did worse than carrying nothing, so by default nothing is carried:
-# the new agent restarts its exploration on an empty buffer, as after a plain load_weights.
-RECIPE = {"optimizer": False, "exploration": False, "counters": False, "replay_buffer": False}
-# ... and the surgery it was measured with: onnx_surgery.surgery(old, new, **RECIPE_SURGERY) (the
-# paper's keep: the new inputs' and units' own initialisation, not preserve's zeros).
-RECIPE_SURGERY = {"init": "keep", "perturb": None}
+# The recipe the study in experiments/ chose by its rule (experiments/RESULTS.md, "Continuing to
+# train"): on the tuning seeds of three CartPole DQN surgeries, shrink and perturb on top of the
+# preserving copy, with the old agent's replay buffer and its exploration rate (no restart at 1.0),
+# scored best; carrying Adam's moments or the counters did not help.  A part that does not act on
+# an algorithm (no buffer, no exploration schedule: PPO, A2C, RecurrentPPO) is skipped.
+RECIPE = {"optimizer": False, "exploration": True, "counters": False, "replay_buffer": True}
+# ... and the surgery it was measured with: onnx_surgery.surgery(old, new, **RECIPE_SURGERY): every
+# weight becomes 0.8 x the preserving copy + 0.2 x the new model's own initialisation (Ash and Adams
+# 2020), which moves the function by design.
+RECIPE_SURGERY = {"init": "preserve", "perturb": "shrink:0.8:0.2"}
 PARTS = tuple(RECIPE)
 
 
@@ -79,9 +85,19 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
         raise ConversionError(f"continue_from: the old agent is a {type(old_algo).__name__}, "
                               f"the new one a {type(algo).__name__}")
     want = dict(RECIPE, **{k: bool(v) for k, v in parts.items()})
-    # every check that can refuse runs before anything is loaded: a refusal leaves algo as it was
+    # every check that can refuse runs before anything is loaded: a refusal leaves algo as it was.
+    # A part asked for explicitly is refused when it cannot be carried; a part the recipe asks for by
+    # default is skipped instead, and the result says why.
+    skipped: dict[str, str] = {}
     carry_buffer = want["replay_buffer"] and getattr(old_algo, "replay_buffer", None) is not None
-    buffer = _prepare_buffer(algo, old_algo, plan) if carry_buffer else None
+    buffer = None
+    if carry_buffer:
+        try:
+            buffer = _prepare_buffer(algo, old_algo, plan)
+        except ConversionError as e:
+            if "replay_buffer" in parts:
+                raise
+            skipped["replay_buffer"] = str(e)
     log_std = _prepare_log_std(algo, old_algo, plan)
     if want["optimizer"]:
         _check_optimizers(algo, old_algo)
@@ -94,6 +110,10 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
         done["optimizer"] = _carry_optimizer(algo, old_algo, plan, model)
     if want["exploration"] and hasattr(algo, "exploration_schedule"):
         done["exploration"] = _carry_exploration(algo, old_algo)
+    elif want["exploration"]:
+        skipped["exploration"] = f"{type(algo).__name__} has no exploration schedule"
+    if want["replay_buffer"] and getattr(old_algo, "replay_buffer", None) is None:
+        skipped["replay_buffer"] = f"the old {type(old_algo).__name__} has no replay buffer"
     if want["counters"]:
         for name in ("num_timesteps", "_n_updates", "_n_calls", "_episode_num"):
             if hasattr(old_algo, name):
@@ -101,6 +121,8 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
         done["counters"] = {"num_timesteps": algo.num_timesteps, "_n_updates": getattr(algo, "_n_updates", 0)}
     if buffer is not None:
         done["replay_buffer"] = _carry_buffer(algo, old_algo, buffer)
+    if skipped:
+        done["skipped"] = skipped
     return done
 
 

@@ -337,9 +337,11 @@ def run_rl(exp: RLExp, variant: str, seed: int, scale: float, tag: str) -> dict:
         return dict(res, **extra)
     cont = continue_config(variant)
     if cont is not None:
-        if exp.algo != "dqn":
-            raise ValueError(f"{variant}: the continue variants are for DQN experiments")
-        old = surgery_step.load_old_dqn(mdir, rl.make_env(exp.env_id, exp.old))
+        if exp.algo == "dqn":   # with its replay buffer
+            old = surgery_step.load_old_dqn(mdir, rl.make_env(exp.env_id, exp.old))
+        else:   # on-policy: no buffer, no exploration schedule; the weights and the levers act
+            old = _build(exp, exp.old, hp, seed)
+            old.policy.load_state_dict(torch.load(mdir / "old_policy.pt"))
         # both exported now, by the same converter (an old.onnx of an earlier version may name
         # its layers otherwise)
         old_path, new_path = mdir / f"old_{variant}.onnx", mdir / f"new_{variant}.onnx"

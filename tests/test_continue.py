@@ -306,7 +306,13 @@ def test_continue_path_end_to_end_smoke(tmp_path):
     full = by["cand_keep_opt"]["carried"]
     assert full["replay_buffer"]["transitions"] > 0 and full["exploration"]["start"] < 1.0
     assert full["optimizer"]["carried"] and not full["optimizer"]["fresh"]
+    from converters.sb3_continue import RECIPE_SURGERY
+
+    assert by["recipe"]["surgery"]["init"] == RECIPE_SURGERY["init"]
+    want_mode = RECIPE_SURGERY["perturb"].split(":")[0] if RECIPE_SURGERY["perturb"] else None
+    assert (by["recipe"]["surgery"]["perturb"] or {}).get("mode") == want_mode
+    assert by["cand_keep_opt"]["surgery"]["init"] == "keep"
     for v in ("recipe", "cand_keep_opt"):
-        assert by[v]["surgery"]["init"] == "keep" and len(by[v]["eval_returns"]) == len(by["scratch"]["eval_returns"])
+        assert len(by[v]["eval_returns"]) == len(by["scratch"]["eval_returns"])
     assert "Recipe against scratch, 1 confirmation seeds" in report
     assert (tmp_path / "cartpole_obs@scale0.05_recipe.png").exists()

@@ -300,3 +300,22 @@ def test_buffers_that_cannot_be_carried_are_refused():
                                               r"not supported$"):
         cs.load_weights(new, surgery(old, new, {}, {}), continue_from=old, replay_buffer=True)
     assert new.replay_buffer.pos == 0
+    # by default (the recipe turns the buffer on) the same buffer is skipped, not refused: the weights
+    # and the exploration rate still come over, and the result says what was left out and why
+    done = cs.load_weights(new, surgery(old, new, {}, {}), continue_from=old)
+    assert done["skipped"] == {"replay_buffer": "continue_from: replay buffers with optimize_memory_usage "
+                                                "are not supported"}
+    assert new.replay_buffer.pos == 0 and new.exploration_rate == pytest.approx(old.exploration_rate)
+    assert "exploration" in done and "replay_buffer" not in done
+
+
+def test_recipe_parts_that_do_not_act_are_skipped_on_policy():
+    """PPO has no replay buffer and no exploration schedule: the recipe's parts are named as skipped."""
+    old = ppo(3, 0, policy_kwargs=dict(net_arch=[8]))
+    new = ppo(3, 1, policy_kwargs=dict(net_arch=[8]))
+    done = cs.load_weights(new, surgery(old, new, dict(action_units=OLD_ACTS), dict(action_units=OLD_ACTS)),
+                           continue_from=old)
+    assert done["skipped"] == {"exploration": "PPO has no exploration schedule",
+                               "replay_buffer": "the old PPO has no replay buffer"}
+    for a, b in zip(old.policy.parameters(), new.policy.parameters()):
+        assert torch.equal(a, b)   # same shapes, same ids: the surgery copies everything
