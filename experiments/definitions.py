@@ -507,6 +507,8 @@ def run_one(name: str, variant: str, seed: int, scale: float = 1.0, tag: str = "
     t0, c0 = time.time(), time.process_time()
     meta = dict(experiment=name, variant=variant, seed=seed, budget_scale=scale,
                 hparams=exp.hparams())
+    if continue_config(variant) is not None:   # the recipe can change: its runs say which it was
+        meta["variant_config"] = continue_config(variant)
     try:
         fn = run_supervised if exp.family == "supervised" else run_rl
         out = fn(exp, variant, seed, scale, tag)
@@ -523,5 +525,11 @@ def same_settings(name: str, r: dict) -> bool:
     mixing budgets in one table."""
     import json
 
-    want = json.loads(json.dumps(EXPERIMENTS[name].hparams()))
-    return "hparams" not in r or r["hparams"] == want
+    want = json.loads(json.dumps(EXPERIMENTS[name].hparams(), default=str))
+    if "hparams" in r and r["hparams"] != want:
+        return False
+    cfg = continue_config(r.get("variant", ""))
+    # runs from before the field was stored: the cand_* never changed; a recipe run must say which
+    if cfg is not None and ("variant_config" in r or r.get("variant") == "recipe"):
+        return r.get("variant_config") == json.loads(json.dumps(cfg, default=str))
+    return True
