@@ -106,17 +106,23 @@ def choose(all_runs: dict) -> tuple[str | None, list[str]]:
     over its tuning seeds; the overall score is the mean over the experiments that tuned."""
     from .definitions import EXPERIMENTS, VARIANT_LABEL
 
-    per_exp = {}
+    per_exp, notes = {}, []
     for name, runs in all_runs.items():
         if candidates(runs):
-            tvars = candidates(runs) + [v for v in PLAIN + ("scratch",) if v in runs]
+            tvars, missing = _tuning_variants(runs)
+            if missing:
+                notes.append(f"{name}: {', '.join(f'`{v}`' for v in missing)} had no finished tuning seed")
             seeds = set(TUNING_SEEDS)
             for v in tvars:
                 seeds &= {r["seed"] for r in _ok(runs[v])}
             sc = tuning_scores(EXPERIMENTS[name], {v: [r for r in runs[v] if r["seed"] in seeds] for v in tvars})
             if sc:   # candidates that ran on confirmation seeds only do not tune
                 per_exp[name] = sc
-    variants = sorted(set.intersection(*[set(sc) for sc in per_exp.values()])) if per_exp else []
+    everywhere = set.intersection(*[set(sc) for sc in per_exp.values()]) if per_exp else set()
+    variants = sorted(everywhere)
+    partial = sorted(set().union(*[set(sc) for sc in per_exp.values()]) - everywhere) if per_exp else []
+    if partial:
+        notes.append(f"not scored (missing on some experiment): {', '.join(f'`{v}`' for v in partial)}")
     if not variants:
         return None, []
     names = list(per_exp)
@@ -129,7 +135,26 @@ def choose(all_runs: dict) -> tuple[str | None, list[str]]:
         mark = "**" if v == winner else ""
         lines.append(f"| {mark}{VARIANT_LABEL.get(v, v)} (`{v}`){mark} | " + " | ".join(cells)
                      + f" | {mark}{overall[v]:+.1f}{mark} |")
-    return winner, lines + [""]
+    lines += [""] + ([f"Left out of the rule: {'; '.join(notes)}.", ""] if notes else [])
+    return winner, lines
+
+
+def _tuning_variants(runs) -> tuple[list[str], list[str]]:
+    """(the variants a tuning table compares, those of them with no finished tuning seed)."""
+    tvars = candidates(runs) + [v for v in PLAIN + ("scratch",) if v in runs]
+    has = {v: any(r["seed"] in TUNING_SEEDS for r in _ok(runs[v])) for v in tvars}
+    return [v for v in tvars if has[v]], [v for v in tvars if not has[v]]
+
+
+def _identical(runs, variants, seeds) -> list[list[str]]:
+    """Groups of variants whose curves are equal on every one of ``seeds``."""
+    def key(v):
+        by = {r["seed"]: r for r in _ok(runs[v])}
+        return tuple((repr(by[s]["eval_returns"]), repr(by[s]["train_returns"])) for s in seeds)
+    groups: dict = {}
+    for v in variants:
+        groups.setdefault(key(v), []).append(v)
+    return [g for g in groups.values() if len(g) > 1]
 
 
 def config_of(variant: str) -> dict | None:
@@ -174,7 +199,7 @@ def study_section(exp, runs: dict, root, tag: str):
     body = [f"### {exp.name}: continuing to train", ""]
     # tuning
     cands = candidates(runs)
-    tvars = cands + [v for v in ("transfer", "keep", "scratch") if v in runs]
+    tvars, missing = _tuning_variants(runs)
     tm = {v: _by_seed(runs, v, TUNING_SEEDS, exp.threshold) for v in tvars}
     tseeds = sorted(set.intersection(*[set(m) for m in tm.values()])) if tm else []
     scores = tuning_scores(exp, {v: [r for r in runs[v] if r["seed"] in tseeds] for v in tvars})
@@ -188,6 +213,12 @@ def study_section(exp, runs: dict, root, tag: str):
             body.append(f"| {VARIANT_LABEL.get(v, v)} (`{v}`) | " + " | ".join(_ci(x) for x in vals)
                         + f" | {score} |")
         body.append("")
+        if missing:
+            body += [f"No finished tuning seed, so not in the table: {', '.join(f'`{v}`' for v in missing)}.", ""]
+        same = _identical(runs, tvars, tseeds)
+        if same:
+            body += ["Ran identically on every tuning seed (the same surgery result and training): "
+                     + "; ".join(" = ".join(f"`{v}`" for v in g) for g in same) + ".", ""]
     # confirmation: on a tuning experiment the seeds the choice never saw; on an experiment that did
     # not tune (held out), every seed, since the choice never saw the experiment at all
     held_out = not cands
