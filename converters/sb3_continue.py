@@ -3,9 +3,10 @@
 ``converters.sb3.load_weights(new_algo, result, continue_from=old_algo, ...)`` loads the surgery's
 weights, then carries, each part switchable. Unspecified parts follow ``RECIPE``, the study's
 choice (below: the exploration rate and the replay buffer on, the optimiser and the counters off);
-a part the recipe turns on that cannot be carried here (an on-policy agent, a buffer kind that is
-refused below) is skipped and named under ``skipped`` in the result, while a part asked for
-explicitly is refused in one line:
+a part that does not act on the algorithm (an on-policy agent has no buffer and no exploration
+schedule) is always skipped and named under ``skipped`` in the result; a part that acts but cannot
+be carried (a buffer kind refused below, an old agent that never stepped) is skipped when it comes
+from the recipe and refused in one line when asked for explicitly:
 
 ``optimizer``
     the optimiser state (Adam's ``exp_avg``/``exp_avg_sq`` and ``step``), remapped by the surgery's plan
@@ -28,7 +29,7 @@ explicitly is refused in one line:
     - Discrete actions (``q``, ``quantiles``, ``action_logits``): renumbered, a transition whose
       action the new agent lacks is dropped;
     - Box actions (SAC ``action_mean``, TD3/DDPG ``action``): column by column; a new action
-      dimension is 0 in the old transitions (SB3 stores a squashed policy's actions scaled to
+      dimension is 0 in the old transitions (SB3 stores a Box agent's actions scaled to
       [-1, 1]: 0 is the middle of the range; the old agent had no such actuator), a removed one's
       column is dropped and the transition stays.
 
@@ -98,6 +99,13 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
             if "replay_buffer" in parts:
                 raise
             skipped["replay_buffer"] = str(e)
+    # the old rate is what its schedule reached; an old agent that never stepped reached none (SB3
+    # starts exploration_rate at 0.0, which would mean never exploring)
+    if want["exploration"] and hasattr(algo, "exploration_schedule") and getattr(old_algo, "num_timesteps", 0) == 0:
+        why = "the old agent never stepped: it has no exploration rate to continue from"
+        if "exploration" in parts:
+            raise ConversionError(f"continue_from: exploration: {why}")
+        skipped["exploration"] = why
     log_std = _prepare_log_std(algo, old_algo, plan)
     if want["optimizer"]:
         _check_optimizers(algo, old_algo)
@@ -108,10 +116,11 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
         done["log_std"] = _carry_log_std(algo, old_algo, log_std, moments=want["optimizer"])
     if want["optimizer"]:
         done["optimizer"] = _carry_optimizer(algo, old_algo, plan, model)
-    if want["exploration"] and hasattr(algo, "exploration_schedule"):
-        done["exploration"] = _carry_exploration(algo, old_algo)
-    elif want["exploration"]:
-        skipped["exploration"] = f"{type(algo).__name__} has no exploration schedule"
+    if want["exploration"] and "exploration" not in skipped:
+        if hasattr(algo, "exploration_schedule"):
+            done["exploration"] = _carry_exploration(algo, old_algo)
+        else:
+            skipped["exploration"] = f"{type(algo).__name__} has no exploration schedule"
     if want["replay_buffer"] and getattr(old_algo, "replay_buffer", None) is None:
         skipped["replay_buffer"] = f"the old {type(old_algo).__name__} has no replay buffer"
     if want["counters"]:
@@ -142,8 +151,9 @@ def _prepare_log_std(algo, old_algo, plan) -> dict | None:
     if old_p.dim() == 2 and old_p.shape[0] != new_p.shape[0]:
         return {"left": f"the gSDE features changed ({old_p.shape[0]} -> {new_p.shape[0]}): the new agent's "
                         "init kept", "new": n_new}
-    if old_p.dim() == 2 and 1 in (old_p.shape[1], new_p.shape[1]):   # full_std=False: one column
-        if old_p.shape[1] != new_p.shape[1]:
+    full = (getattr(old_algo.policy, "full_std", True), getattr(algo.policy, "full_std", True))
+    if old_p.dim() == 2 and not all(full):   # full_std=False: one column, whatever the actions
+        if full[0] != full[1]:
             return {"left": "gSDE full_std differs: the new agent's init kept", "new": n_new}
         return {"index": np.zeros(1, dtype=np.int64)}
     a_old, a_new = _port_units(plan, "output", "action_mean")
@@ -372,8 +382,10 @@ def _action_index(plan, old_b, new_b) -> tuple[str, np.ndarray]:
         return "discrete", to_new
     if isinstance(new_s, gym.spaces.Box) and isinstance(old_s, gym.spaces.Box):
         return "box", _index(a_old, a_new, old_b.action_dim, new_b.action_dim, "action space")
-    raise ConversionError(f"continue_from: the action space changed from {type(old_s).__name__} to "
-                          f"{type(new_s).__name__}; the replay buffer cannot be carried")
+    what = (f"is {type(new_s).__name__}" if type(old_s) is type(new_s)
+            else f"changed from {type(old_s).__name__} to {type(new_s).__name__}")
+    raise ConversionError(f"continue_from: the action space {what}; the replay buffer can be carried "
+                          "for Discrete and Box actions only")
 
 
 def _prepare_buffer(algo, old_algo, plan) -> dict:
@@ -412,7 +424,7 @@ def _carry_buffer(algo, old_algo, prep: dict) -> dict:
         act = mapped.reshape(act.shape).astype(new_b.actions.dtype)
     else:
         # column j of the new action is old column index[j]; a new actuator gets 0: the actions are
-        # stored as the policy gives them, scaled to [-1, 1] for squashed policies, where 0 is the middle
+        # stored scaled to [-1, 1] (SB3 scales every Box agent's actions), where 0 is the middle
         keep = np.ones(len(act), dtype=bool)
         act = _take_units(act, index, 0, (new_b.action_dim,), new_b.actions.dtype)
         info["action_columns"] = {"carried": int((index >= 0).sum()), "new": int((index < 0).sum()),
@@ -450,7 +462,9 @@ def _carry_buffer(algo, old_algo, prep: dict) -> dict:
     units = {_obs_port(key): ({"carried": 0, "new": int(new_shapes[key][0])} if m is None else
                               {"carried": int((m[1] >= 0).sum()), "new": int((m[1] < 0).sum())})
              for key, m in maps.items()}
+    # unfit: the oldest that did not fit (a smaller new buffer; with k envs it takes whole rows of k)
     return {"transitions": carried, "dropped_actions": int((~keep).sum()), "old": int(n * old_b.n_envs),
+            "unfit": int(keep.sum()) - carried,
             "learning_starts": int(getattr(algo, "learning_starts", 0)), "observations": units,
             "dropped_keys": prep["dropped_keys"], **info}
 

@@ -74,8 +74,9 @@ def test_small_random_with_an_inserted_layer():
     old, new = onnx.load(ROOT / "models" / "cartpole_layers1.onnx"), onnx.load(ROOT / "models" / "cartpole_layers2.onnx")
     base = onnx_surgery.surgery(old, new)
     res = onnx_surgery.surgery(old, new, perturb="small:0.1")
-    assert res.perturbation["mode"] == "small" and res.perturbation["max_abs_change"] <= 0.1
-    assert res.verification.preserved
+    # no new inputs or units: preserve zeroed nothing, so there is nothing to perturb, and it says so
+    assert res.perturbation["mode"] == "small" and res.perturbation["positions"] == 0
+    assert "nothing to perturb" in res.perturbation["note"] and res.verification.preserved
     a, b = inits(base.model), inits(res.model)
     from onnx_surgery.remap import sources
 

@@ -319,3 +319,19 @@ def test_recipe_parts_that_do_not_act_are_skipped_on_policy():
                                "replay_buffer": "the old PPO has no replay buffer"}
     for a, b in zip(old.policy.parameters(), new.policy.parameters()):
         assert torch.equal(a, b)   # same shapes, same ids: the surgery copies everything
+
+
+def test_exploration_of_an_old_agent_that_never_stepped():
+    """SB3 starts exploration_rate at 0.0: continuing from it would never explore. The recipe's
+    default skips it (and says why); asked for explicitly, it is refused before anything is loaded."""
+    hp = dict(OFF, learning_starts=10_000, policy_kwargs=dict(net_arch=[8]))
+    old = DQN("MlpPolicy", Toy(vec(2), spaces.Discrete(2)), seed=0, **hp)
+    new = DQN("MlpPolicy", Toy(vec(3), spaces.Discrete(2)), seed=1, **hp)
+    res = surgery(old, new, {}, {})
+    before = [p.detach().clone() for p in new.policy.parameters()]
+    with pytest.raises(ConversionError, match=r"^continue_from: exploration: the old agent never stepped"):
+        cs.load_weights(new, res, continue_from=old, exploration=True)
+    assert all(torch.equal(a, b) for a, b in zip(before, new.policy.parameters()))
+    done = cs.load_weights(new, res, continue_from=old)
+    assert "exploration" not in done and "never stepped" in done["skipped"]["exploration"]
+    assert new.exploration_schedule(1.0) == pytest.approx(new.exploration_initial_eps) and new.exploration_initial_eps > 0
