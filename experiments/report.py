@@ -443,8 +443,7 @@ def write_report(scale: float = 1.0, argv_for_report=None) -> Path:
             study_index.append(st[0])
             study_body += st[1]
         elif exp.family == "rl":
-            study_missing.append(name if exp.algo == "dqn" else f"{name} (RecurrentPPO: no continue variants "
-                                 "defined; its optimiser and the init levers apply, nothing was measured)")
+            study_missing.append(name)
         for rs in runs.values():
             total_seconds += sum(r.get("seconds", 0.0) for r in rs)
             n_runs += len(rs)
