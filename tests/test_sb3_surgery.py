@@ -30,6 +30,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack, VecNorm
 import onnx_surgery  # noqa: E402
 from converters import ConversionError  # noqa: E402
 from converters import sb3 as cs  # noqa: E402
+from toy_env import Toy  # noqa: E402
 
 warnings.filterwarnings("ignore")
 TOL = dict(rtol=1e-5, atol=1e-5)
@@ -39,28 +40,6 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # --------------------------------------------------------------------------- environments
-
-class Toy(gym.Env):
-    """Any observation and action space; random observations, 8 steps an episode."""
-
-    def __init__(self, observation_space, action_space):
-        self.observation_space, self.action_space = observation_space, action_space
-        self.t = 0
-
-    def reset(self, seed=None, options=None):
-        super().reset(seed=seed)
-        self.observation_space.seed(seed)
-        self.t = 0
-        return self.observation_space.sample(), {}
-
-    def step(self, action):
-        self.t += 1
-        reward = -float(np.sum(np.square(action))) if isinstance(self.action_space, spaces.Box) else float(action)
-        return self.observation_space.sample(), reward, self.t >= 8, False, {}
-
-    def action_masks(self):  # MaskablePPO
-        return np.ones(self.action_space.n, dtype=bool)
-
 
 def vec(n):
     return spaces.Box(-1.0, 1.0, (n,), np.float32)
