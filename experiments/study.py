@@ -16,8 +16,8 @@ COMPARED = ("recipe", "scratch", "keep")
 # How the recipe is chosen on the tuning seeds: the candidate with the largest mean, over the tuning
 # experiments that ran, of its difference to scratch in greedy area plus training-episode area.
 RULE = ("the candidate (the cand_* and the plain transfer and keep, which carry nothing) with the "
-        "largest mean, over the tuning experiments and seeds that ran, of (greedy area - scratch's) + "
-        "(training-episode area - scratch's)")
+        "largest mean, over the tuning experiments, of its mean over that experiment's tuning seeds of "
+        "(greedy area - scratch's) + (training-episode area - scratch's)")
 
 
 def study_intro() -> list[str]:
