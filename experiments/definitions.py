@@ -470,16 +470,18 @@ def _experiments() -> dict[str, Any]:
             hp=DQN_LUNAR, threshold=0.0, n_eval=5, n_evals=20, new_units="mean", default_seeds=5,
             paper="Old Q network with two actions (left and right engines) -> four actions; "
                   "'the transplant technique proved superior to training from scratch'.",
-            notes="Our budget is 30000 steps per model with a 64+64 Q network and RL-Zoo-like "
-                  "DQN settings (the paper's network and budget are not in its public summary); "
-                  "three evaluation episodes per point. As for Acrobot the new actions start as "
-                  "the mean of the old ones (new_units=mean). In our runs the paper's claim does "
-                  "not hold: the old agent, which cannot fire the main engine, learns only to "
-                  "limit its crash (about -120), and the first TD updates on data that include the "
-                  "main engine wreck the transferred greedy policy (around -500 at 3000 steps) "
-                  "before it recovers, more slowly than scratch; with only 2 seeds and 30000 "
-                  "steps (the paper gives neither its budget nor its seeds here) this is a weak "
-                  "negative, not a refutation.",
+            notes="Our budget is 200,000 steps per model (5 seeds) with a 64+64 Q network and RL-Zoo-like "
+                  "DQN settings (the paper's network and budget are not in its public summary); five "
+                  "evaluation episodes at 20 points. As for Acrobot the new actions start as the mean of "
+                  "the old ones (new_units=mean); with no new inputs or hidden units, transfer and keep are "
+                  "the same surgery here, so only keep ran. At this "
+                  "budget scratch learns to land in 3 of 5 seeds (greedy return about 200-250 at the "
+                  "end). The old agent, which cannot fire the main engine, learns only to limit its crash "
+                  "(about -115 to -150). In our runs the paper's claim does not hold: keep starts at the "
+                  "old agent's score, then the first TD updates on data that include the main engine "
+                  "wreck its greedy policy (-600 to -2600 at 10,000 steps in 4 of 5 seeds) and it trails scratch "
+                  "throughout; the recipe (shrink and perturb, the old buffer, no exploration restart) "
+                  "does better than keep but still trails scratch (see the study section).",
         ),
         RLExp(
             "cartpole_lstm", "CartPole, RecurrentPPO: velocities added and LSTM widened (16 -> 32)",

@@ -237,7 +237,7 @@ def _rl_table(exp, runs: dict) -> tuple[list[str], dict]:
         rs = _ok(runs.get(v, []))
         failed = len(runs.get(v, [])) - len(rs)
         if not rs:
-            lines.append(f"| {VARIANT_LABEL[v]} | 0 | failed: {_first_error(runs.get(v, []))} | | | | | |")
+            lines.append(f"| {VARIANT_LABEL[v]} | 0 | {_why_missing(runs.get(v, []))} | | | | | |")
             continue
         ms = [rl_metrics(r, exp.threshold) for r in rs]
         rkey = "steps_to_threshold" if exp.primary == "greedy" else "steps_to_threshold_train"
@@ -268,7 +268,7 @@ def _sup_table(exp, runs: dict) -> tuple[list[str], dict]:
     for v in exp.variants:
         rs = _ok(runs.get(v, []))
         if not rs:
-            lines.append(f"| {VARIANT_LABEL[v]} | 0 | failed: {_first_error(runs.get(v, []))} | | | | |")
+            lines.append(f"| {VARIANT_LABEL[v]} | 0 | {_why_missing(runs.get(v, []))} | | | | |")
             continue
         ms = [sup_metrics(r) for r in rs]
         summary[v] = {k: mean_ci([m.get(k, float('nan')) for m in ms]) for k in ms[0]}
@@ -296,12 +296,17 @@ def _first_error(runs):
     return "not run"
 
 
+def _why_missing(runs) -> str:
+    err = _first_error(runs)
+    return "not run at these settings" if err == "not run" else f"failed: {err}"
+
+
 def _compare(exp, summary: dict, runs: dict | None = None) -> str:
     """One generated sentence: transfer against scratch, with the CIs."""
     if "transfer" not in summary or "scratch" not in summary:
         missing = [v for v in ("transfer", "scratch") if v not in summary]
-        why = "; ".join(f"{v}: {_first_error((runs or {}).get(v, []))}" for v in missing)
-        return f"No comparison: {', '.join(missing)} did not complete ({why})."
+        why = "; ".join(f"{v}: {_why_missing((runs or {}).get(v, []))}" for v in missing)
+        return f"No comparison: {', '.join(missing)} has no finished run here ({why})."
     if exp.family == "rl" and exp.primary == "train":
         key, what, better = "train_mean_all", "mean training-episode return", 1
     elif exp.family == "rl":
