@@ -489,12 +489,11 @@ def _experiments() -> dict[str, Any]:
             hp=RPPO_CARTPOLE, threshold=195.0, algo="rppo", n_evals=10, default_seeds=5,
             paper="Not in the paper (an OpenAI-Five-style surgery: new inputs and a wider LSTM).",
             notes="RecurrentPPO (sb3-contrib MlpLstmPolicy, separate actor and critic LSTMs); the "
-                  "old agent sees cart position and pole angle only and must infer velocities. "
-                  "In 20000 steps it learns little (greedy return about 15), so there is little "
-                  "to carry over: what this run shows is that the surgery of both LSTMs, their "
-                  "state inputs and the layers after them preserves the old function (first "
-                  "evaluation equal to the old model's) and then trains like the others; the "
-                  "budget is ours, chosen for time.",
+                  "old agent sees cart position and pole angle only and must infer velocities. At "
+                  "100,000 steps (5 seeds; the budget is ours) it learns: about 190 greedy over the last "
+                  "20% of steps. The surgery (both LSTMs, their state inputs and the layers after them) "
+                  "preserves the old function; with the velocities added, keep and the recipe start "
+                  "from the old agent's skill and stay well ahead of scratch (see the study section).",
         ),
     ]
     return {e.name: e for e in exps}
