@@ -74,6 +74,10 @@ def rl_metrics(r: dict, threshold: float) -> dict:
         "mean_last20": float(ev[last].mean()),
         "final": float(ev[-1]),
         "train_mean_all": float(tr_r.mean()) if len(tr_r) else float("nan"),
+        # the same weighted by episode length: the mean over steps, which the many short episodes of
+        # an agent exploring at epsilon 1.0 do not pull down as much as they pull down the mean over episodes
+        "train_step_weighted": float(np.sum(tr_r * np.diff(tr_s, prepend=0.0)) / tr_s[-1]) if len(tr_r)
+        else float("nan"),
         "train_mean_last20": float(tr_r[tr_s >= 0.8 * total].mean()) if np.any(tr_s >= 0.8 * total)
         else float("nan"),
         "steps_to_threshold": None if reach is None else float(reach),

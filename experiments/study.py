@@ -11,7 +11,8 @@ from .common import fmt_ci, mean_ci
 TUNING_SEEDS = list(range(10))
 CONFIRM_SEEDS = list(range(10, 30))
 METRICS = [("mean_all", "greedy, area under the curve"), ("mean_last20", "greedy, last 20%"),
-           ("train_mean_all", "training episodes, area"), ("train_mean_last20", "training episodes, last 20%")]
+           ("train_mean_all", "training episodes, area"), ("train_mean_last20", "training episodes, last 20%"),
+           ("train_step_weighted", "training episodes, area weighted by length")]
 COMPARED = ("recipe", "scratch", "keep")
 # How the recipe is chosen on the tuning seeds: the candidate with the largest mean, over the tuning
 # experiments that ran, of its difference to scratch in greedy area plus training-episode area.
