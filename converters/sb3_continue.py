@@ -90,9 +90,13 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
     # A part asked for explicitly is refused when it cannot be carried; a part the recipe asks for by
     # default is skipped instead, and the result says why.
     skipped: dict[str, str] = {}
-    carry_buffer = want["replay_buffer"] and getattr(old_algo, "replay_buffer", None) is not None
+    # parts that do not act on this algorithm (an on-policy agent): always skipped, and named
+    if want["exploration"] and not hasattr(algo, "exploration_schedule"):
+        skipped["exploration"] = f"{type(algo).__name__} has no exploration schedule"
+    if want["replay_buffer"] and getattr(old_algo, "replay_buffer", None) is None:
+        skipped["replay_buffer"] = f"the old {type(old_algo).__name__} has no replay buffer"
     buffer = None
-    if carry_buffer:
+    if want["replay_buffer"] and "replay_buffer" not in skipped:
         try:
             buffer = _prepare_buffer(algo, old_algo, plan)
         except ConversionError as e:
@@ -101,7 +105,7 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
             skipped["replay_buffer"] = str(e)
     # the old rate is what its schedule reached; an old agent that never stepped reached none (SB3
     # starts exploration_rate at 0.0, which would mean never exploring)
-    if want["exploration"] and hasattr(algo, "exploration_schedule") and getattr(old_algo, "num_timesteps", 0) == 0:
+    if want["exploration"] and "exploration" not in skipped and getattr(old_algo, "num_timesteps", 0) == 0:
         why = "the old agent never stepped: it has no exploration rate to continue from"
         if "exploration" in parts:
             raise ConversionError(f"continue_from: exploration: {why}")
@@ -117,12 +121,7 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
     if want["optimizer"]:
         done["optimizer"] = _carry_optimizer(algo, old_algo, plan, model)
     if want["exploration"] and "exploration" not in skipped:
-        if hasattr(algo, "exploration_schedule"):
-            done["exploration"] = _carry_exploration(algo, old_algo)
-        else:
-            skipped["exploration"] = f"{type(algo).__name__} has no exploration schedule"
-    if want["replay_buffer"] and getattr(old_algo, "replay_buffer", None) is None:
-        skipped["replay_buffer"] = f"the old {type(old_algo).__name__} has no replay buffer"
+        done["exploration"] = _carry_exploration(algo, old_algo)
     if want["counters"]:
         for name in ("num_timesteps", "_n_updates", "_n_calls", "_episode_num"):
             if hasattr(old_algo, name):
