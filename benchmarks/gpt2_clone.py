@@ -33,11 +33,12 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper
 
+from onnx_surgery.contract import LAYER_ID
+
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 F32 = TensorProto.FLOAT
-LAYER_ID = "onnx_surgery.layer_id"
 SMALL = dict(n_embd=768, n_layer=12, n_head=12, vocab=50257, n_positions=1024)
 SMOKE = dict(n_embd=16, n_layer=2, n_head=2, vocab=64, n_positions=32)
 

@@ -13,7 +13,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper
 
-LAYER_ID = "onnx_surgery.layer_id"
+from onnx_surgery.contract import LAYER_ID
+
 F32 = TensorProto.FLOAT
 
 

@@ -1,51 +1,8 @@
 """Framework-free helpers shared by the converters (onnx and numpy only).
 
-The parameter map
------------------
-Every exported file carries ``model.metadata_props["onnx_surgery.param_map"]``,
-a JSON object::
-
-    {"format": 1, "framework": "torch", "exporter": "dynamo",
-     "params": [ENTRY, ...]}
-
-with one ENTRY per framework tensor (torch parameter or float buffer, Keras
-variable)::
-
-    {"param": "fc1.weight",          # torch state_dict key / Keras variable path
-     "kind": "parameter",            # "parameter" | "buffer" | "variable"
-     "module": "fc1",                # owning module / layer
-     "layer": "fc1",                 # onnx_surgery.layer_id of the node using it
-     "shape": [8, 4],                # framework shape at export time
-     "initializer": "onnx::MatMul_106",   # null when the exporter dropped it
-     "copies": [],                   # further initializers holding the same data
-     "transposed_copies": [],        # (optional) initializers holding its transpose (a tied
-                                     # weight read transposed, folded by the exporter)
-     "transform": "transpose"}       # how the framework tensor became the initializer
-
-Transforms:
-
-``identity``
-    initializer == tensor.
-``transpose``
-    initializer == tensor.T (a 2-D weight read by MatMul).
-``reshape``
-    initializer == tensor reshaped (C order) to the initializer's shape; read back to the
-    entry's ``shape`` (Keras MultiHeadAttention kernels [d, heads, head_dim] -> [d, heads*head_dim]).
-``permute`` (+ ``perm``, optional ``expand``)
-    initializer == tensor.transpose(perm) (Keras Conv kernels HWIO -> OIHW); with
-    ``expand`` the tensor first gets a size-1 axis there (a Keras Conv1D kernel
-    [W, I, O] that tf2onnx runs as a 2-D conv: [O, I, 1, W]).
-``depthwise`` (+ ``perm``)
-    Keras DepthwiseConv kernel [*K, I, M] -> ONNX [I*M, 1, *K].
-``rnn`` (+ ``op``, ``slot``, ``direction``, ``gates``, ``gate_perm``, ``layout``)
-    one slice of an ONNX LSTM/GRU/RNN input.  ``slot`` "W"/"R": the tensor is
-    ``W[direction]``/``R[direction]`` after reordering its gate blocks
-    (ONNX block j = framework block ``gate_perm[j]``) and, for layout
-    ``in_out`` (Keras kernels [I, G*H]), a transpose.  "Wb"/"Rb": the first /
-    second half of ``B[direction]`` (torch ``bias_ih`` / ``bias_hh``).
-    "B_sum": a single framework bias written as Wb with Rb = 0; read back as
-    Wb + Rb (Keras LSTM, Keras GRU with reset_after=False).  "B_rows": a
-    framework bias [2, G*H] whose rows are Wb and Rb (Keras GRU reset_after).
+Every exported file carries the parameter map ``onnx_surgery.param_map``: how each framework
+tensor became an initializer, so that ``load_weights`` can read it back.  Its schema, with the
+other metadata keys of the annotation contract, is in ``onnx_surgery/contract.py``.
 """
 
 from __future__ import annotations
@@ -58,14 +15,9 @@ import numpy as np
 import onnx
 from onnx import numpy_helper
 
-from . import ConversionError
+from onnx_surgery.contract import FROM_NAME, LAYER_ID, LAYER_ID_FROM, PARAM_MAP_FORMAT, PARAM_MAP_KEY, units_key
 
-LAYER_ID_KEY = "onnx_surgery.layer_id"
-# the id is the framework's layer name: evidence for pairing, not a user's id (onnx_surgery/pairing.py)
-LAYER_ID_FROM_KEY = "onnx_surgery.layer_id_from"
-UNITS_PREFIX = "onnx_surgery.units."
-PARAM_MAP_KEY = "onnx_surgery.param_map"
-PARAM_MAP_FORMAT = 1
+from . import ConversionError
 
 # ops whose constant inputs are trainable tensors (the DESIGN.md "layer" list)
 TRAINABLE_OPS = {
@@ -204,7 +156,7 @@ def write_units(model: onnx.ModelProto, units: Mapping[str, Sequence[Any]] | Non
         if len(set(ids)) != len(ids):
             dup = next(i for i in ids if ids.count(i) > 1)
             raise ConversionError(f"units for '{tensor}' repeat the id '{dup}'")
-        set_meta(model.metadata_props, UNITS_PREFIX + tensor, json.dumps(ids))
+        set_meta(model.metadata_props, units_key(tensor), json.dumps(ids))
 
 
 def _feature_width(model: onnx.ModelProto, tensor: str) -> int | None:
@@ -336,8 +288,8 @@ def annotate_layers(model: onnx.ModelProto, init_layer: Mapping[str, str]) -> in
                 break
         if layer is None:
             continue
-        set_meta(node.metadata_props, LAYER_ID_KEY, layer)
-        set_meta(node.metadata_props, LAYER_ID_FROM_KEY, "name")
+        set_meta(node.metadata_props, LAYER_ID, layer)
+        set_meta(node.metadata_props, LAYER_ID_FROM, FROM_NAME)
         count += 1
         if node.op_type == "MatMul":
             for nxt in consumers.get(node.output[0], []):
@@ -345,8 +297,8 @@ def annotate_layers(model: onnx.ModelProto, init_layer: Mapping[str, str]) -> in
                     continue
                 other = [n for n in nxt.input if n != node.output[0]]
                 if other and other[0] in init_layer and init_layer[other[0]] == layer:
-                    set_meta(nxt.metadata_props, LAYER_ID_KEY, layer)
-                    set_meta(nxt.metadata_props, LAYER_ID_FROM_KEY, "name")
+                    set_meta(nxt.metadata_props, LAYER_ID, layer)
+                    set_meta(nxt.metadata_props, LAYER_ID_FROM, FROM_NAME)
                     count += 1
     return count
 

@@ -89,6 +89,8 @@ import onnx
 import torch
 from torch import nn
 
+from onnx_surgery import contract
+
 from . import ConversionError
 from . import _common as C
 from . import torch as _ct
@@ -450,13 +452,13 @@ def _role(layer: str, roles: Mapping[str, str]) -> str:
 
 def _relabel(model: onnx.ModelProto, roles: Mapping[str, str]) -> None:
     for node in model.graph.node:
-        lid = C.get_meta(node.metadata_props, C.LAYER_ID_KEY)
+        lid = C.get_meta(node.metadata_props, contract.LAYER_ID)
         if lid is not None:
-            C.set_meta(node.metadata_props, C.LAYER_ID_KEY, _role(lid, roles))
-    doc = json.loads(C.get_meta(model.metadata_props, C.PARAM_MAP_KEY))
+            C.set_meta(node.metadata_props, contract.LAYER_ID, _role(lid, roles))
+    doc = json.loads(C.get_meta(model.metadata_props, contract.PARAM_MAP_KEY))
     for entry in doc["params"]:
         entry["layer"] = _role(entry["layer"], roles)
-    C.set_meta(model.metadata_props, C.PARAM_MAP_KEY, json.dumps(doc))
+    C.set_meta(model.metadata_props, contract.PARAM_MAP_KEY, json.dumps(doc))
 
 
 # --------------------------------------------------------------------------
@@ -534,7 +536,7 @@ def export(algo: Any, path: Any = None, *,
     _check_other_inputs(algo, spec, model)
     _relabel(model, role_names(module))
     for inp in spec.obs:  # the unit axis, so that no inference behind the preprocessing is needed
-        C.set_meta(model.metadata_props, f"onnx_surgery.axis.{inp.name}", str(inp.axis))
+        C.set_meta(model.metadata_props, contract.axis_key(inp.name), str(inp.axis))
     if path is not None:
         C.save_model(model, path)
     return model

@@ -70,8 +70,8 @@ def relabel_layers(model, layers: dict[str, str]):
     """Give the layers whose id is a key of ``layers`` the id it maps to
     (through ``onnx_surgery.annotate``, which takes node names)."""
     import onnx_surgery
+    from onnx_surgery.contract import LAYER_ID as key
 
-    key = "onnx_surgery.layer_id"
     by_node = {}
     for node in model.graph.node:
         lid = next((p.value for p in node.metadata_props if p.key == key), None)

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import onnx
 
 from . import attributes
+from . import contract
 from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex, attr
@@ -132,7 +133,7 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
             axis = _infer_input_axis(gi, layers, vi.name, rank)
         elif axis is not None and rank is not None:
             if not -rank <= axis < rank:
-                raise SurgeryError(f"{where}: {idmod.AXIS_PREFIX}{vi.name} = {axis} is outside the rank {rank} of that input")
+                raise SurgeryError(f"{where}: {contract.axis_key(vi.name)} = {axis} is outside the rank {rank} of that input")
             axis %= rank
         declared = idmod.declared_units(meta, vi.name, where)
         canonical = rename.get(vi.name, vi.name)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 
+from . import contract
 from . import ids as idmod
 from .analyse import ModelView, analyse, pair_ports
 from .apply import apply_plan
@@ -279,16 +280,16 @@ def annotate(model, *, units: dict[str, list[str]] | None = None, layers: dict[s
                                f"(it has {', '.join(sorted(gi_names))})")
         ids = [str(u) for u in ids]
         idmod.check_distinct(ids, f"--units {tensor}")
-        idmod.set_prop(out, idmod.UNITS_PREFIX + tensor, json.dumps(ids))
+        idmod.set_prop(out, contract.units_key(tensor), json.dumps(ids))
     for tensor, axis in (axes or {}).items():
-        idmod.set_prop(out, idmod.AXIS_PREFIX + tensor, str(int(axis)))
+        idmod.set_prop(out, contract.axis_key(tensor), str(int(axis)))
     for target, lid in (layers or {}).items():
         hits = [n for n in out.graph.node if n.name == target or (target in n.input[1:] and target)]
         if not hits:
             raise SurgeryError(f"--layer {target}={lid}: no node or weight named {target!r}")
         for n in hits:
-            idmod.set_prop(n, idmod.LAYER_ID, lid)
-            keep = [p for p in n.metadata_props if p.key != idmod.LAYER_ID_FROM]  # a user's id is an id, not a name
+            idmod.set_prop(n, contract.LAYER_ID, lid)
+            keep = [p for p in n.metadata_props if p.key != contract.LAYER_ID_FROM]  # a user's id is an id, not a name
             del n.metadata_props[:]
             n.metadata_props.extend(keep)
     analyse(out, _name(model, "annotated"))  # the annotations must make sense: fail now, not at surgery time

@@ -1,11 +1,7 @@
-"""The annotation contract: metadata keys, readers, writers and defaults.
+"""Reading the annotation contract: unit ids, unit axes, renames and default layer ids.
 
-- layer id:   node.metadata_props["onnx_surgery.layer_id"]
-              (with "onnx_surgery.layer_id_from" = "name" when a converter copied the framework's name)
-- unit ids:   model.metadata_props["onnx_surgery.units.<tensor>"]  (JSON list of strings)
-- unit axis:  model.metadata_props["onnx_surgery.axis.<tensor>"]   (an integer)
-- out units:  node.metadata_props["onnx_surgery.out_units"]        (JSON list of strings)
-- rename:     model.metadata_props["onnx_surgery.rename.<new name>"] = old name
+The keys and what they mean are in ``contract.py``; this module reads and checks them and
+derives the defaults where a model has none.
 """
 from __future__ import annotations
 
@@ -13,16 +9,10 @@ import ast
 import json
 import re
 
+from .contract import AXIS_PREFIX, LAYER_ID, RENAME_PREFIX, UNITS_PREFIX
 from .errors import SurgeryError
 
-LAYER_ID = "onnx_surgery.layer_id"
-# "name": the layer id is the framework's own layer name, written by a converter: evidence for
-# pairing, not a user's id (see pairing.py)
-LAYER_ID_FROM = "onnx_surgery.layer_id_from"
-OUT_UNITS = "onnx_surgery.out_units"
-UNITS_PREFIX = "onnx_surgery.units."
-AXIS_PREFIX = "onnx_surgery.axis."
-RENAME_PREFIX = "onnx_surgery.rename."
+# what torch's exporter leaves, not part of the contract: the default layer id reads it
 TORCH_SCOPES = "pkg.torch.onnx.name_scopes"
 
 

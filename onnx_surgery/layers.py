@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import onnx
 
+from . import contract
 from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex, attr
@@ -157,9 +158,9 @@ class LayerFinder:
             for t in node.output[:1]:
                 neighbours += [gi.node(j).name for j in gi.consumers.get(t, ())]
             lid = idmod.default_layer_id(node, weight.tensor if weight else None, neighbours)
-            explicit[id(layer)] = idmod.LAYER_ID in meta
-            if idmod.OUT_UNITS in meta:
-                layer.out_units_override = idmod.parse_id_list(meta[idmod.OUT_UNITS], f"{gi.where}: {gi.node_label(layer.node)} out_units")
+            explicit[id(layer)] = contract.LAYER_ID in meta
+            if contract.OUT_UNITS in meta:
+                layer.out_units_override = idmod.parse_id_list(meta[contract.OUT_UNITS], f"{gi.where}: {gi.node_label(layer.node)} out_units")
             if lid in seen:
                 other = seen[lid]
                 if explicit[id(layer)] and explicit[id(other)]:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from . import contract
 from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex
@@ -121,7 +122,7 @@ def structure(gi: GraphIndex, layers: list[Layer], canonical: dict[str, str], sh
     for i, layer in enumerate(layers):
         node = gi.node(layer.node)
         meta = idmod.props(node)
-        explicit = idmod.LAYER_ID in meta and meta.get(idmod.LAYER_ID_FROM) != "name"
+        explicit = contract.LAYER_ID in meta and meta.get(contract.LAYER_ID_FROM) != contract.FROM_NAME
         w = layer.slots.get("weight") or layer.slots.get("table") or layer.slots.get("scale")
         infos.append(_Info(layer, i, explicit, (w.tensor if w and w.tensor else node.name) or layer.id,
                            can_identity=exact_identity_possible(gi, layer)))
