@@ -56,6 +56,7 @@ import torch
 
 from . import ConversionError
 from . import _common as C
+from . import sb3_policies as P
 
 # The recipe the study in experiments/ chose by its rule (experiments/RESULTS.md, "Continuing to
 # train"): on the tuning seeds of three CartPole DQN surgeries, shrink and perturb on top of the
@@ -73,8 +74,6 @@ PARTS = tuple(RECIPE)
 def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = True, **parts: Any) -> dict:
     """Load ``result`` into ``algo`` and carry the parts of ``old_algo``'s state (see the module
     doc); unspecified parts follow RECIPE.  Returns what was carried, part by part."""
-    from . import sb3
-
     unknown = sorted(set(parts) - set(PARTS))
     if unknown:
         raise ConversionError(f"continue_from: unknown part(s) {unknown}; the parts are {list(PARTS)}")
@@ -114,7 +113,7 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
     if want["optimizer"]:
         _check_optimizers(algo, old_algo)
     model = result.model
-    loaded = sb3.load_weights(algo, model, strict=strict, reset_optimizer=True)
+    loaded = P.load_policy(algo, model, strict=strict, reset_optimizer=True)
     done: dict[str, Any] = {"loaded": list(loaded)}
     if log_std is not None:   # part of the weights (outside the graph), not a switchable part
         done["log_std"] = _carry_log_std(algo, old_algo, log_std, moments=want["optimizer"])
@@ -198,11 +197,9 @@ def _named(module: torch.nn.Module) -> dict[int, str]:
 
 
 def _carry_optimizer(algo, old_algo, plan, new_model) -> dict:
-    from . import sb3
-
-    kind = sb3._kind(algo)
-    old_mod, new_mod = sb3._spec(old_algo, kind).module, sb3._spec(algo, kind).module
-    holders = list(zip(sb3.optimizer_holders(old_algo), sb3.optimizer_holders(algo)))
+    kind = P.algo_kind(algo)
+    old_mod, new_mod = P.policy_spec(old_algo, kind).module, P.policy_spec(algo, kind).module
+    holders = list(zip(P.optimizer_holders(old_algo), P.optimizer_holders(algo)))
     if not holders:
         return {"carried": [], "fresh": []}
     out: dict = {"carried": [], "fresh": []}
@@ -214,9 +211,7 @@ def _carry_optimizer(algo, old_algo, plan, new_model) -> dict:
 
 
 def _check_optimizers(algo, old_algo) -> None:
-    from . import sb3
-
-    for old_h, new_h in zip(sb3.optimizer_holders(old_algo), sb3.optimizer_holders(algo)):
+    for old_h, new_h in zip(P.optimizer_holders(old_algo), P.optimizer_holders(algo)):
         old_opt, new_opt = old_h.optimizer, new_h.optimizer
         if type(old_opt) is not type(new_opt):
             raise ConversionError(f"continue_from: optimiser {type(old_opt).__name__} in the old agent, "
