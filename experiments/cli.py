@@ -8,14 +8,9 @@ import os
 import sys
 import time
 
-from .common import read_json, run_path, write_json
+from .common import DEFAULT_SEEDS, read_json, run_path, scale_tag, write_json
 
-DEFAULT_SEEDS = 3
 SMOKE_SCALE = 0.05
-
-
-def scale_tag(scale: float) -> str:
-    return "" if scale == 1.0 else f"@scale{scale:g}"
 
 
 def cached(name: str, variant: str, seed: int, tag: str) -> dict | None:

@@ -13,6 +13,18 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
+DEFAULT_SEEDS = 3
+# one colour per variant, in the report's plots and the study's
+COLORS = {"old": "tab:red", "transfer": "tab:green", "scratch": "tab:blue",
+          "keep": "tab:orange", "naive": "tab:purple", "recipe": "black",
+          "cand_preserve": "tab:olive", "cand_keep": "tab:brown", "cand_small": "tab:pink",
+          "cand_shrink": "tab:cyan", "cand_keep_opt": "tab:gray", "cand_keep_buffer": "gold",
+          "cand_keep_explore": "navy"}
+
+
+def scale_tag(scale: float) -> str:
+    """The suffix of a run's directory at a reduced scale ("" at full scale)."""
+    return "" if scale == 1.0 else f"@scale{scale:g}"
 
 
 def results_root() -> Path:

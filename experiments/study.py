@@ -6,7 +6,8 @@ import math
 
 import numpy as np
 
-from .common import fmt_ci, mean_ci
+from .common import COLORS, fmt_ci, mean_ci
+from .metrics import rl_metrics
 
 TUNING_SEEDS = list(range(10))
 CONFIRM_SEEDS = list(range(10, 30))
@@ -49,8 +50,6 @@ def _ok(rs):
 
 
 def _by_seed(runs, v, seeds, threshold):
-    from .report import rl_metrics
-
     return {r["seed"]: rl_metrics(r, threshold) for r in _ok(runs.get(v, [])) if r["seed"] in seeds}
 
 
@@ -276,8 +275,6 @@ def _plot(exp, runs, seeds, path, alias=None) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from .report import COLORS
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
     for v in ("scratch", "keep", "recipe"):
