@@ -199,7 +199,7 @@ def clone_cmd(old: Path, new: Path, out: Path, verify: bool, report: Path) -> li
 def gpt2_clone(work: Path, smoke: bool = False, repeat: int = 1, verify: bool = True, keep: bool = False,
                size: dict | None = None) -> dict:
     """Build the pair, measure floor and surgery (and once with verification); the figures as a dict."""
-    import run as bench
+    import measure as bench
     from models import files_bytes
     folder = work / "gpt2"
     start = time.perf_counter()
