@@ -236,7 +236,7 @@ class InitializerIndex:
         sequence length. Returns parts ``{"initializer", "start", "stop", "transpose"}`` by start."""
         if value.ndim == 0 or not value.size:
             return []
-        rows = {}
+        rows: dict[bytes, list[tuple[str, bool]]] = {}
         for name, arr in self.arrays.items():
             if arr.dtype != value.dtype or arr.ndim != value.ndim or not arr.size:
                 continue

@@ -150,7 +150,9 @@ def _relabel(model: onnx.ModelProto, roles: Mapping[str, str]) -> None:
         lid = C.get_meta(node.metadata_props, contract.LAYER_ID)
         if lid is not None:
             C.set_meta(node.metadata_props, contract.LAYER_ID, _role(lid, roles))
-    doc = json.loads(C.get_meta(model.metadata_props, contract.PARAM_MAP_KEY))
+    raw = C.get_meta(model.metadata_props, contract.PARAM_MAP_KEY)
+    assert raw is not None, "export wrote the param map"
+    doc = json.loads(raw)
     for entry in doc["params"]:
         entry["layer"] = _role(entry["layer"], roles)
     C.set_meta(model.metadata_props, contract.PARAM_MAP_KEY, json.dumps(doc))
@@ -382,7 +384,7 @@ def _take(a: np.ndarray, axis: int, i: int) -> np.ndarray:
 
 
 def _put(a: np.ndarray, axis: int, j: int, value: np.ndarray) -> None:
-    index = [slice(None)] * a.ndim
+    index: list[Any] = [slice(None)] * a.ndim
     index[axis] = j
     a[tuple(index)] = value
 

@@ -275,7 +275,7 @@ def _carry_exploration(algo, old_algo) -> dict:
         def linear(a, b, f):
             return LinearSchedule(a, b, f)
     except ImportError:  # SB3 < 2.6
-        from stable_baselines3.common.utils import get_linear_fn as linear
+        from stable_baselines3.common.utils import get_linear_fn as linear  # type: ignore[no-redef]
     start = float(old_algo.exploration_rate)
     algo.exploration_initial_eps = start
     algo.exploration_schedule = linear(start, algo.exploration_final_eps, algo.exploration_fraction)
@@ -313,7 +313,7 @@ def _take_units(x: np.ndarray, idx: np.ndarray, axis: int, shape, dtype) -> np.n
     zero where idx[j] is -1."""
     out = np.zeros((len(x), *shape), dtype=dtype)
     sel = np.flatnonzero(idx >= 0)
-    put = [slice(None)] * out.ndim
+    put: list[Any] = [slice(None)] * out.ndim
     put[axis + 1] = sel
     out[tuple(put)] = np.take(x, idx[sel], axis=axis + 1)
     return out

@@ -16,8 +16,6 @@ import torch
 from onnx import numpy_helper
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 from helpers import compare_shared, dense_model, run  # noqa: E402
 
 import onnx_surgery  # noqa: E402

@@ -3,9 +3,7 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import warnings
-from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
@@ -14,9 +12,6 @@ import onnx  # noqa: E402
 import onnxruntime as ort  # noqa: E402
 import pytest  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 from helpers import layer_ids, perturb  # noqa: E402
 
 import keras  # noqa: E402

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import json
-import sys
 import warnings
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -14,9 +12,6 @@ import onnxruntime as ort
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 from helpers import perturb  # noqa: E402
 
 from sb3_contrib import RecurrentPPO  # noqa: E402

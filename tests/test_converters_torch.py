@@ -6,7 +6,6 @@ import os
 import subprocess
 import sys
 import warnings
-from pathlib import Path
 
 import numpy as np
 import onnx
@@ -16,9 +15,6 @@ import torch
 from onnx import numpy_helper
 from torch import nn
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # `converters` is a top-level package next to onnx_surgery
-    sys.path.insert(0, str(ROOT))
 from helpers import layer_ids, perturb  # noqa: E402
 
 from converters import ConversionError  # noqa: E402
@@ -357,10 +353,10 @@ def test_export_leaves_the_module_untouched():
 
 
 def test_importing_converters_imports_no_framework():
-    code = ("import sys; sys.path.insert(0, %r); import converters; "
+    code = ("import sys; import converters; "
             "assert converters.ConversionError; "
             "bad = [m for m in ('torch', 'tensorflow', 'keras') if m in sys.modules]; "
-            "assert not bad, bad" % str(ROOT))
+            "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ})
 
 

@@ -25,7 +25,6 @@ import onnx
 import pytest
 from onnx import numpy_helper
 
-sys.path.insert(0, str(Path(__file__).parent / "hostile"))
 import make_corpus  # noqa: E402
 
 # POSIX only (fork and SIGKILL), as is CI

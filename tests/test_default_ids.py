@@ -4,11 +4,8 @@ from __future__ import annotations
 
 import os
 import re
-import sys
 import tempfile
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent))
 
 import numpy as np  # noqa: E402
 import onnx  # noqa: E402

@@ -33,7 +33,6 @@ import onnx
 import pytest
 from onnx import AttributeProto, TensorProto, helper
 
-sys.path.insert(0, str(Path(__file__).parent / "hostile"))
 import make_corpus  # noqa: E402
 
 from onnx_surgery.cli import _one_line  # noqa: E402

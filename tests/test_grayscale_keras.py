@@ -5,11 +5,8 @@ The models are raw `tf2onnx.convert.from_function` exports (tests/helpers.keras_
 from __future__ import annotations
 
 import os
-import sys
-from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-sys.path.insert(0, str(Path(__file__).parent))
 
 import numpy as np  # noqa: E402
 

@@ -5,16 +5,12 @@ from __future__ import annotations
 import functools
 import sys
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import transformers as T
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 from helpers import perturb, run  # noqa: E402
 
 from converters import torch as ct  # noqa: E402

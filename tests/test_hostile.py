@@ -15,7 +15,6 @@ from pathlib import Path
 import onnx
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent / "hostile"))
 import make_corpus  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

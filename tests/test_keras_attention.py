@@ -4,18 +4,13 @@ from __future__ import annotations
 
 import functools
 import os
-import sys
 import warnings
-from pathlib import Path
 
 import numpy as np
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 import keras  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 from helpers import layer_ids, perturb, run  # noqa: E402
 
 from converters import keras as ck  # noqa: E402

@@ -17,9 +17,6 @@ import torch
 from torch import nn
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import onnx_surgery as S  # noqa: E402
 from helpers import compare_shared, keras_export, run, torch_export  # noqa: E402

@@ -5,10 +5,8 @@ non-preserving result for a preservable edit. scripts/pairing_property_run.py co
 from __future__ import annotations
 
 import random
-import sys
 import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,10 +14,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from onnx import TensorProto, helper, numpy_helper
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 import onnx_surgery as S  # noqa: E402
 from helpers import run, torch_export  # noqa: E402

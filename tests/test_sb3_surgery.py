@@ -8,9 +8,7 @@ deterministic=True, the Q-values or critic values) must match the old agent's, a
 training steps after loading."""
 from __future__ import annotations
 
-import sys
 import warnings
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -19,9 +17,6 @@ import pytest
 import torch
 from gymnasium import spaces
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 from sb3_contrib import QRDQN, TQC, MaskablePPO, RecurrentPPO  # noqa: E402
 from stable_baselines3 import A2C, DDPG, DQN, PPO, SAC, TD3  # noqa: E402

@@ -3,12 +3,7 @@ definition is never served from the cache or mixed into the report."""
 from __future__ import annotations
 
 import copy
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 from experiments import study  # noqa: E402
 from experiments.definitions import EXPERIMENTS, continue_config, same_settings  # noqa: E402
