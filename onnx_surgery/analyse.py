@@ -10,7 +10,8 @@ from . import attributes
 from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex, attr
-from .layers import Layer, find_layers
+from .kinds import Layer
+from .layers import find_layers
 from .propagate import Propagation, size1_moves
 from .units import TU, UnitTable
 
@@ -64,7 +65,7 @@ def _infer_input_axis(gi: GraphIndex, layers: list[Layer], name: str, rank: int)
             continue
         seen.add(tensor)
         for layer in by_input.get(tensor, []):
-            if layer.kind == "embedding":
+            if layer.kind_spec.reads_indices:
                 return None
             axis = layer.in_axis
             if axis is not None and axis < 0:
@@ -204,7 +205,7 @@ SHAPE_ONLY = {"Reshape", "Transpose", "Identity", "Dropout", "Squeeze", "Unsquee
 def writes_residual(gi: GraphIndex, layer: Layer) -> bool:
     """Does the layer's output go (through reshapes only) into an Add with another computed tensor:
     the last projection of a block `x + f(x)`? Such a new layer starts at zero, not as an identity."""
-    if layer.kind not in ("dense", "conv"):
+    if not layer.kind_spec.zero_in_residual:
         return False
     t = gi.node(layer.nodes[-1]).output[0]
     while True:
@@ -222,25 +223,7 @@ def writes_residual(gi: GraphIndex, layer: Layer) -> bool:
 
 def identity_possible(gi: GraphIndex, layer: Layer) -> bool:
     """Can this new layer be initialised so that it computes its input unchanged?"""
-    if writes_residual(gi, layer):
-        return False
-    a = layer.attrs
-    if layer.kind == "dense":
-        return a["in_size"] == a["out_size"] and a.get("alpha", 1.0) == 1.0
-    if layer.kind == "conv":
-        if a["group"] != 1 or a["in_size"] != a["out_size"] or any(k % 2 == 0 for k in a["kernel"]):
-            return False
-        if any(s != 1 for s in (a["strides"] or [])) or any(d != 1 for d in (a["dilations"] or [])):
-            return False
-        auto = a["auto_pad"].decode() if isinstance(a["auto_pad"], bytes) else a["auto_pad"]
-        if auto in ("SAME_UPPER", "SAME_LOWER"):
-            return True
-        pads = a["pads"] or [0] * (2 * len(a["kernel"]))
-        half = [k // 2 for k in a["kernel"]]
-        return list(pads) == half + half
-    if layer.kind == "batchnorm":
-        return True
-    return False
+    return not writes_residual(gi, layer) and layer.kind_spec.identity_possible(layer)
 
 
 def pair_ports(old: list[str], new: list[str], explicit: dict[str, str], kind: str) -> dict[str, str]:

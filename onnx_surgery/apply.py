@@ -10,7 +10,7 @@ import onnx
 from onnx import helper, numpy_helper
 
 from .errors import SurgeryError
-from .init import eye_, zeros_
+from .init import zeros_
 from .planner import LayerPlan, Plan, SlotPlan, centred_map, gated, overlap_map
 
 WEIGHT_SLOTS = ("weight", "recurrence", "table")
@@ -277,19 +277,7 @@ class Applier:
             return out, ("zero",), ""
         if not layer.identity:
             return None
-        if layer.kind in ("dense", "conv"):
-            if slot.name == "weight":
-                roles = slot.roles
-                pairs = [(j, j) for j in range(layer.out_size)]
-                centre = tuple(k // 2 for k in layer.attrs.get("kernel", ()))
-                eye_(out, roles.index("out"), roles.index("in"), pairs, centre)
-            else:
-                out[...] = 0
-        elif layer.kind == "batchnorm":
-            eps = float(layer.attrs.get("epsilon") or 1e-5)
-            # var = 1 - eps makes (x - 0) / sqrt(var + eps) exactly x
-            value = {"scale": 1.0, "bias": 0.0, "mean": 0.0, "var": 1.0 - eps}[slot.name]
-            out[...] = value
+        layer.kind_spec.identity_init(layer, slot.name, slot.roles, out)
         return out, ("identity",), ""
 
     # -- writing -------------------------------------------------------------------
@@ -325,19 +313,18 @@ class Applier:
         name = _unique_name(self.inits, f"{layer.id}.{slot.name}")
         graph = self.model.graph
         node = graph.node[layer.node]
-        if layer.kind in ("lstm", "gru", "rnn"):
-            values = values.reshape(1, -1).repeat(layer.attrs["num_directions"], axis=0)
+        values = layer.kind_spec.created_values(layer, values)
         tensor = numpy_helper.from_array(values, name)
         graph.initializer.append(tensor)
         self.inits[name] = graph.initializer[-1]
-        if layer.attrs.get("op") == "MatMul":
+        pos = layer.kind_spec.slot_input(layer, slot.name)
+        if pos is None:   # a MatMul's bias: an Add after it
             out = node.output[0]
             mid = _unique_name(self.inits, out + "_nobias")
             node.output[0] = mid
             add = helper.make_node("Add", [mid, name], [out], name=_unique_node(graph, f"{node.name or layer.id}_bias"))
             self.inserts.setdefault(layer.node, []).append(add)
         else:
-            pos = {"Gemm": 2, "Conv": 2, "ConvTranspose": 2}.get(node.op_type, 3)
             while len(node.input) <= pos:
                 node.input.append("")
             node.input[pos] = name

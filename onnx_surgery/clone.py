@@ -89,12 +89,12 @@ def plan_clones(old, new, plans, reasons: list[str], noise: float) -> dict[str, 
         if lp.status != "transferred" or not lp.copy:
             continue
         layer = lp.new
-        if layer.kind != "embedding" and lp.in_map is not None:
+        if not layer.kind_spec.reads_indices and lp.in_map is not None:
             lp.in_map, _ = _patch(lp.in_map, layer.in_ids, lp.old.in_ids, src, table)
         lp.out_map, lp.cloned = _patch(lp.out_map, layer.out_ids, lp.old.out_ids, src, table)
         if layer.tied:   # a norm or depthwise conv: its units are its input's, copied with them
             lp.cloned = np.flatnonzero(copies(lp.out_map) > 1)
-        if layer.kind == "embedding":
+        if layer.kind_spec.reads_indices:
             lp.units["out"] = _count(lp.out_map, len(lp.old.out_ids))
         else:
             lp.units["in"] = _count(lp.in_map, len(lp.old.in_ids))
@@ -103,7 +103,7 @@ def plan_clones(old, new, plans, reasons: list[str], noise: float) -> dict[str, 
         if lp.status != "transferred" or not lp.copy:
             continue
         layer = lp.new
-        if layer.kind != "embedding" and lp.in_map is not None and copies(lp.in_map).max() > 1:
+        if not layer.kind_spec.reads_indices and lp.in_map is not None and copies(lp.in_map).max() > 1:
             if lp.id in tied:
                 norm = tied[lp.id]
                 if norm is None:
@@ -114,7 +114,7 @@ def plan_clones(old, new, plans, reasons: list[str], noise: float) -> dict[str, 
                     norm.notes.append(f"gain and bias divided by the number of copies: they feed the tied projection {lp.id!r}")
             else:
                 lp.share["in"] = copies(lp.in_map)
-        if layer.kind in ("lstm", "gru", "rnn") and copies(lp.out_map).max() > 1:
+        if layer.kind_spec.recurrent and copies(lp.out_map).max() > 1:
             lp.share["self"] = copies(lp.out_map)
         if len(lp.cloned) and not layer.tied:
             counts = np.bincount(lp.out_map[lp.out_map >= 0])
@@ -132,7 +132,7 @@ def _tied_projections(new, plans) -> dict:
     gi = new.gi
     alias = gi.weight_alias
     base = lambda t: alias.get(t, t)  # noqa: E731
-    tables = {base(lp.new.slots["table"].tensor) for lp in plans if lp.new is not None and lp.new.kind == "embedding"}
+    tables = {base(lp.new.slots["table"].tensor) for lp in plans if lp.new is not None and lp.new.kind_spec.reads_indices}
     by_node = {}
     for lp in plans:
         if lp.new is not None:
@@ -141,7 +141,7 @@ def _tied_projections(new, plans) -> dict:
     out = {}
     for lp in plans:
         layer = lp.new
-        if layer is None or layer.kind == "embedding" or "weight" not in layer.slots:
+        if layer is None or layer.kind_spec.reads_indices or "weight" not in layer.slots:
             continue
         if base(layer.slots["weight"].tensor) not in tables and not any(_tied(gi, layer.slots["weight"], t) for t in tables):
             continue
@@ -151,8 +151,8 @@ def _tied_projections(new, plans) -> dict:
             node = gi.node(k)
             if k in by_node:
                 cand = by_node[k]
-                if cand.new.kind == "layernorm" or (cand.new.kind == "scale" and cand.new.attrs["op"] == "Mul"):
-                    norm = cand   # (an RMSNorm's gain)
+                if cand.new.kind_spec.gain_for_tied(cand.new):
+                    norm = cand
                 break
             if node.op_type not in PASS:
                 break

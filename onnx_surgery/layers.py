@@ -1,26 +1,15 @@
-"""Layer kinds and their weight layouts, stated once.
-
-A layer is a node whose trainable tensors are initializers. For every tensor
-(a *slot*) the layout names the role of each axis:
-
-  in       input units (columns of a dense weight, input channels of a conv)
-  out      the layer's output units; with `gates=G` the axis holds G blocks of H
-  self     the layer's own units read back (columns of a recurrent weight R)
-  dir      direction of a recurrent layer (1 or 2)
-  vocab    rows of an embedding table (token ids, positional)
-  k0, k1.. kernel taps (spatial): a kernel-size change copies the centred overlap
-  none     an axis without units (size-1 broadcast axes, a baked batch dimension)
-"""
+"""Finding the layers of a graph: the walk over its nodes, asking the registered kinds
+(onnx_surgery/kinds/) about each node, then the layer ids. Layouts and what each kind
+means live in its own file there."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
-import numpy as np
 import onnx
 
 from . import ids as idmod
 from .errors import SurgeryError
-from .graph import GraphIndex, attr
+from .graph import GraphIndex
+from .kinds import Layer, kinds_for_op
+from .kinds.base import init_shape, is_weight
 
 # Ops that carry trainable weights but that this tool does not transfer.
 UNSUPPORTED = {
@@ -32,76 +21,15 @@ UNSUPPORTED = {
 }
 
 
-@dataclass
-class Slot:
-    name: str                 # weight, bias, recurrence, scale, mean, var, initial_h, initial_c, peephole, table
-    tensor: str               # initializer name; "" when the model has none (a dropped bias)
-    roles: tuple[str, ...]
-    gates: int = 1            # blocks on the 'out' axis
-    shape: tuple[int, ...] = ()
-
-
-@dataclass
-class Layer:
-    id: str
-    kind: str                 # dense, conv, convtranspose, lstm, gru, rnn, batchnorm, layernorm, instancenorm, embedding,
-                              # scale (Mul/Add by a per-unit vector: a norm's gain or bias exported in pieces)
-    node: int                 # index of the main node
-    nodes: list[int]          # main node plus the Add of a MatMul's bias
-    data_input: str           # tensor carrying the input units
-    in_axis: int | None       # axis of data_input carrying units (None: embedding indices)
-    out_tensors: list[tuple[str, int]]
-    slots: dict[str, Slot]
-    tied: bool = False        # output units are the input units (norms, depthwise conv)
-    attrs: dict = field(default_factory=dict)
-    out_units_override: list[str] | None = None
-    # filled by propagation:
-    in_ids: list[str] | None = None
-    out_ids: list[str] | None = None
-    identity: bool = False    # a new layer initialised as identity (its output units are its input units)
-    units_key: str | None = None  # what its hidden unit ids are named after (its old partner's id); default: id
-
-    @property
-    def key(self) -> str:
-        return self.units_key or self.id
-
-    @property
-    def out_size(self) -> int:
-        return int(self.attrs["out_size"])
-
-
-# --------------------------------------------------------------------------
-# layouts: one function per layer kind family
-
-def _dense_slots(weight: str, w_shape, trans_b: bool, bias: str, b_shape) -> dict[str, Slot]:
-    slots = {"weight": Slot("weight", weight, ("out", "in") if trans_b else ("in", "out"), shape=tuple(w_shape))}
-    slots["bias"] = Slot("bias", bias, _bias_roles(b_shape), shape=tuple(b_shape) if bias else ())
-    return slots
-
-
-def _bias_roles(shape) -> tuple[str, ...]:
-    if not shape:
-        return ("out",)
-    return tuple("none" for _ in shape[:-1]) + ("out",)
-
-
-def _kernel_roles(rank: int) -> tuple[str, ...]:
-    return tuple(f"k{i}" for i in range(rank))
-
-
-def recurrent_gates(kind: str) -> int:
-    return {"lstm": 4, "gru": 3, "rnn": 1}[kind]
-
-
 class LayerFinder:
     def __init__(self, gi: GraphIndex):
         self.gi = gi
 
-    def _init_shape(self, name: str):
-        return [int(d) for d in self.gi.weights[name].dims]
+    def _init_shape(self, name: str) -> list[int]:
+        return init_shape(self.gi, name)
 
     def _is_weight(self, name: str) -> bool:
-        return bool(name) and name in self.gi.weights
+        return is_weight(self.gi, name)
 
     def find(self) -> list[Layer]:
         gi = self.gi
@@ -119,22 +47,12 @@ class LayerFinder:
                 raise SurgeryError(f"{gi.where}: {gi.node_label(k)} is a {what}; quantized layers are not supported, "
                                    "run the surgery on the float model and quantize afterwards")
             layer = None
-            if op == "Gemm":
-                layer = self._gemm(k, node)
-            elif op == "MatMul":
-                layer = self._matmul(k, node)
-            elif op in ("Conv", "ConvTranspose"):
-                layer = self._conv(k, node)
-            elif op in ("LSTM", "GRU", "RNN"):
-                layer = self._recurrent(k, node)
-            elif op in ("BatchNormalization", "InstanceNormalization", "LayerNormalization"):
-                layer = self._norm(k, node)
-            elif op == "Gather":
-                layer = self._embedding(k, node)
-            elif op in ("Mul", "Add"):
-                layer = (self._table(k, node) if op == "Add" else None) or self._scale(k, node)
-            elif op in ("Loop", "Scan", "If", "SequenceMap"):
+            if op in ("Loop", "Scan", "If", "SequenceMap"):
                 self._refuse_weights_in_subgraph(k, node)
+            for kind in kinds_for_op(op):
+                layer = kind.find(gi, k, node)
+                if layer is not None:
+                    break
             if layer is not None and k not in claimed:
                 claimed.update(layer.nodes)
                 layers.append(layer)
@@ -173,270 +91,7 @@ class LayerFinder:
             layer.id = lid
             seen[lid] = layer
 
-    # -- kinds -----------------------------------------------------------------
-    def _bias_add(self, out: str, size: int):
-        """The Add right after a MatMul whose other operand is a 1-D (or [1, M]) constant of the output size."""
-        gi = self.gi
-        users = gi.consumers.get(out, [])
-        if len(users) != 1:
-            return None, None
-        j = users[0]
-        node = gi.node(j)
-        if node.op_type == "Reshape" and node.input[0] == out and len(gi.consumers.get(node.output[0], [])) == 1 \
-                and (gi.shape(node.output[0]) or [None])[-1] == size:
-            # tf2onnx's Tensordot (a Keras Dense on a 3-D input): MatMul on [N*T, in], Reshape back, then the bias
-            out, j = node.output[0], gi.consumers[node.output[0]][0]
-            node = gi.node(j)
-        if node.op_type != "Add" or len(node.input) != 2:
-            return None, None
-        other = node.input[1] if node.input[0] == out else node.input[0]
-        if other == out or not self._is_weight(other):
-            return None, None
-        shape = self._init_shape(other)
-        if not shape or shape[-1] != size or any(d != 1 for d in shape[:-1]):
-            return None, None
-        return j, other
-
-    def _gemm(self, k, node) -> Layer | None:
-        if len(node.input) < 2 or not self._is_weight(node.input[1]):
-            return None
-        w = node.input[1]
-        shape = self._init_shape(w)
-        if len(shape) != 2:
-            return None
-        trans_b = bool(attr(node, "transB", 0))
-        trans_a = bool(attr(node, "transA", 0))
-        out_size = shape[0] if trans_b else shape[1]
-        in_size = shape[1] if trans_b else shape[0]
-        bias = node.input[2] if len(node.input) > 2 and self._is_weight(node.input[2]) else ""
-        if len(node.input) > 2 and node.input[2] and not bias:
-            return None  # a bias computed at run time: not a layer we can own
-        b_shape = self._init_shape(bias) if bias else []
-        slots = _dense_slots(w, shape, trans_b, bias, b_shape)
-        if bias and (not b_shape or b_shape[-1] != out_size):  # a scalar or [M, 1] bias: broadcast, copied as is
-            slots["bias"].roles = tuple("none" for _ in b_shape)
-        return Layer("", "dense", k, [k], node.input[0], 0 if trans_a else 1, [(node.output[0], 1)], slots,
-                     attrs={"out_size": out_size, "in_size": in_size, "op": "Gemm",
-                            "alpha": attr(node, "alpha", 1.0), "beta": attr(node, "beta", 1.0)})
-
-    def _matmul(self, k, node) -> Layer | None:
-        a, b = node.input[0], node.input[1]
-        if not self._is_weight(b) or self._is_weight(a):
-            return None
-        shape = self._init_shape(b)
-        if len(shape) != 2:
-            return None
-        in_rank = len(self.gi.shape(a) or [0, 0])
-        j, bias = self._bias_add(node.output[0], shape[1])
-        nodes = [k] if j is None else [k, j]
-        out = node.output[0] if j is None else self.gi.node(j).output[0]
-        slots = _dense_slots(b, shape, False, bias or "", self._init_shape(bias) if bias else [])
-        out_rank = len(self.gi.shape(out) or [0] * in_rank)   # a Tensordot's Reshape sits between MatMul and bias
-        return Layer("", "dense", k, nodes, a, in_rank - 1, [(out, out_rank - 1)], slots,
-                     attrs={"out_size": shape[1], "in_size": shape[0], "op": "MatMul", "bias_node": j})
-
-    def _conv(self, k, node) -> Layer | None:
-        if len(node.input) < 2 or not self._is_weight(node.input[1]):
-            return None
-        w = node.input[1]
-        shape = self._init_shape(w)
-        if len(shape) < 3:
-            return None
-        group = attr(node, "group", 1)   # at least 1 (attributes.py)
-        spatial = _kernel_roles(len(shape) - 2)
-        transpose = node.op_type == "ConvTranspose"
-        if transpose:
-            in_size, out_size = shape[0], shape[1] * group
-        else:
-            out_size, in_size = shape[0], shape[1] * group
-        tied = False
-        if group == 1:
-            roles = ("in", "out") + spatial if transpose else ("out", "in") + spatial
-        elif not transpose and group == in_size and out_size == in_size:
-            roles = ("out", "none") + spatial  # depthwise: filter c reads channel c only
-            tied = True
-        else:
-            roles = None  # grouped convolution: see plan
-        bias = node.input[2] if len(node.input) > 2 and self._is_weight(node.input[2]) else ""
-        if bias and self._init_shape(bias) != [out_size]:
-            raise SurgeryError(f"{self.gi.where}: {self.gi.node_label(k)}: its bias {bias!r} has shape {self._init_shape(bias)}; "
-                               f"{node.op_type} takes a 1-D bias of its {out_size} output channels")
-        slots = {"weight": Slot("weight", w, roles or tuple("none" for _ in shape), shape=tuple(shape)),
-                 "bias": Slot("bias", bias, ("out",) if tied or roles else ("none",), shape=tuple(self._init_shape(bias)) if bias else ())}
-        return Layer("", "convtranspose" if transpose else "conv", k, [k], node.input[0], 1, [(node.output[0], 1)], slots,
-                     tied=tied, attrs={"out_size": out_size, "in_size": in_size, "group": group,
-                                       "grouped": roles is None, "kernel": shape[2:],
-                                       "pads": attr(node, "pads"), "strides": attr(node, "strides"),
-                                       "dilations": attr(node, "dilations"), "auto_pad": attr(node, "auto_pad", b"NOTSET")})
-
-    def _recurrent(self, k, node) -> Layer | None:
-        if len(node.input) < 3 or not (self._is_weight(node.input[1]) and self._is_weight(node.input[2])):
-            return None
-        kind = node.op_type.lower()
-        gates = recurrent_gates(kind)
-        w_shape = self._init_shape(node.input[1])
-        r_shape = self._init_shape(node.input[2])
-        if len(w_shape) != 3 or len(r_shape) != 3 or w_shape[1] % gates or r_shape[:2] != w_shape[:2] \
-                or r_shape[2] * gates != w_shape[1]:
-            raise SurgeryError(f"{self.gi.where}: {self.gi.node_label(k)}: weights of shapes {w_shape} and {r_shape} do not make "
-                               f"a {node.op_type} (W [directions, {gates}*hidden, inputs], R [directions, {gates}*hidden, hidden])")
-        hidden = attr(node, "hidden_size", w_shape[1] // gates)
-        if hidden != w_shape[1] // gates:
-            raise SurgeryError(f"{self.gi.where}: {self.gi.node_label(k)}: hidden_size {hidden!r} does not match its weights "
-                               f"({w_shape[1] // gates} units)")
-        if attr(node, "layout", 0) != 0:
-            raise SurgeryError(f"{self.gi.where}: {self.gi.node_label(k)} uses layout=1 (batch-first); only layout 0 is supported")
-        slots = {
-            "weight": Slot("weight", node.input[1], ("dir", "out", "in"), gates, tuple(w_shape)),
-            "recurrence": Slot("recurrence", node.input[2], ("dir", "out", "self"), gates, tuple(self._init_shape(node.input[2]))),
-        }
-        names = {3: ("bias", ("dir", "out"), 2 * gates), 5: ("initial_h", ("dir", "none", "out"), 1)}
-        if kind == "lstm":
-            names[6] = ("initial_c", ("dir", "none", "out"), 1)
-            names[7] = ("peephole", ("dir", "out"), 3)
-        for idx, (name, roles, g) in names.items():
-            if len(node.input) > idx and self._is_weight(node.input[idx]):
-                shape = self._init_shape(node.input[idx])
-                if len(shape) != len(roles) or shape[0] != w_shape[0] or shape[-1] != g * hidden:
-                    raise SurgeryError(f"{self.gi.where}: {self.gi.node_label(k)}: its {name} {node.input[idx]!r} has shape "
-                                       f"{shape}; {node.op_type} needs [{w_shape[0]}, {'batch, ' if len(roles) == 3 else ''}"
-                                       f"{g * hidden}]")
-                slots[name] = Slot(name, node.input[idx], roles, g, tuple(shape))
-            elif name == "bias":
-                slots[name] = Slot(name, "", roles, g)
-        outs = []
-        if len(node.output) > 0 and node.output[0]:
-            outs.append((node.output[0], 3))
-        for o in node.output[1:3]:
-            if o:
-                outs.append((o, 2))
-        direction = attr(node, "direction", b"forward")
-        direction = direction.decode() if isinstance(direction, bytes) else direction
-        return Layer("", kind, k, [k], node.input[0], 2, outs, slots,
-                     attrs={"out_size": hidden, "in_size": w_shape[2], "direction": direction,
-                            "num_directions": w_shape[0], "linear_before_reset": attr(node, "linear_before_reset", 0)})
-
-    def _norm(self, k, node) -> Layer | None:
-        op = node.op_type
-        n_params = {"BatchNormalization": 5, "InstanceNormalization": 3, "LayerNormalization": 3}[op]
-        params = [i for i in node.input[1:n_params]]
-        if not params or not all(self._is_weight(p) for p in params if p):
-            return None
-        names = {"BatchNormalization": ("scale", "bias", "mean", "var"),
-                 "InstanceNormalization": ("scale", "bias"), "LayerNormalization": ("scale", "bias")}[op]
-        slots = {}
-        size = None
-        for name, tensor in zip(names, params):
-            shape = self._init_shape(tensor) if tensor else []
-            if tensor and len(shape) != 1:
-                if op == "LayerNormalization":
-                    return None  # normalised over several axes: not a per-unit layer
-                raise SurgeryError(f"{self.gi.where}: {self.gi.node_label(k)}: its {name} {tensor!r} has shape {shape}; "
-                                   f"{op} takes one value per channel (a 1-D tensor)")
-            if size is not None and shape and shape[0] != size:
-                raise SurgeryError(f"{self.gi.where}: {self.gi.node_label(k)}: its parameters hold {size} and {shape[0]} "
-                                   "values; one per channel each")
-            size = size or (shape[0] if shape else None)
-            slots[name] = Slot(name, tensor, ("out",), shape=tuple(shape))
-        if op == "LayerNormalization":
-            axis = attr(node, "axis", -1)
-            kind, in_axis = "layernorm", axis
-        else:
-            kind, in_axis = ("batchnorm" if op == "BatchNormalization" else "instancenorm"), 1
-        rank = len(self.gi.shape(node.input[0]) or [])
-        if in_axis < 0:
-            if not rank:
-                in_axis = -1
-            else:
-                in_axis += rank
-        return Layer("", kind, k, [k], node.input[0], in_axis, [(node.output[0], in_axis)], slots, tied=True,
-                     attrs={"out_size": size, "in_size": size, "epsilon": attr(node, "epsilon", 1e-5)})
-
-    def _embedding(self, k, node) -> Layer | None:
-        table, indices = node.input[0], node.input[1]
-        if not self._is_weight(table) or self._is_weight(indices) or self.gi.is_const(indices):
-            return None
-        shape = self._init_shape(table)
-        if len(shape) != 2 or attr(node, "axis", 0) != 0:
-            return None
-        rank = len(self.gi.shape(indices) or [0])
-        slots = {"table": Slot("table", table, ("vocab", "out"), shape=tuple(shape))}
-        return Layer("", "embedding", k, [k], indices, None, [(node.output[0], rank)], slots,
-                     attrs={"out_size": shape[1], "in_size": shape[0], "vocab": shape[0]})
-
-    def _scale(self, k, node) -> Layer | None:
-        """A norm's gain or bias exported in pieces (RMSNorm's `weight * x`, tf2onnx's LayerNormalization):
-        Mul or Add of a tensor whose last axis has n values by a 1-D float initializer of n > 1 values."""
-        if len(node.input) != 2:
-            return None
-        consts = [i for i in node.input if self._is_weight(i) or self.gi.is_const(i)]
-        if len(consts) != 1 or consts[0] not in self.gi.inits:
-            return None
-        w = consts[0]
-        t = self.gi.inits[w]
-        shape = self._init_shape(w)
-        if len(shape) != 1 or shape[0] < 2 or t.data_type not in (onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE,
-                                                                   onnx.TensorProto.FLOAT16, onnx.TensorProto.BFLOAT16):
-            return None
-        data = node.input[1] if node.input[0] == w else node.input[0]
-        in_shape, out_shape = self.gi.shape(data), self.gi.shape(node.output[0])
-        # the data must hold the units already (not broadcast from 1: rotary `positions * inv_freq` is no norm)
-        if not in_shape or not out_shape or in_shape[-1] != shape[0] or out_shape[-1] != shape[0]:
-            return None
-        name = "scale" if node.op_type == "Mul" else "bias"
-        return Layer("", "scale", k, [k], data, len(in_shape) - 1, [(node.output[0], len(out_shape) - 1)],
-                     {name: Slot(name, w, ("out",), shape=tuple(shape))},
-                     tied=True, attrs={"out_size": shape[0], "in_size": shape[0], "op": node.op_type})
-
-    def _table(self, k, node) -> Layer | None:
-        """A learned table added to activations: position embeddings [T, d] (an exporter folds
-        `pos.weight[:T]` or `pos(arange(T))` into such a constant). Rows are positions, copied where
-        both tables have them; columns are the units of the stream it is added to."""
-        if len(node.input) != 2:
-            return None
-        for j in (0, 1):
-            w, x = node.input[j], node.input[1 - j]
-            nodes = [k]
-            sliced = self._leading_rows(w)   # `pos.weight[:T]` with T read from the input's shape
-            if sliced is not None:
-                nodes, w = [self.gi.producer[w], k], sliced
-            if not self._is_weight(w) or self._is_weight(x) or self.gi.is_const(x):
-                continue
-            shape = self._init_shape(w)
-            if len(shape) not in (2, 3) or shape[-2] < 2 or (len(shape) == 3 and shape[0] != 1):
-                continue
-            values = self.gi.array(w) if np.prod(shape) <= 1 << 20 else None
-            # a float mask (0 / -inf) added to attention scores is not a table
-            if values is None or not np.isfinite(values).all() or np.all((values == 0) | (values <= -1e4)):
-                continue
-            x_shape = self.gi.shape(x)
-            if not x_shape or x_shape[-1] != shape[-1]:
-                continue
-            rank = len(x_shape)
-            roles = ("none",) * (len(shape) - 1) + ("out",)
-            return Layer("", "table", k, nodes, x, rank - 1, [(node.output[0], rank - 1)],
-                         {"table": Slot("table", w, roles, shape=tuple(shape))}, tied=True,
-                         attrs={"out_size": shape[-1], "in_size": shape[-1], "rows": shape[-2]})
-        return None
-
-    def _leading_rows(self, name: str) -> str | None:
-        """The 2-D weight of which `name` is the first rows (a Slice from 0 on axis 0, to a length
-        computed at run time), else None."""
-        gi = self.gi
-        if name not in gi.producer:
-            return None
-        node = gi.node(gi.producer[name])
-        if node.op_type != "Slice" or len(node.input) < 3 or not self._is_weight(node.input[0]):
-            return None
-        starts = gi.const(node.input[1])
-        axes = gi.const(node.input[3]) if len(node.input) > 3 and node.input[3] else np.array([0])
-        steps = gi.const(node.input[4]) if len(node.input) > 4 and node.input[4] else np.array([1])
-        if starts is None or axes is None or steps is None or len(self._init_shape(node.input[0])) != 2:
-            return None
-        if np.ravel(starts).tolist() != [0] or np.ravel(axes).tolist() not in ([0], [-2]) or np.ravel(steps).tolist() != [1]:
-            return None
-        return node.input[0]
-
+    # -- refusals ------------------------------------------------------------
     def _refuse_weights_in_subgraph(self, k, node) -> None:
         gi = self.gi
         uses = []
@@ -449,7 +104,6 @@ class LayerFinder:
             raise SurgeryError(
                 f"{gi.where}: {gi.node_label(k)} holds weights inside its body ({uses[0]!r}); layers inside Loop, Scan and If "
                 "are not supported (tf2onnx turns Keras GRU into a Loop: use converters.keras.export, or LSTM)")
-
 
     def _refuse_weights_in_custom_op(self, k, node) -> None:
         """A node of another domain (a model-local function, an onnxruntime contrib op) that holds weights."""

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex
-from .layers import Layer
+from .kinds import Layer
 
 
 MODES = ("ids", "names", "auto")
@@ -83,9 +83,7 @@ class _Info:
 
     def shape(self) -> str:
         a = self.layer.attrs
-        if "in_size" in a and "out_size" in a:
-            return f"{self.layer.kind} {a['in_size']}->{a['out_size']}"
-        return self.layer.kind
+        return f"{self.layer.kind} {a.in_size}->{a.out_size}"
 
     def place(self) -> str:
         parts = []
@@ -190,11 +188,7 @@ def _same_name(a: str, b: str) -> bool:
 
 
 def _compatible(o: Layer, n: Layer) -> bool:
-    if o.kind != n.kind:
-        return False
-    if o.kind in ("conv", "convtranspose") and len(o.attrs.get("kernel", ())) != len(n.attrs.get("kernel", ())):
-        return False
-    return True
+    return o.kind == n.kind and o.kind_spec.pairable(o, n)
 
 
 def _score(o: _Info, n: _Info) -> float | None:
@@ -202,8 +196,7 @@ def _score(o: _Info, n: _Info) -> float | None:
         return None
     a, b = o.layer.attrs, n.layer.attrs
     s = _MATCH
-    for key in ("in_size", "out_size"):
-        x, y = a.get(key), b.get(key)
+    for x, y in ((a.in_size, b.in_size), (a.out_size, b.out_size)):
         if x is not None and y is not None:
             s += _EQUAL if x == y else _GROWN if y > x else _SHRUNK
     s += _PORT * (o.reads == n.reads) + _PORT * (o.writes == n.writes)

@@ -19,7 +19,7 @@ def block_map(lp, init: str) -> np.ndarray | None:
     if layer is None or layer.in_ids is None and lp.in_map is None:
         return None
     n_out = len(layer.out_ids or [])
-    n_in = len(layer.in_ids) if layer.in_ids is not None else layer.attrs.get("vocab", 0)
+    n_in = len(layer.in_ids) if layer.in_ids is not None else layer.kind_spec.index_rows(layer)
     if lp.status == "new" or not lp.copy:
         grid = np.full((n_out, n_in), NEW)
         if layer.identity:
@@ -30,7 +30,7 @@ def block_map(lp, init: str) -> np.ndarray | None:
     in_ok = lp.in_map >= 0
     out_ok = lp.out_map >= 0
     grid = np.full((n_out, n_in), NEW)
-    if init == "preserve" and layer.kind != "embedding":
+    if init == "preserve" and not layer.kind_spec.reads_indices:
         grid[:, ~in_ok] = ZERO
     grid[np.ix_(out_ok, in_ok)] = COPIED
     return grid

@@ -9,7 +9,7 @@ import numpy as np
 from .analyse import ModelView, writes_residual
 from .clone import mixer_reason, plan_clones
 from .errors import SurgeryError
-from .layers import Layer
+from .kinds import Layer
 
 STRATEGIES = ("preserve", "keep", "clone")
 
@@ -356,10 +356,10 @@ def _plan_new_layer(new: ModelView, lp: LayerPlan, reasons: list[str], zero: set
     n_in = len(layer.in_ids or [])
     lp.units = {"in": Units(0, n_in, 0), "out": Units(0, len(layer.out_ids or []), 0)}
     lp.slots = [SlotPlan(s.name, s.tensor, "", s.roles, (), s.gates) for s in layer.slots.values() if s.tensor]
-    if layer.id in zero or layer.kind == "table":
+    if layer.id in zero or layer.kind_spec.new_starts_at_zero:
         lp.zero = True
-        if layer.kind == "table":
-            lp.notes.append("new table added to a stream: starts at zero, so it adds nothing")
+        if layer.kind_spec.new_starts_at_zero:
+            lp.notes.append(layer.kind_spec.new_starts_at_zero)
             return
         lp.notes.append("new layer writing into a residual stream: starts at zero (weights and bias), so its block adds nothing")
         return
@@ -375,17 +375,7 @@ def _plan_new_layer(new: ModelView, lp: LayerPlan, reasons: list[str], zero: set
         if not lp.exact_identity:
             reasons.append(f"new layer {layer.id!r} is an identity only up to the activation that follows it")
     else:
-        why = {"lstm": "a recurrent layer cannot be an identity", "gru": "a recurrent layer cannot be an identity",
-               "rnn": "a recurrent layer cannot be an identity"}.get(layer.kind)
-        if why is None:
-            if layer.kind in ("dense", "conv"):
-                why = "its input and output sizes differ, so it cannot start as an identity" if layer.attrs["in_size"] != layer.attrs["out_size"] \
-                    else "it cannot start as an identity (stride, padding, groups or an even kernel)"
-            elif layer.kind == "layernorm":
-                why = ("a new LayerNormalization on the path to the outputs normalises the residual stream (a post-norm "
-                       "block), so it cannot start as an identity")
-            else:
-                why = f"a new {layer.kind} layer cannot start as an identity"
+        why = layer.kind_spec.why_not_identity(layer)
         lp.notes.append(f"new layer, keeps the new model's initialisation: {why}")
         reasons.append(f"new layer {layer.id!r}: {why}")
 
@@ -400,14 +390,15 @@ def _plan_pair(lp: LayerPlan, mode: str, copy_id, old: ModelView, new: ModelView
         lp.units = {"in": Units(0, len(layer.in_ids or []), len(src.in_ids or [])),
                     "out": Units(0, len(layer.out_ids or []), len(src.out_ids or []))}
         return
-    why_not = _incompatible(layer, src)
+    why_not = layer.kind_spec.incompatible(layer, src)
     if why_not:
         lp.copy = False
         lp.notes.append(f"{why_not}: initialised, not copied")
         reasons.append(f"layer {layer.id!r}: {why_not}")
-    if layer.kind == "embedding":
-        lp.in_map = overlap_map(layer.attrs["vocab"], src.attrs["vocab"])
-        lp.units["vocab"] = _count(lp.in_map, src.attrs["vocab"])
+    spec = layer.kind_spec
+    if spec.reads_indices:
+        lp.in_map = overlap_map(spec.index_rows(layer), spec.index_rows(src))
+        lp.units["vocab"] = _count(lp.in_map, spec.index_rows(src))
     else:
         lp.in_map = id_map(layer.in_ids, src.in_ids)
         lp.units["in"] = _count(lp.in_map, len(src.in_ids))
@@ -431,9 +422,10 @@ def _plan_pair(lp: LayerPlan, mode: str, copy_id, old: ModelView, new: ModelView
         if old_s and new_s and old_s != new_s:
             lp.notes.append(f"its flattened inputs come from a {'/'.join(sorted(old_s))} map in the old model and a "
                             f"{'/'.join(sorted(new_s))} map in the new one: those features have no partner")
-    if layer.kind in ("conv", "convtranspose") and list(layer.attrs["kernel"]) != list(src.attrs["kernel"]):
-        lp.notes.append(f"kernel {src.attrs['kernel']} -> {layer.attrs['kernel']}: the centred overlap is copied")
-        reasons.append(f"layer {layer.id!r} changed its kernel size")
+    change = spec.shape_change(layer, src)
+    if change:
+        lp.notes.append(change[0])
+        reasons.append(f"layer {layer.id!r} {change[1]}")
     for name, slot in layer.slots.items():
         old_slot = src.slots.get(name)
         if old_slot is None or (not slot.tensor and not old_slot.tensor):
@@ -460,22 +452,3 @@ def _old_output_uid(old: ModelView, unit: str) -> str | None:
             return p.uid(unit)
     return None
 
-
-def _incompatible(layer: Layer, src: Layer) -> str | None:
-    a, b = layer.attrs, src.attrs
-    if layer.kind == "dense" and (a.get("alpha", 1.0), a.get("beta", 1.0)) != (b.get("alpha", 1.0), b.get("beta", 1.0)):
-        return (f"Gemm scaling changed (alpha, beta {b.get('alpha', 1.0)}, {b.get('beta', 1.0)} -> "
-                f"{a.get('alpha', 1.0)}, {a.get('beta', 1.0)})")
-    if layer.kind in ("conv", "convtranspose"):
-        if len(a["kernel"]) != len(b["kernel"]):
-            return f"kernel rank changed ({len(b['kernel'])}-D -> {len(a['kernel'])}-D)"
-        if a["grouped"] or b["grouped"]:
-            return f"grouped convolution (group {b['group']} -> {a['group']}) is not remapped"
-        if layer.tied != src.tied:
-            return f"group structure changed (group {b['group']} -> {a['group']})"
-    if layer.kind in ("lstm", "gru", "rnn"):
-        if a["direction"] != b["direction"]:
-            return f"direction changed ({b['direction']} -> {a['direction']})"
-        if layer.kind == "gru" and a["linear_before_reset"] != b["linear_before_reset"]:
-            return "linear_before_reset changed"
-    return None

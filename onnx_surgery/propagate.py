@@ -15,7 +15,7 @@ from .errors import SurgeryError
 from .ids import MAX_UNITS, check_count
 from .graph import GraphIndex, attr
 from . import heads
-from .layers import Layer
+from .kinds import Layer
 from .shapes import RuntimeShapes, need as need_shapes
 from .units import TU, UnitTable
 
@@ -131,7 +131,7 @@ class Propagation:
         if k != layer.node:  # the bias Add of a MatMul: units pass (a table's Slice: none yet)
             data = next((t for t in ins if t), None)
             return [data] + [None] * (len(node.output) - 1)
-        if layer.kind == "embedding":
+        if layer.kind_spec.reads_indices:
             layer.in_ids = None
         else:
             tu = self.units.get(layer.data_input)
@@ -141,7 +141,7 @@ class Propagation:
                 axis += rank
                 layer.in_axis = axis
             if tu is None:
-                layer.in_ids = self.new_ids(f"{layer.key}.in", layer.attrs["in_size"])
+                layer.in_ids = self.new_ids(f"{layer.key}.in", layer.attrs.in_size)
             else:
                 if tu.grid and axis != 0 and all(g[0] == 0 for g in tu.grid):
                     # units a reshape folded into the samples and never took out again (channels into the
@@ -149,14 +149,14 @@ class Propagation:
                     self.notes.append(f"{where}: its input mixes the unit axis with the batch axis (a reshape folded "
                                       "the units into the samples); its inputs have no partner and are initialised, "
                                       "not copied")
-                    tu = TU(axis, self.new_ids(f"?{self.gi.where}:{layer.key}.in", layer.attrs["in_size"]), rank)
+                    tu = TU(axis, self.new_ids(f"?{self.gi.where}:{layer.key}.in", layer.attrs.in_size), rank)
                 if tu.grid:
                     raise SurgeryError(f"{where} reads units spread over several axes (attention heads not merged back)")
                 if tu.axis != axis:
                     raise SurgeryError(f"{where} reads its input units on axis {axis}, but they are on axis {tu.axis} "
                                        "of its input; state the axis with onnx_surgery.axis.<input>")
-                if len(tu.ids) != layer.attrs["in_size"]:
-                    raise SurgeryError(f"{where} has {layer.attrs['in_size']} inputs but its input carries {len(tu.ids)} unit ids")
+                if len(tu.ids) != layer.attrs.in_size:
+                    raise SurgeryError(f"{where} has {layer.attrs.in_size} inputs but its input carries {len(tu.ids)} unit ids")
                 layer.in_ids = tu.ids
         if layer.tied or layer.identity:
             out = list(layer.in_ids)
@@ -169,11 +169,11 @@ class Propagation:
         else:
             out = self.new_ids(layer.key, layer.out_size)
         layer.out_ids = out
-        if layer.kind == "layernorm":
-            self.mixers.append((f"LayerNormalization of layer {layer.id!r}", out))
+        if layer.kind_spec.mixer:
+            self.mixers.append((f"{layer.kind_spec.mixer} of layer {layer.id!r}", out))
         result = []
         by_name = dict(layer.out_tensors)
-        if layer.attrs.get("bias_node") is not None:  # MatMul then Add: the MatMul's output carries the units too
+        if layer.kind_spec.units_before_bias(layer):  # MatMul then Add: the MatMul's output carries the units too
             by_name[node.output[0]] = self.rank(node.output[0], layer.in_axis + 1) - 1
         for name in node.output:
             if name in by_name:

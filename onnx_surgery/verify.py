@@ -288,7 +288,8 @@ def auto_samples(view: ModelView) -> int:
 
 
 def _vocab(view: ModelView, name: str) -> int | None:
-    sizes = [layer.attrs["vocab"] for layer in view.layers if layer.kind == "embedding" and _reaches(view, name, layer.data_input)]
+    sizes = [layer.kind_spec.index_rows(layer) for layer in view.layers
+             if layer.kind_spec.reads_indices and _reaches(view, name, layer.data_input)]
     return min(sizes) if sizes else None
 
 
