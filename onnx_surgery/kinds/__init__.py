@@ -7,7 +7,17 @@ outside, as tests/test_kinds.py does).
 """
 from __future__ import annotations
 
-from .base import Layer, LayerAttrs, LayerKind, Slot, all_kinds, kind_of, kinds_for_op, register, unregister
+from .base import (
+    Layer,
+    LayerAttrs,
+    LayerKind,
+    Slot,
+    all_kinds,
+    kind_of,
+    kinds_for_op,
+    register,
+    unregister,
+)
 from .conv import Conv
 from .dense import Dense
 from .embedding import Embedding

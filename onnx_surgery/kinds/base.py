@@ -19,6 +19,7 @@ only copied: no identity start, nothing to check between old and new.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
+
 import numpy as np
 import onnx
 
