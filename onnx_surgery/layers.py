@@ -142,7 +142,7 @@ def _outer_names(g: onnx.GraphProto) -> set[str]:
     local = {i.name for i in g.input} | {t.name for t in g.initializer}
     for n in g.node:
         local.update(n.output)
-    used = set()
+    used: set[str] = set()
     for n in g.node:
         used.update(i for i in n.input if i and i not in local)
         for a in n.attribute:
