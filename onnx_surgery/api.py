@@ -173,11 +173,11 @@ class _Source:
 def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
     """The new model without the values of its large initializers, and those values by name
     (the new model's own, until the plan replaces them): no copy of a whole model."""
-    from .io import _copy_except
+    from .io import copy_except
     model, gi = new.model, new.gi
     out = onnx.ModelProto()
-    _copy_except(model, out, {"graph"})
-    _copy_except(model.graph, out.graph, {"initializer"})
+    copy_except(model, out, {"graph"})
+    copy_except(model.graph, out.graph, {"initializer"})
     data = {}
     for t in model.graph.initializer:
         if (gi.data is not None and t.name in gi.data) or t.ByteSize() >= MAP_MIN_BYTES:

@@ -68,10 +68,10 @@ IN_MEMORY = "onnx-surgery-in-memory"   # external data location of tensors hande
 
 def _headers_only(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
     """The model with the initializers in `values` as external-data headers onnxruntime replaces."""
-    from .io import _copy_except, tensor_header
+    from .io import copy_except, tensor_header
     out = onnx.ModelProto()
-    _copy_except(model, out, {"graph"})
-    _copy_except(model.graph, out.graph, {"initializer"})
+    copy_except(model, out, {"graph"})
+    copy_except(model.graph, out.graph, {"initializer"})
     for t in model.graph.initializer:
         if t.name not in values:
             out.graph.initializer.add().CopyFrom(t)
@@ -87,10 +87,10 @@ def _headers_only(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
 
 def _weights_as_inputs(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
     """The model with the initializers in `values` turned into graph inputs of the same type and shape."""
-    from .io import _copy_except
+    from .io import copy_except
     out = onnx.ModelProto()
-    _copy_except(model, out, {"graph"})
-    _copy_except(model.graph, out.graph, {"initializer"})
+    copy_except(model, out, {"graph"})
+    copy_except(model.graph, out.graph, {"initializer"})
     declared = {i.name for i in out.graph.input}
     for t in model.graph.initializer:
         if t.name not in values:
