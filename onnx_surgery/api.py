@@ -13,7 +13,7 @@ from . import ids as idmod
 from .analyse import ModelView, analyse, pair_ports
 from .apply import apply_plan
 from .errors import NotPreservedError, SurgeryError
-from .io import MAP_MIN_BYTES, MappedData, load, save, tensor_header, tensor_nbytes
+from .io import MAP_MIN_BYTES, LazyTensor, MappedData, load, save, tensor_header, tensor_nbytes
 from .progress import Progress
 from .planner import Plan, make_plan
 from .verify import Verification, verify as _verify
@@ -61,7 +61,7 @@ class Result:
             out = save(self._model, path, inputs=list(self.inputs), data=self.data, progress=Progress(self.progress),
                        external=external or None)
             for v in self.data.values():   # kept whole for verification: not needed any more
-                if hasattr(v, "drop"):
+                if isinstance(v, LazyTensor):
                     v.drop()
         self.timings["save"] = time.perf_counter() - start
         return out
@@ -147,15 +147,25 @@ def plan(old, new, *, init: str = "preserve", new_units: str = "keep", rename=No
 
 
 class _Source:
-    """A tensor of the new model that the surgery leaves as it is: read (or mapped) when written."""
+    """A tensor of the new model that the surgery leaves as it is: read (or mapped) when written.
+    An io.LazyTensor; nothing is kept, so keep() is array() and drop() has nothing to forget."""
 
     def __init__(self, gi, tensor: onnx.TensorProto):
         self.gi, self.name = gi, tensor.name
         self.nbytes = tensor_nbytes(tensor)
 
     def __array__(self, dtype=None, copy=None):
-        a = self.gi.array(self.name)
+        a = self.array()
         return a if dtype is None else a.astype(dtype)
+
+    def array(self) -> np.ndarray:
+        return self.gi.array(self.name)
+
+    def keep(self) -> np.ndarray:
+        return self.array()
+
+    def drop(self) -> None:
+        pass
 
     def file_range(self):
         """Where its bytes lie, when mapped: the writer copies them inside the kernel."""

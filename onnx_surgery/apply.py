@@ -491,7 +491,8 @@ def _slab_axis(shape) -> int:
 
 class _Slabs:
     """A remapped tensor computed when it is written, in slabs of rows of its first axis, so that
-    a tensor larger than memory is never whole; array() computes it whole (verification, Result.model)."""
+    a tensor larger than memory is never whole; array() computes it whole (verification, Result.model).
+    An io.LazyTensor."""
 
     def __init__(self, applier: Applier, lp: LayerPlan, slot: SlotPlan, new: np.ndarray, old: np.ndarray,
                  counted: bool = False):
@@ -540,6 +541,10 @@ class _Slabs:
 
     def drop(self) -> None:
         self._whole = None
+
+    def file_range(self) -> None:
+        """Computed, not read: its bytes lie in no file."""
+        return None
 
     def _prefetch(self) -> None:
         self.applier.plan.new.gi.prefetch(self.slot.new_tensor)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import SurgeryError
+from .io import LazyTensor
 
 MODES = ("small", "shrink")
 
@@ -54,7 +55,7 @@ def _values(result) -> dict:
     """The result's initializer values as arrays (new arrays: the result's own are not changed in place)."""
     from onnx import numpy_helper
     if result.data is not None:
-        return {k: (v.array() if hasattr(v, "array") and not isinstance(v, np.ndarray) else np.array(v))
+        return {k: (v.array() if isinstance(v, LazyTensor) else np.array(v))
                 for k, v in result.data.items()}
     return {t.name: numpy_helper.to_array(t) for t in result.model.graph.initializer}
 

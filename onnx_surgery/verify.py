@@ -14,6 +14,7 @@ import onnx
 
 from .analyse import ModelView, Port
 from .errors import NotPreservedError, SurgeryError
+from .io import LazyTensor
 
 SEQUENCE_LEN = 5
 DTYPE_TOL = {np.dtype(np.float16): 1e-2, np.dtype(np.float64): 1e-9}
@@ -374,7 +375,7 @@ def _whole(data: dict, progress) -> dict:
         progress.start("verifying", sum(int(v.nbytes) for v in data.values()), len(data))
     try:
         for name, v in data.items():
-            out[name] = v.keep() if hasattr(v, "keep") else np.asarray(v)
+            out[name] = v.keep() if isinstance(v, LazyTensor) else np.asarray(v)
             if progress is not None:
                 progress.advance(int(v.nbytes))
                 progress.tensor_done(name)

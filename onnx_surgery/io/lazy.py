@@ -47,7 +47,7 @@ class LazyTensor(Protocol):
 
 def iter_chunks(value: np.ndarray | LazyTensor, limit: int) -> Iterator[np.ndarray]:
     """C-order chunks of a tensor value, an array or a lazy tensor."""
-    if hasattr(value, "iter_chunks"):
+    if isinstance(value, LazyTensor):
         yield from value.iter_chunks(limit)
         return
     flat = np.ascontiguousarray(value).reshape(-1)

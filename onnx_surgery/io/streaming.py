@@ -35,8 +35,7 @@ class _Copier:
         self.ok = hasattr(os, "copy_file_range") or hasattr(os, "sendfile")
 
     def copy(self, fh: BinaryIO, value: np.ndarray | LazyTensor, wb: _Writeback, progress: Progress | None) -> bool:
-        where = getattr(value, "file_range", None)
-        where = where() if where is not None and self.ok else None
+        where = value.file_range() if self.ok and isinstance(value, LazyTensor) else None
         if where is None:
             return False
         path, offset, length = where
