@@ -8,10 +8,10 @@ data files of earlier writes (that name and the older `<output>.data`) are remov
 a kill at any moment leaves a model beside the data it names."""
 from __future__ import annotations
 
+import errno
 import os
 import re
 import secrets
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -21,11 +21,22 @@ from ..errors import SurgeryError
 from .external import external_files
 
 TEMP_PREFIX = ".onnx-surgery-"   # temporary files beside an output (a crash may leave them behind)
+# O_EXCL: never an existing file; O_NOFOLLOW: never through a symlink planted under the name
+_TEMP_FLAGS = (os.O_RDWR | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+               | getattr(os, "O_BINARY", 0))
 
 
 def temp_file(folder: Path, suffix: str) -> tuple[int, str]:
-    """A new temporary file in `folder`: (open descriptor, path)."""
-    return tempfile.mkstemp(prefix=TEMP_PREFIX, suffix=suffix, dir=folder)
+    """A new temporary file in `folder`: (open descriptor, path). Created with mode 0666, as open()
+    creates a file, so that the umask (or the folder's default ACL) sets the permissions the output
+    keeps after the rename; tempfile.mkstemp's 0600 would leave it readable by its owner only."""
+    for _ in range(100):
+        path = os.path.abspath(os.path.join(folder, f"{TEMP_PREFIX}{secrets.token_hex(8)}{suffix}"))
+        try:
+            return os.open(path, _TEMP_FLAGS, 0o666), path
+        except FileExistsError:
+            continue
+    raise FileExistsError(errno.EEXIST, "no free temporary file name", str(folder))
 
 
 def output_folder(out: Path) -> Path:
