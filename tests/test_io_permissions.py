@@ -26,7 +26,7 @@ def mode(path: Path) -> int:
 def test_model_and_report_modes_follow_the_umask(tmp_path: Path, umask: int) -> None:
     out, report = tmp_path / "trained.onnx", tmp_path / "report.json"
     r = subprocess.run([sys.executable, "-m", "onnx_surgery", MODELS / "cartpole_obs2.onnx", MODELS / "cartpole_obs4.onnx",
-                        "-o", out, "--report", report, "--quiet"], capture_output=True, text=True, umask=umask)
+                        "-o", out, "--report", report, "--quiet"], capture_output=True, text=True, umask=umask, check=False)
     assert r.returncode == 0, r.stderr
     assert json.loads(report.read_text())["verification"]["preserved"]
     assert mode(out) == 0o666 & ~umask, oct(mode(out))

@@ -2,6 +2,7 @@
 lazy one gives the same values whichever way it is asked (whole, kept, in chunks)."""
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ from onnx_surgery.io import LazyTensor
 def mlp(sizes: list[int], seed: int) -> onnx.ModelProto:
     rng = np.random.default_rng(seed)
     nodes, inits, x = [], [], "obs"
-    for i, (a, b) in enumerate(zip(sizes, sizes[1:])):
+    for i, (a, b) in enumerate(itertools.pairwise(sizes)):
         inits.append(numpy_helper.from_array(rng.standard_normal((b, a)).astype(np.float32), f"fc{i}.weight"))
         inits.append(numpy_helper.from_array(rng.standard_normal(b).astype(np.float32), f"fc{i}.bias"))
         y = "q" if i == len(sizes) - 2 else f"h{i}"

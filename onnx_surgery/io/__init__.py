@@ -31,11 +31,32 @@ from .limits import machine_memory_bytes
 from .loading import load
 from .mapped import MappedData
 from .saving import save
-from .tensors import all_tensors, copy_except, tensor_header, tensor_nbytes, tensor_numel
+from .tensors import (
+    all_tensors,
+    copy_except,
+    tensor_header,
+    tensor_nbytes,
+    tensor_numel,
+)
 
-__all__ = ["EXTERNAL_KEYS", "RUNTIME_DOMAINS", "LazyTensor", "MappedData", "all_tensors", "atomic_write_text",
-           "check_header", "check_output_path", "copy_except", "load", "machine_memory_bytes", "new_data_name",
-           "save", "tensor_header", "tensor_nbytes", "tensor_numel", *limits.TUNABLES]
+__all__ = [
+    "EXTERNAL_KEYS",
+    "RUNTIME_DOMAINS",
+    "LazyTensor",
+    "MappedData",
+    "all_tensors",
+    "atomic_write_text",
+    "check_header",
+    "check_output_path",
+    "copy_except",
+    "load",
+    "machine_memory_bytes",
+    "new_data_name",
+    "save",
+    "tensor_header",
+    "tensor_nbytes",
+    "tensor_numel",
+]  # and the sizes of limits.py, through _Package
 
 
 class _Package(types.ModuleType):

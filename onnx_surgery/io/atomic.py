@@ -118,12 +118,13 @@ def _fsync_folder(folder: Path) -> None:
 def publish(out: Path, folder: Path, tmp_model: str, tmp_data: str | None, data_name: str | None,
             inputs: Iterable) -> None:
     """Rename the written temp files into place: the data first, the model last, then drop older data files."""
-    if tmp_data:
+    keep = data_name if tmp_data and data_name else ""
+    if tmp_data and data_name:
         os.replace(tmp_data, folder / data_name)
         _fsync_folder(folder)
     os.replace(tmp_model, out)
     _fsync_folder(folder)
-    for stale in _earlier_data_files(out, folder, data_name if tmp_data else "", inputs):
+    for stale in _earlier_data_files(out, folder, keep, inputs):
         try:
             stale.unlink()
         except OSError:  # pragma: no cover - left behind, harmless: nothing names it
@@ -143,13 +144,14 @@ def atomic_write_text(path: Path, text: str, inputs: Iterable = ()) -> None:
     """Write a text file (a --report, say) atomically, after the same checks as a model."""
     check_output_path(path, list(inputs))
     folder = output_folder(path)
-    fd, tmp = temp_file(folder, ".tmp")
+    fd, made = temp_file(folder, ".tmp")
+    tmp: str | None = made
     try:
         try:
             fsync_write(fd, text.encode())
         finally:
             os.close(fd)
-        os.replace(tmp, path)
+        os.replace(made, path)
         tmp = None
     finally:
         if tmp and os.path.exists(tmp):

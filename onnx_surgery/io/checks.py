@@ -10,7 +10,14 @@ from onnx import external_data_helper as ext
 
 from ..attributes import check_attributes
 from ..errors import SurgeryError
-from .tensors import SUB_BYTE_BITS, all_tensors, elem_bits, first_line, tensor_nbytes, tensor_numel
+from .tensors import (
+    SUB_BYTE_BITS,
+    all_tensors,
+    elem_bits,
+    first_line,
+    tensor_nbytes,
+    tensor_numel,
+)
 
 if TYPE_CHECKING:
     from .mapped import MappedData

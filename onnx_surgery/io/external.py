@@ -103,7 +103,7 @@ def load_external(model: onnx.ModelProto, model_path: Path, max_bytes: int, mapp
     elif total:
         try:
             ext.load_external_data_for_model(model, str(base))
-        except Exception as exc:  # onnx's own checks (it re-checks what we checked) or a file changed meanwhile
+        except Exception as exc:  # noqa: BLE001 - onnx's own checks (it re-checks what we checked) or a file changed meanwhile
             raise SurgeryError(f"{model_path}: cannot read external data: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
 
 

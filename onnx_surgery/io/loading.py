@@ -47,9 +47,8 @@ def load(source: str | os.PathLike | onnx.ModelProto, *, what: str = "model", ma
             raise SurgeryError(f"{path}: file is empty, not an ONNX model")
         if size > limits.PROTOBUF_LIMIT:
             raise SurgeryError(f"{path}: file is over 2 GB; protobuf cannot hold it (save the weights as external data)")
-        model = parse_mapped(path, mapped, where) if mapped is not None else None
-        if model is None:
-            model = _parse_whole(path)
+        parsed = parse_mapped(path, mapped, where) if mapped is not None else None
+        model = parsed if parsed is not None else _parse_whole(path)
         check_structure(model, where)
         load_external(model, path, max_bytes, mapped)
     if isinstance(source, onnx.ModelProto):
@@ -73,7 +72,7 @@ def _parse_whole(path: Path) -> onnx.ModelProto:
         model.ParseFromString(data)
     except (DecodeError, RuntimeError, ValueError, UnicodeDecodeError) as exc:
         raise SurgeryError(f"{path}: not an ONNX model (cannot parse: {first_line(exc)})") from None
-    except Exception as exc:  # protobuf raises assorted types on garbage
+    except Exception as exc:  # noqa: BLE001 - protobuf raises assorted types on garbage
         raise SurgeryError(f"{path}: not an ONNX model (cannot parse: {type(exc).__name__})") from None
     return model
 

@@ -2,7 +2,7 @@
 without its values, and every tensor of a model (onnx keeps that walk private)."""
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterable
 
 import numpy as np
 import onnx
@@ -22,7 +22,7 @@ DATA_FIELDS = {"raw_data", "external_data", "data_location", "float_data", "int3
                "uint64_data", "string_data"}
 
 
-def all_tensors(model: onnx.ModelProto) -> Iterator[onnx.TensorProto]:
+def all_tensors(model: onnx.ModelProto) -> Iterable[onnx.TensorProto]:
     """Every tensor of the model: initializers and attribute tensors, in subgraphs too. The one caller
     of onnx's private walk, so that an onnx release that moves it breaks one line."""
     return ext._get_all_tensors(model)
