@@ -9,7 +9,7 @@ __version__ = "0.1.0"
 
 _EXPORTS = {
     "surgery": "api", "plan": "api", "verify_models": "api", "inspect": "api",
-    "annotate": "api", "Result": "api", "load": "io", "save": "io", "covered_ops": "propagate",
+    "annotate": "api", "Result": "api", "load": "io", "save": "io", "covered_ops": "rules",
     "Plan": "planner", "Verification": "verify", "SurgeryError": "errors", "NotPreservedError": "errors",
     "remap_state": "remap",
 }

@@ -6,16 +6,15 @@ from dataclasses import dataclass, field
 
 import onnx
 
-from . import attributes
 from . import ids as idmod
 from .errors import SurgeryError
-from .graph import GraphIndex, attr
+from .graph import GraphIndex
 from .layers import Layer, find_layers
-from .propagate import Propagation, size1_moves
+from .propagate import Propagation, input_axis
+from .rules import ops_with
 from .units import TU, UnitTable
 
 INDEX_TYPES = {onnx.TensorProto.INT64, onnx.TensorProto.INT32}
-PASS_AXIS = {"Cast", "Identity", "Dropout", "Relu", "Tanh", "Sigmoid", "Neg", "Abs", "Clip", "LeakyRelu", "Elu", "Selu"}
 
 
 @dataclass
@@ -50,61 +49,6 @@ class ModelView:
         return None if ids is None else self.table.resolve(ids)
 
 
-def _infer_input_axis(gi: GraphIndex, layers: list[Layer], name: str, rank: int) -> int | None:
-    """The axis of a graph input that its first layer reads as units, followed through
-    Transposes and elementwise ops (tf2onnx's NHWC-to-NCHW Transpose in front of a Conv)."""
-    by_input: dict[str, list[Layer]] = {}
-    for layer in layers:
-        by_input.setdefault(layer.data_input, []).append(layer)
-    frontier = [(name, list(range(rank)))]  # tensor, mapping: axis of tensor -> axis of the graph input
-    seen = set()
-    while frontier:
-        tensor, mapping = frontier.pop(0)
-        if tensor in seen:
-            continue
-        seen.add(tensor)
-        for layer in by_input.get(tensor, []):
-            if layer.kind == "embedding":
-                return None
-            axis = layer.in_axis
-            if axis is not None and axis < 0:
-                axis += len(mapping)
-            if axis is not None and 0 <= axis < len(mapping) and mapping[axis] is not None:
-                return mapping[axis]
-        for j in gi.consumers.get(tensor, []):
-            node = gi.node(j)
-            if node.op_type == "Transpose":
-                perm = attributes.perm(attr(node, "perm"), len(mapping), f"{gi.where}: {gi.node_label(j)}")
-                frontier.append((node.output[0], [mapping[p] for p in perm]))
-            elif node.op_type in PASS_AXIS and node.input[0] == tensor:
-                frontier.append((node.output[0], mapping))
-            elif node.op_type in ("Reshape", "Squeeze", "Unsqueeze") and node.input[0] == tensor:
-                # tf2onnx's NHWC-to-NCHW Reshape of a one-channel image: size-1 axes move, the others stay
-                moves = size1_moves(gi.shape(tensor) or [], gi.shape(node.output[0]) or [])
-                if moves is not None and len(gi.shape(tensor)) == len(mapping):
-                    out = [None] * len(gi.shape(node.output[0]))
-                    for i, o in moves.items():
-                        out[o] = mapping[i]
-                    frontier.append((node.output[0], out))
-            elif _scales_by_constant(gi, node, tensor, len(mapping)):
-                frontier.append((node.output[0], mapping))
-    return rank - 1 if rank else None
-
-
-SCALE_OPS = {"Div", "Mul", "Add", "Sub"}
-
-
-def _scales_by_constant(gi: GraphIndex, node, tensor: str, rank: int) -> bool:
-    """x / 255 and the like (SB3's image preprocessing): an elementwise op with a constant of no
-    higher rank keeps the axes of x."""
-    if node.op_type not in SCALE_OPS or len(node.input) != 2 or tensor not in node.input:
-        return False
-    other = node.input[1] if node.input[0] == tensor else node.input[0]
-    if other == tensor or other not in gi.constants:
-        return False
-    return len(gi.constants[other].dims) <= rank
-
-
 def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None = None,
             new_layers_of: set[str] | None = None, data=None, pair=None) -> ModelView:
     """Read one model. For the new model, `rename` maps its port names to the old model's and
@@ -129,7 +73,7 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
         if axis is None and rank is not None and rank >= 2 and vi.type.tensor_type.elem_type not in INDEX_TYPES:
             # (a rank-0 or rank-1 input, like RecurrentPPO's episode_start, is one value per sample: no units;
             # integer inputs are indices, like a language model's token ids [batch, seq])
-            axis = _infer_input_axis(gi, layers, vi.name, rank)
+            axis = input_axis(gi, layers, vi.name, rank)
         elif axis is not None and rank is not None:
             if not -rank <= axis < rank:
                 raise SurgeryError(f"{where}: {idmod.AXIS_PREFIX}{vi.name} = {axis} is outside the rank {rank} of that input")
@@ -198,7 +142,8 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
     return view
 
 
-SHAPE_ONLY = {"Reshape", "Transpose", "Identity", "Dropout", "Squeeze", "Unsqueeze", "Cast", "Flatten"}
+SHAPE_ONLY = ops_with("shape_only")
+SUMS = ops_with("sums")
 
 
 def writes_residual(gi: GraphIndex, layer: Layer) -> bool:
@@ -212,7 +157,7 @@ def writes_residual(gi: GraphIndex, layer: Layer) -> bool:
         if len(users) != 1:
             return False
         node = gi.node(users[0])
-        if node.op_type in ("Add", "Sum"):
+        if node.op_type in SUMS:
             others = [i for i in node.input if i and i != t]
             return bool(others) and all(not gi.is_const(i) for i in others)
         if node.op_type not in SHAPE_ONLY:

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from .rules import ops_with
+
 # mixers (ops over the unit axis) whose value is unchanged when every unit has the same number of copies
-EVEN_MIXERS = ("LayerNormalization", "ReduceMean", "ReduceMax", "ReduceMin", "GlobalAveragePool", "GlobalMaxPool")
+EVEN_MIXERS = ops_with("even_mixer")
 # ops between a norm and the projection it feeds that keep values position by position
-PASS = ("Identity", "Cast", "Dropout", "Reshape", "Flatten", "Squeeze", "Unsqueeze")
+PASS = ops_with("shape_only", without=("permutes",))
 
 
 def clone_sources(old, new, plans) -> dict[str, str]:

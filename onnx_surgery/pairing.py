@@ -26,13 +26,14 @@ from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex
 from .layers import Layer
+from .rules import ops_with
 
 
 MODES = ("ids", "names", "auto")
 HOW = ("manual", "id", "name", "structure")   # how a pair was made, strongest first
 
 # ops whose outputs are shapes, not data: a path through them does not make a layer read a tensor
-_SHAPE_OPS = {"Shape", "Size", "ConstantOfShape", "EyeLike"}
+_SHAPE_OPS = ops_with("reads_shape") | ops_with("from_shape")
 
 # Alignment scores: a match of the same kind, plus agreements (see _score). Sizes: equal, grown (a
 # widening keeps every old unit) or shrunk (units dropped). A new layer left unpaired that cannot

@@ -10,6 +10,7 @@ from .analyse import ModelView, writes_residual
 from .clone import mixer_reason, plan_clones
 from .errors import SurgeryError
 from .layers import Layer
+from .rules import ops_with
 
 STRATEGIES = ("preserve", "keep", "clone")
 
@@ -159,6 +160,10 @@ def _suffixes(ids: list[str]) -> set[str]:
     return {u.rsplit("/", 1)[1] for u in ids if "@" in u and "/" in u.rsplit("@", 1)[-1]}
 
 
+ACTIVATIONS, NO_OPS = ops_with("activation"), ops_with("no_op")
+NONNEGATIVE, KEEPS_SIGN = ops_with("nonnegative"), ops_with("keeps_sign")
+
+
 def _identity_is_exact(view: ModelView, layer: Layer) -> bool:
     """An identity layer is exact when nothing non-idempotent follows it: directly into the next op,
     or through a ReLU whose input was already non-negative (a layer inserted after a ReLU)."""
@@ -168,23 +173,21 @@ def _identity_is_exact(view: ModelView, layer: Layer) -> bool:
     t = out
     while True:
         users = gi.consumers.get(t, [])
-        if len(users) != 1 or gi.node(users[0]).op_type not in ("Relu", "Identity", "Dropout", "Tanh", "Sigmoid",
-                                                                 "LeakyRelu", "Elu", "Selu", "Gelu", "Softplus", "Clip"):
+        if len(users) != 1 or gi.node(users[0]).op_type not in ACTIVATIONS:
             break
         node = gi.node(users[0])
         after.append(node.op_type)
         t = node.output[0]
-    if any(op not in ("Relu", "Identity", "Dropout") for op in after):
+    if any(op != "Relu" and op not in NO_OPS for op in after):
         return False
     if "Relu" not in after:
         return True
     t = layer.data_input
     while t in gi.producer:
         node = gi.node(gi.producer[t])
-        if node.op_type in ("Relu", "Sigmoid", "Softmax", "Abs", "Exp", "Softplus"):
+        if node.op_type in NONNEGATIVE:
             return True
-        if node.op_type not in ("Identity", "Dropout", "MaxPool", "Reshape", "Flatten", "Transpose", "Squeeze",
-                                "Unsqueeze", "GlobalMaxPool", "AveragePool", "GlobalAveragePool"):
+        if node.op_type not in KEEPS_SIGN:
             return False
         t = node.input[0]
     return False
@@ -326,6 +329,9 @@ def _plan_ports(old: ModelView, new: ModelView, port_map: dict[str, str], reason
     return out
 
 
+READS_SHAPE = ops_with("reads_shape")
+
+
 def _behind_zero(view: ModelView, layer: Layer, zero: set[str]) -> list[str]:
     """The zero-initialised layers every path from this layer to a graph output goes through
     ([] when some path avoids them): a new block's inner layers behind its zeroed last projections."""
@@ -345,7 +351,7 @@ def _behind_zero(view: ModelView, layer: Layer, zero: set[str]) -> list[str]:
             if j in node_layer:
                 through.add(node_layer[j])
                 continue
-            if gi.node(j).op_type in ("Shape", "Size"):   # reads no values
+            if gi.node(j).op_type in READS_SHAPE:   # reads no values
                 continue
             todo.extend(o for o in gi.node(j).output if o)
     return sorted(through)

@@ -1,0 +1,27 @@
+"""The op rules: how unit ids flow through each op type, and what each op is.
+
+`registry` holds the registry and its queries; the families register their rules on import:
+elementwise (unary and broadcasting ops), shape_ops (transpose, concat, split, slice, gather,
+expand, pad), reshape (reshape, flatten, squeeze), reductions (reductions, norms, softmax, global
+pools), attention (MatMul of computed operands, Attention, Hugging Face patterns). The walk over
+the graph that runs them is `onnx_surgery.propagate`."""
+from __future__ import annotations
+
+from . import attention, elementwise, reductions, reshape, shape_ops  # noqa: F401  (they register their rules)
+from .registry import (
+                       AXIS_RULES,
+                       PROPERTIES,
+                       RULES,
+                       OpProps,
+                       Walk,
+                       covered_ops,
+                       declare,
+                       ops_with,
+                       props,
+                       rule,
+                       same_axes,
+)
+from .reshape import flat_ids, reshape_units, size1_moves
+
+__all__ = ["AXIS_RULES", "PROPERTIES", "RULES", "OpProps", "Walk", "covered_ops", "declare", "flat_ids", "ops_with",
+           "props", "reshape_units", "rule", "same_axes", "size1_moves"]
