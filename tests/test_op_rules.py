@@ -322,3 +322,21 @@ def test_input_axis_follows_the_axes_to_the_first_layer(pre, shape, axis):
 def test_input_axis_is_the_last_when_no_layer_is_reached():
     gi = _conv_model([helper.make_node("Transpose", ["x"], ["t"], perm=NHWC)], [2, 4, 3, 4])
     assert input_axis(gi, [], "x", 4) == 3
+
+
+def test_reshape_of_repeat_kv_gives_each_copy_of_a_head_its_own_ids():
+    """Grouped-query attention: kv [B, 2 heads, T, 2] -> unsqueeze, expand x2, reshape to 4 heads."""
+    nodes = [helper.make_node("Unsqueeze", ["k", "a"], ["u"]), helper.make_node("Expand", ["u", "e"], ["x2"]),
+             helper.make_node("Reshape", ["x2", "s"], ["y"])]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("k", F, [2, 2, 3, 2])],
+                              [helper.make_tensor_value_info("y", F, None)],
+                              initializer=[numpy_helper.from_array(np.array(v, np.int64), n) for n, v in
+                                           {"a": [2], "e": [2, 2, 2, 3, 2], "s": [2, 4, 3, 2]}.items()])
+    gi = GraphIndex(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), "m")
+    table = UnitTable()
+    heads_tu = TU(3, [table.add(f"k:{h}.{d}") for h in range(2) for d in range(2)], 4, grid=((1, 2, 1, True), (3, 2, 1, True)))
+    p = Propagation(gi, [], {"k": heads_tu}, table)
+    p.run()
+    y = p.units["y"]
+    assert y.grid[0][:2] == (1, 4)
+    assert p.table.resolve(y.ids) == [f"k:{h}.{d}~rep{r}" for h in range(2) for r in range(2) for d in range(2)]

@@ -9,19 +9,14 @@ from __future__ import annotations
 
 from . import attention, elementwise, reductions, reshape, shape_ops  # noqa: F401  (they register their rules)
 from .registry import (
-                       AXIS_RULES,
-                       PROPERTIES,
-                       RULES,
-                       OpProps,
-                       Walk,
-                       covered_ops,
-                       declare,
-                       ops_with,
-                       props,
-                       rule,
-                       same_axes,
+    AXIS_RULES,
+    RULES,
+    OpProps,
+    covered_ops,
+    ops_with,
+    props,
+    rule,
+    same_axes,
 )
-from .reshape import flat_ids, reshape_units, size1_moves
 
-__all__ = ["AXIS_RULES", "PROPERTIES", "RULES", "OpProps", "Walk", "covered_ops", "declare", "flat_ids", "ops_with",
-           "props", "reshape_units", "rule", "same_axes", "size1_moves"]
+__all__ = ["AXIS_RULES", "RULES", "OpProps", "covered_ops", "ops_with", "props", "rule", "same_axes"]
