@@ -23,11 +23,11 @@ def size1_axes(gi: GraphIndex, k: int, node: Any, ins: list) -> tuple[int, list]
     mapping = ins[0]
     if mapping is None:
         return None
-    tensor = node.input[0]
-    moves = size1_moves(gi.shape(tensor) or [], gi.shape(node.output[0]) or [])
-    if moves is None or len(gi.shape(tensor)) != len(mapping):
+    in_shape, out_shape = gi.shape(node.input[0]), gi.shape(node.output[0]) or []
+    moves = size1_moves(in_shape or [], out_shape)
+    if moves is None or in_shape is None or len(in_shape) != len(mapping):
         return None
-    out = [None] * len(gi.shape(node.output[0]))
+    out = [None] * len(out_shape)
     for i, o in moves.items():
         out[o] = mapping[i]
     return 0, out
