@@ -26,6 +26,8 @@ def constant_operand_axes(gi: GraphIndex, k: int, node: Any, ins: list) -> tuple
     return (i, ins[i]) if len(gi.constants[other].dims) <= len(ins[i]) else None
 
 
+# passes_axis: the ops input-axis inference has always followed (plus Gelu, which it lacked); the other unary
+# ops keep their axes too, but following them would change which axis is inferred for some inputs
 @rule("Identity", "Dropout", grid=True, passes_axis=True, shape_only=True, activation=True, no_op=True, keeps_sign=True)
 @rule("Cast", grid=True, passes_axis=True, shape_only=True)
 @rule("Relu", "Sigmoid", grid=True, passes_axis=True, activation=True, nonnegative=True)
