@@ -13,9 +13,10 @@ from . import ids as idmod
 from .analyse import ModelView, analyse, pair_ports
 from .apply import apply_plan
 from .errors import NotPreservedError, SurgeryError
-from .io import MAP_MIN_BYTES, MappedData, load, save, tensor_header, tensor_nbytes
-from .progress import Progress
+from .io import MAP_MIN_BYTES, MappedData, load, save, tensor_header
 from .planner import Plan, make_plan
+from .progress import Progress
+from .unchanged import UnchangedTensor
 from .verify import Verification, verify as _verify
 
 
@@ -146,30 +147,6 @@ def plan(old, new, *, init: str = "preserve", new_units: str = "keep", rename=No
     return p
 
 
-class _Source:
-    """A tensor of the new model that the surgery leaves as it is: read (or mapped) when written."""
-
-    def __init__(self, gi, tensor: onnx.TensorProto):
-        self.gi, self.name = gi, tensor.name
-        self.nbytes = tensor_nbytes(tensor)
-
-    def __array__(self, dtype=None, copy=None):
-        a = self.gi.array(self.name)
-        return a if dtype is None else a.astype(dtype)
-
-    def file_range(self):
-        """Where its bytes lie, when mapped: the writer copies them inside the kernel."""
-        return self.gi.file_range(self.name)
-
-    def iter_chunks(self, limit: int):
-        self.gi.prefetch(self.name)
-        flat = np.ascontiguousarray(self.gi.array(self.name)).reshape(-1)
-        step = max(1, limit // max(1, flat.itemsize))
-        for lo in range(0, flat.size, step):
-            yield flat[lo:lo + step]
-            self.gi.release(self.name)
-
-
 def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
     """The new model without the values of its large initializers, and those values by name
     (the new model's own, until the plan replaces them): no copy of a whole model."""
@@ -182,7 +159,7 @@ def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
     for t in model.graph.initializer:
         if (gi.data is not None and t.name in gi.data) or t.ByteSize() >= MAP_MIN_BYTES:
             out.graph.initializer.add().CopyFrom(tensor_header(t))
-            data[t.name] = _Source(gi, t)
+            data[t.name] = UnchangedTensor(gi, t)
         else:
             out.graph.initializer.add().CopyFrom(t)
     return out, data

@@ -11,31 +11,9 @@ from onnx import helper, numpy_helper
 
 from .errors import SurgeryError
 from .init import eye_, zeros_
-from .planner import LayerPlan, Plan, SlotPlan, centred_map, gated, overlap_map
-
-WEIGHT_SLOTS = ("weight", "recurrence", "table")
-
-
-def _core(roles, shape):
-    """Roles and shape without size-1 'none' axes (a bias stored as [M] or [1, M] is the same tensor)."""
-    keep = [i for i, r in enumerate(roles) if not (r == "none" and shape[i] == 1)]
-    return tuple(roles[i] for i in keep), tuple(shape[i] for i in keep)
-
-
-def _axis_map(role: str, new_n: int, old_n: int, lp: LayerPlan, gates: int) -> np.ndarray | None:
-    if role == "in":
-        return lp.in_map
-    if role == "out":
-        return gated(lp.out_map, gates, old_n // gates)
-    if role == "self":
-        return lp.out_map
-    if role == "vocab":
-        return lp.in_map
-    if role == "dir":
-        return np.arange(new_n) if new_n == old_n else None
-    if role.startswith("k"):
-        return centred_map(new_n, old_n)
-    return overlap_map(new_n, old_n)  # none
+from .planner import LayerPlan, Plan, SlotPlan
+from .tensorplan import WEIGHT_SLOTS, axis_map, core_axes, gated
+from .unchanged import UnchangedTensor
 
 
 class Applier:
@@ -154,14 +132,13 @@ class Applier:
         old_roles = slot.old_roles or slot.roles
         if old.shape != new.shape or old.dtype != new.dtype or tuple(old_roles) != tuple(slot.roles):
             return None
-        roles, shape = _core(slot.roles, new.shape)
-        maps = [_axis_map(r, n, n, lp, slot.gates) for r, n in zip(roles, shape)]
+        roles, shape = core_axes(slot.roles, new.shape)
+        maps = [axis_map(r, n, n, lp.in_map, lp.out_map, slot.gates) for r, n in zip(roles, shape)]
         if any(m is None or len(m) != n or not np.array_equal(m, np.arange(n)) for m, n in zip(maps, shape)):
             return None
         if np.issubdtype(old.dtype, np.floating):
             self._old_array(lp, slot, new.dtype)   # counts its NaN/Inf
-        from .api import _Source
-        return (_Source(self.old_gi, self.old_gi.inits[slot.old_tensor]), tuple(m.tobytes() for m in maps) + _share_key(lp, roles),
+        return (UnchangedTensor(self.old_gi, self.old_gi.inits[slot.old_tensor]), tuple(m.tobytes() for m in maps) + _share_key(lp, roles),
                 slot.old_tensor)
 
     def _count_rows(self, name: str, old: np.ndarray, ax: int, m: np.ndarray) -> None:
@@ -203,16 +180,16 @@ class Applier:
         """The new tensor with the old values moved in; with rows=(lo, hi), only those rows of its
         first axis longer than 1 (_slab_axis), as (rows, maps key, old tensor), counting the NaN/Inf
         of the old rows they copy unless count is False (counted before)."""
-        roles, new_shape = _core(slot.roles, new.shape)
+        roles, new_shape = core_axes(slot.roles, new.shape)
         old_roles_full = slot.old_roles if slot.old_tensor else slot.roles
-        old_roles, old_shape = _core(old_roles_full, old.shape)
+        old_roles, old_shape = core_axes(old_roles_full, old.shape)
         if sorted(roles) != sorted(old_roles):
             raise SurgeryError(f"layer {lp.id!r}: tensor {slot.new_tensor!r} has axes {roles} but the old {slot.old_tensor!r} has {old_roles}")
         old = old.reshape(old_shape).transpose([old_roles.index(r) for r in roles])
         out = new.reshape(new_shape)   # a view; copied below, only where the new values are kept
         maps = []
         for axis, role in enumerate(roles):
-            m = _axis_map(role, out.shape[axis], old.shape[axis], lp, slot.gates)
+            m = axis_map(role, out.shape[axis], old.shape[axis], lp.in_map, lp.out_map, slot.gates)
             if m is None or len(m) != out.shape[axis]:
                 if m is None:
                     return None
@@ -313,7 +290,7 @@ class Applier:
         """Add a tensor the new model lacks (a bias tf2onnx dropped because it was zero)."""
         layer, src = lp.new, lp.old
         old = self.old_gi.array(slot.old_tensor)
-        old_roles, old_shape = _core(slot.old_roles, old.shape)
+        old_roles, old_shape = core_axes(slot.old_roles, old.shape)
         old = old.reshape(old_shape)
         m = gated(lp.out_map, slot.gates, len(src.out_ids)) if "out" in old_roles else None
         n_new = len(layer.out_ids) * slot.gates
@@ -498,14 +475,14 @@ class _Slabs:
         self.applier, self.lp, self.slot, self.new, self.old = applier, lp, slot, new, old
         self.count = not counted   # the old values' NaN/Inf are counted by the slabs unless counted before
         self.shape, self.dtype, self.nbytes = new.shape, new.dtype, new.nbytes
-        core = _core(slot.roles, new.shape)[1]
+        core = core_axes(slot.roles, new.shape)[1]
         self.rows = core[_slab_axis(core)]
         self.row_bytes = max(1, self.nbytes // max(1, self.rows))
         self._whole: np.ndarray | None = None
 
     @staticmethod
     def possible(applier: Applier, lp: LayerPlan, slot: SlotPlan, new: np.ndarray) -> bool:
-        roles, core = _core(slot.roles, new.shape)
+        roles, core = core_axes(slot.roles, new.shape)
         ax = _slab_axis(core)
         if ax >= len(core):
             return False

@@ -10,6 +10,7 @@ from .analyse import ModelView, writes_residual
 from .clone import mixer_reason, plan_clones
 from .errors import SurgeryError
 from .layers import Layer
+from .tensorplan import overlap_map
 
 STRATEGIES = ("preserve", "keep", "clone")
 
@@ -18,26 +19,6 @@ def id_map(new_ids: list[str], old_ids: list[str]) -> np.ndarray:
     """For each new position, the old position of the same id, or -1."""
     where = {u: i for i, u in enumerate(old_ids)}
     return np.fromiter((where.get(u, -1) for u in new_ids), dtype=np.int64, count=len(new_ids))
-
-
-def centred_map(new: int, old: int) -> np.ndarray:
-    off = (new - old) // 2
-    m = np.arange(new, dtype=np.int64) - off
-    m[(m < 0) | (m >= old)] = -1
-    return m
-
-
-def overlap_map(new: int, old: int) -> np.ndarray:
-    m = np.arange(new, dtype=np.int64)
-    m[m >= old] = -1
-    return m
-
-
-def gated(base: np.ndarray, gates: int, old_h: int) -> np.ndarray:
-    """Repeat a per-unit map for each gate block of an axis holding `gates` blocks."""
-    if gates == 1:
-        return base
-    return np.concatenate([np.where(base >= 0, base + g * old_h, -1) for g in range(gates)])
 
 
 @dataclass

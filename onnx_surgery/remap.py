@@ -9,9 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .apply import WEIGHT_SLOTS, _axis_map, _core
 from .errors import SurgeryError
 from .planner import Plan
+from .tensorplan import WEIGHT_SLOTS, axis_map, core_axes
 
 
 @dataclass
@@ -86,11 +86,11 @@ def sources(plan: Plan) -> dict[str, Source]:
             src = Source(name, "", new_shape, (), slot.name)
             if lp.status == "transferred" and lp.copy and slot.old_tensor:
                 old_shape = tuple(old_gi.array(slot.old_tensor).shape)
-                roles, new_core = _core(slot.roles, new_shape)
-                old_roles, old_core = _core(slot.old_roles, old_shape)
+                roles, new_core = core_axes(slot.roles, new_shape)
+                old_roles, old_core = core_axes(slot.old_roles, old_shape)
                 if sorted(roles) == sorted(old_roles):
                     perm = tuple(old_roles.index(r) for r in roles)
-                    maps = [_axis_map(r, new_core[a], old_core[perm[a]], lp, slot.gates) for a, r in enumerate(roles)]
+                    maps = [axis_map(r, new_core[a], old_core[perm[a]], lp.in_map, lp.out_map, slot.gates) for a, r in enumerate(roles)]
                     if all(m is not None and len(m) == new_core[a] for a, m in enumerate(maps)):
                         src = Source(name, slot.old_tensor, new_shape, old_shape, slot.name, maps, roles, perm,
                                      old_core, new_core)

@@ -1,0 +1,35 @@
+"""A tensor of the new model that the surgery leaves as it is: read (or memory-mapped) only when
+the writer asks for its bytes, so that an untouched tensor is never copied in user space."""
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import onnx
+
+from .io import tensor_nbytes
+
+
+class UnchangedTensor:
+    """The values of `tensor` as the graph index `gi` holds them (mapped or parsed)."""
+
+    def __init__(self, gi: Any, tensor: onnx.TensorProto):
+        self.gi, self.name = gi, tensor.name
+        self.nbytes = tensor_nbytes(tensor)
+
+    def __array__(self, dtype: Any = None, copy: bool | None = None) -> np.ndarray:
+        a = self.gi.array(self.name)
+        return a if dtype is None else a.astype(dtype)
+
+    def file_range(self) -> Any:
+        """Where its bytes lie, when mapped: the writer copies them inside the kernel."""
+        return self.gi.file_range(self.name)
+
+    def iter_chunks(self, limit: int) -> Iterator[np.ndarray]:
+        self.gi.prefetch(self.name)
+        flat = np.ascontiguousarray(self.gi.array(self.name)).reshape(-1)
+        step = max(1, limit // max(1, flat.itemsize))
+        for lo in range(0, flat.size, step):
+            yield flat[lo:lo + step]
+            self.gi.release(self.name)
