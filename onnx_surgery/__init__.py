@@ -10,7 +10,7 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "surgery": "api", "plan": "api", "verify_models": "api", "inspect": "api",
     "annotate": "api", "Result": "api", "load": "io", "save": "io", "covered_ops": "propagate",
-    "Plan": "planner", "Verification": "verify", "SurgeryError": "errors", "NotPreservedError": "errors",
+    "Plan": "plan_value", "Verification": "verify", "SurgeryError": "errors", "NotPreservedError": "errors",
     "remap_state": "remap",
 }
 __all__ = sorted(_EXPORTS) + ["__version__"]

@@ -14,7 +14,8 @@ from .analyse import ModelView, analyse, pair_ports
 from .apply import apply_plan
 from .errors import NotPreservedError, SurgeryError
 from .io import MAP_MIN_BYTES, MappedData, load, save, tensor_header
-from .planner import Plan, make_plan
+from .plan_value import Plan
+from .planner import make_plan
 from .progress import Progress
 from .unchanged import UnchangedTensor
 from .verify import Verification, verify as _verify
@@ -195,12 +196,14 @@ def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify
              pairing=pairing, pairs=pairs)
     start = time.perf_counter()
     out, data = _output_model(p.new)
-    notes = apply_plan(p, out, data)
+    applied = apply_plan(p, out, data)
+    p, notes = applied.plan, applied.notes
     timings["apply"] = time.perf_counter() - start
     result = Result(out, p, None, notes, inputs=(old, new), data=data, timings=timings, progress=progress)
     if perturb is not None:
         start = time.perf_counter()
         _perturb.apply(result, perturb, samples=samples, seed=seed)
+        p = result.plan   # a lever that moves the function says so in a new plan
         timings["perturb"] = time.perf_counter() - start
     if verify:
         start = time.perf_counter()

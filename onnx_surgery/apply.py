@@ -4,6 +4,7 @@ from __future__ import annotations
 import itertools
 import math
 import zlib
+from dataclasses import dataclass
 
 import numpy as np
 import onnx
@@ -11,8 +12,8 @@ from onnx import helper, numpy_helper
 
 from .errors import SurgeryError
 from .init import eye_, zeros_
-from .planner import LayerPlan, Plan, SlotPlan
-from .tensorplan import WEIGHT_SLOTS, axis_map, core_axes, gated
+from .plan_value import LayerPlan, Plan, SlotPlan
+from .tensorplan import TensorPlan, core_axes
 from .unchanged import UnchangedTensor
 
 
@@ -39,6 +40,8 @@ class Applier:
         self.nan_counts: dict[str, int] = {}
         self.inserts: dict[int, list] = {}     # node index -> nodes to add right after it
         self.drop_nodes: set[str] = set()      # outputs of Identity nodes replaced by initializers
+        self.disagree: list[str] = []          # tied tensors whose remaps disagree (the plan did not know)
+        self.created: dict[tuple[str, str], str] = {}   # (layer id, slot) -> name of a tensor added
 
     def run(self) -> None:
         # a tensor used by several slots: tied weights (one remap for all) or copies an exporter merged
@@ -71,9 +74,7 @@ class Applier:
                 continue
             layers = ", ".join(repr(lp.id) for lp, _ in items)
             note = f"tensor {tensor!r} is shared by layers {layers} whose remaps disagree; it keeps the new model's values"
-            self.plan.notes.append(note)
-            self.plan.reasons.append(note)
-            self.plan.expected_preserved = False
+            self.disagree.append(note)
         for lp in self.plan.layers:
             for slot in lp.slots:
                 if slot.create:
@@ -132,13 +133,14 @@ class Applier:
         old_roles = slot.old_roles or slot.roles
         if old.shape != new.shape or old.dtype != new.dtype or tuple(old_roles) != tuple(slot.roles):
             return None
-        roles, shape = core_axes(slot.roles, new.shape)
-        maps = [axis_map(r, n, n, lp.in_map, lp.out_map, slot.gates) for r, n in zip(roles, shape)]
+        tp = self.tensor(lp, slot)
+        shape = core_axes(slot.roles, new.shape)[1]
+        maps = list(tp.maps) if tp.maps is not None else [None] * len(shape)
         if any(m is None or len(m) != n or not np.array_equal(m, np.arange(n)) for m, n in zip(maps, shape)):
             return None
         if np.issubdtype(old.dtype, np.floating):
             self._old_array(lp, slot, new.dtype)   # counts its NaN/Inf
-        return (UnchangedTensor(self.old_gi, self.old_gi.inits[slot.old_tensor]), tuple(m.tobytes() for m in maps) + _share_key(lp, roles),
+        return (UnchangedTensor(self.old_gi, self.old_gi.inits[slot.old_tensor]), tuple(m.tobytes() for m in maps) + _share_key(tp),
                 slot.old_tensor)
 
     def _count_rows(self, name: str, old: np.ndarray, ax: int, m: np.ndarray) -> None:
@@ -187,9 +189,10 @@ class Applier:
             raise SurgeryError(f"layer {lp.id!r}: tensor {slot.new_tensor!r} has axes {roles} but the old {slot.old_tensor!r} has {old_roles}")
         old = old.reshape(old_shape).transpose([old_roles.index(r) for r in roles])
         out = new.reshape(new_shape)   # a view; copied below, only where the new values are kept
+        tp = self.tensor(lp, slot)
         maps = []
         for axis, role in enumerate(roles):
-            m = axis_map(role, out.shape[axis], old.shape[axis], lp.in_map, lp.out_map, slot.gates)
+            m = tp.maps[axis] if tp.maps is not None else None
             if m is None or len(m) != out.shape[axis]:
                 if m is None:
                     return None
@@ -199,7 +202,7 @@ class Applier:
         key = None
         lo = 0
         if rows is not None:
-            key = tuple(m.tobytes() for m in maps) + _share_key(lp, roles)
+            key = tuple(m.tobytes() for m in maps) + _share_key(tp)
             ax = _slab_axis(out.shape)
             lo = rows[0]
             maps[ax] = maps[ax][rows[0]:rows[1]]
@@ -213,38 +216,29 @@ class Applier:
                 r = _run(miss)
                 idx = (slice(None),) * a + (r if r is not None else miss,)
                 out[idx] = src[idx]
-        self._initialise(lp, slot, out, roles, maps)
-        if lp.new_outputs and "out" in roles and self.plan.new_units == "mean":
-            # new output units start as the mean of the old ones: a virtual old unit at the end
-            axis = roles.index("out")
-            used = np.unique(maps[axis][maps[axis] >= 0])
-            if slot.gates == 1 and len(used):
+        for fill in tp.fills:
+            if fill.value == "zero":   # the rest of the uncovered positions keep the new model's values
+                zeros_(out, fill.axis, np.flatnonzero(maps[fill.axis] < 0) if fill.positions is None else fill.positions)
+            elif fill.value == "mean":   # a virtual old unit at the end, the mean of those the axis copies
+                axis = fill.axis
+                used = np.unique(maps[axis][maps[axis] >= 0])
                 old = np.concatenate([old, np.take(old, used, axis=axis).mean(axis=axis, keepdims=True)], axis=axis)
                 maps[axis] = maps[axis].copy()
-                maps[axis][lp.new_outputs] = old.shape[axis] - 1
+                maps[axis][fill.positions] = old.shape[axis] - 1
         sel_new = [np.flatnonzero(m >= 0) for m in maps]
         sel_old = [m[s] for m, s in zip(maps, sel_new)]
         if all(len(s) for s in sel_new):
             _block_copy(out, old, sel_new, sel_old)
-        if lp.share or (self.plan.noise and lp.cloned is not None):
-            _share_and_perturb(out, roles, lp, slot, self.plan.noise, None if rows is None else (ax, lo))
+        if tp.share or tp.noisy is not None:
+            _share_and_perturb(out, roles, tp, self.plan.noise, None if rows is None else (ax, lo))
         if rows is not None:
             if count and slot.old_tensor and np.issubdtype(old.dtype, np.floating):
                 self._count_rows(slot.old_tensor, old, ax, maps[ax])
             return out, key, slot.old_tensor
-        return out.reshape(new.shape), tuple(m.tobytes() for m in maps) + _share_key(lp, roles), slot.old_tensor
+        return out.reshape(new.shape), tuple(m.tobytes() for m in maps) + _share_key(tp), slot.old_tensor
 
-    def _initialise(self, lp, slot, out, roles, maps) -> None:
-        plan = self.plan
-        if plan.init in ("preserve", "clone") and slot.name in WEIGHT_SLOTS:
-            for axis, role in enumerate(roles):
-                if role in ("in", "self") or role.startswith("k"):
-                    zeros_(out, axis, np.flatnonzero(maps[axis] < 0))
-        if lp.new_outputs and "out" in roles:
-            axis = roles.index("out")
-            if plan.new_units == "zero":
-                h = len(lp.new.out_ids)
-                zeros_(out, axis, np.concatenate([np.array(lp.new_outputs) + g * h for g in range(slot.gates)]))
+    def tensor(self, lp: LayerPlan, slot: SlotPlan) -> TensorPlan:
+        return self.plan.tensor(lp.id, slot.name)
 
     def _init_new(self, lp: LayerPlan, slot: SlotPlan, new: np.ndarray):
         layer = lp.new
@@ -288,11 +282,11 @@ class Applier:
 
     def _create(self, lp: LayerPlan, slot: SlotPlan) -> None:
         """Add a tensor the new model lacks (a bias tf2onnx dropped because it was zero)."""
-        layer, src = lp.new, lp.old
+        layer = lp.new
         old = self.old_gi.array(slot.old_tensor)
-        old_roles, old_shape = core_axes(slot.old_roles, old.shape)
-        old = old.reshape(old_shape)
-        m = gated(lp.out_map, slot.gates, len(src.out_ids)) if "out" in old_roles else None
+        old = old.reshape(core_axes(slot.old_roles, old.shape)[1])
+        maps = self.tensor(lp, slot).maps   # the out units' map, when the old tensor has that axis
+        m = maps[0] if maps else None
         n_new = len(layer.out_ids) * slot.gates
         dtype = np.dtype(helper.tensor_dtype_to_np_dtype(self.inits[layer.slots["weight"].tensor].data_type))
         values = np.zeros(n_new, dtype=dtype)
@@ -318,34 +312,30 @@ class Applier:
             while len(node.input) <= pos:
                 node.input.append("")
             node.input[pos] = name
-        slot.new_tensor = name
+        self.created[(lp.id, slot.name)] = name
 
 
-SHARED_SLOTS = {"in": WEIGHT_SLOTS, "self": WEIGHT_SLOTS, "out": ("scale", "bias")}
+def _share_key(tp: TensorPlan) -> tuple:
+    return tuple(s.divisors.tobytes() for s in tp.share)
 
 
-def _share_key(lp: LayerPlan, roles) -> tuple:
-    return tuple(lp.share[r].tobytes() for r in roles if r in lp.share)
-
-
-def _share_and_perturb(out: np.ndarray, roles, lp: LayerPlan, slot: SlotPlan, noise: float, rows) -> None:
+def _share_and_perturb(out: np.ndarray, roles: tuple[str, ...], tp: TensorPlan, noise: float, rows) -> None:
     """--init clone: divide the weights that read cloned units by their number of copies, and with
     `noise` add noise of that relative size to the copies' own weights. rows=(axis, first row) when
     `out` holds only some rows along that axis (a slab)."""
-    for axis, role in enumerate(roles):
-        d = lp.share.get(role)
-        if d is None or slot.name not in SHARED_SLOTS[role]:
+    for s in tp.share:
+        axis, d = s.axis, s.divisors
+        if not s.divide:
             continue
         if rows is not None and rows[0] == axis:
             d = d[rows[1]:rows[1] + out.shape[axis]]
         shape = [1] * out.ndim
         shape[axis] = len(d)
         out /= d.reshape(shape).astype(out.dtype)
-    if not noise or lp.cloned is None or not len(lp.cloned) or slot.name not in WEIGHT_SLOTS or "out" not in roles:
+    if tp.noisy is None:
         return
     axis = roles.index("out")
-    h = len(lp.new.out_ids)
-    pos = np.concatenate([lp.cloned + g * h for g in range(slot.gates)])
+    pos = tp.noisy
     lo = 0
     if rows is not None and rows[0] == axis:
         lo = rows[1]
@@ -353,7 +343,7 @@ def _share_and_perturb(out: np.ndarray, roles, lp: LayerPlan, slot: SlotPlan, no
     if not len(pos):
         return
     block = np.take(out, pos, axis=axis)
-    rng = np.random.default_rng([zlib.crc32(slot.new_tensor.encode()), lo])
+    rng = np.random.default_rng([zlib.crc32(tp.name.encode()), lo])
     scale = float(block.std()) or 1.0
     index = [slice(None)] * out.ndim
     index[axis] = pos
@@ -379,7 +369,16 @@ def _unique_node(graph, base: str) -> str:
     return _unique_name(names, base)
 
 
-def apply_plan(plan: Plan, out_model: onnx.ModelProto, data: dict | None = None) -> list[str]:
+@dataclass(frozen=True)
+class Applied:
+    """What apply found, beside the weights it wrote: its notes (a list that tensors computed later,
+    slab by slab, still add their NaN notes to) and the plan amended with what it learnt (tied
+    tensors whose remaps disagree, names of the tensors it created). The plan it read is unchanged."""
+    notes: list[str]
+    plan: Plan
+
+
+def apply_plan(plan: Plan, out_model: onnx.ModelProto, data: dict | None = None) -> Applied:
     """Write the plan's remaps into `out_model` (a model the caller owns: the new model's copy).
 
     With `data` (a dict), the new values of initializers go there instead, by name: arrays, or for
@@ -390,7 +389,9 @@ def apply_plan(plan: Plan, out_model: onnx.ModelProto, data: dict | None = None)
     for name, n in applier.nan_counts.items():
         notes.append(_nan_note(name, n))
     applier.notes_out = notes   # tensors computed later (slabs) add their NaN notes here
-    return notes
+    found = tuple(applier.disagree)
+    amended = plan.amended(reasons=found, notes=found, created=applier.created) if found or applier.created else plan
+    return Applied(notes, amended)
 
 
 def _nan_note(name: str, n: int) -> str:

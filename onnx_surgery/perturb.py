@@ -127,9 +127,10 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
         changed = {n: (lam * values[n].astype(np.float64) + sig * own[n].astype(np.float64)).astype(values[n].dtype)
                    for n in floats}
         info.update(tensors=len(changed), preserves=False)
-        plan.expected_preserved = False
-        plan.reasons.append(f"shrink and perturb ({lam:g} x the surgery's weights + {sig:g} x the new model's own) "
-                            "moves the function by design")
+        # the plan is a value: the result gets a new one that says why it is not preserved any more
+        why = (f"shrink and perturb ({lam:g} x the surgery's weights + {sig:g} x the new model's own) "
+               "moves the function by design")
+        plan = result.plan = plan.amended(reasons=(why,))
     else:
         tol = float(d["tolerance"])
         masks = {n: srcs[n].zeroed() for n in floats}

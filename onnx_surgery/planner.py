@@ -1,8 +1,7 @@
 """Pairing layers by id and computing, for every tensor, where each new position comes from."""
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -10,7 +9,8 @@ from .analyse import ModelView, writes_residual
 from .clone import mixer_reason, plan_clones
 from .errors import SurgeryError
 from .layers import Layer
-from .tensorplan import overlap_map
+from .plan_value import LayerPlan, Plan, PortPlan, SlotPlan, Units, freeze_layer
+from .tensorplan import overlap_map, plan_tensor
 
 STRATEGIES = ("preserve", "keep", "clone")
 
@@ -22,28 +22,8 @@ def id_map(new_ids: list[str], old_ids: list[str]) -> np.ndarray:
 
 
 @dataclass
-class Units:
-    copied: int
-    initialised: int
-    dropped: int
-
-    def as_dict(self):
-        return {"copied": self.copied, "initialised": self.initialised, "dropped": self.dropped}
-
-
-@dataclass
-class SlotPlan:
-    name: str
-    new_tensor: str
-    old_tensor: str
-    roles: tuple
-    old_roles: tuple
-    gates: int
-    create: bool = False        # the new model lacks this tensor (a dropped bias): add it
-
-
-@dataclass
-class LayerPlan:
+class LayerDraft:
+    """A layer's plan while planning (and clone.plan_clones) fill it in; make_plan freezes it."""
     id: str
     kind: str
     status: str                 # transferred | new | removed
@@ -63,61 +43,8 @@ class LayerPlan:
     paired_by: str | None = None    # manual | id | name | structure (pairing.py); None: no partner
     pairing_why: str = ""
 
-    def as_dict(self):
-        d = {"id": self.id, "kind": self.kind, "status": self.status,
-             "source": self.old.id if (self.old is not None and self.status == "transferred") else None,
-             "paired_by": self.paired_by, "pairing": self.pairing_why,
-             "units": {k: v.as_dict() for k, v in self.units.items()},
-             "tensors": [{"slot": s.name, "new": s.new_tensor or None, "old": s.old_tensor or None, "created": s.create}
-                         for s in self.slots],
-             "notes": self.notes}
-        if self.status == "new":
-            d["init"] = "zero" if self.zero else "identity" if self.new is not None and self.new.identity else "new model's own"
-        return d
-
-
-@dataclass
-class PortPlan:
-    kind: str                   # input | output
-    name: str                   # in the new model (old name for removed ports)
-    old_name: str | None
-    status: str                 # paired | new | removed
-    shared: int = 0
-    added: list[str] = field(default_factory=list)
-    removed: list[str] = field(default_factory=list)
-
-    def as_dict(self):
-        return {"kind": self.kind, "name": self.name, "old_name": self.old_name, "status": self.status,
-                "shared_units": self.shared, "new_units": self.added, "removed_units": self.removed}
-
-
-@dataclass
-class Plan:
-    init: str
-    new_units: str
-    layers: list[LayerPlan]
-    ports: list[PortPlan]
-    expected_preserved: bool
-    reasons: list[str]
-    notes: list[str]
-    old: ModelView
-    new: ModelView
-    noise: float = 0.0          # --init clone --noise: relative size of the noise on the copies
-    pairing: str = "auto"
-
-    def to_dict(self) -> dict:
-        return {"init": self.init, "new_units": self.new_units, "noise": self.noise, "pairing": self.pairing,
-                "layers": [lp.as_dict() for lp in self.layers],
-                "ports": [p.as_dict() for p in self.ports],
-                "expected_preserved": self.expected_preserved,
-                "not_preserved_because": self.reasons, "notes": self.notes}
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2)
-
-    def __str__(self) -> str:
-        from .report import plan_table
-        return plan_table(self)
+    def freeze(self) -> LayerPlan:
+        return freeze_layer(**{f.name: getattr(self, f.name) for f in fields(self)})
 
 
 def parse_new_units(text: str) -> tuple[str, str | None]:
@@ -192,25 +119,25 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
 
     ports = _plan_ports(old, new, port_map or {}, reasons)
 
-    plans: list[LayerPlan] = []
+    plans: list[LayerDraft] = []
     pairing = _pairing(old, new)
     partner = {nid: old.layer_by_id[p.old] for nid, p in pairing.pairs.items()}
     zero = {layer.id for layer in new.layers if layer.id not in partner and writes_residual(new.gi, layer)}
     for layer in new.layers:
         src = partner.get(layer.id)
         if src is None:
-            lp = LayerPlan(layer.id, layer.kind, "new", layer, None)
+            lp = LayerDraft(layer.id, layer.kind, "new", layer, None)
             lp.pairing_why = pairing.unpaired.get(layer.id, "")
             _plan_new_layer(new, lp, reasons, zero)
         else:
-            lp = LayerPlan(layer.id, layer.kind, "transferred", layer, src)
+            lp = LayerDraft(layer.id, layer.kind, "transferred", layer, src)
             lp.paired_by, lp.pairing_why = pairing.pairs[layer.id].how, pairing.pairs[layer.id].why
             _plan_pair(lp, mode, copy_id, old, new, reasons)
         plans.append(lp)
     shared = {src.id for src in partner.values()}
     for layer in old.layers:
         if layer.id not in shared:
-            lp = LayerPlan(layer.id, layer.kind, "removed", None, layer)
+            lp = LayerDraft(layer.id, layer.kind, "removed", None, layer)
             lp.units = {"in": Units(0, 0, len(layer.in_ids or [])), "out": Units(0, 0, len(layer.out_ids or []))}
             plans.append(lp)
             reasons.append(f"layer {layer.id!r} of the old model is not in the new model")
@@ -246,8 +173,11 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
             reasons.append(f"attention over the units of {lid!r}: head_dim changed ({old_hd} -> {hd}); each head's dot "
                            "products and the 1/sqrt(head_dim) scale change, so only the overlap of each head is copied")
     expected = not reasons
-    return Plan(init, new_units, plans, ports, expected, list(dict.fromkeys(reasons)), notes, old, new, noise,
-                pairing=pairing.mode)
+    layers = tuple(lp.freeze() for lp in plans)
+    tensors = tuple(plan_tensor(lp, slot, new.gi.weights, old.gi.weights, init=init, new_units=mode, noise=noise)
+                    for lp in layers if lp.status != "removed" for slot in lp.slots)
+    return Plan(init, new_units, layers, tuple(ports), expected, tuple(dict.fromkeys(reasons)), tuple(notes), old, new,
+                noise, pairing=pairing.mode, tensors=tensors)
 
 
 def _pairing(old: ModelView, new: ModelView):
@@ -259,9 +189,9 @@ def _pairing(old: ModelView, new: ModelView):
                        list(new.inputs.values()) + list(new.outputs.values())}, mode="names")
 
 
-def _streams(new: ModelView, plans: list[LayerPlan]) -> list[str]:
+def _streams(new: ModelView, plans: list[LayerDraft]) -> list[str]:
     """Layers whose outputs were joined by Add/Mul/Max (a residual stream) share one set of units."""
-    groups: dict[tuple, list[LayerPlan]] = {}
+    groups: dict[tuple, list[LayerDraft]] = {}
     for lp in plans:
         if lp.new is not None and not lp.new.tied and not lp.new.identity and lp.new.out_ids:
             groups.setdefault(tuple(lp.new.out_ids), []).append(lp)
@@ -332,7 +262,7 @@ def _behind_zero(view: ModelView, layer: Layer, zero: set[str]) -> list[str]:
     return sorted(through)
 
 
-def _plan_new_layer(new: ModelView, lp: LayerPlan, reasons: list[str], zero: set[str] = frozenset()) -> None:
+def _plan_new_layer(new: ModelView, lp: LayerDraft, reasons: list[str], zero: set[str] = frozenset()) -> None:
     layer = lp.new
     n_in = len(layer.in_ids or [])
     lp.units = {"in": Units(0, n_in, 0), "out": Units(0, len(layer.out_ids or []), 0)}
@@ -371,7 +301,7 @@ def _plan_new_layer(new: ModelView, lp: LayerPlan, reasons: list[str], zero: set
         reasons.append(f"new layer {layer.id!r}: {why}")
 
 
-def _plan_pair(lp: LayerPlan, mode: str, copy_id, old: ModelView, new: ModelView, reasons: list[str]) -> None:
+def _plan_pair(lp: LayerDraft, mode: str, copy_id, old: ModelView, new: ModelView, reasons: list[str]) -> None:
     layer, src = lp.new, lp.old
     if layer.kind != src.kind:
         lp.copy = False

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import SurgeryError
-from .planner import Plan
-from .tensorplan import WEIGHT_SLOTS, axis_map, core_axes
+from .plan_value import Plan
+from .tensorplan import WEIGHT_SLOTS, core_axes
 
 
 @dataclass
@@ -69,32 +69,20 @@ class Source:
 
 
 def sources(plan: Plan) -> dict[str, Source]:
-    """For each initializer of the new model that a layer of the plan uses: its Source."""
+    """For each initializer of the new model that a layer of the plan uses: its Source, read from
+    the plan's tensor plans (the first use of a tied tensor)."""
     out: dict[str, Source] = {}
-    new_gi, old_gi = plan.new.gi, plan.old.gi
-    for lp in plan.layers:
-        if lp.status == "removed":
+    for tp in plan.tensors:
+        if not tp.name or tp.name in out or tp.create or tp.shape is None:   # shape None: computed by the graph
             continue
-        for slot in lp.slots:
-            name = slot.new_tensor
-            if not name or name in out or slot.create:
-                continue
-            try:
-                new_shape = tuple(new_gi.array(name).shape)
-            except Exception:   # not an initializer (a weight computed by the graph)
-                continue
-            src = Source(name, "", new_shape, (), slot.name)
-            if lp.status == "transferred" and lp.copy and slot.old_tensor:
-                old_shape = tuple(old_gi.array(slot.old_tensor).shape)
-                roles, new_core = core_axes(slot.roles, new_shape)
-                old_roles, old_core = core_axes(slot.old_roles, old_shape)
-                if sorted(roles) == sorted(old_roles):
-                    perm = tuple(old_roles.index(r) for r in roles)
-                    maps = [axis_map(r, new_core[a], old_core[perm[a]], lp.in_map, lp.out_map, slot.gates) for a, r in enumerate(roles)]
-                    if all(m is not None and len(m) == new_core[a] for a, m in enumerate(maps)):
-                        src = Source(name, slot.old_tensor, new_shape, old_shape, slot.name, maps, roles, perm,
-                                     old_core, new_core)
-            out[name] = src
+        src = Source(tp.name, "", tp.shape, (), tp.slot)
+        if tp.init == "copy" and tp.source and tp.old_shape is not None and tp.complete():
+            roles, new_core = core_axes(tp.roles, tp.shape)
+            old_roles, old_core = core_axes(tp.old_roles, tp.old_shape)
+            perm = tuple(old_roles.index(r) for r in roles)
+            src = Source(tp.name, tp.source, tp.shape, tp.old_shape, tp.slot, list(tp.maps), roles, perm,
+                         old_core, new_core)
+        out[tp.name] = src
     return out
 
 
