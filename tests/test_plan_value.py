@@ -90,3 +90,25 @@ def test_apply_reports_what_it_found_in_its_own_result():
     amended = plan.amended(reasons=("a later phase moved the function",))
     assert not amended.expected_preserved and amended.reasons[-1] == "a later phase moved the function"
     assert plan.reasons == () or "a later phase moved the function" not in plan.reasons
+
+
+def test_a_tensor_apply_creates_is_named_in_the_results_plan_and_the_planned_one_is_unchanged():
+    from helpers import dense_model
+
+    import onnx_surgery as S
+
+    old = dense_model([3, 5, 2], gemm=False, seed=1)
+    new = dense_model([3, 5, 2], gemm=False, bias=False, seed=2)
+    old_v, new_v = analyse_pair(old, new)
+    plan = make_plan(old_v, new_v)
+    made = [t for t in plan.tensors if t.create]
+    assert len(made) == 2 and all(t.name == "" and t.maps is not None for t in made)
+    out = onnx.ModelProto()
+    out.CopyFrom(new_v.model)
+    applied = apply_plan(plan, out)
+    names = {t.name for t in applied.plan.tensors if t.create}
+    assert "" not in names and names <= {t.name for t in out.graph.initializer}
+    assert all(t.name == "" for t in plan.tensors if t.create)
+    res = S.surgery(old, new)
+    created = [s["new"] for lp in res.report()["layers"] for s in lp["tensors"] if s["created"]]
+    assert len(created) == 2 and None not in created
