@@ -1,4 +1,5 @@
-"""Applying a plan: numpy remaps with index arrays, and the init strategies."""
+"""Applying a plan: numpy remaps with the index maps, fills and clone shares of its tensor plans,
+and the init strategies of new layers. The plan is only read; what apply finds goes in Applied."""
 from __future__ import annotations
 
 import itertools
