@@ -14,9 +14,11 @@ from . import ids as idmod
 from .analyse import ModelView, analyse, pair_ports
 from .apply import apply_plan
 from .errors import NotPreservedError, SurgeryError
-from .io import MAP_MIN_BYTES, LazyTensor, MappedData, load, save, tensor_header, tensor_nbytes
+from .io import MAP_MIN_BYTES, LazyTensor, MappedData, load, save, tensor_header
+from .plan_value import Plan
+from .planner import make_plan
 from .progress import Progress
-from .planner import Plan, make_plan
+from .unchanged import UnchangedTensor
 from .verify import Verification, verify as _verify
 
 
@@ -147,40 +149,6 @@ def plan(old, new, *, init: str = "preserve", new_units: str = "keep", rename=No
     return p
 
 
-class _Source:
-    """A tensor of the new model that the surgery leaves as it is: read (or mapped) when written.
-    An io.LazyTensor; nothing is kept, so keep() is array() and drop() has nothing to forget."""
-
-    def __init__(self, gi, tensor: onnx.TensorProto):
-        self.gi, self.name = gi, tensor.name
-        self.nbytes = tensor_nbytes(tensor)
-
-    def __array__(self, dtype=None, copy=None):
-        a = self.array()
-        return a if dtype is None else a.astype(dtype)
-
-    def array(self) -> np.ndarray:
-        return self.gi.array(self.name)
-
-    def keep(self) -> np.ndarray:
-        return self.array()
-
-    def drop(self) -> None:
-        pass
-
-    def file_range(self):
-        """Where its bytes lie, when mapped: the writer copies them inside the kernel."""
-        return self.gi.file_range(self.name)
-
-    def iter_chunks(self, limit: int):
-        self.gi.prefetch(self.name)
-        flat = np.ascontiguousarray(self.gi.array(self.name)).reshape(-1)
-        step = max(1, limit // max(1, flat.itemsize))
-        for lo in range(0, flat.size, step):
-            yield flat[lo:lo + step]
-            self.gi.release(self.name)
-
-
 def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
     """The new model without the values of its large initializers, and those values by name
     (the new model's own, until the plan replaces them): no copy of a whole model."""
@@ -193,7 +161,7 @@ def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
     for t in model.graph.initializer:
         if (gi.data is not None and t.name in gi.data) or t.ByteSize() >= MAP_MIN_BYTES:
             out.graph.initializer.add().CopyFrom(tensor_header(t))
-            data[t.name] = _Source(gi, t)
+            data[t.name] = UnchangedTensor(gi, t)
         else:
             out.graph.initializer.add().CopyFrom(t)
     return out, data
@@ -229,12 +197,14 @@ def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify
              pairing=pairing, pairs=pairs)
     start = time.perf_counter()
     out, data = _output_model(p.new)
-    notes = apply_plan(p, out, data)
+    applied = apply_plan(p, out, data)
+    p, notes = applied.plan, applied.notes
     timings["apply"] = time.perf_counter() - start
     result = Result(out, p, None, notes, inputs=(old, new), data=data, timings=timings, progress=progress)
     if perturb is not None:
         start = time.perf_counter()
         _perturb.apply(result, perturb, samples=samples, seed=seed)
+        p = result.plan   # a lever that moves the function says so in a new plan
         timings["perturb"] = time.perf_counter() - start
     if verify:
         start = time.perf_counter()
