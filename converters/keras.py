@@ -83,6 +83,7 @@ from onnx import helper, numpy_helper  # noqa: E402
 
 from . import ConversionError  # noqa: E402
 from . import _common as C  # noqa: E402
+from .quiet import tf_info_silenced  # noqa: E402
 
 __all__ = ["export", "load_weights", "ConversionError"]
 
@@ -707,7 +708,7 @@ def export(model: Any, path: Any = None, *,
     originals = {v.path: np.array(v.numpy()) for v in _variables(model)}
     grus = []
     with _LOCK, _randomized(model) as randoms:
-        with warnings.catch_warnings(), _fused_batchnorm():
+        with warnings.catch_warnings(), _fused_batchnorm(), tf_info_silenced():
             warnings.simplefilter("ignore")
             try:
                 onnx_model, _ = tf2onnx.convert.from_function(

@@ -61,8 +61,11 @@ import torch
 
 from . import ConversionError
 from . import _common as C
+from .quiet import quiet_torch_exporter
 
 __all__ = ["export", "load_weights", "ConversionError"]
+
+quiet_torch_exporter()  # torch's "torchvision is not installed" notice, on every export
 
 _RNN_TYPES = (torch.nn.LSTM, torch.nn.GRU, torch.nn.RNN)
 _LOCK = threading.Lock()

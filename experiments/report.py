@@ -528,8 +528,26 @@ def write_report(scale: float = 1.0, argv_for_report=None) -> Path:
            "is single-threaded; `--jobs 2` on the 2-core machine runs two at a time)"
            + (f"; CPU time measured for {cpu_runs} of them: {cpu_seconds / 60:.1f} minutes"
               if cpu_runs else "") + ". Wall-clock times are inflated when the machine is shared.",
-           f"Report written {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}.", ""]
+           f"{STAMP_PREFIX}{datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}.", ""]
     out = HERE / ("RESULTS.md" if not tag else f"RESULTS{tag}.md") \
         if results_root() == HERE / "results" else root / "RESULTS.md"
-    out.write_text("\n".join(md))
+    write_unless_only_stamp_changed(out, "\n".join(md))
     return out
+
+
+STAMP_PREFIX = "Report written "
+
+
+def _without_stamp(text: str) -> str:
+    return "\n".join(line for line in text.split("\n") if not line.startswith(STAMP_PREFIX))
+
+
+def write_unless_only_stamp_changed(path: Path, text: str) -> bool:
+    """Write ``text`` to ``path`` unless the file already says the same, its time stamp aside.
+
+    RESULTS.md is tracked: a ``--report-only`` run over unchanged results must leave it (and
+    ``git status``) untouched. Returns whether the file was written."""
+    if path.exists() and _without_stamp(path.read_text()) == _without_stamp(text):
+        return False
+    path.write_text(text)
+    return True
