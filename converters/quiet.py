@@ -18,7 +18,7 @@ import os
 import re
 import sys
 import tempfile
-from typing import Iterator
+from collections.abc import Iterator
 
 TORCH_REGISTRATION_LOGGER = "torch.onnx._internal.exporter._registration"
 # glog/absl info lines: severity I, MMDD, time, thread id, file:line]

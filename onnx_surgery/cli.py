@@ -76,7 +76,7 @@ def main_parser() -> argparse.ArgumentParser:
     p.add_argument("--dry-run", action="store_true", help="print the plan; write nothing")
     p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime comparison")
     p.add_argument("--force", action="store_true", help="write the output even when a preserving surgery differs")
-    p.add_argument("--quiet", "-q", action="store_true", help="print only errors")
+    p.add_argument("-q", "--quiet", action="store_true", help="print only errors (no plan, no progress bar)")
     p.add_argument("--max-bytes", type=int, default=None, help="refuse models whose tensors need more bytes (default: 80%% of memory)")
     _rename_arg(p)
     p.add_argument("--pairing", choices=["ids", "names", "auto"], default="auto",

@@ -7,8 +7,14 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
-from converters.quiet import DropTorchvisionNotice, TORCH_REGISTRATION_LOGGER, quiet_torch_exporter, without_tf_info
+from converters.quiet import (
+    TORCH_REGISTRATION_LOGGER,
+    DropTorchvisionNotice,
+    quiet_torch_exporter,
+    without_tf_info,
+)
 from experiments.report import STAMP_PREFIX, write_unless_only_stamp_changed
 
 TF_LINES = (b"WARNING: All log messages before absl::InitializeLog() is called are written to STDERR\n"
@@ -35,16 +41,16 @@ def test_torchvision_notice_is_dropped_once_installed():
 
 def test_native_stderr_is_filtered_around_a_block(tmp_path):
     # A child process: the block writes to file descriptor 2 as TensorFlow's C++ runtime does.
-    code = textwrap.dedent("""
+    code = textwrap.dedent(f"""
         import os, sys
         from converters.quiet import tf_info_silenced
         with tf_info_silenced():
-            os.write(2, %r)
+            os.write(2, {TF_LINES!r})
             os.write(2, b"a real error\\n")
         print("done", file=sys.stderr)
-    """ % TF_LINES)
+    """)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, env=env, timeout=120)
+    r = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, env=env, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stderr == b"a real error\ndone\n"
 
@@ -58,3 +64,13 @@ def test_report_with_only_a_new_time_stamp_is_left_alone(tmp_path):
     assert path.read_text() == before
     assert write_unless_only_stamp_changed(path, body + "row 2\n" + f"{STAMP_PREFIX}2026-12-17 15:00.\n")
     assert "row 2" in path.read_text() and "15:00" in path.read_text()
+
+
+def test_quiet_prints_nothing_at_all(tmp_path):
+    models = Path(__file__).resolve().parent.parent / "models"
+    for flag in ("-q", "--quiet"):
+        out = tmp_path / f"o{flag}.onnx"
+        r = subprocess.run([sys.executable, "-m", "onnx_surgery", str(models / "cartpole_obs2.onnx"),
+                            str(models / "cartpole_obs4.onnx"), "-o", str(out), flag],
+                           check=False, capture_output=True, text=True, timeout=300)
+        assert (r.returncode, r.stdout, r.stderr) == (0, "", "") and out.exists()
