@@ -47,6 +47,7 @@ def _not_ignored(names: list[str]) -> list[str]:
     if not names:
         return []
     r = subprocess.run(["git", "check-ignore", "--no-index", *names], check=False, cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode in (0, 1), f"git check-ignore: {r.stderr}"  # 0: some ignored, 1: none
     ignored = set(r.stdout.split())
     return [n for n in names if n not in ignored]
 
