@@ -51,7 +51,7 @@ def test_result_values_are_arrays_or_lazy_tensors(tmp_path: Path, monkeypatch: p
     assert all(isinstance(v, np.ndarray) for k, v in r.data.items() if k not in lazy)
     assert not isinstance(np.zeros(3), LazyTensor)
     kinds = {type(v).__name__ for v in lazy.values()}
-    assert kinds == {"_Slabs", "_Source"}, kinds      # remapped when written; untouched, read when written
+    assert kinds == {"_Slabs", "UnchangedTensor"}, kinds     # remapped when written; untouched, read when written
     for name, v in lazy.items():
         whole = v.array()
         assert np.asarray(v).tobytes() == whole.tobytes(), name
