@@ -11,6 +11,7 @@ from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex, attr
 from .layers import Layer, find_layers
+from .normalise import normalise
 from .propagate import Propagation, size1_moves
 from .units import TU, UnitTable
 
@@ -113,7 +114,7 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
     `pair(gi, layers)`: pairs the new model's layers with the old model's (a pairing.Pairing); it replaces
     `new_layers_of`, and each layer's hidden units are named after its partner."""
     gi = GraphIndex(model, where, data)
-    layers = find_layers(gi)
+    layers = find_layers(gi, normalise(gi))
     meta = idmod.props(model)
     rename = rename or {}
     table = UnitTable()

@@ -88,18 +88,9 @@ class GraphIndex:
                 for attr in node.attribute:
                     if attr.name == "value" and attr.type == onnx.AttributeProto.TENSOR:
                         self.constants[node.output[0]] = attr.t
-        # trainable tensors: initializers, and float Constant nodes (torch's legacy exporter keeps
-        # BatchNorm statistics there when constant folding is off)
+        # trainable tensors: the initializers, and what the exporter normalisations add (onnx_surgery.normalise)
         self.weights: dict[str, onnx.TensorProto] = dict(self.inits)
-        for name, t in self.constants.items():
-            if name not in self.inits and t.data_type in FLOAT_TYPES and len(t.dims) >= 1:
-                self.weights[name] = t
-        # torch's legacy exporter stores equal tensors once and reads the copies through Identity
-        self.weight_alias: dict[str, str] = {}
-        for node in graph.node:
-            if node.op_type == "Identity" and node.input and node.input[0] in self.weights and node.output[0] not in self.weights:
-                self.weights[node.output[0]] = self.weights[node.input[0]]
-                self.weight_alias[node.output[0]] = node.input[0]
+        self.weight_alias: dict[str, str] = {}   # another name of a weight -> the weight it reads
         self.order = self._topological_order()
         self.shapes, self.elem_types = self._infer_shapes()
         self._const_cache: dict[str, np.ndarray] = {}
@@ -152,6 +143,13 @@ class GraphIndex:
         for name, t in self.constants.items():
             shapes.setdefault(name, [int(x) for x in t.dims])
         return shapes, types
+
+    def add_weight(self, name: str, tensor: onnx.TensorProto, alias_of: str | None = None) -> None:
+        """Count a tensor that is not an initializer as trainable in this view (the model is unchanged):
+        a Constant's output, or, with `alias_of`, another name that reads that weight."""
+        self.weights[name] = tensor
+        if alias_of is not None:
+            self.weight_alias[name] = alias_of
 
     # -- queries -------------------------------------------------------------
     def node(self, k: int) -> onnx.NodeProto:

@@ -9,9 +9,7 @@
 """
 from __future__ import annotations
 
-import ast
 import json
-import re
 
 from .errors import SurgeryError
 
@@ -23,7 +21,6 @@ OUT_UNITS = "onnx_surgery.out_units"
 UNITS_PREFIX = "onnx_surgery.units."
 AXIS_PREFIX = "onnx_surgery.axis."
 RENAME_PREFIX = "onnx_surgery.rename."
-TORCH_SCOPES = "pkg.torch.onnx.name_scopes"
 
 
 def props(proto) -> dict[str, str]:
@@ -95,26 +92,8 @@ def positional(n: int, where: str = "model") -> list[str]:
     return [str(i) for i in range(n)]
 
 
-_KERAS_OP = re.compile(r"^[A-Za-z0-9_.]+$")
-_DYNAMO_CALL = re.compile(r"^node_([A-Za-z_][A-Za-z0-9_]*?)__\d+$")
-RECURRENT_OPS = ("LSTM", "GRU", "RNN")
 
-
-def _scope_from_torch(text: str) -> str | None:
-    try:
-        scopes = ast.literal_eval(text)
-    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
-        return None
-    if not isinstance(scopes, (list, tuple)) or not all(isinstance(s, str) for s in scopes):
-        return None  # not the exporter's list of module names: ignore it
-    # ['', 'head', 'head.0', 'linear_1']: the last entry names the call, the one before it the module.
-    scopes = [s for s in scopes if s]
-    if len(scopes) >= 2:
-        return scopes[-2]
-    return scopes[0] if scopes else None
-
-
-def _scope_from_name(name: str) -> str | None:
+def scope_from_name(name: str) -> str | None:
     """'/fc1/Gemm' -> 'fc1'; '/head/head.0/MatMul' -> 'head.0'; 'sequential/dense_1/MatMul' -> 'dense_1'."""
     parts = [p for p in name.split("/") if p]
     if len(parts) >= 2:
@@ -122,31 +101,23 @@ def _scope_from_name(name: str) -> str | None:
     return None
 
 
-def default_layer_id(node, weight_name: str | None, neighbour_names: list[str]) -> str:
-    """The layer id where no annotation says otherwise (see README, 'Defaults')."""
+def default_layer_id(node, weight_name: str | None, exporter_scope: str | None = None,
+                     exporter_name: str | None = None) -> str:
+    """The layer id where no annotation says otherwise (see README, 'Defaults'). The normalisation
+    passes give `exporter_scope` (the module an exporter recorded for the node: it outranks names) and
+    `exporter_name` (the id an exporter's name of a fused node implies: used when names give none)."""
     meta = props(node)
     if LAYER_ID in meta:
         return meta[LAYER_ID]
-    if TORCH_SCOPES in meta:
-        scope = _scope_from_torch(meta[TORCH_SCOPES])
-        if scope:
-            return scope
+    if exporter_scope:
+        return exporter_scope
     if weight_name:
         for suffix in (".weight", ".weight_ih_l0", ".in_proj_weight"):
             if weight_name.endswith(suffix) and len(weight_name) > len(suffix):
                 return weight_name[: -len(suffix)]
-    scope = _scope_from_name(node.name)
+    scope = scope_from_name(node.name)
     if scope:
         return scope
-    # torch's dynamo exporter names a fused recurrent node after the call: 'node_lstm__2' (call 'lstm',
-    # one of the nodes it became). Without the name scopes (dropped when it converts to an older opset)
-    # the call's name is the module's nearest trace; the '__2' would change with the decomposition.
-    call = _DYNAMO_CALL.match(node.name) if node.op_type in RECURRENT_OPS else None
-    if call:
-        return call.group(1)
-    # tf2onnx names fused LSTM nodes 'LSTM__72': take the Keras layer of a neighbour ('sequential/lstm/transpose').
-    for other in neighbour_names:
-        scope = _scope_from_name(other)
-        if scope:
-            return scope
+    if exporter_name:
+        return exporter_name
     return node.name or (weight_name or node.op_type)

@@ -21,6 +21,7 @@ import onnx
 from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex, attr
+from .normalise import Findings, normalise
 
 # Ops that carry trainable weights but that this tool does not transfer.
 UNSUPPORTED = {
@@ -94,8 +95,9 @@ def recurrent_gates(kind: str) -> int:
 
 
 class LayerFinder:
-    def __init__(self, gi: GraphIndex):
+    def __init__(self, gi: GraphIndex, found: Findings):
         self.gi = gi
+        self.found = found   # what the exporter normalisations found (layer-id sources, Tensordots)
 
     def _init_shape(self, name: str):
         return [int(d) for d in self.gi.weights[name].dims]
@@ -150,13 +152,8 @@ class LayerFinder:
             node = gi.node(layer.node)
             meta = idmod.props(node)
             weight = layer.slots.get("weight") or layer.slots.get("table") or layer.slots.get("scale")
-            neighbours = []
-            for t in node.input[:1]:
-                if t in gi.producer:
-                    neighbours.append(gi.node(gi.producer[t]).name)
-            for t in node.output[:1]:
-                neighbours += [gi.node(j).name for j in gi.consumers.get(t, ())]
-            lid = idmod.default_layer_id(node, weight.tensor if weight else None, neighbours)
+            lid = idmod.default_layer_id(node, weight.tensor if weight else None,
+                                         self.found.scoped_ids.get(layer.node), self.found.named_ids.get(layer.node))
             explicit[id(layer)] = idmod.LAYER_ID in meta
             if idmod.OUT_UNITS in meta:
                 layer.out_units_override = idmod.parse_id_list(meta[idmod.OUT_UNITS], f"{gi.where}: {gi.node_label(layer.node)} out_units")
@@ -182,10 +179,9 @@ class LayerFinder:
             return None, None
         j = users[0]
         node = gi.node(j)
-        if node.op_type == "Reshape" and node.input[0] == out and len(gi.consumers.get(node.output[0], [])) == 1 \
-                and (gi.shape(node.output[0]) or [None])[-1] == size:
-            # tf2onnx's Tensordot (a Keras Dense on a 3-D input): MatMul on [N*T, in], Reshape back, then the bias
-            out, j = node.output[0], gi.consumers[node.output[0]][0]
+        reshaped = self.found.tensordot.get(out)   # a Tensordot's Reshape between MatMul and bias (normalise)
+        if reshaped is not None and (gi.shape(reshaped) or [None])[-1] == size:
+            out, j = reshaped, gi.consumers[reshaped][0]
             node = gi.node(j)
         if node.op_type != "Add" or len(node.input) != 2:
             return None, None
@@ -497,5 +493,6 @@ def _outer_names(g: onnx.GraphProto) -> set[str]:
     return used
 
 
-def find_layers(gi: GraphIndex) -> list[Layer]:
-    return LayerFinder(gi).find()
+def find_layers(gi: GraphIndex, found: Findings | None = None) -> list[Layer]:
+    """The layers of a normalised graph (`found`: what `normalise(gi)` returned; run here when None)."""
+    return LayerFinder(gi, normalise(gi) if found is None else found).find()
