@@ -102,19 +102,18 @@ def scope_from_name(name: str) -> str | None:
 
 
 def default_layer_id(node, weight_name: str | None, exporter_scope: str | None = None,
-                     exporter_name: str | None = None) -> str:
-    """The layer id where no annotation says otherwise (see README, 'Defaults'). The normalisation
-    passes give `exporter_scope` (the module an exporter recorded for the node: it outranks names) and
-    `exporter_name` (the id an exporter's name of a fused node implies: used when names give none)."""
+                     weight_module: str | None = None, exporter_name: str | None = None) -> str:
+    """The layer id where no annotation says otherwise (see README, 'Defaults'), from what the
+    normalisation passes found, in this order: `exporter_scope` (the module an exporter recorded for
+    the node), `weight_module` (the module its weight's name gives), the scope in the node's name, then
+    `exporter_name` (the id an exporter's name of a fused node implies)."""
     meta = props(node)
     if LAYER_ID in meta:
         return meta[LAYER_ID]
     if exporter_scope:
         return exporter_scope
-    if weight_name:
-        for suffix in (".weight", ".weight_ih_l0", ".in_proj_weight"):
-            if weight_name.endswith(suffix) and len(weight_name) > len(suffix):
-                return weight_name[: -len(suffix)]
+    if weight_module:
+        return weight_module
     scope = scope_from_name(node.name)
     if scope:
         return scope

@@ -152,8 +152,10 @@ class LayerFinder:
             node = gi.node(layer.node)
             meta = idmod.props(node)
             weight = layer.slots.get("weight") or layer.slots.get("table") or layer.slots.get("scale")
-            lid = idmod.default_layer_id(node, weight.tensor if weight else None,
-                                         self.found.scoped_ids.get(layer.node), self.found.named_ids.get(layer.node))
+            tensor = weight.tensor if weight else None
+            found = self.found
+            lid = idmod.default_layer_id(node, tensor, found.scoped_ids.get(layer.node), found.param_modules.get(tensor or ""),
+                                         found.named_ids.get(layer.node))
             explicit[id(layer)] = idmod.LAYER_ID in meta
             if idmod.OUT_UNITS in meta:
                 layer.out_units_override = idmod.parse_id_list(meta[idmod.OUT_UNITS], f"{gi.where}: {gi.node_label(layer.node)} out_units")

@@ -142,3 +142,11 @@ def test_tf2onnx_export_of_a_keras_lstm_and_3d_dense():
     assert len(found.tensordot) == 1
     (matmul_out, reshaped), = found.tensordot.items()
     assert gi.node(gi.producer[matmul_out]).op_type == "MatMul" and gi.node(gi.consumers[reshaped][0]).op_type == "Add"
+
+
+def test_torch_parameter_names_give_the_module():
+    nodes = [helper.make_node("Gemm", ["x", "head.0.weight"], ["h"], transB=1),
+             helper.make_node("MatMul", ["h", "proj"], ["y"])]
+    _, found, lines = _run(_model(nodes, [("head.0.weight", np.ones((4, 3))), ("proj", np.ones((4, 2)))]),
+                           "torch-parameter-names")
+    assert found.param_modules == {"head.0.weight": "head.0"} and len(lines) == 1

@@ -15,6 +15,7 @@ from .registry import PASSES, Findings, Normalisation, normalisation
 ORDER = (
     "torch-legacy-constants",
     "torch-legacy-aliases",
+    "torch-parameter-names",
     "torch-dynamo-scopes",
     "torch-dynamo-recurrent-names",
     "tf2onnx-fused-names",

@@ -18,6 +18,8 @@ class Findings:
     """What the passes found in one graph, for layer finding to read."""
     # node index -> layer id from the exporter's module scopes; outranks ids derived from names
     scoped_ids: dict[int, str] = field(default_factory=dict)
+    # weight -> the module its name gives ('fc1.weight' -> 'fc1'); after scopes, before node names
+    param_modules: dict[str, str] = field(default_factory=dict)
     # node index -> layer id the exporter's name of a fused node implies; used when names give none
     named_ids: dict[int, str] = field(default_factory=dict)
     # MatMul output -> output of the Reshape between that MatMul and its bias Add (a Tensordot)

@@ -9,7 +9,6 @@ import ast
 import re
 
 from ..graph import GraphIndex
-from ..ids import props
 from .registry import Findings, normalisation
 
 TORCH_SCOPES = "pkg.torch.onnx.name_scopes"
@@ -37,9 +36,8 @@ def module_scopes(gi: GraphIndex, found: Findings) -> list[str]:
     """A node's module scope is its default layer id, ahead of any id read from names."""
     lines = []
     for k, node in enumerate(gi.graph.node):
-        if not node.metadata_props:
-            continue
-        text = props(node).get(TORCH_SCOPES)
+        texts = [p.value for p in node.metadata_props if p.key == TORCH_SCOPES]
+        text = texts[-1] if texts else None   # (the last entry wins, as in ids.props)
         scope = scope_of(text) if text is not None else None
         if scope:
             found.scoped_ids[k] = scope

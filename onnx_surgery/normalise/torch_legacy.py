@@ -1,9 +1,10 @@
-"""torch.onnx.export(..., dynamo=False): weights outside the initializers.
+"""torch.onnx.export(..., dynamo=False): weights outside the initializers, modules in weight names.
 
 With constant folding off the legacy exporter keeps trainable tensors (BatchNorm statistics) in
 float Constant nodes, and it stores equal tensors once and reads the copies through Identity nodes
 (`onnx::LSTM_133 = Identity(lstm.weight_ih_l0)`). Both become weights of the analysis view; the
-written model keeps its nodes as they are.
+written model keeps its nodes as they are. Its initializers keep the parameters' names, which are
+often the only trace of the module (the dynamo exporter keeps them too, beside its module scopes).
 """
 from __future__ import annotations
 
@@ -30,4 +31,20 @@ def identity_aliases(gi: GraphIndex, found: Findings) -> list[str]:
         if node.op_type == "Identity" and node.input and node.input[0] in gi.weights and node.output[0] not in gi.weights:
             gi.add_weight(node.output[0], gi.weights[node.input[0]], alias_of=node.input[0])
             lines.append(f"{node.output[0]!r} reads weight {node.input[0]!r}")
+    return lines
+
+
+PARAMETER_SUFFIXES = (".weight", ".weight_ih_l0", ".in_proj_weight")
+
+
+@normalisation("torch-parameter-names")
+def parameter_names(gi: GraphIndex, found: Findings) -> list[str]:
+    """A weight named after a module's parameter ('fc1.weight', 'lstm.weight_ih_l0') names the module."""
+    lines = []
+    for name in gi.weights:
+        for suffix in PARAMETER_SUFFIXES:
+            if name.endswith(suffix) and len(name) > len(suffix):
+                found.param_modules[name] = name[: -len(suffix)]
+                lines.append(f"weight {name!r} belongs to module {found.param_modules[name]!r}")
+                break
     return lines
