@@ -33,11 +33,12 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper
 
+from onnx_surgery.contract import LAYER_ID
+
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 F32 = TensorProto.FLOAT
-LAYER_ID = "onnx_surgery.layer_id"
 SMALL = dict(n_embd=768, n_layer=12, n_head=12, vocab=50257, n_positions=1024)
 SMOKE = dict(n_embd=16, n_layer=2, n_head=2, vocab=64, n_positions=32)
 
@@ -198,7 +199,7 @@ def clone_cmd(old: Path, new: Path, out: Path, verify: bool, report: Path) -> li
 def gpt2_clone(work: Path, smoke: bool = False, repeat: int = 1, verify: bool = True, keep: bool = False,
                size: dict | None = None) -> dict:
     """Build the pair, measure floor and surgery (and once with verification); the figures as a dict."""
-    import run as bench
+    import measure as bench
     from models import files_bytes
     folder = work / "gpt2"
     start = time.perf_counter()

@@ -7,11 +7,12 @@ from dataclasses import dataclass, field
 import onnx
 
 from . import attributes
+from . import contract
 from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex, attr
-from .layers import Layer, find_layers
-from .normalise import normalise
+from .kinds import Layer
+from .layers import find_layers
 from .propagate import Propagation, size1_moves
 from .units import TU, UnitTable
 
@@ -65,7 +66,7 @@ def _infer_input_axis(gi: GraphIndex, layers: list[Layer], name: str, rank: int)
             continue
         seen.add(tensor)
         for layer in by_input.get(tensor, []):
-            if layer.kind == "embedding":
+            if layer.kind_spec.reads_indices:
                 return None
             axis = layer.in_axis
             if axis is not None and axis < 0:
@@ -114,7 +115,7 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
     `pair(gi, layers)`: pairs the new model's layers with the old model's (a pairing.Pairing); it replaces
     `new_layers_of`, and each layer's hidden units are named after its partner."""
     gi = GraphIndex(model, where, data)
-    layers = find_layers(gi, normalise(gi))
+    layers = find_layers(gi)
     meta = idmod.props(model)
     rename = rename or {}
     table = UnitTable()
@@ -133,7 +134,7 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
             axis = _infer_input_axis(gi, layers, vi.name, rank)
         elif axis is not None and rank is not None:
             if not -rank <= axis < rank:
-                raise SurgeryError(f"{where}: {idmod.AXIS_PREFIX}{vi.name} = {axis} is outside the rank {rank} of that input")
+                raise SurgeryError(f"{where}: {contract.axis_key(vi.name)} = {axis} is outside the rank {rank} of that input")
             axis %= rank
         declared = idmod.declared_units(meta, vi.name, where)
         canonical = rename.get(vi.name, vi.name)
@@ -205,7 +206,7 @@ SHAPE_ONLY = {"Reshape", "Transpose", "Identity", "Dropout", "Squeeze", "Unsquee
 def writes_residual(gi: GraphIndex, layer: Layer) -> bool:
     """Does the layer's output go (through reshapes only) into an Add with another computed tensor:
     the last projection of a block `x + f(x)`? Such a new layer starts at zero, not as an identity."""
-    if layer.kind not in ("dense", "conv"):
+    if not layer.kind_spec.zero_in_residual:
         return False
     t = gi.node(layer.nodes[-1]).output[0]
     while True:
@@ -223,25 +224,7 @@ def writes_residual(gi: GraphIndex, layer: Layer) -> bool:
 
 def identity_possible(gi: GraphIndex, layer: Layer) -> bool:
     """Can this new layer be initialised so that it computes its input unchanged?"""
-    if writes_residual(gi, layer):
-        return False
-    a = layer.attrs
-    if layer.kind == "dense":
-        return a["in_size"] == a["out_size"] and a.get("alpha", 1.0) == 1.0
-    if layer.kind == "conv":
-        if a["group"] != 1 or a["in_size"] != a["out_size"] or any(k % 2 == 0 for k in a["kernel"]):
-            return False
-        if any(s != 1 for s in (a["strides"] or [])) or any(d != 1 for d in (a["dilations"] or [])):
-            return False
-        auto = a["auto_pad"].decode() if isinstance(a["auto_pad"], bytes) else a["auto_pad"]
-        if auto in ("SAME_UPPER", "SAME_LOWER"):
-            return True
-        pads = a["pads"] or [0] * (2 * len(a["kernel"]))
-        half = [k // 2 for k in a["kernel"]]
-        return list(pads) == half + half
-    if layer.kind == "batchnorm":
-        return True
-    return False
+    return not writes_residual(gi, layer) and layer.kind_spec.identity_possible(layer)
 
 
 def pair_ports(old: list[str], new: list[str], explicit: dict[str, str], kind: str) -> dict[str, str]:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import heapq
 from collections import defaultdict
+from dataclasses import dataclass, field
 
 import numpy as np
 import onnx
@@ -57,6 +58,21 @@ def _dims(type_proto) -> list | None:
     return out
 
 
+@dataclass
+class Findings:
+    """What the exporter normalisations (onnx_surgery.normalise) found in one graph, for layer finding."""
+    # node index -> layer id from the exporter's module scopes; outranks ids derived from names
+    scoped_ids: dict[int, str] = field(default_factory=dict)
+    # weight -> the module its name gives ('fc1.weight' -> 'fc1'); after scopes, before node names
+    param_modules: dict[str, str] = field(default_factory=dict)
+    # node index -> layer id the exporter's name of a fused node implies; used when names give none
+    named_ids: dict[int, str] = field(default_factory=dict)
+    # MatMul output -> output of the Reshape between that MatMul and its bias Add (a Tensordot)
+    tensordot: dict[str, str] = field(default_factory=dict)
+    # pass name -> what it found, one line each (passes that found nothing are absent)
+    by_pass: dict[str, list[str]] = field(default_factory=dict)
+
+
 class GraphIndex:
     def __init__(self, model: onnx.ModelProto, where: str = "model", data=None):
         self.model = model
@@ -91,6 +107,7 @@ class GraphIndex:
         # trainable tensors: the initializers, and what the exporter normalisations add (onnx_surgery.normalise)
         self.weights: dict[str, onnx.TensorProto] = dict(self.inits)
         self.weight_alias: dict[str, str] = {}   # another name of a weight -> the weight it reads
+        self.found = Findings()                  # filled by onnx_surgery.normalise.normalise
         self.order = self._topological_order()
         self.shapes, self.elem_types = self._infer_shapes()
         self._const_cache: dict[str, np.ndarray] = {}

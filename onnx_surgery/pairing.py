@@ -22,10 +22,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from . import contract
 from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex
-from .layers import Layer
+from .kinds import Layer
 
 
 MODES = ("ids", "names", "auto")
@@ -83,9 +84,7 @@ class _Info:
 
     def shape(self) -> str:
         a = self.layer.attrs
-        if "in_size" in a and "out_size" in a:
-            return f"{self.layer.kind} {a['in_size']}->{a['out_size']}"
-        return self.layer.kind
+        return f"{self.layer.kind} {a.in_size}->{a.out_size}"
 
     def place(self) -> str:
         parts = []
@@ -121,7 +120,7 @@ def structure(gi: GraphIndex, layers: list[Layer], canonical: dict[str, str], sh
     for i, layer in enumerate(layers):
         node = gi.node(layer.node)
         meta = idmod.props(node)
-        explicit = idmod.LAYER_ID in meta and meta.get(idmod.LAYER_ID_FROM) != "name"
+        explicit = contract.LAYER_ID in meta and meta.get(contract.LAYER_ID_FROM) != contract.FROM_NAME
         w = layer.slots.get("weight") or layer.slots.get("table") or layer.slots.get("scale")
         infos.append(_Info(layer, i, explicit, (w.tensor if w and w.tensor else node.name) or layer.id,
                            can_identity=exact_identity_possible(gi, layer)))
@@ -190,11 +189,7 @@ def _same_name(a: str, b: str) -> bool:
 
 
 def _compatible(o: Layer, n: Layer) -> bool:
-    if o.kind != n.kind:
-        return False
-    if o.kind in ("conv", "convtranspose") and len(o.attrs.get("kernel", ())) != len(n.attrs.get("kernel", ())):
-        return False
-    return True
+    return o.kind == n.kind and o.kind_spec.pairable(o, n)
 
 
 def _score(o: _Info, n: _Info) -> float | None:
@@ -202,8 +197,7 @@ def _score(o: _Info, n: _Info) -> float | None:
         return None
     a, b = o.layer.attrs, n.layer.attrs
     s = _MATCH
-    for key in ("in_size", "out_size"):
-        x, y = a.get(key), b.get(key)
+    for x, y in ((a.in_size, b.in_size), (a.out_size, b.out_size)):
         if x is not None and y is not None:
             s += _EQUAL if x == y else _GROWN if y > x else _SHRUNK
     s += _PORT * (o.reads == n.reads) + _PORT * (o.writes == n.writes)

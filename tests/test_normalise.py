@@ -33,12 +33,14 @@ def test_every_registered_pass_runs_once_in_a_fixed_order():
 
 
 def _constant(name: str, a, dt: int = TensorProto.FLOAT) -> onnx.NodeProto:
-    return helper.make_node("Constant", [], [name], value=helper.make_tensor(name, dt, np.shape(a), np.ravel(a).tolist()))
+    value = helper.make_tensor(name, dt, np.shape(a), np.ravel(a).tolist())
+    return helper.make_node("Constant", [], [name], value=value)
 
 
 def test_torch_legacy_constants_are_weights():
     c = _constant
-    nodes = [c("scale", [1.0, 2.0, 3.0]), c("bias", [0.0, 0.0, 0.0]), c("mean", [0.5, 0.5, 0.5]), c("var", [1.0, 1.0, 2.0]),
+    nodes = [c("scale", [1.0, 2.0, 3.0]), c("bias", [0.0, 0.0, 0.0]), c("mean", [0.5, 0.5, 0.5]),
+             c("var", [1.0, 1.0, 2.0]),
              c("eps", 1e-5), c("axes", [1], TensorProto.INT64),
              helper.make_node("BatchNormalization", ["x", "scale", "bias", "mean", "var"], ["y"])]
     gi, _, lines = _run(_model(nodes), "torch-legacy-constants")
@@ -63,7 +65,8 @@ def test_torch_legacy_export_reads_equal_tensors_through_identity():
     import torch
     from helpers import torch_export
     torch.manual_seed(0)
-    m = torch_export(torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4)), (torch.zeros(2, 3),), dynamo=False)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
+    m = torch_export(net, (torch.zeros(2, 3),), dynamo=False)
     gi, _, lines = _run(m, "torch-legacy-aliases")
     # a fresh BatchNorm: running_var equals weight (ones), running_mean equals bias (zeros)
     assert gi.weight_alias == {"1.running_var": "1.weight", "1.running_mean": "1.bias"}, lines
@@ -76,7 +79,8 @@ def _scoped(node, scopes: str):
 
 
 def test_torch_dynamo_scopes_name_the_module():
-    nodes = [_scoped(helper.make_node("Gemm", ["x", "w"], ["h"], name="node_linear"), "['', 'head', 'head.0', 'linear']"),
+    gemm = helper.make_node("Gemm", ["x", "w"], ["h"], name="node_linear")
+    nodes = [_scoped(gemm, "['', 'head', 'head.0', 'linear']"),
              _scoped(helper.make_node("Relu", ["h"], ["r"], name="node_relu"), "['', 'act']"),
              _scoped(helper.make_node("Identity", ["r"], ["y"], name="node_id"), "not a list")]
     _, found, lines = _run(_model(nodes, [("w", np.ones((3, 4)))]), "torch-dynamo-scopes")
@@ -138,7 +142,7 @@ def test_tf2onnx_export_of_a_keras_lstm_and_3d_dense():
     m = keras_export(model, (5, 3))
     gi, found, _ = _run(m, "tf2onnx-tensordot")
     lstm = [k for k, n in enumerate(m.graph.node) if n.op_type == "LSTM"]
-    assert lstm and all(found.named_ids.get(k) == "lstm" for k in lstm), (found.named_ids, [m.graph.node[k].name for k in lstm])
+    assert lstm and all(found.named_ids.get(k) == "lstm" for k in lstm), found.named_ids
     assert len(found.tensordot) == 1
     (matmul_out, reshaped), = found.tensordot.items()
     assert gi.node(gi.producer[matmul_out]).op_type == "MatMul" and gi.node(gi.consumers[reshaped][0]).op_type == "Add"

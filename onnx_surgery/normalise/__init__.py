@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import onnx
 
-from ..graph import GraphIndex
+from ..graph import Findings, GraphIndex
 from . import tf2onnx, torch_dynamo, torch_legacy  # noqa: F401  (they register their passes)
-from .registry import PASSES, Findings, Normalisation, normalisation
+from .registry import PASSES, Normalisation, normalisation
 
 ORDER = (
     "torch-legacy-constants",
@@ -25,9 +25,10 @@ assert set(ORDER) == set(PASSES), "every registered normalisation has a place in
 
 
 def normalise(graph: GraphIndex | onnx.ModelProto) -> Findings:
-    """Run every pass in ORDER on the graph (a ModelProto is indexed first) and return what they found."""
+    """Run every pass in ORDER on the graph (a ModelProto is indexed first) and return what they found
+    (also kept as the index's `found`, where layer finding reads it)."""
     gi = graph if isinstance(graph, GraphIndex) else GraphIndex(graph)
-    found = Findings()
+    found = gi.found = Findings()
     for name in ORDER:
         lines = PASSES[name].run(gi, found)
         if lines:

@@ -28,7 +28,9 @@ def identity_aliases(gi: GraphIndex, found: Findings) -> list[str]:
     """An Identity that reads a weight is another name for it (its alias, in stored node order)."""
     lines = []
     for node in gi.graph.node:
-        if node.op_type == "Identity" and node.input and node.input[0] in gi.weights and node.output[0] not in gi.weights:
+        if node.op_type != "Identity" or not node.input:
+            continue
+        if node.input[0] in gi.weights and node.output[0] not in gi.weights:
             gi.add_weight(node.output[0], gi.weights[node.input[0]], alias_of=node.input[0])
             lines.append(f"{node.output[0]!r} reads weight {node.input[0]!r}")
     return lines
