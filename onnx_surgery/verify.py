@@ -14,6 +14,7 @@ import onnx
 
 from .analyse import ModelView, Port
 from .errors import NotPreservedError, SurgeryError
+from .io import LazyTensor
 
 SEQUENCE_LEN = 5
 DTYPE_TOL = {np.dtype(np.float16): 1e-2, np.dtype(np.float64): 1e-9}
@@ -68,10 +69,10 @@ IN_MEMORY = "onnx-surgery-in-memory"   # external data location of tensors hande
 
 def _headers_only(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
     """The model with the initializers in `values` as external-data headers onnxruntime replaces."""
-    from .io import _copy_except, tensor_header
+    from .io import copy_except, tensor_header
     out = onnx.ModelProto()
-    _copy_except(model, out, {"graph"})
-    _copy_except(model.graph, out.graph, {"initializer"})
+    copy_except(model, out, {"graph"})
+    copy_except(model.graph, out.graph, {"initializer"})
     for t in model.graph.initializer:
         if t.name not in values:
             out.graph.initializer.add().CopyFrom(t)
@@ -87,10 +88,10 @@ def _headers_only(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
 
 def _weights_as_inputs(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
     """The model with the initializers in `values` turned into graph inputs of the same type and shape."""
-    from .io import _copy_except
+    from .io import copy_except
     out = onnx.ModelProto()
-    _copy_except(model, out, {"graph"})
-    _copy_except(model.graph, out.graph, {"initializer"})
+    copy_except(model, out, {"graph"})
+    copy_except(model.graph, out.graph, {"initializer"})
     declared = {i.name for i in out.graph.input}
     for t in model.graph.initializer:
         if t.name not in values:
@@ -375,7 +376,7 @@ def _whole(data: dict, progress) -> dict:
         progress.start("verifying", sum(int(v.nbytes) for v in data.values()), len(data))
     try:
         for name, v in data.items():
-            out[name] = v.keep() if hasattr(v, "keep") else np.asarray(v)
+            out[name] = v.keep() if isinstance(v, LazyTensor) else np.asarray(v)
             if progress is not None:
                 progress.advance(int(v.nbytes))
                 progress.tensor_done(name)
