@@ -104,7 +104,7 @@ class GraphIndex:
                 for attr in node.attribute:
                     if attr.name == "value" and attr.type == onnx.AttributeProto.TENSOR:
                         self.constants[node.output[0]] = attr.t
-        # trainable tensors: the initializers, and what the exporter normalisations add (onnx_surgery.normalise)
+        # trainable tensors: the initializers and what the exporter normalisations add (normalise/)
         self.weights: dict[str, onnx.TensorProto] = dict(self.inits)
         self.weight_alias: dict[str, str] = {}   # another name of a weight -> the weight it reads
         self.found = Findings()                  # filled by onnx_surgery.normalise.normalise
