@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import heapq
 from collections import defaultdict
+from dataclasses import dataclass, field
 
 import numpy as np
 import onnx
@@ -57,6 +58,21 @@ def _dims(type_proto) -> list | None:
     return out
 
 
+@dataclass
+class Findings:
+    """What the exporter normalisations (onnx_surgery.normalise) found in one graph, for layer finding."""
+    # node index -> layer id from the exporter's module scopes; outranks ids derived from names
+    scoped_ids: dict[int, str] = field(default_factory=dict)
+    # weight -> the module its name gives ('fc1.weight' -> 'fc1'); after scopes, before node names
+    param_modules: dict[str, str] = field(default_factory=dict)
+    # node index -> layer id the exporter's name of a fused node implies; used when names give none
+    named_ids: dict[int, str] = field(default_factory=dict)
+    # MatMul output -> output of the Reshape between that MatMul and its bias Add (a Tensordot)
+    tensordot: dict[str, str] = field(default_factory=dict)
+    # pass name -> what it found, one line each (passes that found nothing are absent)
+    by_pass: dict[str, list[str]] = field(default_factory=dict)
+
+
 class GraphIndex:
     def __init__(self, model: onnx.ModelProto, where: str = "model", data=None):
         self.model = model
@@ -88,18 +104,10 @@ class GraphIndex:
                 for attr in node.attribute:
                     if attr.name == "value" and attr.type == onnx.AttributeProto.TENSOR:
                         self.constants[node.output[0]] = attr.t
-        # trainable tensors: initializers, and float Constant nodes (torch's legacy exporter keeps
-        # BatchNorm statistics there when constant folding is off)
+        # trainable tensors: the initializers and what the exporter normalisations add (normalise/)
         self.weights: dict[str, onnx.TensorProto] = dict(self.inits)
-        for name, t in self.constants.items():
-            if name not in self.inits and t.data_type in FLOAT_TYPES and len(t.dims) >= 1:
-                self.weights[name] = t
-        # torch's legacy exporter stores equal tensors once and reads the copies through Identity
-        self.weight_alias: dict[str, str] = {}
-        for node in graph.node:
-            if node.op_type == "Identity" and node.input and node.input[0] in self.weights and node.output[0] not in self.weights:
-                self.weights[node.output[0]] = self.weights[node.input[0]]
-                self.weight_alias[node.output[0]] = node.input[0]
+        self.weight_alias: dict[str, str] = {}   # another name of a weight -> the weight it reads
+        self.found = Findings()                  # filled by onnx_surgery.normalise.normalise
         self.order = self._topological_order()
         self.shapes, self.elem_types = self._infer_shapes()
         self._const_cache: dict[str, np.ndarray] = {}
@@ -152,6 +160,13 @@ class GraphIndex:
         for name, t in self.constants.items():
             shapes.setdefault(name, [int(x) for x in t.dims])
         return shapes, types
+
+    def add_weight(self, name: str, tensor: onnx.TensorProto, alias_of: str | None = None) -> None:
+        """Count a tensor that is not an initializer as trainable in this view (the model is unchanged):
+        a Constant's output, or, with `alias_of`, another name that reads that weight."""
+        self.weights[name] = tensor
+        if alias_of is not None:
+            self.weight_alias[name] = alias_of
 
     # -- queries -------------------------------------------------------------
     def node(self, k: int) -> onnx.NodeProto:

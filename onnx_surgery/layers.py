@@ -11,6 +11,7 @@ from .errors import SurgeryError
 from .graph import GraphIndex
 from .kinds import Layer, kinds_for_op
 from .kinds.base import init_shape, is_weight
+from .normalise import normalise
 
 # Ops that carry trainable weights but that this tool does not transfer.
 UNSUPPORTED = {
@@ -69,13 +70,10 @@ class LayerFinder:
             node = gi.node(layer.node)
             meta = idmod.props(node)
             weight = layer.slots.get("weight") or layer.slots.get("table") or layer.slots.get("scale")
-            neighbours = []
-            for t in node.input[:1]:
-                if t in gi.producer:
-                    neighbours.append(gi.node(gi.producer[t]).name)
-            for t in node.output[:1]:
-                neighbours += [gi.node(j).name for j in gi.consumers.get(t, ())]
-            lid = idmod.default_layer_id(node, weight.tensor if weight else None, neighbours)
+            tensor = weight.tensor if weight else None
+            found = gi.found   # what the exporter normalisations found (normalise.normalise)
+            lid = idmod.default_layer_id(node, tensor, found.scoped_ids.get(layer.node),
+                                         found.param_modules.get(tensor or ""), found.named_ids.get(layer.node))
             explicit[id(layer)] = contract.LAYER_ID in meta
             if contract.OUT_UNITS in meta:
                 layer.out_units_override = idmod.parse_id_list(meta[contract.OUT_UNITS], f"{gi.where}: {gi.node_label(layer.node)} out_units")
@@ -153,4 +151,6 @@ def _outer_names(g: onnx.GraphProto) -> set[str]:
 
 
 def find_layers(gi: GraphIndex) -> list[Layer]:
+    """The layers of a graph, once the exporter normalisations have recorded what finding them reads."""
+    normalise(gi)
     return LayerFinder(gi).find()

@@ -32,10 +32,9 @@ def bias_add(gi: GraphIndex, out: str, size: int) -> tuple[int | None, str | Non
         return None, None
     j = users[0]
     node = gi.node(j)
-    if node.op_type == "Reshape" and node.input[0] == out and len(gi.consumers.get(node.output[0], [])) == 1 \
-            and (gi.shape(node.output[0]) or [None])[-1] == size:
-        # tf2onnx's Tensordot (a Keras Dense on a 3-D input): MatMul on [N*T, in], Reshape back, then the bias
-        out, j = node.output[0], gi.consumers[node.output[0]][0]
+    reshaped = gi.found.tensordot.get(out)   # a Tensordot's Reshape between MatMul and bias (normalise/tf2onnx.py)
+    if reshaped is not None and (gi.shape(reshaped) or [None])[-1] == size:
+        out, j = reshaped, gi.consumers[reshaped][0]
         node = gi.node(j)
     if node.op_type != "Add" or len(node.input) != 2:
         return None, None
