@@ -14,15 +14,21 @@ from .registry import Findings, normalisation
 TORCH_SCOPES = "pkg.torch.onnx.name_scopes"
 RECURRENT_OPS = ("LSTM", "GRU", "RNN")
 _CALL = re.compile(r"^node_([A-Za-z_][A-Za-z0-9_]*?)__\d+$")
+# the exporter's usual entry, a list of plain quoted names: read without ast (every node has one)
+_PLAIN_LIST = re.compile(r"^\[\s*(?:'[^'\\]*'\s*(?:,\s*'[^'\\]*'\s*)*)?\]$")
+_PLAIN_NAME = re.compile(r"'([^'\\]*)'")
 
 
 def scope_of(text: str) -> str | None:
     """The module a node belongs to, from its name-scopes entry: "['', 'head', 'head.0', 'linear_1']"
     -> 'head.0' (the last entry names the call, the one before it the module)."""
-    try:
-        scopes = ast.literal_eval(text)
-    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
-        return None
+    if _PLAIN_LIST.match(text):
+        scopes = _PLAIN_NAME.findall(text)
+    else:
+        try:
+            scopes = ast.literal_eval(text)
+        except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+            return None
     if not isinstance(scopes, (list, tuple)) or not all(isinstance(s, str) for s in scopes):
         return None  # not the exporter's list of module names: ignore it
     scopes = [s for s in scopes if s]
