@@ -99,7 +99,7 @@ def check_attributes(model: onnx.ModelProto, where: str) -> None:
             if node.op_type not in specs:
                 try:
                     schema = onnx.defs.get_schema(node.op_type, opset, "")
-                    specs[node.op_type] = {k: int(v.type) for k, v in schema.attributes.items()}
+                    specs[node.op_type] = {k: int(v.type) for k, v in schema.attributes.items()}  # type: ignore[call-overload]  # onnx's stub omits the pybind enum AttrType's __int__
                 except Exception:  # noqa: BLE001 - an unknown operator: refused by io.check_header
                     specs[node.op_type] = None
             spec = specs[node.op_type]

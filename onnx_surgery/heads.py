@@ -32,7 +32,7 @@ def make_tu(grid, ids: list[str], rank: int) -> TU:
         cells = np.arange(len(ids)).reshape(sizes(grid)).transpose(order).ravel()
         ids = [ids[i] for i in cells]
         grid = [grid[i] for i in order]
-    merged = []
+    merged: list[tuple] = []
     for g in grid:
         if merged and merged[-1][0] == g[0] and merged[-1][2] == g[1] * g[2]:
             a, n, _, whole = merged[-1]

@@ -7,7 +7,7 @@ import numpy as np
 def zeros_(a: np.ndarray, axis: int, positions: np.ndarray) -> None:
     """Zero the slices of `a` at `positions` along `axis`."""
     if len(positions):
-        index = [slice(None)] * a.ndim
+        index: list[slice | np.ndarray] = [slice(None)] * a.ndim
         index[axis] = positions
         a[tuple(index)] = 0
 

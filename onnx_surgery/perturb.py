@@ -99,7 +99,7 @@ def _active_feeds(plan, samples: int, seed: int) -> dict:
             old_units = set(old_port.units)
             new_pos = [i for i, u in enumerate(port.units) if u not in old_units]
             if new_pos:
-                idx = [slice(None)] * value.ndim
+                idx: list[slice | list[int]] = [slice(None)] * value.ndim
                 idx[port.axis] = new_pos
                 value[tuple(idx)] = rng.standard_normal(value[tuple(idx)].shape).astype(value.dtype)
         out[name] = value
@@ -152,7 +152,7 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
         feeds = _active_feeds(plan, samples, seed)
         ref = _outputs(result, values, feeds)
 
-        def change(s: float) -> float:
+        def change(s: float) -> tuple[float, dict[str, np.ndarray]]:
             trial = dict(values)
             for n in masks:
                 trial[n] = np.where(masks[n], s * noise[n], values[n]).astype(values[n].dtype)

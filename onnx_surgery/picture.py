@@ -3,9 +3,12 @@
 matplotlib is imported only here, only when a picture is asked for (it is not a core dependency)."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from .errors import SurgeryError
+from .plan_value import LayerPlan, Plan
 
 COPIED, ZERO, NEW, IDENTITY = 0, 1, 2, 3
 COLOURS = ["#2e9d4a", "#d9d9d9", "#4c78c8", "#e8a33d"]
@@ -13,14 +16,14 @@ LABELS = ["copied from the old model", "zero (no influence)", "new model's initi
 MAX_SIDE = 160
 
 
-def block_map(lp, init: str) -> np.ndarray | None:
+def block_map(lp: LayerPlan, init: str) -> np.ndarray | None:
     """[out, in] codes for a layer: copied, zero or new initialisation."""
     layer = lp.new
     if layer is None or layer.in_ids is None and lp.in_map is None:
         return None
     n_out = len(layer.out_ids or [])
     n_in = len(layer.in_ids) if layer.in_ids is not None else layer.kind_spec.index_rows(layer)
-    if lp.status == "new" or not lp.copy:
+    if lp.status == "new" or not lp.copy or lp.in_map is None or lp.out_map is None:   # no maps: nothing copied
         grid = np.full((n_out, n_in), NEW)
         if layer.identity:
             grid[:] = ZERO
@@ -36,7 +39,7 @@ def block_map(lp, init: str) -> np.ndarray | None:
     return grid
 
 
-def save_picture(plan, path) -> None:
+def save_picture(plan: Plan, path: str | os.PathLike[str]) -> None:
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -45,8 +48,11 @@ def save_picture(plan, path) -> None:
         from matplotlib.patches import Patch
     except ImportError:
         raise SurgeryError("--picture needs matplotlib: pip install matplotlib") from None
-    panels = [(lp, block_map(lp, plan.init)) for lp in plan.layers if lp.status != "removed"]
-    panels = [(lp, g) for lp, g in panels if g is not None and g.size]
+    panels: list[tuple[LayerPlan, np.ndarray]] = []
+    for lp in plan.layers:
+        g = block_map(lp, plan.init) if lp.status != "removed" else None
+        if g is not None and g.size:
+            panels.append((lp, g))
     if not panels:
         raise SurgeryError("--picture: the plan has no layer to draw")
     cols = min(4, len(panels))

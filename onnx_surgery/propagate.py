@@ -9,7 +9,7 @@ and ignored otherwise (shape arithmetic)."""
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, overload
 
 from .errors import SurgeryError
 from .graph import GraphIndex
@@ -51,6 +51,11 @@ class Propagation:
         """Give units the names of their place in a head split (both models name them alike)."""
         for old, new in (names or {}).items():
             self.table.rename(old, new)
+
+    @overload
+    def rank(self, name: str, fallback: int) -> int: ...
+    @overload
+    def rank(self, name: str, fallback: None = None) -> int | None: ...
 
     def rank(self, name: str, fallback: int | None = None) -> int | None:
         s = self.gi.shape(name)
@@ -104,15 +109,19 @@ class Propagation:
                 axis += rank
                 layer.in_axis = axis
             if tu is None:
-                layer.in_ids = self.new_ids(f"{layer.key}.in", layer.attrs.in_size)
+                layer.in_ids = self.new_ids(f"{layer.key}.in", layer.in_size)
             else:
+                if axis is None:   # only a kind that reads indices has no input axis, and it took the branch above
+                    raise SurgeryError(f"{where} reads its input units on axis None, but they are on axis {tu.axis} "
+                                       "of its input; state the axis with onnx_surgery.axis.<input>")
                 if tu.grid and axis != 0 and all(g[0] == 0 for g in tu.grid):
                     # units a reshape folded into the samples and never took out again (channels into the
                     # batch axis): they cannot be followed, so what reads them is initialised, not copied
                     self.notes.append(f"{where}: its input mixes the unit axis with the batch axis (a reshape folded "
                                       "the units into the samples); its inputs have no partner and are initialised, "
                                       "not copied")
-                    tu = TU(axis, self.new_ids(f"?{self.gi.where}:{layer.key}.in", layer.attrs.in_size), rank)
+                    tu = TU(axis, self.new_ids(f"?{self.gi.where}:{layer.key}.in", layer.in_size),
+                            self.rank(layer.data_input, tu.rank))
                 if tu.grid:
                     raise SurgeryError(f"{where} reads units spread over several axes (attention heads not merged back)")
                 if tu.axis != axis:
@@ -122,6 +131,8 @@ class Propagation:
                     raise SurgeryError(f"{where} has {layer.attrs.in_size} inputs but its input carries {len(tu.ids)} unit ids")
                 layer.in_ids = tu.ids
         if layer.tied or layer.identity:
+            if layer.in_ids is None:
+                raise SurgeryError(f"{where}: its output units are its input units, but it reads indices, not units")
             out = list(layer.in_ids)
             if layer.out_size is not None and len(out) != layer.out_size:
                 raise SurgeryError(f"{where}: {layer.out_size} parameters per unit but {len(out)} input units")
@@ -134,9 +145,10 @@ class Propagation:
         layer.out_ids = out
         if layer.kind_spec.mixer:
             self.mixers.append((f"{layer.kind_spec.mixer} of layer {layer.id!r}", out))
-        result = []
+        result: list[TU | None] = []
         by_name = dict(layer.out_tensors)
-        if layer.kind_spec.units_before_bias(layer):  # MatMul then Add: the MatMul's output carries the units too
+        if layer.kind_spec.units_before_bias(layer) and layer.in_axis is not None:
+            # MatMul then Add: the MatMul's output carries the units too (a MatMul always has an input axis)
             by_name[node.output[0]] = self.rank(node.output[0], layer.in_axis + 1) - 1
         for name in node.output:
             if name in by_name:

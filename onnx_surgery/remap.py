@@ -62,7 +62,7 @@ class Source:
         mask = np.zeros(self.new_core, dtype=bool)
         for axis, role in enumerate(self.roles):
             if role in ("in", "self") or role.startswith("k"):
-                idx = [slice(None)] * len(self.roles)
+                idx: list[slice | np.ndarray] = [slice(None)] * len(self.roles)
                 idx[axis] = np.flatnonzero(self.maps[axis] < 0)
                 mask[tuple(idx)] = True
         return mask.reshape(self.new_shape)
@@ -76,7 +76,7 @@ def sources(plan: Plan) -> dict[str, Source]:
         if not tp.name or tp.name in out or tp.create or tp.shape is None:   # shape None: computed by the graph
             continue
         src = Source(tp.name, "", tp.shape, (), tp.slot)
-        if tp.init == "copy" and tp.source and tp.old_shape is not None and tp.complete():
+        if tp.init == "copy" and tp.source and tp.old_shape is not None and tp.maps is not None and tp.complete():
             roles, new_core = core_axes(tp.roles, tp.shape)
             old_roles, old_core = core_axes(tp.old_roles, tp.old_shape)
             perm = tuple(old_roles.index(r) for r in roles)

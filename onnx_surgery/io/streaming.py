@@ -96,7 +96,9 @@ def _value_nbytes(value: np.ndarray | LazyTensor) -> int:
 
 
 def _write_all(fh: BinaryIO, chunk: np.ndarray) -> None:
-    view = memoryview(np.ascontiguousarray(chunk).reshape(-1).view(np.uint8))   # bytes: also for bfloat16 (ml_dtypes)
+    # bytes: also for bfloat16 (ml_dtypes); `.data` is the array's memoryview (numpy's stubs give
+    # ndarray the buffer protocol only from Python 3.12)
+    view = np.ascontiguousarray(chunk).reshape(-1).view(np.uint8).data
     while view:
         n = fh.write(view)
         view = view[n:]

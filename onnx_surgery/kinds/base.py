@@ -74,12 +74,22 @@ class Layer:
         return self.units_key or self.id
 
     @property
+    def in_size(self) -> int:
+        return _size(self, "in", self.attrs.in_size)
+
+    @property
     def out_size(self) -> int:
-        return int(self.attrs.out_size)  # type: ignore[arg-type]
+        return _size(self, "out", self.attrs.out_size)
 
     @property
     def kind_spec(self) -> LayerKind:
         return kind_of(self.kind)
+
+
+def _size(layer: Layer, side: str, n: int | None) -> int:
+    if n is None:   # every kind finds both sizes; int(None) raised this same TypeError before
+        raise TypeError(f"layer {layer.id!r} ({layer.kind}) has no {side}put size")
+    return int(n)
 
 
 class LayerKind:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
-from typing import Any, Protocol
+from typing import Any, Protocol, overload
 
 from ..graph import GraphIndex
 from ..shapes import RuntimeShapes
@@ -26,7 +26,10 @@ class Walk(Protocol):
     shapes: RuntimeShapes
 
     def rename(self, names: dict[str, str] | None) -> None: ...
-    def rank(self, name: str, fallback: int | None = None) -> int | None: ...
+    @overload
+    def rank(self, name: str, fallback: int) -> int: ...
+    @overload
+    def rank(self, name: str, fallback: None = None) -> int | None: ...
     def new_ids(self, prefix: str, n: int) -> list[str]: ...
 
 
