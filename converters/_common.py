@@ -685,9 +685,10 @@ def fold_weight_slices(model: onnx.ModelProto, params: set[str]) -> dict[str, li
             continue
         src = numpy_helper.to_array(inits[node.input[0]])
         shapes = shapes if shapes is not None else _static_shapes(model)
-        bounds = _constant_values(graph, [i for i in node.input[1:] if i], shapes)
-        if bounds is None and any(node.input[1:]):
+        found = _constant_values(graph, [i for i in node.input[1:] if i], shapes)
+        if found is None and any(node.input[1:]):
             continue
+        bounds = found if found is not None else {}   # None only when there is nothing to read
         attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
         if node.op_type == "Split":
             if int(attrs.get("axis", 0)) % src.ndim:

@@ -236,8 +236,9 @@ def _run_exporter(module: torch.nn.Module, args: tuple, *, dynamo: bool,
         buf = io.BytesIO()
         dynamic_axes: dict[str, dict[int, str]] = {}
         for n in input_names:
-            if axes.get(n) is not None:
-                dynamic_axes[n] = {axes[n]: "batch"}
+            batch_axis = axes.get(n)
+            if batch_axis is not None:
+                dynamic_axes[n] = {batch_axis: "batch"}
             if n in extra_axes:
                 dynamic_axes.setdefault(n, {}).update({int(k): v for k, v in extra_axes[n].items()})
         for n, ax in out_axes.items():

@@ -17,11 +17,13 @@ def _matmul_activations(p: Walk, k, node, ins):
     """A times B, both computed (Q K^T, attention times V): the contracted axis pairs the units of
     both operands and carries none after; the other axes keep theirs (the head axis survives)."""
     where = f"{p.gi.where}: {p.gi.node_label(k)}"
-    ranks = [t.rank if t else p.rank(n) for t, n in zip(ins, node.input)]
-    if any(r is None or r < 2 for r in ranks):
-        raise SurgeryError(f"{where}: a MatMul of rank {ranks} with unit-carrying operands; only rank 2 or more is followed")
+    found = [t.rank if t else p.rank(n) for t, n in zip(ins, node.input)]
+    ranks = [r for r in found if r is not None]
+    if len(ranks) < len(found) or any(r < 2 for r in ranks):
+        raise SurgeryError(f"{where}: a MatMul of rank {found} with unit-carrying operands; only rank 2 or more is followed")
     r = max(ranks)
-    sides = []
+    # per operand: (its units, their grid, the digits it keeps, those it contracts, its rank), None: no units
+    sides: list[tuple[TU, list[tuple], list[tuple], list[tuple], int] | None] = []
     for j, (tu, rk) in enumerate(zip(ins, ranks)):
         if tu is None:
             sides.append(None)
@@ -59,7 +61,8 @@ def _matmul_activations(p: Walk, k, node, ins):
         if (j == 0 and unit_axis == s[4] - 1) or (j == 1 and unit_axis >= s[4] - 2):
             p.rename(heads.split_names(p.table.resolve(s[0].ids), heads.grid_of(s[0]), 0, [1, len(s[0].ids)]))
     # the kept digits: a batch axis both operands carry (heads) pairs position by position
-    out_digits, owners = [], []
+    out_digits: list[tuple] = []
+    owners: list[set[int]] = []
     for j, s in enumerate(sides):
         if s is None:
             continue

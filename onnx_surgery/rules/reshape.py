@@ -2,6 +2,7 @@
 or removed; a unit axis merged with others gives each feature an id with its position."""
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -41,8 +42,8 @@ def flat_ids(ids: list[str], dims: list[int], feat: int) -> list[str]:
         return list(ids)
     if any(d < 0 for d in dims):
         raise SurgeryError(f"flattening {list(dims)}: a negative dimension")
-    if prod(dims) > MAX_UNITS:
-        raise SurgeryError(f"flattening {list(dims)} makes {prod(dims)} features, more than onnx-surgery handles ({MAX_UNITS})")
+    if math.prod(dims) > MAX_UNITS:   # math.prod: `dims` are all known here
+        raise SurgeryError(f"flattening {list(dims)} makes {math.prod(dims)} features, more than onnx-surgery handles ({MAX_UNITS})")
     grid = np.indices(dims).reshape(len(dims), -1)
     size = "x".join(str(dims[i]) for i in others)
     out = []
@@ -78,9 +79,9 @@ def _reshape(p: Walk, k, node, ins):
     in_shape = [d if isinstance(d, int) else None for d in in_shape]   # symbolic dims are unknown sizes
     out_shape = [d if isinstance(d, int) else None for d in out_shape]
     if node.op_type == "Reshape":
-        target = p.gi.const(node.input[1])
-        if target is not None:   # the constant target fills dims shape inference left symbolic
-            target = [int(x) for x in np.asarray(target).ravel()]
+        given = p.gi.const(node.input[1])
+        if given is not None:   # the constant target fills dims shape inference left symbolic
+            target = [int(x) for x in np.asarray(given).ravel()]
             if len(target) == len(out_shape):
                 out_shape = [t if t > 0 else (in_shape[i] if t == 0 and i < len(in_shape) else d)
                              for i, (t, d) in enumerate(zip(target, out_shape))]
@@ -108,10 +109,13 @@ def _reshape_concrete(p: Walk, node, tu: TU, where: str, required: bool) -> TU |
     if required:
         a, b = need_shapes(p.shapes, node.input[0], where), need_shapes(p.shapes, node.output[0], where)
     else:
-        a, b = p.shapes.get(node.input[0]), p.shapes.get(node.output[0])
-        if a is None or b is None:
+        got_a, got_b = p.shapes.get(node.input[0]), p.shapes.get(node.output[0])
+        if got_a is None or got_b is None:
             return None
-    results, plain = [], []
+        a, b = got_a, got_b
+    # per sample: ("plain", axis, ids, rank) or ("grid", digits, pieces, whole)
+    results: list[tuple] = []
+    plain: list[tuple | None] = []
     for in_s, out_s in zip(a, b):
         if len(in_s) != tu.rank:
             raise SurgeryError(f"{where}: its input has shape {in_s} but carries units of rank {tu.rank}")
@@ -122,7 +126,7 @@ def _reshape_concrete(p: Walk, node, tu: TU, where: str, required: bool) -> TU |
             moved = reshape_units(tu, in_s, out_s)
             plain.append(None if moved is None else ("plain", moved.axis, tuple(moved.ids), moved.rank))
     if plain and None not in plain and plain[0] == plain[1]:
-        results = plain
+        results = [r for r in plain if r is not None]   # all of them
     else:
         # a plain axis merged with the batch reads as batch-dependent ids: it is a head axis merged into
         # the batch (tf2onnx's attention einsums: [B, heads, T, T] -> [B*heads, T, T]), a grid digit
@@ -167,8 +171,8 @@ def _fallback_out_shape(p: Walk, node, tu: TU, in_shape):
         if op == "Squeeze":
             if not shape or any(not -len(shape) <= a < len(shape) for a in axes):
                 raise SurgeryError(f"{p.gi.where}: Squeeze {node.name!r}: axes {axes} outside the rank {len(shape)} of its input")
-            axes = {a % len(shape) for a in axes}
-            return [d for i, d in enumerate(shape) if i not in axes]
+            dropped = {a % len(shape) for a in axes}
+            return [d for i, d in enumerate(shape) if i not in dropped]
         out_rank = len(shape) + len(axes)
         if any(not -out_rank <= a < out_rank for a in axes) or len({a % out_rank for a in axes}) != len(axes):
             raise SurgeryError(f"{p.gi.where}: Unsqueeze {node.name!r}: axes {axes} are repeated or outside the output rank {out_rank}")
@@ -176,9 +180,9 @@ def _fallback_out_shape(p: Walk, node, tu: TU, in_shape):
         it = iter(shape)
         return [1 if i in axes else next(it) for i in range(out_rank)]
     if op == "Reshape" and in_shape is not None:
-        target = p.gi.const(node.input[1])
-        if target is not None:
-            target = [int(x) for x in np.asarray(target).ravel()]
+        given = p.gi.const(node.input[1])
+        if given is not None:
+            target = [int(x) for x in np.asarray(given).ravel()]
             if any(d < -1 or (d == 0 and i >= len(in_shape)) for i, d in enumerate(target)):
                 raise SurgeryError(f"{p.gi.where}: Reshape {node.name!r}: target shape {target} is not valid for an input "
                                    f"of rank {len(in_shape)}")

@@ -27,13 +27,13 @@ def transpose_axes(gi: GraphIndex, k: int, node: Any, ins: list) -> tuple[int, l
 def _pad(p: Walk, k, node, ins):
     tu = ins[0]
     pads = p.gi.const(node.input[1]) if len(node.input) > 1 else attr(node, "pads")
-    axes = p.gi.const(node.input[3]) if len(node.input) > 3 and node.input[3] else None
+    given = p.gi.const(node.input[3]) if len(node.input) > 3 and node.input[3] else None
     if pads is None:
         raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} pads by a computed amount over unit-carrying data")
     pads = np.asarray(pads).ravel()
     n = len(pads) // 2
-    axes = [attributes.axis(int(a), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}", "axes") for a in axes] \
-        if axes is not None else list(range(n))
+    axes = [attributes.axis(int(a), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}", "axes") for a in given] \
+        if given is not None else list(range(n))
     for i, a in enumerate(axes):
         if a == tu.axis and (pads[i] != 0 or pads[i + n] != 0):
             raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} pads the unit axis; pad only spatial axes")
