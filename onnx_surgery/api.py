@@ -2,19 +2,22 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnx
+from numpy.typing import ArrayLike
 
 from . import contract
 from . import ids as idmod
 from .analyse import ModelView, analyse, pair_ports
 from .apply import apply_plan
 from .errors import NotPreservedError, SurgeryError
-from .io import MAP_MIN_BYTES, LazyTensor, MappedData, load, save, tensor_header
+from .io import MAP_MIN_BYTES, LazyTensor, MappedData, ModelSource, load, save, tensor_header
 from .plan_value import Plan
 from .planner import make_plan
 from .progress import Progress
@@ -54,7 +57,7 @@ class Result:
             self._model, self.data = m, None
         return self._model
 
-    def save(self, path) -> Path:
+    def save(self, path: str | os.PathLike) -> Path:
         start = time.perf_counter()
         if self.data is None:
             out = save(self._model, path, inputs=list(self.inputs))
@@ -77,7 +80,7 @@ class Result:
         d["perturbation"] = self.perturbation
         return d
 
-    def remap_like(self, new_tensor: str, old_array):
+    def remap_like(self, new_tensor: str, old_array: ArrayLike) -> np.ndarray:
         """An array shaped like the old initializer feeding `new_tensor` (an optimiser moment, say),
         moved by the plan into `new_tensor`'s shape; new positions zero (onnx_surgery.remap)."""
         from .remap import remap_like
@@ -134,7 +137,8 @@ def analyse_pair(old, new, *, rename: dict[str, str] | None = None, max_bytes: i
     return old_v, new_v
 
 
-def plan(old, new, *, init: str = "preserve", new_units: str = "keep", rename=None, max_bytes=None,
+def plan(old: ModelSource, new: ModelSource, *, init: str = "preserve", new_units: str = "keep",
+         rename: dict[str, str] | None = None, max_bytes: int | None = None,
          timings: dict | None = None, noise: float = 0.0, pairing: str = "auto",
          pairs: dict[str, str] | None = None) -> Plan:
     """The plan of a surgery. pairing: how layers pair (ids, names, auto: ids, then names, then the
@@ -167,10 +171,10 @@ def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
     return out, data
 
 
-def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify: bool = True, samples: int | None = None,
+def surgery(old: ModelSource, new: ModelSource, *, init: str = "preserve", new_units: str = "keep", verify: bool = True, samples: int | None = None,
             seed: int = 0, atol: float = 1e-5, rtol: float = 1e-5, rename: dict[str, str] | None = None,
             strict: bool = False, max_bytes: int | None = None, progress: bool | None = None, noise: float = 0.0,
-            perturb=None, pairing: str = "auto", pairs: dict[str, str] | None = None) -> Result:
+            perturb: str | dict[str, Any] | None = None, pairing: str = "auto", pairs: dict[str, str] | None = None) -> Result:
     """Carry the old model's weights into the new model.
 
     old, new: paths or onnx.ModelProto (never modified). Returns a Result whose `model` is the new
@@ -218,13 +222,14 @@ def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify
     return result
 
 
-def verify_models(old, new, *, samples: int | None = None, seed: int = 0, atol: float = 1e-5, rtol: float = 1e-5, rename=None) -> Verification:
+def verify_models(old: ModelSource, new: ModelSource, *, samples: int | None = None, seed: int = 0, atol: float = 1e-5,
+                  rtol: float = 1e-5, rename: dict[str, str] | None = None) -> Verification:
     """Compare two models on shared unit ids, as surgery() does after applying a plan."""
     old_v, new_v = analyse_pair(old, new, rename=rename, pairing=None)
     return _verify(old_v, new_v, new_v.model, samples=samples, seed=seed, atol=atol, rtol=rtol)
 
 
-def inspect(model) -> dict:
+def inspect(model: ModelSource) -> dict:
     """Layers, ids, kinds, shapes and unit ids as the tool sees them."""
     m = load(model)
     view = analyse(m, _name(model, "the"))
@@ -245,7 +250,7 @@ def view_dict(view: ModelView) -> dict:
             "layers": layers}
 
 
-def annotate(model, *, units: dict[str, list[str]] | None = None, layers: dict[str, str] | None = None,
+def annotate(model: ModelSource, *, units: dict[str, list[str]] | None = None, layers: dict[str, str] | None = None,
              axes: dict[str, int] | None = None) -> onnx.ModelProto:
     """A copy of `model` with unit ids of inputs/outputs and layer ids written into its metadata.
 

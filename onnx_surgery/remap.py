@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import SurgeryError
 from .plan_value import Plan
@@ -99,7 +100,7 @@ def remap_state(plan: Plan, arrays: dict) -> dict[str, np.ndarray]:
     return out
 
 
-def remap_like(plan: Plan, new_tensor: str, old_array) -> np.ndarray:
+def remap_like(plan: Plan, new_tensor: str, old_array: ArrayLike) -> np.ndarray:
     """`old_array`, shaped like the old initializer that feeds `new_tensor`, moved into its shape."""
     srcs = sources(plan)
     if new_tensor not in srcs:

@@ -29,7 +29,7 @@ class OutputDiff:
     max_rel_diff: float
     ok: bool
 
-    def as_dict(self):
+    def as_dict(self) -> dict:
         return self.__dict__.copy()
 
 
@@ -56,7 +56,7 @@ class Verification:
     def preserved(self) -> bool:
         return self.skipped is None and bool(self.outputs) and all(o.ok for o in self.outputs)
 
-    def as_dict(self):
+    def as_dict(self) -> dict:
         return {"max_abs_diff": self.max_abs_diff, "max_rel_diff": self.max_rel_diff, "preserved": self.preserved,
                 "expected_preserved": self.expected_preserved, "samples": self.samples, "seed": self.seed,
                 "atol": self.atol, "rtol": self.rtol, "skipped": self.skipped,

@@ -28,7 +28,7 @@ from .checks import RUNTIME_DOMAINS, check_header
 from .external import EXTERNAL_KEYS
 from .lazy import LazyTensor
 from .limits import machine_memory_bytes
-from .loading import load
+from .loading import ModelSource, load
 from .mapped import MappedData
 from .saving import save
 from .tensors import (
@@ -44,6 +44,7 @@ __all__ = [
     "RUNTIME_DOMAINS",
     "LazyTensor",
     "MappedData",
+    "ModelSource",
     "all_tensors",
     "atomic_write_text",
     "check_header",

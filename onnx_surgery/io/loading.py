@@ -17,8 +17,11 @@ from .external import load_external
 from .mapped import MappedData, parse_mapped
 from .tensors import all_tensors, first_line
 
+# what load() accepts: a path, or a model already in memory (never modified)
+ModelSource = str | os.PathLike | onnx.ModelProto
 
-def load(source: str | os.PathLike | onnx.ModelProto, *, what: str = "model", max_bytes: int | None = None,
+
+def load(source: ModelSource, *, what: str = "model", max_bytes: int | None = None,
          mapped: MappedData | None = None) -> onnx.ModelProto:
     """Load a model from a path (safely) or accept a ModelProto as it is.
 
