@@ -71,7 +71,8 @@ import contextlib
 import os
 import threading
 import warnings
-from typing import Any, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
@@ -720,12 +721,12 @@ def export(model: Any, path: Any = None, *,
                     f"{str(exc).splitlines()[0] if str(exc) else ''}") from exc
         if fuse_gru:
             owners = _owners(model)
-            layers = {id(l): l for l in owners.values()}
+            layers = {id(owned): owned for owned in owners.values()}
             for layer in layers.values():
                 if isinstance(layer, keras.layers.GRU):
                     why = _fuse_gru(onnx_model, layer, randoms, opset)
                     if why:
-                        warnings.warn(f"Keras GRU layer '{layer.name}' stays an ONNX Loop: {why}")
+                        warnings.warn(f"Keras GRU layer '{layer.name}' stays an ONNX Loop: {why}", stacklevel=2)
                     grus.append(layer.name)
         _unwrap_2d_batchnorm(onnx_model.graph)
         _fold_conv1d_bias(onnx_model.graph)
@@ -735,14 +736,14 @@ def export(model: Any, path: Any = None, *,
         if loops:
             warnings.warn(
                 f"the converted graph has ONNX Loop nodes {loops} (a recurrent layer tf2onnx did "
-                f"not fuse); onnx-surgery cannot change the layers inside them")
+                f"not fuse); onnx-surgery cannot change the layers inside them", stacklevel=2)
         index = C.InitializerIndex(onnx_model)
         entries = _match(model, randoms, index)
     C.write_values(onnx_model, entries, originals, index)
     missing = [e["param"] for e in entries if e.get("initializer") is None]
     if missing:
         warnings.warn(f"Keras model {model.name}: no initializer holds {missing}; "
-                      f"load_weights(strict=True) will refuse this file")
+                      f"load_weights(strict=True) will refuse this file", stacklevel=2)
     graph = onnx_model.graph
     for vi, name in zip(list(graph.input), input_names):
         C.rename_tensor(graph, vi.name, name)

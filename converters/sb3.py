@@ -81,7 +81,8 @@ import copy
 import json
 import pickle
 import re
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import onnx

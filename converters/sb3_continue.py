@@ -297,6 +297,11 @@ def _port_units(plan, kind: str, name: str | None = None):
     return None, None
 
 
+def _without(shape: tuple, axis: int) -> tuple:
+    """`shape` without its `axis`: the part of an observation's shape the units do not touch."""
+    return shape[:axis] + shape[axis + 1:]
+
+
 def _index(old_units, new_units, n_old: int, n_new: int, what: str) -> np.ndarray:
     """For each new position, the old one with the same unit id, or -1."""
     if old_units is None or new_units is None:
@@ -349,8 +354,7 @@ def _obs_maps(plan, old_b, new_b) -> tuple[dict, list]:
                                       f"{list(shape)} and has no unit axis to map it by")
             maps[key] = (old_key, np.arange(shape[0]) if shape else np.zeros(0, np.int64), 0)
             continue
-        rest = lambda s: s[:axis] + s[axis + 1:]  # noqa: E731
-        if len(old_shape) != len(shape) or rest(old_shape) != rest(tuple(shape)):
+        if len(old_shape) != len(shape) or _without(old_shape, axis) != _without(tuple(shape), axis):
             raise ConversionError(f"continue_from: observation {name!r} changed shape {list(old_shape)} -> "
                                   f"{list(shape)} beyond its unit axis {axis}; the replay buffer cannot be carried")
         idx = _index(old_port.units, new_port.units, old_shape[axis], shape[axis], f"observation {name!r}")

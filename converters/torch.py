@@ -53,7 +53,8 @@ import inspect
 import io
 import threading
 import warnings
-from typing import Any, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import onnx
@@ -470,7 +471,7 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
     missing = [e["param"] for e in entries if e.get("initializer") is None]
     if missing:
         warnings.warn(f"{type(module).__name__}: no initializer holds {missing} (unused in "
-                      f"forward?); load_weights(strict=True) will refuse this file")
+                      f"forward?); load_weights(strict=True) will refuse this file", stacklevel=2)
     for vi in model.graph.input:
         ax = axes.get(vi.name)
         if ax is not None:

@@ -70,7 +70,7 @@ def save_picture(plan: Plan, path: str | os.PathLike[str]) -> None:
         ax.set_yticks([])
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
-    fig.legend(handles=[Patch(color=c, label=l) for c, l in zip(COLOURS, LABELS)], loc="lower center", ncol=2, fontsize=8)
+    fig.legend(handles=[Patch(color=c, label=name) for c, name in zip(COLOURS, LABELS)], loc="lower center", ncol=2, fontsize=8)
     verdict = "expected to preserve the old function" if plan.expected_preserved else "not expected to preserve"
     fig.suptitle(f"onnx-surgery plan (--init {plan.init}): {verdict}", fontsize=10)
     fig.tight_layout(rect=(0, 0.08, 1, 0.95))

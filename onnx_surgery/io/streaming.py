@@ -223,7 +223,7 @@ def _write_model_file(fh: BinaryIO, head: onnx.ModelProto, g: onnx.GraphProto, p
     g_bytes = g.SerializeToString()
     g_len = len(g_bytes) + sum(len(p) + n for p, _, n in pieces)
     _write_all(fh, np.frombuffer(key_len(MODEL_GRAPH, g_len) + g_bytes, np.uint8))
-    for prefix, name, n in pieces:
+    for prefix, name, _ in pieces:
         _write_all(fh, np.frombuffer(prefix, np.uint8))
         if name is None:
             continue
