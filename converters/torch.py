@@ -53,7 +53,8 @@ import inspect
 import io
 import threading
 import warnings
-from typing import Any, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import onnx
@@ -237,8 +238,9 @@ def _run_exporter(module: torch.nn.Module, args: tuple, *, dynamo: bool,
         buf = io.BytesIO()
         dynamic_axes: dict[str, dict[int, str]] = {}
         for n in input_names:
-            if axes.get(n) is not None:
-                dynamic_axes[n] = {axes[n]: "batch"}
+            batch_axis = axes.get(n)
+            if batch_axis is not None:
+                dynamic_axes[n] = {batch_axis: "batch"}
             if n in extra_axes:
                 dynamic_axes.setdefault(n, {}).update({int(k): v for k, v in extra_axes[n].items()})
         for n, ax in out_axes.items():
@@ -470,7 +472,7 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
     missing = [e["param"] for e in entries if e.get("initializer") is None]
     if missing:
         warnings.warn(f"{type(module).__name__}: no initializer holds {missing} (unused in "
-                      f"forward?); load_weights(strict=True) will refuse this file")
+                      f"forward?); load_weights(strict=True) will refuse this file", stacklevel=2)
     for vi in model.graph.input:
         ax = axes.get(vi.name)
         if ax is not None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import SurgeryError
 from .plan_value import Plan
@@ -62,7 +63,7 @@ class Source:
         mask = np.zeros(self.new_core, dtype=bool)
         for axis, role in enumerate(self.roles):
             if role in ("in", "self") or role.startswith("k"):
-                idx = [slice(None)] * len(self.roles)
+                idx: list[slice | np.ndarray] = [slice(None)] * len(self.roles)
                 idx[axis] = np.flatnonzero(self.maps[axis] < 0)
                 mask[tuple(idx)] = True
         return mask.reshape(self.new_shape)
@@ -76,7 +77,7 @@ def sources(plan: Plan) -> dict[str, Source]:
         if not tp.name or tp.name in out or tp.create or tp.shape is None:   # shape None: computed by the graph
             continue
         src = Source(tp.name, "", tp.shape, (), tp.slot)
-        if tp.init == "copy" and tp.source and tp.old_shape is not None and tp.complete():
+        if tp.init == "copy" and tp.source and tp.old_shape is not None and tp.maps is not None and tp.complete():
             roles, new_core = core_axes(tp.roles, tp.shape)
             old_roles, old_core = core_axes(tp.old_roles, tp.old_shape)
             perm = tuple(old_roles.index(r) for r in roles)
@@ -99,7 +100,7 @@ def remap_state(plan: Plan, arrays: dict) -> dict[str, np.ndarray]:
     return out
 
 
-def remap_like(plan: Plan, new_tensor: str, old_array) -> np.ndarray:
+def remap_like(plan: Plan, new_tensor: str, old_array: ArrayLike) -> np.ndarray:
     """`old_array`, shaped like the old initializer that feeds `new_tensor`, moved into its shape."""
     srcs = sources(plan)
     if new_tensor not in srcs:

@@ -96,7 +96,9 @@ def _value_nbytes(value: np.ndarray | LazyTensor) -> int:
 
 
 def _write_all(fh: BinaryIO, chunk: np.ndarray) -> None:
-    view = memoryview(np.ascontiguousarray(chunk).reshape(-1).view(np.uint8))   # bytes: also for bfloat16 (ml_dtypes)
+    # bytes: also for bfloat16 (ml_dtypes); `.data` is the array's memoryview (numpy's stubs give
+    # ndarray the buffer protocol only from Python 3.12)
+    view = np.ascontiguousarray(chunk).reshape(-1).view(np.uint8).data
     while view:
         n = fh.write(view)
         view = view[n:]
@@ -221,7 +223,7 @@ def _write_model_file(fh: BinaryIO, head: onnx.ModelProto, g: onnx.GraphProto, p
     g_bytes = g.SerializeToString()
     g_len = len(g_bytes) + sum(len(p) + n for p, _, n in pieces)
     _write_all(fh, np.frombuffer(key_len(MODEL_GRAPH, g_len) + g_bytes, np.uint8))
-    for prefix, name, n in pieces:
+    for prefix, name, _ in pieces:
         _write_all(fh, np.frombuffer(prefix, np.uint8))
         if name is None:
             continue
