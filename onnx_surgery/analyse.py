@@ -102,9 +102,8 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
 
     pairing = pair(gi, layers) if pair is not None else None
     if pairing is not None:
-        from .pairing import units_key
         for layer in layers:
-            layer.units_key = units_key(layer.id, pairing)
+            layer.units_key = pairing.units_key(layer.id)
         for layer in layers:
             if layer.id not in pairing.pairs:
                 layer.identity = identity_possible(gi, layer)
@@ -170,6 +169,38 @@ def writes_residual(gi: GraphIndex, layer: Layer) -> bool:
 def identity_possible(gi: GraphIndex, layer: Layer) -> bool:
     """Can this new layer be initialised so that it computes its input unchanged?"""
     return not writes_residual(gi, layer) and layer.kind_spec.identity_possible(layer)
+
+
+ACTIVATIONS, NO_OPS = ops_with("activation"), ops_with("no_op")
+NONNEGATIVE, KEEPS_SIGN = ops_with("nonnegative"), ops_with("keeps_sign")
+
+
+def identity_is_exact(gi: GraphIndex, layer: Layer) -> bool:
+    """An identity layer is exact when nothing non-idempotent follows it: directly into the next op,
+    or through a ReLU whose input was already non-negative (a layer inserted after a ReLU)."""
+    out = gi.node(layer.nodes[-1]).output[0]
+    after = []
+    t = out
+    while True:
+        users = gi.consumers.get(t, [])
+        if len(users) != 1 or gi.node(users[0]).op_type not in ACTIVATIONS:
+            break
+        node = gi.node(users[0])
+        after.append(node.op_type)
+        t = node.output[0]
+    if any(op != "Relu" and op not in NO_OPS for op in after):
+        return False
+    if "Relu" not in after:
+        return True
+    t = layer.data_input
+    while t in gi.producer:
+        node = gi.node(gi.producer[t])
+        if node.op_type in NONNEGATIVE:
+            return True
+        if node.op_type not in KEEPS_SIGN:
+            return False
+        t = node.input[0]
+    return False
 
 
 def pair_ports(old: list[str], new: list[str], explicit: dict[str, str], kind: str) -> dict[str, str]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .plan_value import count_units
 from .rules import ops_with
 
 # mixers (ops over the unit axis) whose value is unchanged when every unit has the same number of copies
@@ -83,7 +84,6 @@ def copies(m: np.ndarray) -> np.ndarray:
 def plan_clones(old, new, plans, reasons: list[str], noise: float) -> dict[str, str]:
     """Point the maps of every transferred layer at the copied units and set the divisors
     (LayerPlan.share: role -> per-position divisor). Returns the sources, for the mixer check."""
-    from .planner import _count
     src = clone_sources(old, new, plans)
     table = new.table
     tied = _tied_projections(new, plans)
@@ -97,10 +97,10 @@ def plan_clones(old, new, plans, reasons: list[str], noise: float) -> dict[str, 
         if layer.tied:   # a norm or depthwise conv: its units are its input's, copied with them
             lp.cloned = np.flatnonzero(copies(lp.out_map) > 1)
         if layer.kind_spec.reads_indices:
-            lp.units["out"] = _count(lp.out_map, len(lp.old.out_ids))
+            lp.units["out"] = count_units(lp.out_map, len(lp.old.out_ids))
         else:
-            lp.units["in"] = _count(lp.in_map, len(lp.old.in_ids))
-            lp.units["out"] = _count(lp.out_map, len(lp.old.out_ids))
+            lp.units["in"] = count_units(lp.in_map, len(lp.old.in_ids))
+            lp.units["out"] = count_units(lp.out_map, len(lp.old.out_ids))
     for lp in plans:   # the divisors, once every map points at its copies
         if lp.status != "transferred" or not lp.copy:
             continue

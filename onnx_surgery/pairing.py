@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 from . import contract
 from . import ids as idmod
+from .analyse import identity_is_exact, identity_possible
 from .errors import SurgeryError
 from .graph import GraphIndex
 from .kinds import Layer
@@ -63,6 +64,17 @@ class Pairing:
     old_ids: set[str] = field(default_factory=set)
     unpaired: dict[str, str] = field(default_factory=dict)    # new layer id -> why no old layer fits
 
+    def units_key(self, layer_id: str) -> str:
+        """The name a new layer's hidden unit ids are made from: its partner's, so that the units of a
+        pair are one set; an unpaired layer gets a name no old layer has."""
+        p = self.pairs.get(layer_id)
+        if p is not None:
+            return p.old
+        key = layer_id
+        while key in self.old_ids:
+            key += "'"
+        return key
+
 
 @dataclass
 class _Info:
@@ -98,13 +110,9 @@ class _Info:
 
 def exact_identity_possible(gi, layer) -> bool:
     """Could this layer, were it new, start as an identity that changes nothing where it stands?"""
-    from types import SimpleNamespace
-
-    from .analyse import identity_possible   # analyse imports this module when it pairs
-    from .planner import _identity_is_exact
     if not all(gi.node(k).output and gi.node(k).output[0] for k in layer.nodes):
         return False
-    return identity_possible(gi, layer) and _identity_is_exact(SimpleNamespace(gi=gi), layer)
+    return identity_possible(gi, layer) and identity_is_exact(gi, layer)
 
 
 def check_mode(mode: str) -> None:
@@ -495,15 +503,3 @@ def pair_graphs(old_gi: GraphIndex, old_layers: list[Layer], new_gi: GraphIndex,
     old_infos = structure(old_gi, old_layers, {}, shared)
     new_infos = structure(new_gi, new_layers, new_canon, shared)
     return pair_layers(old_infos, new_infos, mode=mode, manual=manual)
-
-
-def units_key(layer_id: str, pairing: Pairing) -> str:
-    """The name a new layer's hidden unit ids are made from: its partner's, so that the units of a
-    pair are one set; an unpaired layer gets a name no old layer has."""
-    p = pairing.pairs.get(layer_id)
-    if p is not None:
-        return p.old
-    key = layer_id
-    while key in pairing.old_ids:
-        key += "'"
-    return key

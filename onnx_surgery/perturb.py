@@ -72,10 +72,10 @@ def _store(result, values: dict) -> None:
 
 
 def _outputs(result, values: dict, feeds: dict) -> list[np.ndarray]:
-    from .verify import _headers_only, session
+    from .verify import headers_only, session
     model = result._model if result.data is not None else result.model
     if result.data is None:
-        model = _headers_only(model, values)
+        model = headers_only(model, values)
     return session(model, values).run(None, feeds)
 
 

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .plan_text import plan_table
 from .tensorplan import TensorPlan, int_array, int_list, maybe_frozen
 
 if TYPE_CHECKING:
@@ -204,5 +205,13 @@ class Plan:
                        notes=self.notes + tuple(notes), expected_preserved=self.expected_preserved and not reasons)
 
     def __str__(self) -> str:
-        from .report import plan_table
         return plan_table(self)
+
+
+def count_units(m: np.ndarray | None, old_n: int) -> Units:
+    """The copied, new and dropped units of an index map (new position -> old position, or -1)."""
+    if m is None:
+        return Units(0, 0, old_n)
+    copied = int((m >= 0).sum())
+    used = len(np.unique(m[m >= 0]))
+    return Units(copied, int(len(m) - copied), int(old_n - used))

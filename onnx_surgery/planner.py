@@ -5,11 +5,12 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .analyse import ModelView, writes_residual
+from .analyse import ModelView, identity_is_exact, writes_residual
 from .clone import mixer_reason, plan_clones
 from .errors import SurgeryError
 from .kinds import Layer
-from .plan_value import LayerPlan, Plan, PortPlan, SlotPlan, Units, freeze_layer
+from .pairing import pair_graphs
+from .plan_value import LayerPlan, Plan, PortPlan, SlotPlan, Units, count_units, freeze_layer
 from .rules import ops_with
 from .tensorplan import overlap_map, plan_tensor
 
@@ -56,49 +57,8 @@ def parse_new_units(text: str) -> tuple[str, str | None]:
     raise SurgeryError(f"--new-units {text!r}: use keep, zero, mean or copy:ID (ID an output unit of the old model)")
 
 
-def _count(m: np.ndarray | None, old_n: int) -> Units:
-    if m is None:
-        return Units(0, 0, old_n)
-    copied = int((m >= 0).sum())
-    used = len(np.unique(m[m >= 0]))
-    return Units(copied, int(len(m) - copied), int(old_n - used))
-
-
 def _suffixes(ids: list[str]) -> set[str]:
     return {u.rsplit("/", 1)[1] for u in ids if "@" in u and "/" in u.rsplit("@", 1)[-1]}
-
-
-ACTIVATIONS, NO_OPS = ops_with("activation"), ops_with("no_op")
-NONNEGATIVE, KEEPS_SIGN = ops_with("nonnegative"), ops_with("keeps_sign")
-
-
-def _identity_is_exact(view: ModelView, layer: Layer) -> bool:
-    """An identity layer is exact when nothing non-idempotent follows it: directly into the next op,
-    or through a ReLU whose input was already non-negative (a layer inserted after a ReLU)."""
-    gi = view.gi
-    out = view.gi.node(layer.nodes[-1]).output[0]
-    after = []
-    t = out
-    while True:
-        users = gi.consumers.get(t, [])
-        if len(users) != 1 or gi.node(users[0]).op_type not in ACTIVATIONS:
-            break
-        node = gi.node(users[0])
-        after.append(node.op_type)
-        t = node.output[0]
-    if any(op != "Relu" and op not in NO_OPS for op in after):
-        return False
-    if "Relu" not in after:
-        return True
-    t = layer.data_input
-    while t in gi.producer:
-        node = gi.node(gi.producer[t])
-        if node.op_type in NONNEGATIVE:
-            return True
-        if node.op_type not in KEEPS_SIGN:
-            return False
-        t = node.input[0]
-    return False
 
 
 def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_units: str = "keep",
@@ -187,7 +147,6 @@ def _pairing(old: ModelView, new: ModelView):
     """The new view's pairing (api.analyse_pair makes it); for views read without one, by name."""
     if new.pairing is not None:
         return new.pairing
-    from .pairing import pair_graphs
     return pair_graphs(old.gi, old.layers, new.gi, new.layers, {p.name: p.canonical for p in
                        list(new.inputs.values()) + list(new.outputs.values())}, mode="names")
 
@@ -286,7 +245,7 @@ def _plan_new_layer(new: ModelView, lp: LayerDraft, reasons: list[str], zero: se
                         f"zero-initialised layer(s) {', '.join(behind)}")
         return
     if layer.identity:
-        lp.exact_identity = _identity_is_exact(new, layer)
+        lp.exact_identity = identity_is_exact(new.gi, layer)
         lp.notes.append("new layer, initialised as identity" + ("" if lp.exact_identity else
                         " (not exact: a non-idempotent activation follows it)"))
         if not lp.exact_identity:
@@ -315,12 +274,12 @@ def _plan_pair(lp: LayerDraft, mode: str, copy_id, old: ModelView, new: ModelVie
     spec = layer.kind_spec
     if spec.reads_indices:
         lp.in_map = overlap_map(spec.index_rows(layer), spec.index_rows(src))
-        lp.units["vocab"] = _count(lp.in_map, spec.index_rows(src))
+        lp.units["vocab"] = count_units(lp.in_map, spec.index_rows(src))
     else:
         lp.in_map = id_map(layer.in_ids, src.in_ids)
-        lp.units["in"] = _count(lp.in_map, len(src.in_ids))
+        lp.units["in"] = count_units(lp.in_map, len(src.in_ids))
     lp.out_map = id_map(layer.out_ids, src.out_ids)
-    lp.units["out"] = _count(lp.out_map, len(src.out_ids))
+    lp.units["out"] = count_units(lp.out_map, len(src.out_ids))
     table = new.table
     lp.new_outputs = [j for j in np.flatnonzero(lp.out_map < 0).tolist() if table.is_fixed(layer.out_ids[j])
                       and _is_output_unit(new, layer.out_ids[j])]

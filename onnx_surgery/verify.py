@@ -67,7 +67,7 @@ class Verification:
 IN_MEMORY = "onnx-surgery-in-memory"   # external data location of tensors handed to onnxruntime as arrays
 
 
-def _headers_only(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
+def headers_only(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
     """The model with the initializers in `values` as external-data headers onnxruntime replaces."""
     from .io import copy_except, tensor_header
     out = onnx.ModelProto()
@@ -206,7 +206,7 @@ def _session(model: onnx.ModelProto, values: dict | None = None):
             ortvalues = [ort.OrtValue.ortvalue_from_numpy(arrays[n]) for n in names]
             opts.add_session_config_entry("session.disable_prepacking", "1")   # prepacking copies weights
             opts.add_external_initializers(names, ortvalues)
-            sess = ort.InferenceSession(_headers_only(model, arrays).SerializeToString(), opts,
+            sess = ort.InferenceSession(headers_only(model, arrays).SerializeToString(), opts,
                                         providers=["CPUExecutionProvider"])
             sess._onnx_surgery_keep = (arrays, ortvalues)   # the buffers must live as long as the session
             return sess

@@ -36,16 +36,23 @@ EXTRA_PATHS = {"tests": ("tests", "tests/hostile")}
 # the core's layer order, bottom first: a module may import its own layer and those below.
 # A name is a module or subpackage directly under onnx_surgery/ (a subpackage's files share
 # its layer).  Modules that are being moved by issue 20 sit where their new home does.
+# init holds pure initialisers (numpy only) that kinds/ start new layers with; clone plans copies
+# (the planner calls it, nothing after planning does); tensorplan/plan_value/plan_text are the plan
+# value the planner emits; perturb re-runs verification on the result, so it sits above verify.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("io", "contract", "errors", "progress", "attributes", "units"),
+    ("io", "contract", "errors", "progress", "attributes", "units", "init"),
     ("graph", "ids"),
     ("normalise",),
     ("rules", "kinds", "propagate", "layers", "shapes", "heads"),
     ("analyse",),
     ("pairing",),
+    ("tensorplan", "plan_text"),
+    ("plan_value",),
+    ("clone",),
     ("planner",),
-    ("apply", "init", "clone", "perturb", "remap"),
+    ("apply", "unchanged", "remap"),
     ("verify",),
+    ("perturb",),
     ("report", "picture"),
     ("api",),
     ("cli", "__main__", "__init__"),
