@@ -344,7 +344,7 @@ def to_onnx(entry: Mapping[str, Any], value: np.ndarray, current: np.ndarray) ->
             value = np.expand_dims(value, entry["expand"])
         return np.ascontiguousarray(value.transpose(entry["perm"])).astype(current.dtype)
     if t == "depthwise":
-        return _depthwise_to_onnx(value).astype(current.dtype)
+        return depthwise_to_onnx(value).astype(current.dtype)
     if t == "rnn":
         out = np.array(current, copy=True)
         d = entry["direction"]
@@ -432,7 +432,7 @@ def from_onnx(entry: Mapping[str, Any], arr: np.ndarray) -> np.ndarray:
     raise ConversionError(f"unknown transform '{t}' for {entry['param']}")
 
 
-def _depthwise_to_onnx(value: np.ndarray) -> np.ndarray:
+def depthwise_to_onnx(value: np.ndarray) -> np.ndarray:
     # Keras depthwise kernel [*K, I, M] -> ONNX grouped conv weight [I*M, 1, *K]
     *k, i, m = value.shape
     flat = value.reshape(*k, i * m)

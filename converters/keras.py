@@ -585,7 +585,7 @@ def _candidates(layer: Any, v: Any, value: np.ndarray,
         perm = _conv_perm(value.ndim)
         out.append({"fields": {"transform": "permute", "perm": perm},
                     "expected": np.ascontiguousarray(value.transpose(perm))})
-        out.append({"fields": {"transform": "depthwise"}, "expected": C._depthwise_to_onnx(value)})
+        out.append({"fields": {"transform": "depthwise"}, "expected": C.depthwise_to_onnx(value)})
     if value.ndim >= 2:
         # MultiHeadAttention: kernels [d, heads, head_dim] / [heads, head_dim, d] and biases
         # [heads, head_dim], which tf2onnx folds into the 2-D MatMul weight or a flat bias

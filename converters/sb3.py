@@ -273,7 +273,7 @@ def _check_other_inputs(algo: Any, spec: Spec, model: onnx.ModelProto) -> None:
                 inputs = tuple(torch.zeros_like(t) if i < len(spec.obs) else t
                                for i, t in enumerate(inputs))
             with torch.no_grad():
-                ref = [r.detach().cpu().numpy() for r in _ct._flatten(module(*inputs))]
+                ref = [r.detach().cpu().numpy() for r in _ct.flatten_tensors(module(*inputs))]
             got = sess.run(None, {n: t.detach().cpu().numpy() for n, t in zip(spec.input_names, inputs)})
             try:
                 C.compare_outputs(ref, got, spec.output_names, f"{type(algo).__name__} export")

@@ -127,13 +127,13 @@ def _randomized(module: torch.nn.Module, seed: int = 20240613) -> Iterator[dict[
 # export
 # --------------------------------------------------------------------------
 
-def _flatten(obj: Any) -> list[torch.Tensor]:
+def flatten_tensors(obj: Any) -> list[torch.Tensor]:
     if isinstance(obj, torch.Tensor):
         return [obj]
     if isinstance(obj, (list, tuple)):
-        return [t for o in obj for t in _flatten(o)]
+        return [t for o in obj for t in flatten_tensors(o)]
     if isinstance(obj, dict):
-        return [t for k in obj for t in _flatten(obj[k])]
+        return [t for k in obj for t in flatten_tensors(obj[k])]
     return []
 
 
@@ -417,7 +417,7 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
     module.eval()
     try:
         with torch.no_grad():
-            ref = _flatten(module(*args))
+            ref = flatten_tensors(module(*args))
         if output_names is None:
             output_names = [f"output_{i}" for i in range(len(ref))]
         output_names = list(output_names)

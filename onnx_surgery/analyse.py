@@ -67,73 +67,16 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
     inputs: dict[str, Port] = {}
     seeds: dict[str, TU | None] = {}
     for vi in model.graph.input:
-        if vi.name in gi.inits:
-            continue
-        shape = gi.shape(vi.name)
-        rank = len(shape) if shape is not None else None
-        axis = idmod.declared_axis(meta, vi.name, where)
-        if axis is None and rank is not None and rank >= 2 and vi.type.tensor_type.elem_type not in INDEX_TYPES:
-            # (a rank-0 or rank-1 input, like RecurrentPPO's episode_start, is one value per sample: no units;
-            # integer inputs are indices, like a language model's token ids [batch, seq])
-            axis = input_axis(gi, layers, vi.name, rank)
-        elif axis is not None and rank is not None:
-            if not -rank <= axis < rank:
-                raise SurgeryError(f"{where}: {contract.axis_key(vi.name)} = {axis} is outside the rank {rank} of that input")
-            axis %= rank
-        declared = idmod.declared_units(meta, vi.name, where)
-        canonical = rename.get(vi.name, vi.name)
-        port = Port(vi.name, canonical, axis, None, rank, shape, vi.type.tensor_type.elem_type)
-        if axis is not None:
-            size = shape[axis] if shape is not None else None
-            if declared is not None:
-                if isinstance(size, int) and len(declared) != size:
-                    raise SurgeryError(f"{where}: input {vi.name!r} has {size} units along axis {axis}, "
-                                       f"but its unit list has {len(declared)} ids")
-                port.units = declared
-            elif isinstance(size, int):
-                port.units = idmod.positional(size, f"{where}: input {vi.name!r}")
-            else:
-                raise SurgeryError(f"{where}: input {vi.name!r} has no static size on its unit axis {axis}; "
-                                   f"declare its units with onnx_surgery.units.{vi.name}")
-            seeds[vi.name] = TU(axis, [table.add(port.uid(u), fixed=True) for u in port.units], rank)
-        else:
-            seeds[vi.name] = None
-        inputs[vi.name] = port
+        if vi.name not in gi.inits:
+            inputs[vi.name], seeds[vi.name] = _input_port(gi, layers, vi, meta, rename.get(vi.name, vi.name), table)
 
     pairing = pair(gi, layers) if pair is not None else None
-    if pairing is not None:
-        for layer in layers:
-            layer.units_key = pairing.units_key(layer.id)
-        for layer in layers:
-            if layer.id not in pairing.pairs:
-                layer.identity = identity_possible(gi, layer)
-    # new layers that can start as an identity pass their input units through
-    elif new_layers_of is not None:
-        for layer in layers:
-            if layer.id not in new_layers_of:
-                layer.identity = identity_possible(gi, layer)
+    _mark_identities(gi, layers, pairing, new_layers_of)
 
     prop = Propagation(gi, layers, seeds, table)
     prop.run()
-
-    outputs: dict[str, Port] = {}
-    for vi in model.graph.output:
-        tu = prop.units.get(vi.name)
-        shape = gi.shape(vi.name)
-        canonical = rename.get(vi.name, vi.name)
-        declared = idmod.declared_units(meta, vi.name, where)
-        port = Port(vi.name, canonical, tu.axis if tu else None, None, tu.rank if tu else (len(shape) if shape else None),
-                    shape, vi.type.tensor_type.elem_type)
-        if tu is not None:
-            if declared is not None and len(declared) != len(tu.ids):
-                raise SurgeryError(f"{where}: output {vi.name!r} has {len(tu.ids)} units, but its unit list has {len(declared)} ids")
-            port.units = declared if declared is not None else idmod.positional(len(tu.ids))
-            for raw, unit in zip(tu.ids, port.units):
-                if not table.is_fixed(raw):
-                    table.union(raw, table.add(port.uid(unit), fixed=True))
-        elif declared is not None:
-            raise SurgeryError(f"{where}: output {vi.name!r} carries no unit axis, but units are declared for it")
-        outputs[vi.name] = port
+    outputs = {vi.name: _output_port(gi, vi, prop, meta, rename.get(vi.name, vi.name), table)
+               for vi in model.graph.output}
 
     for layer in layers:
         layer.in_ids = table.resolve(layer.in_ids) if layer.in_ids is not None else None
@@ -141,6 +84,76 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
     view = ModelView(model, gi, layers, inputs, outputs, table, prop, where, pairing=pairing)
     view.layer_by_id = {layer.id: layer for layer in layers}
     return view
+
+
+def _input_port(gi: GraphIndex, layers: list[Layer], vi: onnx.ValueInfoProto, meta: dict[str, str],
+                canonical: str, table: UnitTable) -> tuple[Port, TU | None]:
+    """A graph input, its unit axis (declared, else inferred from what reads it) and the unit ids it
+    seeds propagation with (None: no unit axis)."""
+    where = gi.where
+    shape = gi.shape(vi.name)
+    rank = len(shape) if shape is not None else None
+    axis = idmod.declared_axis(meta, vi.name, where)
+    if axis is None and rank is not None and rank >= 2 and vi.type.tensor_type.elem_type not in INDEX_TYPES:
+        # (a rank-0 or rank-1 input, like RecurrentPPO's episode_start, is one value per sample: no units;
+        # integer inputs are indices, like a language model's token ids [batch, seq])
+        axis = input_axis(gi, layers, vi.name, rank)
+    elif axis is not None and rank is not None:
+        if not -rank <= axis < rank:
+            raise SurgeryError(f"{where}: {contract.axis_key(vi.name)} = {axis} is outside the rank {rank} of that input")
+        axis %= rank
+    declared = idmod.declared_units(meta, vi.name, where)
+    port = Port(vi.name, canonical, axis, None, rank, shape, vi.type.tensor_type.elem_type)
+    if axis is None:
+        return port, None
+    size = shape[axis] if shape is not None else None
+    if declared is not None:
+        if isinstance(size, int) and len(declared) != size:
+            raise SurgeryError(f"{where}: input {vi.name!r} has {size} units along axis {axis}, "
+                               f"but its unit list has {len(declared)} ids")
+        port.units = declared
+    elif isinstance(size, int):
+        port.units = idmod.positional(size, f"{where}: input {vi.name!r}")
+    else:
+        raise SurgeryError(f"{where}: input {vi.name!r} has no static size on its unit axis {axis}; "
+                           f"declare its units with onnx_surgery.units.{vi.name}")
+    return port, TU(axis, [table.add(port.uid(u), fixed=True) for u in port.units], rank)
+
+
+def _mark_identities(gi: GraphIndex, layers: list[Layer], pairing, new_layers_of: set[str] | None) -> None:
+    """Name each layer's hidden units after its partner, and let new layers that can start as an
+    identity pass their input units through (new: unpaired, or missing from `new_layers_of`)."""
+    if pairing is not None:
+        for layer in layers:
+            layer.units_key = pairing.units_key(layer.id)
+        new = [layer for layer in layers if layer.id not in pairing.pairs]
+    elif new_layers_of is not None:
+        new = [layer for layer in layers if layer.id not in new_layers_of]
+    else:
+        new = []
+    for layer in new:
+        layer.identity = identity_possible(gi, layer)
+
+
+def _output_port(gi: GraphIndex, vi: onnx.ValueInfoProto, prop: Propagation, meta: dict[str, str],
+                 canonical: str, table: UnitTable) -> Port:
+    """A graph output with the units propagation brought it, joined to its declared (or positional) ids."""
+    where = gi.where
+    tu = prop.units.get(vi.name)
+    shape = gi.shape(vi.name)
+    declared = idmod.declared_units(meta, vi.name, where)
+    port = Port(vi.name, canonical, tu.axis if tu else None, None, tu.rank if tu else (len(shape) if shape else None),
+                shape, vi.type.tensor_type.elem_type)
+    if tu is not None:
+        if declared is not None and len(declared) != len(tu.ids):
+            raise SurgeryError(f"{where}: output {vi.name!r} has {len(tu.ids)} units, but its unit list has {len(declared)} ids")
+        port.units = declared if declared is not None else idmod.positional(len(tu.ids))
+        for raw, unit in zip(tu.ids, port.units):
+            if not table.is_fixed(raw):
+                table.union(raw, table.add(port.uid(unit), fixed=True))
+    elif declared is not None:
+        raise SurgeryError(f"{where}: output {vi.name!r} carries no unit axis, but units are declared for it")
+    return port
 
 
 SHAPE_ONLY = ops_with("shape_only")

@@ -22,7 +22,7 @@ class Applier:
     def __init__(self, plan: Plan, out_model: onnx.ModelProto, data: dict | None = None):
         self.plan = plan
         self.model = out_model
-        # with `data`, results for the initializers go there (arrays, or _Slabs computed when written)
+        # with `data`, results for the initializers go there (arrays, or RemappedTensor computed when written)
         # and out_model may hold only the tensors' headers
         self.data = data
         self.inits = {t.name: t for t in out_model.graph.initializer}
@@ -114,12 +114,12 @@ class Applier:
         # must be (memory), a smaller one gains too (each new page of a whole tensor costs a page fault), unless
         # its slabs would not add up to the whole (clone noise is drawn per slab)
         lazy = self.data is not None and (big or (new.nbytes >= LAZY_BYTES and not (self.plan.noise and lp.cloned is not None)))
-        slabs = lazy and _Slabs.possible(self, lp, slot, new)
+        slabs = lazy and RemappedTensor.possible(self, lp, slot, new)
         # a large tensor counts its NaN/Inf as the slabs read the old values (one pass, not two); a smaller one
         # now, so that its note is there before it is written, keeping its pages mapped for the slabs
         old = self._old_array(lp, slot, new.dtype, count=not (slabs and big), release=not slabs)
         if slabs:
-            return _Slabs.make(self, lp, slot, new, old, counted=not big)
+            return RemappedTensor.make(self, lp, slot, new, old, counted=not big)
         return self._remap(lp, slot, new, old)
 
     def _unchanged(self, lp: LayerPlan, slot: SlotPlan, new: np.ndarray):
@@ -258,7 +258,7 @@ class Applier:
         if self.data is not None and tensor in self.initializers:
             self.data[tensor] = arr
             return
-        if isinstance(arr, _Slabs):
+        if isinstance(arr, RemappedTensor):
             arr = arr.array()
         t = self.inits[tensor]
         t.ClearField("float_data")
@@ -370,7 +370,7 @@ def apply_plan(plan: Plan, out_model: onnx.ModelProto, data: dict | None = None)
     """Write the plan's remaps into `out_model` (a model the caller owns: the new model's copy).
 
     With `data` (a dict), the new values of initializers go there instead, by name: arrays, or for
-    large tensors _Slabs that compute them slab by slab when written (io.save(..., data=data))."""
+    large tensors RemappedTensor that compute them slab by slab when written (io.save(..., data=data))."""
     applier = Applier(plan, out_model, data)
     applier.run()
     notes = list(applier.notes)
@@ -455,7 +455,7 @@ def _slab_axis(shape) -> int:
     return next((i for i, n in enumerate(shape) if n > 1), len(shape))
 
 
-class _Slabs:
+class RemappedTensor:
     """A remapped tensor computed when it is written, in slabs of rows of its first axis, so that
     a tensor larger than memory is never whole; array() computes it whole (verification, Result.model).
     An io.LazyTensor."""

@@ -255,99 +255,119 @@ def pair_layers(old_infos: list[_Info], new_infos: list[_Info], *, mode: str = "
                 manual: dict[str, str] | None = None) -> Pairing:
     """Pair the layers of two graphs (see the module docstring). manual: old id -> new id."""
     check_mode(mode)
-    res = Pairing(mode, old_ids={i.layer.id for i in old_infos})
-    old_by = {i.layer.id: i for i in old_infos}
-    new_by = {i.layer.id: i for i in new_infos}
-    taken_old: dict[str, str] = {}   # old id -> new id
-
-    def add(o: _Info, n: _Info, how: str, why: str):
-        res.pairs[n.layer.id] = Pair(o.layer.id, n.layer.id, how, why)
-        taken_old[o.layer.id] = n.layer.id
-
-    for old_id, new_id in (manual or {}).items():
-        if old_id not in old_by:
-            raise SurgeryError(f"--pair {old_id}={new_id}: the old model has no layer {old_id!r} "
-                               f"(its layers: {', '.join(old_by)})")
-        if new_id not in new_by:
-            raise SurgeryError(f"--pair {old_id}={new_id}: the new model has no layer {new_id!r} "
-                               f"(its layers: {', '.join(new_by)})")
-        if old_id in taken_old or new_id in res.pairs:
-            raise SurgeryError(f"--pair {old_id}={new_id}: {old_id if old_id in taken_old else new_id!r} "
-                               "is already paired by another --pair")
-        add(old_by[old_id], new_by[new_id], "manual", f"--pair {old_id}={new_id}")
-
-    # a user's id is law both ways: it pairs with the same id only, and never by name or structure
-    for n in new_infos:
-        o = old_by.get(n.layer.id)
-        if o is None:   # the recurrent `X` <-> `X.l0` rule, for ids as for names
-            alt = n.layer.id[:-3] if n.layer.id.endswith(".l0") else n.layer.id + ".l0"
-            o = old_by.get(alt) if alt not in new_by else None
-        if n.layer.id in res.pairs or o is None or o.layer.id in taken_old or not (o.explicit or n.explicit):
-            continue
-        add(o, n, "id", f"onnx_surgery.layer_id {n.layer.id!r}" + (" in both models" if o.explicit and n.explicit else
-                                                                    f" in the {'old' if o.explicit else 'new'} model, "
-                                                                    "the same name in the other"))
-
-    if mode == "ids":
-        _finish(res, old_infos, new_infos, taken_old)
-        return res
+    m = _Matching(mode, old_infos, new_infos)
+    m.by_hand(manual or {})
+    m.by_ids()
     if mode == "names":
-        for n in new_infos:
-            if n.layer.id in res.pairs:
+        m.by_names()
+    elif mode == "auto":
+        m.by_structure()
+        m.by_names_left()
+    return m.finish()
+
+
+class _Matching:
+    """The pairs found so far, in the order pair_layers tries: --pair, ids, then names or structure."""
+
+    def __init__(self, mode: str, old_infos: list[_Info], new_infos: list[_Info]) -> None:
+        self.res = Pairing(mode, old_ids={i.layer.id for i in old_infos})
+        self.old_infos, self.new_infos = old_infos, new_infos
+        self.old_by = {i.layer.id: i for i in old_infos}
+        self.new_by = {i.layer.id: i for i in new_infos}
+        self.taken_old: dict[str, str] = {}   # old id -> new id
+
+    def add(self, o: _Info, n: _Info, how: str, why: str) -> None:
+        self.res.pairs[n.layer.id] = Pair(o.layer.id, n.layer.id, how, why)
+        self.taken_old[o.layer.id] = n.layer.id
+
+    def by_hand(self, manual: dict[str, str]) -> None:
+        old_by, new_by = self.old_by, self.new_by
+        for old_id, new_id in manual.items():
+            if old_id not in old_by:
+                raise SurgeryError(f"--pair {old_id}={new_id}: the old model has no layer {old_id!r} "
+                                   f"(its layers: {', '.join(old_by)})")
+            if new_id not in new_by:
+                raise SurgeryError(f"--pair {old_id}={new_id}: the new model has no layer {new_id!r} "
+                                   f"(its layers: {', '.join(new_by)})")
+            if old_id in self.taken_old or new_id in self.res.pairs:
+                raise SurgeryError(f"--pair {old_id}={new_id}: {old_id if old_id in self.taken_old else new_id!r} "
+                                   "is already paired by another --pair")
+            self.add(old_by[old_id], new_by[new_id], "manual", f"--pair {old_id}={new_id}")
+
+    def by_ids(self) -> None:
+        """A user's id is law both ways: it pairs with the same id only, and never by name or structure."""
+        for n in self.new_infos:
+            o = self.old_by.get(n.layer.id)
+            if o is None:   # the recurrent `X` <-> `X.l0` rule, for ids as for names
+                alt = n.layer.id[:-3] if n.layer.id.endswith(".l0") else n.layer.id + ".l0"
+                o = self.old_by.get(alt) if alt not in self.new_by else None
+            if n.layer.id in self.res.pairs or o is None or o.layer.id in self.taken_old or not (o.explicit or n.explicit):
                 continue
-            o = _name_partner(n, old_infos, taken_old, new_by)
+            self.add(o, n, "id", f"onnx_surgery.layer_id {n.layer.id!r}" + (
+                " in both models" if o.explicit and n.explicit else
+                f" in the {'old' if o.explicit else 'new'} model, the same name in the other"))
+
+    def by_names(self) -> None:
+        for n in self.new_infos:
+            if n.layer.id in self.res.pairs:
+                continue
+            o = _name_partner(n, self.old_infos, self.taken_old, self.new_by)
             if o is not None:
-                add(o, n, "name", f"same name {o.layer.id!r}" if o.layer.id == n.layer.id else
-                    f"recurrent {o.layer.id!r} continues as {n.layer.id!r}")
-        _finish(res, old_infos, new_infos, taken_old)
-        return res
+                self.add(o, n, "name", f"same name {o.layer.id!r}" if o.layer.id == n.layer.id else
+                         f"recurrent {o.layer.id!r} continues as {n.layer.id!r}")
 
-    # auto: align each group of layers with the same ports; names and fixed pairs count in the score
-    fixed = {old_by[p.old].idx: new_by[p.new].idx for p in res.pairs.values()}
-    groups: dict[tuple, tuple[list[_Info], list[_Info]]] = {}
-    for o in old_infos:
-        groups.setdefault(o.sig, ([], []))[0].append(o)
-    for n in new_infos:
-        groups.setdefault(n.sig, ([], []))[1].append(n)
-    for sig, (olds, news) in groups.items():
-        if not olds or not news:
-            continue
-        free_o = [o for o in olds if o.layer.id not in taken_old]
-        free_n = [n for n in news if n.layer.id not in res.pairs]
-        if not free_o or not free_n:
-            continue
-        if _names_agree(free_o, free_n):
-            for o, n in zip(free_o, free_n):
-                add(o, n, "name", _name_why(o, n))
-            continue
-        _, pairs = _align(olds, news, fixed)
-        for i, j in pairs:
-            o, n = olds[i], news[j]
-            if n.layer.id in res.pairs or o.layer.id in taken_old:
+    def by_structure(self) -> None:
+        """Align each group of layers with the same ports; names and fixed pairs count in the score."""
+        res, taken_old = self.res, self.taken_old
+        fixed = {self.old_by[p.old].idx: self.new_by[p.new].idx for p in res.pairs.values()}
+        groups: dict[tuple, tuple[list[_Info], list[_Info]]] = {}
+        for o in self.old_infos:
+            groups.setdefault(o.sig, ([], []))[0].append(o)
+        for n in self.new_infos:
+            groups.setdefault(n.sig, ([], []))[1].append(n)
+        for sig, (olds, news) in groups.items():
+            if not olds or not news:
                 continue
-            if _same_name(o.layer.id, n.layer.id):
-                add(o, n, "name", _name_why(o, n))
+            free_o = [o for o in olds if o.layer.id not in taken_old]
+            free_n = [n for n in news if n.layer.id not in res.pairs]
+            if not free_o or not free_n:
                 continue
-            add(o, n, "structure", _structure_why(o, n, old_by, new_by))
-    _check_parallel(res, old_infos, new_infos)
-    taken_old.clear()
-    taken_old.update({p.old: p.new for p in res.pairs.values()})
+            if _names_agree(free_o, free_n):
+                for o, n in zip(free_o, free_n):
+                    self.add(o, n, "name", _name_why(o, n))
+                continue
+            _, pairs = _align(olds, news, fixed)
+            for i, j in pairs:
+                o, n = olds[i], news[j]
+                if n.layer.id in res.pairs or o.layer.id in taken_old:
+                    continue
+                if _same_name(o.layer.id, n.layer.id):
+                    self.add(o, n, "name", _name_why(o, n))
+                    continue
+                self.add(o, n, "structure", _structure_why(o, n, self.old_by, self.new_by))
+        _check_parallel(res, self.old_infos, self.new_infos)
+        taken_old.clear()
+        taken_old.update({p.old: p.new for p in res.pairs.values()})
 
-    # names the structure could not place (their ports differ) still pair, and say so
-    for n in new_infos:
-        if n.layer.id in res.pairs:
-            continue
-        o = _name_partner(n, old_infos, taken_old, new_by)
-        if o is not None:
+    def by_names_left(self) -> None:
+        """Names the structure could not place (their ports differ) still pair, and say so."""
+        for n in self.new_infos:
+            if n.layer.id in self.res.pairs:
+                continue
+            o = _name_partner(n, self.old_infos, self.taken_old, self.new_by)
+            if o is None:
+                continue
             why = f"same name {o.layer.id!r}; the structure does not place it"
             if o.sig != n.sig:
                 why += (f" (old: depends on {_ports(o.ins)}, feeds {_ports(o.outs)}; new: depends on {_ports(n.ins)}, "
                         f"feeds {_ports(n.outs)})")
             elif _score(o, n) is not None:
                 why += f" ({o.shape()} -> {n.shape()})"
-            add(o, n, "name", why)
-    _finish(res, old_infos, new_infos, taken_old)
-    return res
+            self.add(o, n, "name", why)
+
+    def finish(self) -> Pairing:
+        _finish(self.res, self.old_infos, self.new_infos, self.taken_old)
+        return self.res
 
 
 def _ports(ps) -> str:

@@ -63,6 +63,33 @@ def _suffixes(ids: list[str]) -> set[str]:
 
 def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_units: str = "keep",
               port_map: dict[str, str] | None = None, noise: float = 0.0) -> Plan:
+    mode, copy_id = _check_options(old, new, init, new_units, noise)
+    reasons: list[str] = []
+    notes: list[str] = list(dict.fromkeys(old.prop.notes + new.prop.notes))
+    if init == "keep":
+        reasons.append("--init keep leaves every weight without a partner as the new model initialised it")
+
+    ports = _plan_ports(old, new, port_map or {}, reasons)
+    pairing = _pairing(old, new)
+    plans = _plan_layers(old, new, pairing, mode, copy_id, reasons)
+    sources = plan_clones(old, new, plans, reasons, noise) if init == "clone" else None
+    _mixer_reasons(old, new, sources, reasons)
+    notes += _streams(new, plans)
+    for lid, hd in new.prop.head_dims.items():
+        old_hd = old.prop.head_dims.get(lid)
+        if old_hd is not None and old_hd != hd:
+            reasons.append(f"attention over the units of {lid!r}: head_dim changed ({old_hd} -> {hd}); each head's dot "
+                           "products and the 1/sqrt(head_dim) scale change, so only the overlap of each head is copied")
+    expected = not reasons
+    layers = tuple(lp.freeze() for lp in plans)
+    tensors = tuple(plan_tensor(lp, slot, new.gi.weights, old.gi.weights, init=init, new_units=mode, noise=noise)
+                    for lp in layers if lp.status != "removed" for slot in lp.slots)
+    return Plan(init, new_units, layers, tuple(ports), expected, tuple(dict.fromkeys(reasons)), tuple(notes), old, new,
+                noise, pairing=pairing.mode, tensors=tensors)
+
+
+def _check_options(old: ModelView, new: ModelView, init: str, new_units: str, noise: float) -> tuple[str, str | None]:
+    """Refuse options that make no sense for these models; the --new-units mode and its copy:ID."""
     if init not in STRATEGIES:
         raise SurgeryError(f"--init {init!r}: choose preserve, keep or clone")
     if not np.isfinite(noise) or noise < 0 or (noise and init != "clone"):
@@ -74,16 +101,13 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
         raise SurgeryError(f"{new.where}: has no layer onnx-surgery can transfer (Gemm, MatMul, Conv, LSTM, GRU, norms, embeddings)")
     if not old.layers:
         raise SurgeryError(f"{old.where}: has no layer onnx-surgery can transfer (Gemm, MatMul, Conv, LSTM, GRU, norms, embeddings)")
+    return mode, copy_id
 
-    reasons: list[str] = []
-    notes: list[str] = list(dict.fromkeys(old.prop.notes + new.prop.notes))
-    if init == "keep":
-        reasons.append("--init keep leaves every weight without a partner as the new model initialised it")
 
-    ports = _plan_ports(old, new, port_map or {}, reasons)
-
+def _plan_layers(old: ModelView, new: ModelView, pairing, mode: str, copy_id: str | None,
+                 reasons: list[str]) -> list[LayerDraft]:
+    """A draft per layer: the new model's (transferred or new), then the old model's that are gone."""
     plans: list[LayerDraft] = []
-    pairing = _pairing(old, new)
     partner = {nid: old.layer_by_id[p.old] for nid, p in pairing.pairs.items()}
     zero = {layer.id for layer in new.layers if layer.id not in partner and writes_residual(new.gi, layer)}
     for layer in new.layers:
@@ -109,8 +133,12 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
                            f"new: {', '.join(new.layer_by_id)}); give paired layers the same onnx_surgery.layer_id "
                            f"or pair them with --pair OLD=NEW" + ("" if pairing.mode == "auto" else
                                                                   f" (pairing {pairing.mode}; --pairing auto also pairs by structure)"))
+    return plans
 
-    # operations that mix every unit of an axis change old outputs as soon as a unit is added there
+
+def _mixer_reasons(old: ModelView, new: ModelView, sources: dict[str, str] | None, reasons: list[str]) -> None:
+    """Operations that mix every unit of an axis change old outputs as soon as a unit is added there
+    (with --init clone, `sources` of the copies: unless every unit has the same number of copies)."""
     old_ids = set()
     for layer in old.layers:
         old_ids.update(layer.out_ids or [])
@@ -118,7 +146,6 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
     for p in old.inputs.values():
         if p.units:
             old_ids.update(p.uid(u) for u in p.units)
-    sources = plan_clones(old, new, plans, reasons, noise) if init == "clone" else None
     for where, raw in new.prop.mixers:
         ids = new.table.resolve(raw)
         if sources is not None:
@@ -129,18 +156,6 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
         fresh = [u for u in ids if u not in old_ids]
         if fresh:
             reasons.append(f"{where} now also spans {len(fresh)} new unit(s), which changes the old units' values")
-    notes += _streams(new, plans)
-    for lid, hd in new.prop.head_dims.items():
-        old_hd = old.prop.head_dims.get(lid)
-        if old_hd is not None and old_hd != hd:
-            reasons.append(f"attention over the units of {lid!r}: head_dim changed ({old_hd} -> {hd}); each head's dot "
-                           "products and the 1/sqrt(head_dim) scale change, so only the overlap of each head is copied")
-    expected = not reasons
-    layers = tuple(lp.freeze() for lp in plans)
-    tensors = tuple(plan_tensor(lp, slot, new.gi.weights, old.gi.weights, init=init, new_units=mode, noise=noise)
-                    for lp in layers if lp.status != "removed" for slot in lp.slots)
-    return Plan(init, new_units, layers, tuple(ports), expected, tuple(dict.fromkeys(reasons)), tuple(notes), old, new,
-                noise, pairing=pairing.mode, tensors=tensors)
 
 
 def _pairing(old: ModelView, new: ModelView):

@@ -111,7 +111,7 @@ def torch_export(module, example, *, dynamo: bool, inputs=("obs",), outputs=("q"
             kwargs["dynamic_shapes"] = tuple({0: batch} for _ in example)
         else:
             kwargs["dynamic_axes"] = {n: {0: "batch"} for n in list(inputs) + list(outputs)}
-        with torch.no_grad(), _quiet():
+        with torch.no_grad(), quiet():
             torch.onnx.export(module, example, path, input_names=list(inputs), output_names=list(outputs),
                               dynamo=dynamo, opset_version=18 if dynamo else 17, **kwargs)
         return onnx.load(path)
@@ -125,12 +125,12 @@ def keras_export(model, input_shape, *, input_name="obs", output_name="q") -> on
     @tf.function(input_signature=spec)
     def f(x):
         return {output_name: model(x)}
-    with _quiet():
+    with quiet():
         proto, _ = tf2onnx.convert.from_function(f, input_signature=spec, opset=17)
     return proto
 
 
-class _quiet:
+class quiet:
     """Silence exporters' chatter on stdout/stderr (they print progress lines)."""
 
     def __enter__(self):

@@ -13,7 +13,7 @@ import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
 import onnx_surgery  # noqa: E402
-from helpers import _quiet, run, torch_export  # noqa: E402
+from helpers import quiet, run, torch_export  # noqa: E402
 
 
 class Policy(nn.Module):
@@ -33,7 +33,7 @@ def export_opset17(module, example) -> onnx.ModelProto:
     """The dynamo exporter asked for opset 17 (as models/make_models.py does): it converts its graph
     down, and the conversion drops the nodes' name scopes."""
     module.eval()
-    with tempfile.TemporaryDirectory() as tmp, torch.no_grad(), _quiet():
+    with tempfile.TemporaryDirectory() as tmp, torch.no_grad(), quiet():
         path = os.path.join(tmp, "m.onnx")
         batch = torch.export.Dim("batch", min=1, max=64)
         example = tuple(torch.zeros(2, *e.shape[1:]) for e in example)   # (a batch of 1 would be taken as static)

@@ -276,15 +276,15 @@ def test_remaps_computed_when_written_equal_those_computed_whole(tmp_path, monke
 
     # 256-byte writes: the lazy fc0.weight (1.5 KiB) is computed in several slabs, not one
     monkeypatch.setattr(io_mod, "CHUNK_BYTES", 256)
-    real = apply_mod._Slabs.slab
+    real = apply_mod.RemappedTensor.slab
     for lazy in (1 << 40, 1024):
         monkeypatch.setattr(apply_mod, "LAZY_BYTES", lazy)
         r = onnx_surgery.surgery(str(old), str(new), init=init, verify=False)
         assert any("'fc0.weight' holds 2 NaN or Inf" in n for n in r.notes), r.notes
-        pending = [k for k, v in r.data.items() if isinstance(v, apply_mod._Slabs)]
+        pending = [k for k, v in r.data.items() if isinstance(v, apply_mod.RemappedTensor)]
         assert ("fc0.weight" in pending) == (lazy == 1024), pending
         calls = []
-        monkeypatch.setattr(apply_mod._Slabs, "slab", lambda self, lo, hi: calls.append(self.slot.new_tensor)
+        monkeypatch.setattr(apply_mod.RemappedTensor, "slab", lambda self, lo, hi: calls.append(self.slot.new_tensor)
                             or real(self, lo, hi))
         outs.append(arrays(r.save(tmp_path / f"out{lazy}.onnx")))
         assert (calls.count("fc0.weight") > 1) == (lazy == 1024), calls

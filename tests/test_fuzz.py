@@ -35,7 +35,7 @@ from onnx import AttributeProto, TensorProto, helper
 
 import make_corpus  # noqa: E402
 
-from onnx_surgery.cli import _one_line  # noqa: E402
+from onnx_surgery.cli import one_line  # noqa: E402
 from onnx_surgery.errors import SurgeryError  # noqa: E402
 import onnx_surgery  # noqa: E402  (the public API: onnx_surgery.load, .plan, .surgery)
 
@@ -502,7 +502,7 @@ def run_case(old: Path, new: Path, folder: Path, c=None) -> str:
             msg = str(exc)
             LAST_ERROR[0] = msg
             assert msg.strip(), "an error without a message"
-            assert "\n" not in _one_line(exc)   # as the command prints it (names from the model may hold newlines)
+            assert "\n" not in one_line(exc)   # as the command prints it (names from the model may hold newlines)
     if guard.bad:   # (checked after the block: it adds what appeared in the working folder)
         raise Escape(f"wrote outside the temp folder: {guard.bad[:3]}")
     for p, d in digests.items():

@@ -160,9 +160,9 @@ def test_nan_and_inf_in_old_weights_are_counted(tmp_path):
 def test_external_data_inside_the_folder_is_read(tmp_path):
     old, new = make_corpus.example_pair()
     (tmp_path / "weights").mkdir()
-    raw = make_corpus._weight_bytes(old)
+    raw = make_corpus.weight_bytes(old)
     (tmp_path / "weights" / "fc1.bin").write_bytes(b"\0" * 16 + raw)
-    ext = make_corpus._external(old, "fc1.weight", "weights/fc1.bin", offset=16)
+    ext = make_corpus.external(old, "fc1.weight", "weights/fc1.bin", offset=16)
     o, n = make_corpus.save(ext, tmp_path / "old.onnx"), make_corpus.save(new, tmp_path / "new.onnx")
     proc, _ = _accept(tmp_path, o, n)
     assert "PRESERVED" in proc.stdout
@@ -170,9 +170,9 @@ def test_external_data_inside_the_folder_is_read(tmp_path):
 
 def test_symlink_inside_the_folder_is_followed(tmp_path):
     old, new = make_corpus.example_pair()
-    (tmp_path / "real.bin").write_bytes(make_corpus._weight_bytes(old))
+    (tmp_path / "real.bin").write_bytes(make_corpus.weight_bytes(old))
     os.symlink("real.bin", tmp_path / "link.bin")
-    o = make_corpus.save(make_corpus._external(old, "fc1.weight", "link.bin"), tmp_path / "old.onnx")
+    o = make_corpus.save(make_corpus.external(old, "fc1.weight", "link.bin"), tmp_path / "old.onnx")
     n = make_corpus.save(new, tmp_path / "new.onnx")
     _accept(tmp_path, o, n)
 

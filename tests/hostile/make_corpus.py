@@ -127,7 +127,7 @@ class Case:
         return [str(self.old), str(self.new), "-o", str(self.out), *self.args]
 
 
-def _external(model: onnx.ModelProto, tensor: str, location: str, *, offset: int | None = 0,
+def external(model: onnx.ModelProto, tensor: str, location: str, *, offset: int | None = 0,
               length: int | None = None, keep: bool = False) -> onnx.ModelProto:
     """Point one initializer at external data (without writing any)."""
     m = onnx.ModelProto()
@@ -149,7 +149,7 @@ def _external(model: onnx.ModelProto, tensor: str, location: str, *, offset: int
     raise KeyError(tensor)
 
 
-def _weight_bytes(model, tensor="fc1.weight") -> bytes:
+def weight_bytes(model, tensor="fc1.weight") -> bytes:
     for t in model.graph.initializer:
         if t.name == tensor:
             return numpy_helper.to_array(t).tobytes()
@@ -237,7 +237,7 @@ def build(dest) -> list[Case]:
     os.mkfifo(d / "old.onnx")
 
     # -- external data: path traversal (CVE-2022-25882, CVE-2024-27318) --------------------
-    secret_bytes = _weight_bytes(old_m)  # exactly the size the tensor needs: only the path is wrong
+    secret_bytes = weight_bytes(old_m)  # exactly the size the tensor needs: only the path is wrong
 
     def secret(d):
         (d / "outside" / "secret.bin").write_bytes(secret_bytes)
@@ -254,42 +254,42 @@ def build(dest) -> list[Case]:
         cases[-1].names = [p]
         return d
 
-    in_model_dir("ext_dotdot", _external(old_m, "fc1.weight", "../outside/secret.bin"), pattern=r"\.\.|leaves the model's folder")
-    in_model_dir("ext_dotdot_nested", _external(old_m, "fc1.weight", "sub/../../outside/secret.bin"),
+    in_model_dir("ext_dotdot", external(old_m, "fc1.weight", "../outside/secret.bin"), pattern=r"\.\.|leaves the model's folder")
+    in_model_dir("ext_dotdot_nested", external(old_m, "fc1.weight", "sub/../../outside/secret.bin"),
                  pattern=r"\.\.|leaves the model's folder")
     d = dest / "ext_absolute"
-    in_model_dir("ext_absolute", _external(old_m, "fc1.weight", str((d / "outside" / "secret.bin").resolve())),
+    in_model_dir("ext_absolute", external(old_m, "fc1.weight", str((d / "outside" / "secret.bin").resolve())),
                  pattern=r"relative path|absolute")
-    in_model_dir("ext_etc_passwd", _external(old_m, "fc1.weight", "/etc/passwd"), pattern=r"relative path|absolute")
-    d = in_model_dir("ext_symlink_out", _external(old_m, "fc1.weight", "w.bin"), pattern=r"symlink|outside")
+    in_model_dir("ext_etc_passwd", external(old_m, "fc1.weight", "/etc/passwd"), pattern=r"relative path|absolute")
+    d = in_model_dir("ext_symlink_out", external(old_m, "fc1.weight", "w.bin"), pattern=r"symlink|outside")
     os.symlink("../outside/secret.bin", d / "model" / "w.bin")
-    d = in_model_dir("ext_symlinked_dir", _external(old_m, "fc1.weight", "data/w.bin"), pattern=r"symlink|outside")
+    d = in_model_dir("ext_symlinked_dir", external(old_m, "fc1.weight", "data/w.bin"), pattern=r"symlink|outside")
     os.symlink("../outside", d / "model" / "data")
     (d / "outside" / "w.bin").write_bytes(secret_bytes)
-    d = in_model_dir("ext_hardlink_out", _external(old_m, "fc1.weight", "w.bin"), pattern=r"hard link")
+    d = in_model_dir("ext_hardlink_out", external(old_m, "fc1.weight", "w.bin"), pattern=r"hard link")
     os.link(d / "outside" / "secret.bin", d / "model" / "w.bin")
-    in_model_dir("ext_missing", _external(old_m, "fc1.weight", "nothing_here.bin"), pattern=r"missing")
-    d = in_model_dir("ext_is_directory", _external(old_m, "fc1.weight", "wdir"), pattern=r"missing|not a regular file")
+    in_model_dir("ext_missing", external(old_m, "fc1.weight", "nothing_here.bin"), pattern=r"missing")
+    d = in_model_dir("ext_is_directory", external(old_m, "fc1.weight", "wdir"), pattern=r"missing|not a regular file")
     (d / "model" / "wdir").mkdir()
-    d = in_model_dir("ext_fifo", _external(old_m, "fc1.weight", "w.fifo"), pattern=r"missing|not a regular file")
+    d = in_model_dir("ext_fifo", external(old_m, "fc1.weight", "w.fifo"), pattern=r"missing|not a regular file")
     os.mkfifo(d / "model" / "w.fifo")
-    in_model_dir("ext_null_byte", _external(old_m, "fc1.weight", "w.bin\0../../outside/secret.bin"),
+    in_model_dir("ext_null_byte", external(old_m, "fc1.weight", "w.bin\0../../outside/secret.bin"),
                  pattern=r"location|NUL|null")
-    in_model_dir("ext_empty_location", _external(old_m, "fc1.weight", ""), pattern=r"location")
-    in_model_dir("ext_windows_drive", _external(old_m, "fc1.weight", "C:\\Windows\\win.ini"), pattern=r"relative path|absolute")
-    in_model_dir("ext_long_name", _external(old_m, "fc1.weight", "a" * 5000), pattern=r"location|missing|too long")
+    in_model_dir("ext_empty_location", external(old_m, "fc1.weight", ""), pattern=r"location")
+    in_model_dir("ext_windows_drive", external(old_m, "fc1.weight", "C:\\Windows\\win.ini"), pattern=r"relative path|absolute")
+    in_model_dir("ext_long_name", external(old_m, "fc1.weight", "a" * 5000), pattern=r"location|missing|too long")
     # offsets and lengths checked against the file
-    d = in_model_dir("ext_offset_past_end", _external(old_m, "fc1.weight", "w.bin", offset=10**6), pattern=r"bytes .* has")
+    d = in_model_dir("ext_offset_past_end", external(old_m, "fc1.weight", "w.bin", offset=10**6), pattern=r"bytes .* has")
     (d / "model" / "w.bin").write_bytes(secret_bytes)
-    d = in_model_dir("ext_negative_offset", _external(old_m, "fc1.weight", "w.bin", offset=-64), pattern=r"bytes|offset")
+    d = in_model_dir("ext_negative_offset", external(old_m, "fc1.weight", "w.bin", offset=-64), pattern=r"bytes|offset")
     (d / "model" / "w.bin").write_bytes(secret_bytes)
-    d = in_model_dir("ext_length_short", _external(old_m, "fc1.weight", "w.bin", length=8), pattern=r"needs \d+ bytes")
+    d = in_model_dir("ext_length_short", external(old_m, "fc1.weight", "w.bin", length=8), pattern=r"needs \d+ bytes")
     (d / "model" / "w.bin").write_bytes(secret_bytes)
-    d = in_model_dir("ext_length_huge", _external(old_m, "fc1.weight", "w.bin", length=2**62), pattern=r"bytes .* has")
+    d = in_model_dir("ext_length_huge", external(old_m, "fc1.weight", "w.bin", length=2**62), pattern=r"bytes .* has")
     (d / "model" / "w.bin").write_bytes(secret_bytes)
-    d = in_model_dir("ext_offset_not_int", _external(old_m, "fc1.weight", "w.bin", offset="0x10"), pattern=r"not (an )?integer")
+    d = in_model_dir("ext_offset_not_int", external(old_m, "fc1.weight", "w.bin", offset="0x10"), pattern=r"not (an )?integer")
     (d / "model" / "w.bin").write_bytes(secret_bytes)
-    d = in_model_dir("ext_file_too_small", _external(old_m, "fc1.weight", "w.bin", length=None, offset=None),
+    d = in_model_dir("ext_file_too_small", external(old_m, "fc1.weight", "w.bin", length=None, offset=None),
                      pattern=r"needs \d+ bytes|has \d+")
     (d / "model" / "w.bin").write_bytes(secret_bytes[:20])
 
@@ -383,7 +383,7 @@ def build(dest) -> list[Case]:
     (d / "plain.txt").write_text("a file, not a folder")
     cases[-1].out = d / "plain.txt" / "result.onnx"
     cases[-1].names = [cases[-1].out]
-    d = in_model_dir("output_is_external_data_of_old", _external(old_m, "fc1.weight", "w.bin"), bad="out",
+    d = in_model_dir("output_is_external_data_of_old", external(old_m, "fc1.weight", "w.bin"), bad="out",
                      pattern=r"external data of the input")
     (d / "model" / "w.bin").write_bytes(secret_bytes)
     cases[-1].out = d / "model" / "w.bin"
@@ -398,7 +398,7 @@ def build(dest) -> list[Case]:
                                    helper.make_tensor("si", TensorProto.INT64, [1], [3]), [4])
     m.graph.sparse_initializer.append(sp)
     case("sparse_initializer", old=m, pattern=r"sparse")
-    m = _external(old_m, "fc1.weight", "w.bin")
+    m = external(old_m, "fc1.weight", "w.bin")
     e = m.graph.initializer[0].external_data.add()
     e.key, e.value = "basepath", "/etc"
     d = case("ext_unknown_key", old=m, pattern=r"external data key")
@@ -423,10 +423,10 @@ def build(dest) -> list[Case]:
     m.graph.node[0].input.extend(["fc1.bias", "fc1.bias"])
     case("too_many_inputs", old=m, pattern=r"input size|inputs")
     lstm_bad = lstm_model()
-    _set_init(lstm_bad, "lstm.bias", dims=[32], raw_data=_weight_bytes(lstm_bad, "lstm.bias"))
+    _set_init(lstm_bad, "lstm.bias", dims=[32], raw_data=weight_bytes(lstm_bad, "lstm.bias"))
     case("lstm_bias_shape", old=lstm_bad, new=lstm_model(4, 6, 3, seed=1), pattern=r"bias .* has shape")
     conv_bad = conv_model()
-    _set_init(conv_bad, "conv1.bias", dims=[1, 4, 1], raw_data=_weight_bytes(conv_bad, "conv1.bias"))
+    _set_init(conv_bad, "conv1.bias", dims=[1, 4, 1], raw_data=weight_bytes(conv_bad, "conv1.bias"))
     case("conv_bias_shape", old=conv_bad, new=conv_model(4, 5, 3, seed=1), pattern=r"bias .* has shape")
     m = _copy(new_m)
     m.graph.value_info.append(helper.make_tensor_value_info("fc1_out", TensorProto.FLOAT, ["batch", -8]))
