@@ -204,18 +204,26 @@ def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify
     if perturb is not None:
         start = time.perf_counter()
         _perturb.apply(result, perturb, samples=samples, seed=seed)
-        p = result.plan   # a lever that moves the function says so in a new plan
         timings["perturb"] = time.perf_counter() - start
     if verify:
-        start = time.perf_counter()
-        result.verification = _verify(p.old, p.new, out, samples=samples, seed=seed, atol=atol, rtol=rtol,
-                                      expected=p.expected_preserved, data=data, progress=Progress(progress))
-        timings["verify"] = time.perf_counter() - start
-        if strict and p.expected_preserved and not result.verification.preserved:
-            raise NotPreservedError(
-                f"the surgery was expected to preserve the old function but differs by {result.verification.max_abs_diff:.3g} "
-                f"(atol {atol}); nothing written (use --force to write anyway)", result)
+        _verify_result(result, out, data, samples=samples, seed=seed, atol=atol, rtol=rtol, strict=strict)
     return result
+
+
+def _verify_result(result: Result, out: onnx.ModelProto, data: dict | None, *, samples: int | None, seed: int,
+                   atol: float, rtol: float, strict: bool) -> None:
+    """surgery()'s check of its result (`out` with the values in `data`) on onnxruntime, against the
+    result's plan (a lever that moves the function says so in a new plan); with strict, a surgery
+    expected to preserve the old function that does not raises NotPreservedError."""
+    p = result.plan
+    start = time.perf_counter()
+    result.verification = _verify(p.old, p.new, out, samples=samples, seed=seed, atol=atol, rtol=rtol,
+                                  expected=p.expected_preserved, data=data, progress=Progress(result.progress))
+    result.timings["verify"] = time.perf_counter() - start
+    if strict and p.expected_preserved and not result.verification.preserved:
+        raise NotPreservedError(
+            f"the surgery was expected to preserve the old function but differs by {result.verification.max_abs_diff:.3g} "
+            f"(atol {atol}); nothing written (use --force to write anyway)", result)
 
 
 def verify_models(old, new, *, samples: int | None = None, seed: int = 0, atol: float = 1e-5, rtol: float = 1e-5, rename=None) -> Verification:

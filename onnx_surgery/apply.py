@@ -81,17 +81,7 @@ class Applier:
                 if slot.create:
                     self._create(lp, slot)
         if self.inserts or self.drop_nodes:
-            nodes = []
-            for k, node in enumerate(self.model.graph.node):
-                if node.output and node.output[0] in self.drop_nodes and node.op_type == "Identity":
-                    continue
-                nodes.append(node)
-                nodes.extend(self.inserts.get(k, []))
-            copies = [onnx.NodeProto() for _ in nodes]
-            for c, n in zip(copies, nodes):
-                c.CopyFrom(n)
-            del self.model.graph.node[:]
-            self.model.graph.node.extend(copies)
+            _rewrite_nodes(self.model.graph, self.inserts, self.drop_nodes)
 
     def _untie(self, name: str, arr: np.ndarray) -> None:
         """Replace `name = Identity(shared)` by an initializer of its own."""
@@ -208,28 +198,7 @@ class Applier:
             lo = rows[0]
             maps[ax] = maps[ax][rows[0]:rows[1]]
             out = out[(slice(None),) * ax + (slice(rows[0], rows[1]),)]
-        # the new values are read only where they are kept: positions that some axis does not map
-        # (every other position is overwritten from the old tensor below)
-        src, out = out, np.empty(out.shape, out.dtype)
-        for a, m in enumerate(maps):
-            miss = np.flatnonzero(m < 0)
-            if len(miss):
-                r = _run(miss)
-                idx = (slice(None),) * a + (r if r is not None else miss,)
-                out[idx] = src[idx]
-        for fill in tp.fills:
-            if fill.value == "zero":   # the rest of the uncovered positions keep the new model's values
-                zeros_(out, fill.axis, np.flatnonzero(maps[fill.axis] < 0) if fill.positions is None else fill.positions)
-            elif fill.value == "mean":   # a virtual old unit at the end, the mean of those the axis copies
-                axis = fill.axis
-                used = np.unique(maps[axis][maps[axis] >= 0])
-                old = np.concatenate([old, np.take(old, used, axis=axis).mean(axis=axis, keepdims=True)], axis=axis)
-                maps[axis] = maps[axis].copy()
-                maps[axis][fill.positions] = old.shape[axis] - 1
-        sel_new = [np.flatnonzero(m >= 0) for m in maps]
-        sel_old = [m[s] for m, s in zip(maps, sel_new)]
-        if all(len(s) for s in sel_new):
-            _block_copy(out, old, sel_new, sel_old)
+        out, old = _move_values(out, old, maps, tp)
         if tp.share or tp.noisy is not None:
             _share_and_perturb(out, roles, tp, self.plan.noise, None if rows is None else (ax, lo))
         if rows is not None:
@@ -258,16 +227,7 @@ class Applier:
         if self.data is not None and tensor in self.initializers:
             self.data[tensor] = arr
             return
-        if isinstance(arr, RemappedTensor):
-            arr = arr.array()
-        t = self.inits[tensor]
-        t.ClearField("float_data")
-        t.ClearField("double_data")
-        t.ClearField("int32_data")
-        t.ClearField("int64_data")
-        if t.data_type == onnx.TensorProto.BFLOAT16:
-            t.CopyFrom(numpy_helper.from_array(arr, tensor) if arr.dtype != np.uint16 else t)
-        t.raw_data = np.ascontiguousarray(arr).tobytes()
+        _write_values(self.inits[tensor], tensor, arr.array() if isinstance(arr, RemappedTensor) else arr)
 
     def _create(self, lp: LayerPlan, slot: SlotPlan) -> None:
         """Add a tensor the new model lacks (a bias tf2onnx dropped because it was zero)."""
@@ -289,18 +249,81 @@ class Applier:
         tensor = numpy_helper.from_array(values, name)
         graph.initializer.append(tensor)
         self.inits[name] = graph.initializer[-1]
-        pos = layer.kind_spec.slot_input(layer, slot.name)
-        if pos is None:   # a MatMul's bias: an Add after it
-            out = node.output[0]
-            mid = _unique_name(self.inits, out + "_nobias")
-            node.output[0] = mid
-            add = helper.make_node("Add", [mid, name], [out], name=_unique_node(graph, f"{node.name or layer.id}_bias"))
+        add = _wire_input(graph, node, layer.kind_spec.slot_input(layer, slot.name), name, self.inits, layer.id)
+        if add is not None:
             self.inserts.setdefault(layer.node, []).append(add)
-        else:
-            while len(node.input) <= pos:
-                node.input.append("")
-            node.input[pos] = name
         self.created[(lp.id, slot.name)] = name
+
+
+def _write_values(t: onnx.TensorProto, name: str, arr: np.ndarray) -> None:
+    """Put `arr` into the tensor proto of `name` (an initializer, or a Constant node's value) as raw bytes."""
+    t.ClearField("float_data")
+    t.ClearField("double_data")
+    t.ClearField("int32_data")
+    t.ClearField("int64_data")
+    if t.data_type == onnx.TensorProto.BFLOAT16:
+        t.CopyFrom(numpy_helper.from_array(arr, name) if arr.dtype != np.uint16 else t)
+    t.raw_data = np.ascontiguousarray(arr).tobytes()
+
+
+def _rewrite_nodes(graph: onnx.GraphProto, inserts: dict[int, list], drop: set[str]) -> None:
+    """Add the nodes apply inserts (after the node of their index) and drop the Identity nodes whose
+    outputs became initializers, keeping the graph's order."""
+    nodes = []
+    for k, node in enumerate(graph.node):
+        if node.output and node.output[0] in drop and node.op_type == "Identity":
+            continue
+        nodes.append(node)
+        nodes.extend(inserts.get(k, []))
+    copies = [onnx.NodeProto() for _ in nodes]
+    for c, n in zip(copies, nodes):
+        c.CopyFrom(n)
+    del graph.node[:]
+    graph.node.extend(copies)
+
+
+def _move_values(src: np.ndarray, old: np.ndarray, maps: list[np.ndarray], tp: TensorPlan) -> tuple[np.ndarray, np.ndarray]:
+    """A new array: the old values where every axis maps a position, the fills of the tensor plan,
+    and the new values (`src`) elsewhere. `maps` is updated for a mean fill, which also appends its
+    virtual old unit to the old array returned."""
+    # the new values are read only where they are kept: positions that some axis does not map
+    # (every other position is overwritten from the old tensor below)
+    out = np.empty(src.shape, src.dtype)
+    for a, m in enumerate(maps):
+        miss = np.flatnonzero(m < 0)
+        if len(miss):
+            r = _run(miss)
+            idx = (slice(None),) * a + (r if r is not None else miss,)
+            out[idx] = src[idx]
+    for fill in tp.fills:
+        if fill.value == "zero":   # the rest of the uncovered positions keep the new model's values
+            zeros_(out, fill.axis, np.flatnonzero(maps[fill.axis] < 0) if fill.positions is None else fill.positions)
+        elif fill.value == "mean":   # a virtual old unit at the end, the mean of those the axis copies
+            axis = fill.axis
+            used = np.unique(maps[axis][maps[axis] >= 0])
+            old = np.concatenate([old, np.take(old, used, axis=axis).mean(axis=axis, keepdims=True)], axis=axis)
+            maps[axis] = maps[axis].copy()
+            maps[axis][fill.positions] = old.shape[axis] - 1
+    sel_new = [np.flatnonzero(m >= 0) for m in maps]
+    sel_old = [m[s] for m, s in zip(maps, sel_new)]
+    if all(len(s) for s in sel_new):
+        _block_copy(out, old, sel_new, sel_old)
+    return out, old
+
+
+def _wire_input(graph: onnx.GraphProto, node: onnx.NodeProto, pos: int | None, name: str, inits: dict,
+                layer_id: str) -> onnx.NodeProto | None:
+    """Make the created tensor `name` the node's input `pos`; for a MatMul's bias (pos None), the
+    Add to insert after the node, which then writes an intermediate output."""
+    if pos is None:
+        out = node.output[0]
+        mid = _unique_name(inits, out + "_nobias")
+        node.output[0] = mid
+        return helper.make_node("Add", [mid, name], [out], name=_unique_node(graph, f"{node.name or layer_id}_bias"))
+    while len(node.input) <= pos:
+        node.input.append("")
+    node.input[pos] = name
+    return None
 
 
 def _share_key(tp: TensorPlan) -> tuple:

@@ -133,45 +133,9 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
                "moves the function by design")
         plan = result.plan = plan.amended(reasons=(why,))
     else:
-        tol = float(d["tolerance"])
-        masks = {n: srcs[n].zeroed() for n in floats}
-        masks = {n: m for n, m in masks.items() if m.any()}
-        if not masks:
-            info.update(scale=0.0, max_abs_change=0.0, positions=0,
-                        note="the surgery zeroed nothing (no new inputs or units): nothing to perturb")
-            result.perturbation = info
-            result.notes.append("perturb small: nothing to perturb (no zeroed positions)")
+        changed = _small(result, plan, float(d["tolerance"]), srcs, values, own, samples, seed, rng, info)
+        if changed is None:
             return info
-        # the new model's own values there; where they are zero too (a zero init), unit normal noise
-        noise = {}
-        for n, m in masks.items():
-            base = own[n].astype(np.float64)
-            scale = float(np.std(base)) or 1.0
-            fallback = rng.standard_normal(base.shape) * scale
-            noise[n] = np.where(base != 0, base, fallback) * m
-        feeds = _active_feeds(plan, samples, seed)
-        ref = _outputs(result, values, feeds)
-
-        def change(s: float) -> float:
-            trial = dict(values)
-            for n in masks:
-                trial[n] = np.where(masks[n], s * noise[n], values[n]).astype(values[n].dtype)
-            got = _outputs(result, trial, feeds)
-            return max(float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64)))) if a.size else 0.0
-                       for a, b in zip(got, ref)), trial
-
-        s = 1.0
-        delta, trial = change(s)
-        for _ in range(60):
-            if delta <= tol or not np.isfinite(delta) and s < 1e-30:
-                break
-            s = s * min(0.5, 0.9 * tol / delta) if np.isfinite(delta) and delta > 0 else s * 0.5
-            delta, trial = change(s)
-        if not delta <= tol:
-            raise SurgeryError(f"perturb small: could not keep the outputs within {tol:g} (change {delta:.3g})")
-        changed = {n: trial[n] for n in masks}
-        info.update(scale=s, max_abs_change=delta, positions=int(sum(m.sum() for m in masks.values())),
-                    tensors=len(changed), measured_on=f"{samples} random inputs, new input units active")
     _store(result, changed)
     result.perturbation = info
     result.notes.append(describe(info))
@@ -183,6 +147,51 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
                                       samples=v.samples, seed=v.seed, atol=v.atol, rtol=v.rtol,
                                       expected=plan.expected_preserved, data=data)
     return info
+
+
+def _small(result, plan, tol: float, srcs: dict, values: dict[str, np.ndarray], own: dict[str, np.ndarray],
+           samples: int, seed: int, rng: np.random.Generator, info: dict) -> dict[str, np.ndarray] | None:
+    """small:TOL: the zeroed positions get the new model's own values scaled down until the outputs move
+    by at most `tol`; the changed tensors, or None when the surgery zeroed nothing (said in `info`)."""
+    masks = {n: srcs[n].zeroed() for n in own}   # own: the new model's values of the float tensors
+    masks = {n: m for n, m in masks.items() if m.any()}
+    if not masks:
+        info.update(scale=0.0, max_abs_change=0.0, positions=0,
+                    note="the surgery zeroed nothing (no new inputs or units): nothing to perturb")
+        result.perturbation = info
+        result.notes.append("perturb small: nothing to perturb (no zeroed positions)")
+        return None
+    # the new model's own values there; where they are zero too (a zero init), unit normal noise
+    noise = {}
+    for n, m in masks.items():
+        base = own[n].astype(np.float64)
+        scale = float(np.std(base)) or 1.0
+        fallback = rng.standard_normal(base.shape) * scale
+        noise[n] = np.where(base != 0, base, fallback) * m
+    feeds = _active_feeds(plan, samples, seed)
+    ref = _outputs(result, values, feeds)
+
+    def change(s: float) -> float:
+        trial = dict(values)
+        for n in masks:
+            trial[n] = np.where(masks[n], s * noise[n], values[n]).astype(values[n].dtype)
+        got = _outputs(result, trial, feeds)
+        return max(float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64)))) if a.size else 0.0
+                   for a, b in zip(got, ref)), trial
+
+    s = 1.0
+    delta, trial = change(s)
+    for _ in range(60):
+        if delta <= tol or not np.isfinite(delta) and s < 1e-30:
+            break
+        s = s * min(0.5, 0.9 * tol / delta) if np.isfinite(delta) and delta > 0 else s * 0.5
+        delta, trial = change(s)
+    if not delta <= tol:
+        raise SurgeryError(f"perturb small: could not keep the outputs within {tol:g} (change {delta:.3g})")
+    changed = {n: trial[n] for n in masks}
+    info.update(scale=s, max_abs_change=delta, positions=int(sum(m.sum() for m in masks.values())),
+                tensors=len(changed), measured_on=f"{samples} random inputs, new input units active")
+    return changed
 
 
 def describe(info: dict) -> str:

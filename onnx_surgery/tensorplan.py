@@ -182,24 +182,34 @@ def plan_tensor(lp: Any, slot: Any, new_weights: Mapping[str, Any], old_weights:
                           why="the layer is not copied (its structure changed)", **base)
     if not slot.old_tensor:   # the old model has none (a zero bias an exporter dropped): it is zero
         old_shape = tuple(len(lp.old.out_ids) * slot.gates if r == "out" else 1 for r in slot.roles)
+    maps, fills, share, noisy = _copy_layout(lp, slot, shape, old_shape, init=init, new_units=new_units, noise=noise)
+    return TensorPlan(source=slot.old_tensor or None, old_shape=old_shape, maps=maps, init="copy",
+                      why="copied from the old tensor where the maps say", fills=fills, share=share, noisy=noisy, **base)
+
+
+def _copy_layout(lp: Any, slot: Any, shape: tuple[int, ...] | None, old_shape: tuple[int, ...] | None, *,
+                 init: str, new_units: str, noise: float) -> tuple[tuple[np.ndarray | None, ...] | None,
+                                                                   tuple[Fill, ...], tuple[Share, ...], Any]:
+    """How a copied tensor takes the old values: its index maps per core axis, the fills of the
+    positions they leave, the clone shares, and the cloned positions that get noise."""
     maps: tuple[np.ndarray | None, ...] | None = None
     fills: tuple[Fill, ...] = ()
     share: tuple[Share, ...] = ()
     noisy = None
-    if shape is not None and old_shape is not None and len(shape) == len(slot.roles) and \
-            len(old_shape) == len(slot.old_roles if slot.old_tensor else slot.roles):
-        roles, new_core = core_axes(slot.roles, shape)
-        old_roles, old_core = core_axes(slot.old_roles if slot.old_tensor else slot.roles, old_shape)
-        if sorted(roles) == sorted(old_roles):
-            maps = tuple(maybe_frozen(axis_map(r, new_core[a], old_core[old_roles.index(r)], lp.in_map, lp.out_map, slot.gates))
-                         for a, r in enumerate(roles))
-            fills = _fills(lp, slot, roles, maps, init, new_units)
-        share = tuple(Share(a, lp.share[r], slot.name in SHARED_SLOTS[r]) for a, r in enumerate(roles) if r in lp.share)
-        if noise and lp.cloned is not None and len(lp.cloned) and slot.name in WEIGHT_SLOTS and "out" in roles:
-            h = len(lp.new.out_ids)
-            noisy = frozen(np.concatenate([lp.cloned + g * h for g in range(slot.gates)]))
-    return TensorPlan(source=slot.old_tensor or None, old_shape=old_shape, maps=maps, init="copy",
-                      why="copied from the old tensor where the maps say", fills=fills, share=share, noisy=noisy, **base)
+    if shape is None or old_shape is None or len(shape) != len(slot.roles) or \
+            len(old_shape) != len(slot.old_roles if slot.old_tensor else slot.roles):
+        return maps, fills, share, noisy
+    roles, new_core = core_axes(slot.roles, shape)
+    old_roles, old_core = core_axes(slot.old_roles if slot.old_tensor else slot.roles, old_shape)
+    if sorted(roles) == sorted(old_roles):
+        maps = tuple(maybe_frozen(axis_map(r, new_core[a], old_core[old_roles.index(r)], lp.in_map, lp.out_map, slot.gates))
+                     for a, r in enumerate(roles))
+        fills = _fills(lp, slot, roles, maps, init, new_units)
+    share = tuple(Share(a, lp.share[r], slot.name in SHARED_SLOTS[r]) for a, r in enumerate(roles) if r in lp.share)
+    if noise and lp.cloned is not None and len(lp.cloned) and slot.name in WEIGHT_SLOTS and "out" in roles:
+        h = len(lp.new.out_ids)
+        noisy = frozen(np.concatenate([lp.cloned + g * h for g in range(slot.gates)]))
+    return maps, fills, share, noisy
 
 
 def _fills(lp: Any, slot: Any, roles: tuple[str, ...], maps: tuple[np.ndarray | None, ...], init: str,

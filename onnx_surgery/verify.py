@@ -431,32 +431,36 @@ def verify(old: ModelView, new: ModelView, new_model: onnx.ModelProto, *, sample
         old_port = old.outputs.get(port.canonical)
         if old_port is None or name not in out_new:
             continue
-        a, b = out_new[name], out_old[old_port.name]
-        if port.axis is not None and port.units and old_port.units:
-            new_units = set(port.units)
-            shared = [u for u in old_port.units if u in new_units]
-            a, b = _select(a, port, shared), _select(b, old_port, shared)
-            compared = len(shared)
-        else:
-            compared = 1
-        if a.shape != b.shape:
-            result.outputs.append(OutputDiff(name, old_port.name, 0, float("inf"), float("inf"), False))
-            continue
-        a64, b64 = a.astype(np.float64), b.astype(np.float64)
-        diff = np.abs(a64 - b64)
-        tol_a = max(atol, DTYPE_TOL.get(a.dtype, 0.0)) if a.dtype == np.float16 else atol
-        tol_r = max(rtol, DTYPE_TOL.get(a.dtype, 0.0)) if a.dtype == np.float16 else rtol
-        finite = np.isfinite(a64) & np.isfinite(b64)
-        same_nonfinite = ~finite & (np.isnan(a64) & np.isnan(b64) | (a64 == b64))
-        ok = bool(np.all((diff <= tol_a + tol_r * np.abs(b64)) & finite | same_nonfinite))
-        max_abs = float(diff[finite].max()) if finite.any() else 0.0
-        rel = diff[finite] / np.maximum(np.abs(b64[finite]), 1e-12)
-        max_rel = float(rel.max()) if rel.size else 0.0
-        result.outputs.append(OutputDiff(name, old_port.name, compared, max_abs, max_rel, ok))
+        result.outputs.append(_compare(name, port, old_port, out_new[name], out_old[old_port.name], atol, rtol))
     if not result.outputs:
         result.skipped = "the models share no output to compare"
     clock.lap("compare")
     return result
+
+
+def _compare(name: str, port: Port, old_port: Port, a: np.ndarray, b: np.ndarray, atol: float,
+             rtol: float) -> OutputDiff:
+    """One output of the new model (a) against the old one's (b), on their shared units."""
+    if port.axis is not None and port.units and old_port.units:
+        new_units = set(port.units)
+        shared = [u for u in old_port.units if u in new_units]
+        a, b = _select(a, port, shared), _select(b, old_port, shared)
+        compared = len(shared)
+    else:
+        compared = 1
+    if a.shape != b.shape:
+        return OutputDiff(name, old_port.name, 0, float("inf"), float("inf"), False)
+    a64, b64 = a.astype(np.float64), b.astype(np.float64)
+    diff = np.abs(a64 - b64)
+    tol_a = max(atol, DTYPE_TOL.get(a.dtype, 0.0)) if a.dtype == np.float16 else atol
+    tol_r = max(rtol, DTYPE_TOL.get(a.dtype, 0.0)) if a.dtype == np.float16 else rtol
+    finite = np.isfinite(a64) & np.isfinite(b64)
+    same_nonfinite = ~finite & (np.isnan(a64) & np.isnan(b64) | (a64 == b64))
+    ok = bool(np.all((diff <= tol_a + tol_r * np.abs(b64)) & finite | same_nonfinite))
+    max_abs = float(diff[finite].max()) if finite.any() else 0.0
+    rel = diff[finite] / np.maximum(np.abs(b64[finite]), 1e-12)
+    max_rel = float(rel.max()) if rel.size else 0.0
+    return OutputDiff(name, old_port.name, compared, max_abs, max_rel, ok)
 
 
 class _Clock:

@@ -172,15 +172,7 @@ def check_header(model: onnx.ModelProto, where: str) -> None:
         raise SurgeryError(f"{where}: IR version {model.ir_version} is missing or too old (at least 3 is needed)")
     known = _known_domains()
     local = {f.domain for f in model.functions}
-    opsets: dict[str, int] = {}
-    for op in model.opset_import:
-        domain = "" if op.domain == "ai.onnx" else op.domain
-        if domain in opsets:
-            raise SurgeryError(f"{where}: declares the opset of domain {op.domain or 'ai.onnx'!r} twice")
-        opsets[domain] = op.version
-        if domain in known and not 1 <= op.version <= known[domain]:
-            raise SurgeryError(f"{where}: opset {op.version} of domain {op.domain or 'ai.onnx'!r} is unknown "
-                               f"(this onnx knows 1..{known[domain]})")
+    opsets = _declared_opsets(model, where, known)
     if "" not in opsets:
         raise SurgeryError(f"{where}: declares no opset for the ONNX domain")
     if _has_sparse(model.graph) or any(_has_sparse(g) for f in model.functions for n in f.node for g in _subgraphs(n)):
@@ -220,6 +212,25 @@ def check_header(model: onnx.ModelProto, where: str) -> None:
 
     check_attributes(model, where)   # before onnx's checker: its messages name neither expected nor found type
     check_nodes(model.graph.node, "")
+    _check_ports(model, where)
+
+
+def _declared_opsets(model: onnx.ModelProto, where: str, known: dict[str, int]) -> dict[str, int]:
+    """Domain ("" for ONNX) -> the opset version the model declares; each once, each one this onnx knows."""
+    opsets: dict[str, int] = {}
+    for op in model.opset_import:
+        domain = "" if op.domain == "ai.onnx" else op.domain
+        if domain in opsets:
+            raise SurgeryError(f"{where}: declares the opset of domain {op.domain or 'ai.onnx'!r} twice")
+        opsets[domain] = op.version
+        if domain in known and not 1 <= op.version <= known[domain]:
+            raise SurgeryError(f"{where}: opset {op.version} of domain {op.domain or 'ai.onnx'!r} is unknown "
+                               f"(this onnx knows 1..{known[domain]})")
+    return opsets
+
+
+def _check_ports(model: onnx.ModelProto, where: str) -> None:
+    """Graph inputs and outputs are tensors of known element types, and no declared dimension is negative."""
     inits = {t.name for t in model.graph.initializer}
     for kind, ports in (("input", model.graph.input), ("output", model.graph.output)):
         for vi in ports:
