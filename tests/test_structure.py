@@ -1,5 +1,7 @@
-"""scripts/check_structure.py catches each kind of violation on small synthetic trees, and passes
-a clean one.  (The assertion on the real tree comes once the issue-20 refactor has landed.)"""
+"""scripts/check_structure.py catches each kind of violation on small synthetic trees, passes a
+clean one, and finds none in the repository itself: no import circle, no core import that climbs
+the layer order, no private name imported across modules, no oversize core file, class or function.
+(The core's total line budget is the lead's call; it is reported, not asserted here.)"""
 from __future__ import annotations
 
 import importlib.util
@@ -123,3 +125,23 @@ def test_the_core_budget_is_caught(tmp_path: Path, capsys: pytest.CaptureFixture
     monkeypatch.setattr(CS, "CORE_LINE_BUDGET", 3)
     rc, out = findings(write_tree(tmp_path, CLEAN), capsys)
     assert rc == 1 and "size: onnx_surgery/: " in out and "lines in all (at most 3)" in out, out
+
+
+REPO = SCRIPT.parents[1]
+
+
+@pytest.fixture(scope="module")
+def real_tree() -> object:
+    return CS.check(REPO)
+
+
+@pytest.mark.parametrize("kind", ["circle", "climb", "private"])
+def test_the_repository_has_no_violation_of(real_tree: object, kind: str) -> None:
+    found = real_tree.kinds()[kind]
+    assert not found, "\n".join(found)
+
+
+def test_the_repository_has_no_oversize_core_file_class_or_function(real_tree: object) -> None:
+    budget = f"{CS.CORE}/: "   # the total against CORE_LINE_BUDGET: the lead decides it
+    found = [line for line in real_tree.sizes if not line.startswith(budget)]
+    assert not found, "\n".join(found)
