@@ -128,6 +128,7 @@ def _randomized(module: torch.nn.Module, seed: int = 20240613) -> Iterator[dict[
 # --------------------------------------------------------------------------
 
 def flatten_tensors(obj: Any) -> list[torch.Tensor]:
+    """The tensors of a module's output (nested tuples, lists and dicts), in order."""
     if isinstance(obj, torch.Tensor):
         return [obj]
     if isinstance(obj, (list, tuple)):
