@@ -5,11 +5,12 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .analyse import ModelView, writes_residual
+from .analyse import ModelView, identity_is_exact, writes_residual
 from .clone import mixer_reason, plan_clones
 from .errors import SurgeryError
 from .kinds import Layer
-from .plan_value import LayerPlan, Plan, PortPlan, SlotPlan, Units, freeze_layer
+from .pairing import pair_graphs
+from .plan_value import LayerPlan, Plan, PortPlan, SlotPlan, Units, count_units, freeze_layer
 from .rules import ops_with
 from .tensorplan import overlap_map, plan_tensor
 
@@ -56,53 +57,39 @@ def parse_new_units(text: str) -> tuple[str, str | None]:
     raise SurgeryError(f"--new-units {text!r}: use keep, zero, mean or copy:ID (ID an output unit of the old model)")
 
 
-def _count(m: np.ndarray | None, old_n: int) -> Units:
-    if m is None:
-        return Units(0, 0, old_n)
-    copied = int((m >= 0).sum())
-    used = len(np.unique(m[m >= 0]))
-    return Units(copied, int(len(m) - copied), int(old_n - used))
-
-
 def _suffixes(ids: list[str]) -> set[str]:
     return {u.rsplit("/", 1)[1] for u in ids if "@" in u and "/" in u.rsplit("@", 1)[-1]}
 
 
-ACTIVATIONS, NO_OPS = ops_with("activation"), ops_with("no_op")
-NONNEGATIVE, KEEPS_SIGN = ops_with("nonnegative"), ops_with("keeps_sign")
-
-
-def _identity_is_exact(view: ModelView, layer: Layer) -> bool:
-    """An identity layer is exact when nothing non-idempotent follows it: directly into the next op,
-    or through a ReLU whose input was already non-negative (a layer inserted after a ReLU)."""
-    gi = view.gi
-    out = view.gi.node(layer.nodes[-1]).output[0]
-    after = []
-    t = out
-    while True:
-        users = gi.consumers.get(t, [])
-        if len(users) != 1 or gi.node(users[0]).op_type not in ACTIVATIONS:
-            break
-        node = gi.node(users[0])
-        after.append(node.op_type)
-        t = node.output[0]
-    if any(op != "Relu" and op not in NO_OPS for op in after):
-        return False
-    if "Relu" not in after:
-        return True
-    t = layer.data_input
-    while t in gi.producer:
-        node = gi.node(gi.producer[t])
-        if node.op_type in NONNEGATIVE:
-            return True
-        if node.op_type not in KEEPS_SIGN:
-            return False
-        t = node.input[0]
-    return False
-
-
 def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_units: str = "keep",
               port_map: dict[str, str] | None = None, noise: float = 0.0) -> Plan:
+    mode, copy_id = _check_options(old, new, init, new_units, noise)
+    reasons: list[str] = []
+    notes: list[str] = list(dict.fromkeys(old.prop.notes + new.prop.notes))
+    if init == "keep":
+        reasons.append("--init keep leaves every weight without a partner as the new model initialised it")
+
+    ports = _plan_ports(old, new, port_map or {}, reasons)
+    pairing = _pairing(old, new)
+    plans = _plan_layers(old, new, pairing, mode, copy_id, reasons)
+    sources = plan_clones(old, new, plans, reasons, noise) if init == "clone" else None
+    _mixer_reasons(old, new, sources, reasons)
+    notes += _streams(new, plans)
+    for lid, hd in new.prop.head_dims.items():
+        old_hd = old.prop.head_dims.get(lid)
+        if old_hd is not None and old_hd != hd:
+            reasons.append(f"attention over the units of {lid!r}: head_dim changed ({old_hd} -> {hd}); each head's dot "
+                           "products and the 1/sqrt(head_dim) scale change, so only the overlap of each head is copied")
+    expected = not reasons
+    layers = tuple(lp.freeze() for lp in plans)
+    tensors = tuple(plan_tensor(lp, slot, new.gi.weights, old.gi.weights, init=init, new_units=mode, noise=noise)
+                    for lp in layers if lp.status != "removed" for slot in lp.slots)
+    return Plan(init, new_units, layers, tuple(ports), expected, tuple(dict.fromkeys(reasons)), tuple(notes), old, new,
+                noise, pairing=pairing.mode, tensors=tensors)
+
+
+def _check_options(old: ModelView, new: ModelView, init: str, new_units: str, noise: float) -> tuple[str, str | None]:
+    """Refuse options that make no sense for these models; the --new-units mode and its copy:ID."""
     if init not in STRATEGIES:
         raise SurgeryError(f"--init {init!r}: choose preserve, keep or clone")
     if not np.isfinite(noise) or noise < 0 or (noise and init != "clone"):
@@ -114,16 +101,13 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
         raise SurgeryError(f"{new.where}: has no layer onnx-surgery can transfer (Gemm, MatMul, Conv, LSTM, GRU, norms, embeddings)")
     if not old.layers:
         raise SurgeryError(f"{old.where}: has no layer onnx-surgery can transfer (Gemm, MatMul, Conv, LSTM, GRU, norms, embeddings)")
+    return mode, copy_id
 
-    reasons: list[str] = []
-    notes: list[str] = list(dict.fromkeys(old.prop.notes + new.prop.notes))
-    if init == "keep":
-        reasons.append("--init keep leaves every weight without a partner as the new model initialised it")
 
-    ports = _plan_ports(old, new, port_map or {}, reasons)
-
+def _plan_layers(old: ModelView, new: ModelView, pairing, mode: str, copy_id: str | None,
+                 reasons: list[str]) -> list[LayerDraft]:
+    """A draft per layer: the new model's (transferred or new), then the old model's that are gone."""
     plans: list[LayerDraft] = []
-    pairing = _pairing(old, new)
     partner = {nid: old.layer_by_id[p.old] for nid, p in pairing.pairs.items()}
     zero = {layer.id for layer in new.layers if layer.id not in partner and writes_residual(new.gi, layer)}
     for layer in new.layers:
@@ -149,8 +133,12 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
                            f"new: {', '.join(new.layer_by_id)}); give paired layers the same onnx_surgery.layer_id "
                            f"or pair them with --pair OLD=NEW" + ("" if pairing.mode == "auto" else
                                                                   f" (pairing {pairing.mode}; --pairing auto also pairs by structure)"))
+    return plans
 
-    # operations that mix every unit of an axis change old outputs as soon as a unit is added there
+
+def _mixer_reasons(old: ModelView, new: ModelView, sources: dict[str, str] | None, reasons: list[str]) -> None:
+    """Operations that mix every unit of an axis change old outputs as soon as a unit is added there
+    (with --init clone, `sources` of the copies: unless every unit has the same number of copies)."""
     old_ids = set()
     for layer in old.layers:
         old_ids.update(layer.out_ids or [])
@@ -158,7 +146,6 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
     for p in old.inputs.values():
         if p.units:
             old_ids.update(p.uid(u) for u in p.units)
-    sources = plan_clones(old, new, plans, reasons, noise) if init == "clone" else None
     for where, raw in new.prop.mixers:
         ids = new.table.resolve(raw)
         if sources is not None:
@@ -169,25 +156,12 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
         fresh = [u for u in ids if u not in old_ids]
         if fresh:
             reasons.append(f"{where} now also spans {len(fresh)} new unit(s), which changes the old units' values")
-    notes += _streams(new, plans)
-    for lid, hd in new.prop.head_dims.items():
-        old_hd = old.prop.head_dims.get(lid)
-        if old_hd is not None and old_hd != hd:
-            reasons.append(f"attention over the units of {lid!r}: head_dim changed ({old_hd} -> {hd}); each head's dot "
-                           "products and the 1/sqrt(head_dim) scale change, so only the overlap of each head is copied")
-    expected = not reasons
-    layers = tuple(lp.freeze() for lp in plans)
-    tensors = tuple(plan_tensor(lp, slot, new.gi.weights, old.gi.weights, init=init, new_units=mode, noise=noise)
-                    for lp in layers if lp.status != "removed" for slot in lp.slots)
-    return Plan(init, new_units, layers, tuple(ports), expected, tuple(dict.fromkeys(reasons)), tuple(notes), old, new,
-                noise, pairing=pairing.mode, tensors=tensors)
 
 
 def _pairing(old: ModelView, new: ModelView):
     """The new view's pairing (api.analyse_pair makes it); for views read without one, by name."""
     if new.pairing is not None:
         return new.pairing
-    from .pairing import pair_graphs
     return pair_graphs(old.gi, old.layers, new.gi, new.layers, {p.name: p.canonical for p in
                        list(new.inputs.values()) + list(new.outputs.values())}, mode="names")
 
@@ -286,7 +260,7 @@ def _plan_new_layer(new: ModelView, lp: LayerDraft, reasons: list[str], zero: se
                         f"zero-initialised layer(s) {', '.join(behind)}")
         return
     if layer.identity:
-        lp.exact_identity = _identity_is_exact(new, layer)
+        lp.exact_identity = identity_is_exact(new.gi, layer)
         lp.notes.append("new layer, initialised as identity" + ("" if lp.exact_identity else
                         " (not exact: a non-idempotent activation follows it)"))
         if not lp.exact_identity:
@@ -315,12 +289,12 @@ def _plan_pair(lp: LayerDraft, mode: str, copy_id, old: ModelView, new: ModelVie
     spec = layer.kind_spec
     if spec.reads_indices:
         lp.in_map = overlap_map(spec.index_rows(layer), spec.index_rows(src))
-        lp.units["vocab"] = _count(lp.in_map, spec.index_rows(src))
+        lp.units["vocab"] = count_units(lp.in_map, spec.index_rows(src))
     else:
         lp.in_map = id_map(layer.in_ids, src.in_ids)
-        lp.units["in"] = _count(lp.in_map, len(src.in_ids))
+        lp.units["in"] = count_units(lp.in_map, len(src.in_ids))
     lp.out_map = id_map(layer.out_ids, src.out_ids)
-    lp.units["out"] = _count(lp.out_map, len(src.out_ids))
+    lp.units["out"] = count_units(lp.out_map, len(src.out_ids))
     table = new.table
     lp.new_outputs = [j for j in np.flatnonzero(lp.out_map < 0).tolist() if table.is_fixed(layer.out_ids[j])
                       and _is_output_unit(new, layer.out_ids[j])]
