@@ -133,13 +133,19 @@ def run_chain(chain: list[Block], folder: Path, timeout: float = 600) -> subproc
         cmd = [sys.executable, "-"]
     else:
         cmd = ["bash", "-euo", "pipefail", "-s"]
-        source = _console_commands(source)
+        source = _without_install(_console_commands(source))
     prepare(folder)
     # One torch/BLAS thread: on a small machine shared with other jobs, two threads per
     # process make torch's training many times slower (the suite's one_torch_thread says the same).
     env = {**user_env(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     return subprocess.run(cmd, check=False, input=source, cwd=folder, env=env, capture_output=True, text=True,
                           timeout=timeout)
+
+
+def _without_install(source: str) -> str:
+    """A set-up command (`pip install ... && onnx-surgery ...`) without its install: the suite runs on
+    an installed checkout, and a fresh machine's install is what .ci/run proves."""
+    return re.sub(r"^pip install [^&\n]*&&\s*", "", source, flags=re.M)
 
 
 def _console_commands(source: str) -> str:
