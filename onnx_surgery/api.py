@@ -14,8 +14,9 @@ from .analyse import ModelView, analyse, pair_ports
 from .apply import apply_plan
 from .errors import NotPreservedError, SurgeryError
 from .io import MAP_MIN_BYTES, MappedData, load, save, tensor_header, tensor_nbytes
+from . import options
 from .progress import Progress
-from .planner import Plan, make_plan
+from .planner import Plan, make_plan, parse_new_units
 from .verify import Verification, verify as _verify
 
 
@@ -136,6 +137,9 @@ def plan(old, new, *, init: str = "preserve", new_units: str = "keep", rename=No
          pairs: dict[str, str] | None = None) -> Plan:
     """The plan of a surgery. pairing: how layers pair (ids, names, auto: ids, then names, then the
     structure of both graphs); pairs: old layer id -> new layer id, set by hand (--pair OLD=NEW)."""
+    rename, pairs = options.surgery(init=init, noise=noise, pairing=pairing, rename=rename, pairs=pairs,
+                                    max_bytes_value=max_bytes)
+    parse_new_units(new_units)   # a bad spec fails before anything is loaded
     timings = {} if timings is None else timings
     old_v, new_v = analyse_pair(old, new, rename=rename, max_bytes=max_bytes, timings=timings, pairing=pairing,
                                 pairs=pairs)
@@ -210,6 +214,12 @@ def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify
     pairing: ids, names or auto (default: explicit ids, then names, then the structure of both graphs
     where names leave layers unpaired or contradict it); pairs: old layer id -> new layer id by hand."""
     from . import perturb as _perturb
+    samples, seed, atol, rtol = options.verification(samples=samples, seed_value=seed, atol=atol, rtol=rtol)
+    options.flag(verify, "verify=")
+    options.flag(strict, "strict=")
+    if progress is not None:
+        options.flag(progress, "progress=")
+    options.surgery(init=init, noise=noise, pairing=pairing, rename=rename, pairs=pairs, max_bytes_value=max_bytes)
     lever = _perturb.parse(perturb)   # a bad spec fails before any work
     if lever is not None and lever["mode"] == "small":   # the stated tolerance is what "preserved" means then
         atol = max(atol, lever["tolerance"])
@@ -230,17 +240,23 @@ def surgery(old, new, *, init: str = "preserve", new_units: str = "keep", verify
         result.verification = _verify(p.old, p.new, out, samples=samples, seed=seed, atol=atol, rtol=rtol,
                                       expected=p.expected_preserved, data=data, progress=Progress(progress))
         timings["verify"] = time.perf_counter() - start
-        if strict and p.expected_preserved and not result.verification.preserved:
-            raise NotPreservedError(
-                f"the surgery was expected to preserve the old function but differs by {result.verification.max_abs_diff:.3g} "
-                f"(atol {atol}); nothing written (use --force to write anyway)", result)
+        v = result.verification
+        if strict and p.expected_preserved and not v.preserved:
+            why = (f"could not be verified ({v.skipped})" if v.skipped else
+                   f"differs by {v.max_abs_diff:.3g} (atol {atol:g}, rtol {rtol:g})")
+            raise NotPreservedError(f"the surgery was expected to preserve the old function but {why}; nothing written "
+                                    "(use --force to write anyway)", result)
     return result
 
 
 def verify_models(old, new, *, samples: int | None = None, seed: int = 0, atol: float = 1e-5, rtol: float = 1e-5, rename=None) -> Verification:
     """Compare two models on shared unit ids, as surgery() does after applying a plan."""
+    samples, seed, atol, rtol = options.verification(samples=samples, seed_value=seed, atol=atol, rtol=rtol)
+    rename = options.one_to_one(rename, "rename=", "new port", "old port")
     old_v, new_v = analyse_pair(old, new, rename=rename, pairing=None)
-    return _verify(old_v, new_v, new_v.model, samples=samples, seed=seed, atol=atol, rtol=rtol)
+    v = _verify(old_v, new_v, new_v.model, samples=samples, seed=seed, atol=atol, rtol=rtol)
+    v.of_surgery = False
+    return v
 
 
 def inspect(model) -> dict:
@@ -248,6 +264,20 @@ def inspect(model) -> dict:
     m = load(model)
     view = analyse(m, _name(model, "the"))
     return view_dict(view)
+
+
+def _mapping(value, what: str) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise options.OptionError(f"{what} must be a dict, got {type(value).__name__}")
+    return value
+
+
+def _id_list(value, what: str) -> list:
+    if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
+        raise options.OptionError(f"{what} must be a list of unit ids, got {type(value).__name__}")
+    return list(value)
 
 
 def view_dict(view: ModelView) -> dict:
@@ -269,6 +299,9 @@ def annotate(model, *, units: dict[str, list[str]] | None = None, layers: dict[s
     """A copy of `model` with unit ids of inputs/outputs and layer ids written into its metadata.
 
     layers maps a node name or a weight (initializer) name to a layer id."""
+    units = {options.name(k, "units="): _id_list(v, f"units= {k!r}") for k, v in _mapping(units, "units=").items()}
+    layers = {options.name(k, "layers="): options.name(v, f"layers= {k!r}") for k, v in _mapping(layers, "layers=").items()}
+    axes = {options.name(k, "axes="): options.integer(v, f"axes= {k!r}") for k, v in _mapping(axes, "axes=").items()}
     m = load(model)
     out = onnx.ModelProto()
     out.CopyFrom(m)

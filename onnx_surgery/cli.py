@@ -8,7 +8,7 @@ import traceback
 import warnings
 from pathlib import Path
 
-from . import __version__
+from . import __version__, options
 from .errors import NotPreservedError, SurgeryError
 
 MAIN_HELP = """\
@@ -32,6 +32,13 @@ example:
 """
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with the tool's one-line errors (exit 2): `--samples x` reads like `--samples 0`."""
+
+    def error(self, message: str):
+        self.exit(2, f"onnx-surgery: error: {message} (see {self.prog} --help)\n")
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--debug", action="store_true", help="show a traceback on errors")
 
@@ -46,13 +53,13 @@ def _verify_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rtol", type=float, default=1e-5, help="relative tolerance (default 1e-5)")
 
 
-def _rename_arg(p):
+def _rename_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rename", action="append", default=[], metavar="NEW=OLD",
                    help="pair the new model's input or output NEW with the old model's OLD (repeatable)")
 
 
 def main_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="onnx-surgery", description=MAIN_HELP,
+    p = Parser(prog="onnx-surgery", description=MAIN_HELP,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("old", metavar="OLD", help="the trained model (.onnx)")
     p.add_argument("new", metavar="NEW", help="the changed, untrained model (.onnx)")
@@ -91,16 +98,16 @@ def main_parser() -> argparse.ArgumentParser:
     return p
 
 
-def inspect_parser():
-    p = argparse.ArgumentParser(prog="onnx-surgery inspect", description="Show layers, their ids, kinds, shapes and unit ids as onnx-surgery sees them.")
+def inspect_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="onnx-surgery inspect", description="Show layers, their ids, kinds, shapes and unit ids as onnx-surgery sees them.")
     p.add_argument("model", metavar="MODEL")
     p.add_argument("--json", action="store_true", help="print JSON")
     _common(p)
     return p
 
 
-def annotate_parser():
-    p = argparse.ArgumentParser(
+def annotate_parser() -> argparse.ArgumentParser:
+    p = Parser(
         prog="onnx-surgery annotate",
         description="Write unit ids and layer ids into a model's metadata (the annotation contract).",
         epilog="example: onnx-surgery annotate old.onnx -o old.ann.onnx --units obs=cart_velocity,pole_angle --layer fc1.weight=encoder")
@@ -115,8 +122,8 @@ def annotate_parser():
     return p
 
 
-def verify_parser():
-    p = argparse.ArgumentParser(prog="onnx-surgery verify",
+def verify_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="onnx-surgery verify",
                                 description="Run OLD and NEW in onnxruntime on the same samples (new input units zero) and compare shared outputs.")
     p.add_argument("old", metavar="OLD")
     p.add_argument("new", metavar="NEW")
@@ -127,16 +134,24 @@ def verify_parser():
     return p
 
 
-def _pairs(items, flag):
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise SurgeryError(f"{flag} {item!r}: write it as NAME=VALUE")
-        k, v = item.split("=", 1)
-        if not k:
-            raise SurgeryError(f"{flag} {item!r}: the name before '=' is empty")
-        out[k] = v
-    return out
+def _verification(args: argparse.Namespace) -> tuple:
+    return options.verification(samples=args.samples, seed_value=args.seed, atol=args.atol, rtol=args.rtol, cli=True)
+
+
+def _checked_main(args: argparse.Namespace) -> tuple[dict[str, str], dict[str, str]]:
+    """Every option of the surgery command, checked before anything is read: (rename, pairs)."""
+    _verification(args)
+    rename = options.items(args.rename, "--rename", "NEW", "OLD")
+    pairs = options.items(args.pair, "--pair", "OLD", "NEW")
+    options.surgery(init=args.init, noise=args.noise, pairing=args.pairing, rename=rename, pairs=pairs,
+                    max_bytes_value=args.max_bytes, cli=True)
+    written = [(flag, Path(v).absolute()) for flag, v in (("-o", args.output), ("--report", args.report),
+                                                          ("--picture", args.picture)) if v]
+    for i, (flag, path) in enumerate(written):
+        for flag2, path2 in written[:i]:
+            if path == path2:
+                raise options.OptionError(f"{flag} and {flag2} name the same file {str(path)!r}")
+    return rename, pairs
 
 
 def _default_output(new: str) -> Path:
@@ -147,8 +162,7 @@ def _default_output(new: str) -> Path:
 def run_main(args) -> int:
     from .report import plan_table, result_text
     from .api import plan as make_plan, surgery
-    rename = _pairs(args.rename, "--rename")
-    pairs = _pairs(args.pair, "--pair")
+    rename, pairs = _checked_main(args)
     if args.dry_run:
         p = make_plan(args.old, args.new, init=args.init, new_units=args.new_units, rename=rename, max_bytes=args.max_bytes,
                       noise=args.noise, pairing=args.pairing, pairs=pairs)
@@ -209,10 +223,11 @@ def run_inspect(args) -> int:
 def run_annotate(args) -> int:
     from .io import save
     from .api import annotate
-    units = {k: [u for u in v.split(",") if u != ""] for k, v in _pairs(args.units, "--units").items()}
-    layers = _pairs(args.layer, "--layer")
+    units = {k: [u for u in v.split(",") if u != ""]
+             for k, v in options.items(args.units, "--units", "TENSOR", "IDS", unique=False).items()}
+    layers = options.items(args.layer, "--layer", "NODE_OR_WEIGHT", "ID", unique=False)
     axes = {}
-    for k, v in _pairs(args.axis, "--axis").items():
+    for k, v in options.items(args.axis, "--axis", "TENSOR", "AXIS", unique=False).items():
         try:
             axes[k] = int(v)
         except ValueError:
@@ -228,8 +243,10 @@ def run_annotate(args) -> int:
 def run_verify(args) -> int:
     from .report import verification_text
     from .api import verify_models
+    _verification(args)
+    rename = options.items(args.rename, "--rename", "NEW", "OLD")
     v = verify_models(args.old, args.new, samples=args.samples, seed=args.seed, atol=args.atol, rtol=args.rtol,
-                      rename=_pairs(args.rename, "--rename"))
+                      rename=rename)
     print(json.dumps(v.as_dict(), indent=2) if args.json else verification_text(v))
     return 0 if v.preserved else 1
 
