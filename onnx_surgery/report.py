@@ -68,22 +68,32 @@ def _short(ids, n=4) -> str:
 
 
 def verification_text(v) -> str:
+    """The comparison and one verdict that agrees with the plan's expectation line: PRESERVED only when
+    a preserving surgery's shared outputs agree on at least one compared unit."""
     if v is None:
         return "verification: skipped (--no-verify)"
     if v.skipped:
-        return f"verification: {v.skipped}"
-    lines = [f"verification ({v.samples} samples, seed {v.seed}, atol {v.atol:g}, rtol {v.rtol:g}):"]
+        return f"verification: nothing was checked: {v.skipped}\nverdict: NOT VERIFIED"
+    lines = [f"verification ({v.samples} samples, seed {v.seed}; a: the new model's output, b: the old one's):"]
     for o in v.outputs:
         lines.append(f"  {o.name}: {o.compared} shared units, max abs diff {o.max_abs_diff:.3g}, "
-                     f"max rel diff {o.max_rel_diff:.3g}  {'ok' if o.ok else 'DIFFERS'}")
-    if v.preserved:
-        verdict = "PRESERVED: the new model computes the old function on shared units"
-    elif v.expected_preserved:
-        verdict = "FAILED: expected to preserve, but the outputs differ"
-    else:
-        verdict = "changed, as expected for this surgery (reported, not judged)"
-    lines.append("verdict: " + verdict)
+                     f"max rel diff {o.max_rel_diff:.3g}, ok where |a - b| <= {o.atol:g} + {o.rtol:g} * |b|: "
+                     f"{'ok' if o.ok else 'DIFFERS'}")
+    lines.append("verdict: " + _verdict(v))
     return "\n".join(lines)
+
+
+def _verdict(v) -> str:
+    if not v.of_surgery:
+        return ("AGREE: the two models compute the same function on shared units" if v.preserved else
+                "DIFFER: the two models' shared outputs differ")
+    if v.expected_preserved:
+        return ("PRESERVED: the new model computes the old function on shared units" if v.preserved else
+                "FAILED: expected to preserve, but the outputs differ")
+    if v.preserved:
+        return ("UNCHANGED ON THESE SAMPLES: not expected to preserve the old function (see above), "
+                "yet the shared outputs agree")
+    return "changed, as expected for this surgery (reported, not judged)"
 
 
 def result_text(result) -> str:

@@ -27,6 +27,8 @@ class OutputDiff:
     max_abs_diff: float
     max_rel_diff: float
     ok: bool
+    atol: float = 0.0     # the rule applied: ok where |a - b| <= atol + rtol * |b| (a new, b old)
+    rtol: float = 0.0
 
     def as_dict(self):
         return self.__dict__.copy()
@@ -40,8 +42,9 @@ class Verification:
     rtol: float
     outputs: list[OutputDiff] = field(default_factory=list)
     expected_preserved: bool = False
-    skipped: str | None = None
+    skipped: str | None = None    # what was not checked, when nothing was: then never preserved
     timings: dict = field(default_factory=dict)   # seconds: session, run (both models), weights, compare
+    of_surgery: bool = True       # False: two models compared as they are (the verify command), no surgery
 
     @property
     def max_abs_diff(self) -> float:
@@ -53,7 +56,10 @@ class Verification:
 
     @property
     def preserved(self) -> bool:
-        return self.skipped is None and bool(self.outputs) and all(o.ok for o in self.outputs)
+        """The shared outputs agree, and at least one shared unit was compared on at least one sample:
+        a check that compared nothing cannot fail, so it never passes."""
+        return (self.skipped is None and self.samples >= 1 and any(o.compared for o in self.outputs)
+                and all(o.ok for o in self.outputs))
 
     def as_dict(self):
         return {"max_abs_diff": self.max_abs_diff, "max_rel_diff": self.max_rel_diff, "preserved": self.preserved,
@@ -437,22 +443,27 @@ def verify(old: ModelView, new: ModelView, new_model: onnx.ModelProto, *, sample
             compared = len(shared)
         else:
             compared = 1
-        if a.shape != b.shape:
-            result.outputs.append(OutputDiff(name, old_port.name, 0, float("inf"), float("inf"), False))
-            continue
-        a64, b64 = a.astype(np.float64), b.astype(np.float64)
-        diff = np.abs(a64 - b64)
         tol_a = max(atol, DTYPE_TOL.get(a.dtype, 0.0)) if a.dtype == np.float16 else atol
         tol_r = max(rtol, DTYPE_TOL.get(a.dtype, 0.0)) if a.dtype == np.float16 else rtol
+        if a.shape != b.shape:
+            result.outputs.append(OutputDiff(name, old_port.name, 0, float("inf"), float("inf"), False, tol_a, tol_r))
+            continue
+        if a.size == 0:   # no sample row, or no shared unit: nothing of this output was compared
+            compared = 0
+        a64, b64 = a.astype(np.float64), b.astype(np.float64)
+        diff = np.abs(a64 - b64)
         finite = np.isfinite(a64) & np.isfinite(b64)
         same_nonfinite = ~finite & (np.isnan(a64) & np.isnan(b64) | (a64 == b64))
         ok = bool(np.all((diff <= tol_a + tol_r * np.abs(b64)) & finite | same_nonfinite))
         max_abs = float(diff[finite].max()) if finite.any() else 0.0
         rel = diff[finite] / np.maximum(np.abs(b64[finite]), 1e-12)
         max_rel = float(rel.max()) if rel.size else 0.0
-        result.outputs.append(OutputDiff(name, old_port.name, compared, max_abs, max_rel, ok))
+        result.outputs.append(OutputDiff(name, old_port.name, compared, max_abs, max_rel, ok, tol_a, tol_r))
     if not result.outputs:
         result.skipped = "the models share no output to compare"
+    elif not any(o.compared for o in result.outputs) and all(o.ok for o in result.outputs):
+        result.skipped = (f"no shared output unit to compare: {', '.join(repr(o.name) for o in result.outputs)} "
+                          "share no unit id with the old model's outputs")
     clock.lap("compare")
     return result
 
