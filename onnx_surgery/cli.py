@@ -255,7 +255,7 @@ COMMANDS = {"inspect": (inspect_parser, run_inspect), "annotate": (annotate_pars
             "verify": (verify_parser, run_verify)}
 
 
-def _one_line(exc: BaseException) -> str:
+def one_line(exc: BaseException) -> str:
     """The message on one line: control characters from the models (names, metadata) escaped."""
     return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(exc))
 
@@ -276,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     except SurgeryError as exc:
         if getattr(args, "debug", False):
             traceback.print_exc()
-        print(f"onnx-surgery: error: {_one_line(exc)}", file=sys.stderr)
+        print(f"onnx-surgery: error: {one_line(exc)}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("onnx-surgery: interrupted; nothing written", file=sys.stderr)
@@ -284,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # a bug: say so in one line, keep the traceback behind --debug
         if getattr(args, "debug", False):
             traceback.print_exc()
-        print(f"onnx-surgery: internal error: {type(exc).__name__}: {_one_line(exc)} (run with --debug for a traceback and "
+        print(f"onnx-surgery: internal error: {type(exc).__name__}: {one_line(exc)} (run with --debug for a traceback and "
               "please report it)", file=sys.stderr)
         return 70
 

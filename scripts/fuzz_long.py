@@ -9,6 +9,7 @@ be 0, 2 or 3 with a one-line message, never 70 ('internal error'), a signal or a
 
     python scripts/fuzz_long.py --minutes 30            # prints cases tried and failed
     python scripts/fuzz_long.py --cases 5000 --cli --keep /tmp/fuzz-failures
+    python scripts/fuzz_long.py --options --cases 50000   # drawn options, attention pairs
 
 Failures are grouped by exception and place; --keep copies each failing case's folder (old.onnx,
 new.onnx, what.txt) for reproduction:  onnx-surgery DIR/old.onnx DIR/new.onnx -o /tmp/x.onnx --debug
@@ -33,6 +34,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
 
 import test_fuzz as fz  # noqa: E402
+import fuzz_options as fo  # noqa: E402
 from onnx_surgery import cli  # noqa: E402
 # every module now, in the parent: the children then run the code as it was when the run started,
 # whatever is edited meanwhile (the package imports its modules lazily)
@@ -57,9 +59,27 @@ def _child_api(rng_seed: int, base: Path, w) -> None:
     report = {"folder": str(folder), "what": what}
     try:
         fz.LAST_ERROR[0] = ""
-        report["reached"] = fz.run_case(old, new, folder)
+        report["reached"] = fz.run_case(old, new, folder, seconds=fz.CASE_SECONDS)
         report["ok"] = True
         report["refused"] = fz.LAST_ERROR[0]
+    except BaseException as exc:  # noqa: BLE001 - everything but SurgeryError is a finding
+        report.update(ok=False, error=f"{type(exc).__name__}: {str(exc)[:300]}", place=_place(exc.__traceback__),
+                      kind=type(exc).__name__)
+    os.write(w, json.dumps(report).encode() + b"\n")
+
+
+def _child_options(rng_seed: int, base: Path, w) -> None:
+    c = fz.RandomChooser(random.Random(rng_seed))
+    folder = Path(tempfile.mkdtemp(prefix="case-", dir=base))
+    report: dict = {"folder": str(folder), "what": []}
+    try:
+        with fz.guarded(folder, fz.CASE_SECONDS) as guard:
+            happened, what = fo.run_options_case(c, folder, fz.SEED_BYTES)
+        report.update(reached=happened, what=what, ok=not guard.bad)
+        if happened.startswith("refused"):
+            report["refused"] = happened
+        if guard.bad:
+            report.update(kind="Escape", error=f"wrote outside: {guard.bad[:3]}", place="escape")
     except BaseException as exc:  # noqa: BLE001 - everything but SurgeryError is a finding
         report.update(ok=False, error=f"{type(exc).__name__}: {str(exc)[:300]}", place=_place(exc.__traceback__),
                       kind=type(exc).__name__)
@@ -111,7 +131,10 @@ def _child_cli(rng_seed: int, base: Path, w) -> None:
     os.write(w, json.dumps(report).encode() + b"\n")
 
 
-def run_batch(seeds: list[int], base: Path, use_cli: bool, timeout: float) -> list[dict]:
+CHILDREN = {"api": _child_api, "options": _child_options, "cli": _child_cli}
+
+
+def run_batch(seeds: list[int], base: Path, mode: str, timeout: float) -> list[dict]:
     """The cases of `seeds` in one forked child, one report line each; if the child dies or stops
     answering (`timeout` seconds without a report), the cases it did not report run one per child."""
     r, w = os.pipe()
@@ -120,7 +143,7 @@ def run_batch(seeds: list[int], base: Path, use_cli: bool, timeout: float) -> li
         os.close(r)
         try:
             for seed in seeds:
-                (_child_cli if use_cli else _child_api)(seed, base, w)
+                CHILDREN[mode](seed, base, w)
         finally:
             os._exit(0)
     os.close(w)
@@ -145,17 +168,17 @@ def run_batch(seeds: list[int], base: Path, use_cli: bool, timeout: float) -> li
     os.close(r)
     os.waitpid(pid, 0)
     for seed in seeds[len(reports):]:
-        reports.append(run_one(seed, base, use_cli, timeout))
+        reports.append(run_one(seed, base, mode, timeout))
     return reports
 
 
-def run_one(rng_seed: int, base: Path, use_cli: bool, timeout: float) -> dict:
+def run_one(rng_seed: int, base: Path, mode: str, timeout: float) -> dict:
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:
         os.close(r)
         try:
-            (_child_cli if use_cli else _child_api)(rng_seed, base, w)
+            CHILDREN[mode](rng_seed, base, w)
         finally:
             os._exit(0)
     os.close(w)
@@ -190,11 +213,18 @@ def main(argv=None) -> int:
     p.add_argument("--cases", type=int, default=None, help="stop after this many cases")
     p.add_argument("--seed", type=int, default=0, help="first RNG seed (case k uses seed + k)")
     p.add_argument("--cli", action="store_true", help="run the whole command, with onnxruntime verification")
+    p.add_argument("--options", action="store_true",
+                   help="draw the options too (pairs, renames, init levers, noise, samples, tolerances; valid and out "
+                        "of range) on the seeds and on attention pairs, through surgery() with verification "
+                        "(tests/fuzz_options.py)")
     p.add_argument("--keep", metavar="DIR", help="copy failing cases here")
     p.add_argument("--why", action="store_true", help="also print the commonest refusals (SurgeryError messages)")
     p.add_argument("--timeout", type=float, default=fz.CASE_SECONDS + 10, help="seconds before a case is a hang")
     p.add_argument("--batch", type=int, default=50, help="cases per forked child (default 50; 1: a child per case)")
     args = p.parse_args(argv)
+    mode = "cli" if args.cli else "options" if args.options else "api"
+    if mode == "options":
+        fo.attention_pairs()   # exported once, here: the forked children inherit them
     stop = time.monotonic() + args.minutes * 60
     tried = failed = 0
     reached: dict[str, int] = {}
@@ -214,7 +244,7 @@ def main(argv=None) -> int:
                 n = args.batch if args.cases is None else max(1, min(args.batch, args.cases - tried))
                 seeds = [args.seed + k + i for i in range(n)]
                 k += n
-                pending = list(zip(seeds, run_batch(seeds, base, args.cli, args.timeout)))
+                pending = list(zip(seeds, run_batch(seeds, base, mode, args.timeout)))
             seed, rep = pending.pop(0)
             tried += 1
             reached[rep.get("reached", "-")] = reached.get(rep.get("reached", "-"), 0) + 1
@@ -234,8 +264,9 @@ def main(argv=None) -> int:
                 shutil.rmtree(rep["folder"], ignore_errors=True)
             if tried % 500 == 0:
                 print(f"... {tried} cases, {failed} failed", flush=True)
-    mode = "command (with verification)" if args.cli else "API (load, plan, surgery, save)"
-    print(f"fuzz_long: {mode}: tried {tried} cases, {failed} failed ({len(groups)} distinct), seeds {args.seed}..{args.seed + tried - 1}")
+    what = {"cli": "command (with verification)", "api": "API (load, plan, surgery, save)",
+            "options": "options and attention pairs (surgery with verification)"}[mode]
+    print(f"fuzz_long: {what}: tried {tried} cases, {failed} failed ({len(groups)} distinct), seeds {args.seed}..{args.seed + tried - 1}")
     print("reached:", ", ".join(f"{k} {v}" for k, v in sorted(reached.items())))
     if args.why:
         print("commonest refusals:")

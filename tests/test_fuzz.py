@@ -7,14 +7,18 @@ and runs the public API on them:
 
     onnx_surgery.load(path); onnx_surgery.plan(old, new); onnx_surgery.surgery(old, new, verify=False).save(out)
 
-Any exception other than SurgeryError is a failure, so is a case that runs over its time limit,
-and so is any file written (opened for writing, renamed, removed, linked) outside the temp folder
+Any exception other than SurgeryError is a failure, so is any file written (opened for writing, renamed, removed, linked) outside the temp folder
 (an audit hook watches). The inputs must be byte-identical afterwards.
 
 The mutations draw their choices from a RandomChooser seeded per case: case k is the same case
 here and in scripts/fuzz_long.py (`--seed k --cases 1` runs it alone). CI runs a fixed set of
-seeds, so the same commit always runs the same cases (about 30 s); the long random runs are
-fuzz_long's, and each case they find is kept in the hostile corpus (tests/hostile/make_corpus.py).
+seeds, so the same commit always runs the same cases; the long random runs are fuzz_long's, and
+each case they find is kept in the hostile corpus (tests/hostile/make_corpus.py). The tests read no
+clock: a hang is fuzz_long's to find (its parent gives each child a time limit).
+
+Slow (about a minute on 2 cores): 2500 mutated cases through load, plan, surgery and save, and 120
+option cases with verification, whose attention pairs are exported with torch first (about 5 s).
+tests/fuzz_options.py draws the options and the attention pairs.
 """
 from __future__ import annotations
 
@@ -36,11 +40,11 @@ from onnx import AttributeProto, TensorProto, helper
 sys.path.insert(0, str(Path(__file__).parent / "hostile"))
 import make_corpus  # noqa: E402
 
-from onnx_surgery.cli import _one_line  # noqa: E402
+from onnx_surgery.cli import one_line  # noqa: E402
 from onnx_surgery.errors import SurgeryError  # noqa: E402
 import onnx_surgery  # noqa: E402  (the public API: onnx_surgery.load, .plan, .surgery)
 
-CASE_SECONDS = 20          # a case taking longer than this is a hang
+CASE_SECONDS = 20          # fuzz_long: a case taking longer than this is a hang (the tests read no clock)
 
 
 # --------------------------------------------------------------------------
@@ -415,8 +419,9 @@ sys.addaudithook(_audit)
 
 
 @contextmanager
-def guarded(root: Path, seconds: float = CASE_SECONDS):
-    """Record writes outside `root`; raise Hang after `seconds` (SIGALRM, main thread only)."""
+def guarded(root: Path, seconds: float | None = None):
+    """Record writes outside `root`; with `seconds` (scripts/fuzz_long.py, never a test: a loaded machine
+    is not a defect) raise Hang after that long (SIGALRM, main thread only)."""
     import faulthandler
     GUARD.root, GUARD.bad = os.path.realpath(root), []
     cwd = os.getcwd()
@@ -424,16 +429,16 @@ def guarded(root: Path, seconds: float = CASE_SECONDS):
 
     def alarm(signum, frame):
         raise Hang(f"no answer after {seconds} s")
-    old = signal.signal(signal.SIGALRM, alarm) if hasattr(signal, "SIGALRM") else None
+    old = signal.signal(signal.SIGALRM, alarm) if seconds and hasattr(signal, "SIGALRM") else None
     if old is not None:
         signal.setitimer(signal.ITIMER_REAL, seconds)
-    # a hang inside native code never returns to the SIGALRM handler: then dump the stacks and stop the process
-    faulthandler.dump_traceback_later(seconds * 3, exit=True)
+        # a hang inside native code never returns to the SIGALRM handler: then dump the stacks and stop the process
+        faulthandler.dump_traceback_later(seconds * 3, exit=True)
     try:
         yield GUARD
     finally:
-        faulthandler.cancel_dump_traceback_later()
         if old is not None:
+            faulthandler.cancel_dump_traceback_later()
             signal.setitimer(signal.ITIMER_REAL, 0)
             signal.signal(signal.SIGALRM, old)
         GUARD.root = None
@@ -482,13 +487,14 @@ def make_case(c, folder: Path) -> tuple[Path, Path, list[str]]:
 LAST_ERROR = [""]   # the last SurgeryError message (for statistics)
 
 
-def run_case(old: Path, new: Path, folder: Path, c=None) -> str:
-    """Run the API steps; returns how far it got. Raises on a failure (anything but SurgeryError)."""
+def run_case(old: Path, new: Path, folder: Path, c=None, seconds: float | None = None) -> str:
+    """Run the API steps; returns how far it got. Raises on a failure (anything but SurgeryError).
+    seconds: a time limit (fuzz_long's; the tests have none)."""
     digests = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in folder.iterdir() if p.is_file()}
     out = folder / "out" / "result.onnx"
     out.parent.mkdir()
     reached = "load"
-    with guarded(folder) as guard:
+    with guarded(folder, seconds) as guard:
         try:
             onnx_surgery.load(old)
             onnx_surgery.load(new)
@@ -503,7 +509,7 @@ def run_case(old: Path, new: Path, folder: Path, c=None) -> str:
             msg = str(exc)
             LAST_ERROR[0] = msg
             assert msg.strip(), "an error without a message"
-            assert "\n" not in _one_line(exc)   # as the command prints it (names from the model may hold newlines)
+            assert "\n" not in one_line(exc)   # as the command prints it (names from the model may hold newlines)
     if guard.bad:   # (checked after the block: it adds what appeared in the working folder)
         raise Escape(f"wrote outside the temp folder: {guard.bad[:3]}")
     for p, d in digests.items():
@@ -569,6 +575,32 @@ def test_fuzz_api(tmp_path):
                          "--cases 1 --keep DIR):\n" + "\n".join(failures[:10])
     # the mutations must not all be refused at the door: some cases get to the surgery and the save
     assert stats.get("saved", 0) > len(CI_SEEDS) // 20, stats
+
+
+OPTION_SEEDS = range(int(os.environ.get("ONNX_SURGERY_FUZZ_OPTION_CASES", "120")))
+
+
+def test_fuzz_options_and_attention(tmp_path):
+    """Drawn options (pairs, renames, init levers, noise, sample counts, tolerances; valid and out of range)
+    on the MLP seeds and on attention pairs (heads split and merged, a causal mask, a tied table):
+    out-of-range values are refused, PRESERVED means something was compared (tests/fuzz_options.py)."""
+    import fuzz_options
+    stats: dict[str, int] = {}
+    failures = []
+    for seed in OPTION_SEEDS:
+        folder = Path(tempfile.mkdtemp(prefix="case-", dir=tmp_path))
+        try:
+            happened, _ = fuzz_options.run_options_case(RandomChooser(random.Random(seed)), folder, SEED_BYTES)
+        except Exception as exc:  # noqa: BLE001 - anything but SurgeryError is a finding
+            failures.append(f"seed {seed}: {type(exc).__name__}: {str(exc)[:300]}")
+            continue
+        stats[happened] = stats.get(happened, 0) + 1
+    print("option cases:", stats)
+    assert not failures, f"{len(failures)} of {len(OPTION_SEEDS)} option cases failed (rerun one: scripts/fuzz_long.py " \
+                         "--options --seed S --cases 1):\n" + "\n".join(failures[:10])
+    # every kind of outcome is reached: refusals of drawn bad values, verified surgeries, differing ones
+    assert stats.get("preserved", 0) and stats.get("differs", 0) and sum(v for k, v in stats.items()
+                                                                         if k.startswith("refused ")) > 10, stats
 
 
 if __name__ == "__main__":  # pragma: no cover
