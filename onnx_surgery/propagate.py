@@ -594,7 +594,9 @@ def _reshape(p: Propagation, k, node, ins):
             in_shape = [None] * tu.rank
             in_shape[tu.axis] = len(tu.ids)
     if out_shape is None:
-        raise SurgeryError(f"{where}: cannot tell the shapes around this reshape of unit-carrying data; run onnx shape inference or give static shapes")
+        why = f" ({p.shapes.error})" if p.shapes.error else ""   # the shape probe's failure, when it ran
+        raise SurgeryError(f"{where}: cannot tell the shapes around this reshape of unit-carrying data{why}; run onnx shape "
+                           "inference or give static shapes")
     in_shape = [d if isinstance(d, int) else None for d in in_shape]   # symbolic dims are unknown sizes
     out_shape = [d if isinstance(d, int) else None for d in out_shape]
     if node.op_type == "Reshape":

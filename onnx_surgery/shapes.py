@@ -3,11 +3,19 @@ reshape whose shapes onnx shape inference leaves unknown (the head split of torc
 exporter computes its target with Shape/Gather/Div).
 
 Two samples: every symbolic dimension is 3 in the first and 5 in the second, so a dimension that
-differs between them depends on the batch (or sequence) and one that agrees is static."""
+differs between them depends on the batch (or sequence) and one that agrees is static.
+
+onnxruntime runs the model in a child process (shape_probe.py): a native abort there (onnxruntime
+can abort on inputs no check here rules out) ends the child, and the command says so in one line."""
 from __future__ import annotations
 
 import ast
+import json
 import operator
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -15,7 +23,8 @@ import onnx
 from .errors import SurgeryError
 from .graph import GraphIndex
 
-SAMPLES = (3, 5)
+SAMPLES = (3, 5)   # the size of every free dimension in the probe's two runs
+PROBE = Path(__file__).with_name("shape_probe.py")
 MAX_RUN_BYTES = 1 << 29   # running a model to learn its shapes: only small models
 _OPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul, ast.FloorDiv: operator.floordiv,
         ast.Div: operator.floordiv, ast.Mod: operator.mod}
@@ -85,43 +94,74 @@ class RuntimeShapes:
         if size > MAX_RUN_BYTES:
             self.error = "the model is too large to run for its shapes; export it with static shapes (torch: dynamo=True)"
             return {}
+        model = onnx.ModelProto()
+        model.CopyFrom(gi.model)
+        for t in model.graph.initializer:   # tensors memory-mapped from the model's file hold only headers here
+            if gi.data is not None and t.name in gi.data:
+                arr = np.ascontiguousarray(gi.array(t.name))
+                del t.external_data[:]
+                t.data_location = onnx.TensorProto.DEFAULT
+                t.raw_data = arr.tobytes()
+        have = {o.name for o in model.graph.output}
+        wanted = [n for k in gi.order for n in gi.node(k).output if n and n not in have]
+        for name in wanted:
+            model.graph.output.append(onnx.helper.make_empty_tensor_value_info(name))
         try:
-            import onnxruntime as ort
-            model = onnx.ModelProto()
-            model.CopyFrom(gi.model)
-            for t in model.graph.initializer:   # tensors memory-mapped from the model's file hold only headers here
-                if gi.data is not None and t.name in gi.data:
-                    arr = np.ascontiguousarray(gi.array(t.name))
-                    del t.external_data[:]
-                    t.data_location = onnx.TensorProto.DEFAULT
-                    t.raw_data = arr.tobytes()
-            have = {o.name for o in model.graph.output}
-            wanted = [n for k in gi.order for n in gi.node(k).output if n and n not in have]
-            for name in wanted:
-                model.graph.output.append(onnx.helper.make_empty_tensor_value_info(name))
-            opts = ort.SessionOptions()
-            opts.log_severity_level = 4
-            opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-            sess = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
-            names = [o.name for o in sess.get_outputs()]
-            runs = []
-            for v in SAMPLES:
-                feeds = {}
-                for i in sess.get_inputs():
-                    # (a declared 0, or less, is free as in verify.py: onnxruntime's LSTM aborts the process on an empty batch)
-                    dims = [d if isinstance(d, int) and d > 0 else v for d in i.shape]
-                    if "int" in i.type:
-                        feeds[i.name] = np.zeros(dims, dtype=np.int64 if "64" in i.type else np.int32)
-                    elif "bool" in i.type:
-                        feeds[i.name] = np.zeros(dims, dtype=bool)
-                    else:
-                        feeds[i.name] = np.random.default_rng(0).standard_normal(dims).astype(
-                            np.float64 if "double" in i.type else np.float32)
-                runs.append(sess.run(names, feeds))
-        except Exception as exc:  # a model that does not run: the rule asking says what it needed
-            self.error = f"running the model for its shapes failed ({type(exc).__name__})"
+            data = model.SerializeToString()
+        except Exception as exc:  # (a model protobuf cannot serialise: over 2 GB, bad strings)
+            self.error = f"the model cannot be handed to onnxruntime for its shapes ({type(exc).__name__})"
             return {}
-        return {n: (list(np.shape(a)), list(np.shape(b))) for n, a, b in zip(names, runs[0], runs[1])}
+        got, self.error = probe(data)
+        return got
+
+
+def probe(model: bytes) -> tuple[dict, str | None]:
+    """Shapes of every output of `model` on the SAMPLES, from onnxruntime in a child process (see
+    shape_probe.py): a native abort there ends the child, not the command. (shapes, None) or ({}, why)."""
+    try:
+        code, answer = _forked(model) if sys.platform.startswith("linux") else _spawned(model)
+    except OSError as exc:   # no process can be started (a sandbox, a limit)
+        return {}, f"the shape probe could not start ({type(exc).__name__})"
+    if code != 0:
+        how = f"signal {-code}" if code < 0 else f"exit {code}"
+        return {}, f"onnxruntime stopped while running the model for its shapes ({how})"
+    try:
+        out = json.loads(answer)
+    except ValueError:
+        return {}, "the shape probe gave no answer"
+    if "error" in out:
+        return {}, f"running the model for its shapes failed ({out['error']})"
+    return {n: (list(a), list(b)) for n, (a, b) in zip(out["names"], out["shapes"])}, None
+
+
+def _forked(model: bytes) -> tuple[int, bytes]:
+    """(exit code or -signal, answer) of shape_probe.run in a fork of this process."""
+    from . import shape_probe
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:   # the child: answer, and leave without running the parent's exit handlers
+        code = 1
+        try:
+            os.close(r)
+            data = json.dumps(shape_probe.run(model, list(SAMPLES))).encode()
+            while data:
+                data = data[os.write(w, data):]
+            code = 0
+        finally:
+            os._exit(code)
+    os.close(w)
+    chunks = []
+    with os.fdopen(r, "rb") as fh:
+        while chunk := fh.read(1 << 16):
+            chunks.append(chunk)
+    _, status = os.waitpid(pid, 0)
+    return (-os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)), b"".join(chunks)
+
+
+def _spawned(model: bytes) -> tuple[int, bytes]:
+    proc = subprocess.run([sys.executable, str(PROBE), *map(str, SAMPLES)], input=model, capture_output=True,
+                          check=False)
+    return proc.returncode, proc.stdout
 
 
 def need(shapes: RuntimeShapes, name: str, where: str) -> tuple[list[int], list[int]]:
