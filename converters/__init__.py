@@ -22,16 +22,19 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from onnx_surgery.errors import SurgeryError
+
 __all__ = ["ConversionError", "torch", "keras", "sb3"]
 
 _SUBMODULES = ("torch", "keras", "sb3")
 
 
-class ConversionError(ValueError):
+class ConversionError(SurgeryError, ValueError):
     """A model cannot be exported, or weights cannot be loaded back.
 
     The message is one line and names the offending parameter, layer or
-    algorithm.
+    algorithm. A SurgeryError (the tool's own error, as the core raises it), and a
+    ValueError as before.
     """
 
 

@@ -58,6 +58,8 @@ import numpy as np
 import onnx
 from onnx import numpy_helper
 
+from onnx_surgery import options as _options
+
 from . import ConversionError
 
 LAYER_ID_KEY = "onnx_surgery.layer_id"
@@ -115,7 +117,11 @@ def get_meta(props: Any, key: str) -> str | None:
 
 
 def load_model(path_or_model: Any) -> onnx.ModelProto:
-    """An ONNX ModelProto from a path, bytes or a ModelProto (not copied)."""
+    """An ONNX ModelProto from a path, bytes, a ModelProto (not copied) or the Result of
+    onnx_surgery.surgery (its model): the one contract of every converter's load_weights."""
+    from onnx_surgery.api import Result
+    if isinstance(path_or_model, Result):
+        return path_or_model.model
     if isinstance(path_or_model, onnx.ModelProto):
         return path_or_model
     if isinstance(path_or_model, (bytes, bytearray)):
@@ -126,7 +132,8 @@ def load_model(path_or_model: Any) -> onnx.ModelProto:
             raise ConversionError(f"ONNX file not found: {path}")
         return onnx.load(path)
     raise ConversionError(
-        f"expected an ONNX path or onnx.ModelProto, got {type(path_or_model).__name__}"
+        f"expected an ONNX path, an onnx.ModelProto or the Result of onnx_surgery.surgery, "
+        f"got {type(path_or_model).__name__}"
     )
 
 
@@ -181,6 +188,45 @@ def read_param_map(model: onnx.ModelProto, framework: str, reference: Any = None
     if not isinstance(params, list):
         raise ConversionError(f"'{PARAM_MAP_KEY}' has no 'params' list")
     return params
+
+
+# --------------------------------------------------------------------------
+# keyword checks, before any export or load starts (onnx_surgery.options, raising ConversionError)
+
+def check_flag(value: Any, name: str) -> bool:
+    return _options.flag(value, name, error=ConversionError)
+
+
+def check_names(values: Any, name: str) -> list[str] | None:
+    """None, or distinct non-empty graph input/output names."""
+    return None if values is None else _options.names(values, name, error=ConversionError)
+
+
+def check_units(units: Any, name: str = "units=") -> None:
+    """A mapping of graph input/output names to lists of distinct ids (the model checks the rest)."""
+    if units is None:
+        return
+    if not isinstance(units, Mapping):
+        raise ConversionError(f"{name} must be a mapping of tensor names to unit ids, got {type(units).__name__}")
+    for tensor, ids in units.items():
+        check_ids(ids, f"{name} {tensor!r}")
+
+
+def check_ids(ids: Any, name: str) -> list[str]:
+    if isinstance(ids, (str, bytes)) or not isinstance(ids, Iterable):
+        raise ConversionError(f"{name} must be a list of ids, got {ids!r}")
+    return _options.names([str(i) for i in ids], name, error=ConversionError)
+
+
+def check_opset(value: Any, name: str, *, optional: bool = False) -> int | None:
+    """An opset onnx knows: an integer from 7 to onnx's newest."""
+    if value is None and optional:
+        return None
+    newest = onnx.defs.onnx_opset_version()
+    n = _options.integer(value, name, minimum=7, error=ConversionError)
+    if n > newest:
+        raise ConversionError(f"{name}{n}: this onnx knows opsets up to {newest}")
+    return n
 
 
 def write_units(model: onnx.ModelProto, units: Mapping[str, Sequence[Any]] | None) -> None:

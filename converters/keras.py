@@ -680,6 +680,12 @@ def export(model: Any, path: Any = None, *,
     import tf2onnx
 
     _check_model(model)
+    C.check_units(units)
+    input_names, output_names = C.check_names(input_names, "input_names="), C.check_names(output_names, "output_names=")
+    C.check_names(inputs_as_nchw, "inputs_as_nchw=")
+    C.check_opset(opset, "opset=")
+    C.check_flag(fuse_gru, "fuse_gru=")
+    C.check_flag(check, "check=")
     n_in = len(model.inputs)
     input_names = list(input_names) if input_names is not None else _default_input_names(model)
     if len(input_names) != n_in:
@@ -777,12 +783,16 @@ def load_weights(model: Any, path_or_model: Any, *, strict: bool = True,
                  param_map: Any = None) -> list[str]:
     """Put the initializers of an ONNX model back into a Keras model (``set_weights``).
 
+    ``path_or_model``: a path, an ``onnx.ModelProto`` or the ``Result`` of
+    ``onnx_surgery.surgery`` (the same in every converter's ``load_weights``).
+
     Variables are matched by path (``fc1/kernel``); when the paths differ only
     because Keras auto-named the layers differently (``dense`` vs ``dense_3``)
     and the model has the same number of variables, by position.  All shapes
     are validated first; on error the model is untouched.
     """
     _check_model(model)
+    C.check_flag(strict, "strict=")
     onnx_model = C.load_model(path_or_model)
     entries = [dict(e) for e in C.read_param_map(onnx_model, "keras", param_map)]
     weights = list(model.weights)

@@ -62,13 +62,20 @@ axis of every observation input (the channel axis of an image); the action
 output of Discrete(n) "0".."n-1", of a 1-D Box positional.  ``obs_units`` is a
 list (or, for a Dict space, ``{key: list}``); ``action_units`` a list.
 
-``load_weights(algo, path)`` loads an ONNX file (a surgery result) into the
-policy, copies the networks into their targets (``q_net_target``,
+``load_weights(algo, result)`` loads a surgery's result (a path, an
+``onnx.ModelProto`` or the ``onnx_surgery.Result`` itself, as every converter's
+``load_weights`` accepts) into the policy, copies the networks into their targets (``q_net_target``,
 ``quantile_net_target``, ``critic_target``, ``actor_target``) and recreates
 each optimiser with a fresh state (the old Adam moments belong to other
 weights).  When the surgery changed the spaces, build a NEW algorithm on the
 new environment and load the result into it.  ``remap_vecnormalize`` carries a
 saved ``VecNormalize``'s observation statistics through the same surgery.
+
+Trust: an SB3 ``.zip`` (loaded by SB3's ``PPO.load`` and friends, which unpickle
+parts of it) and a saved ``VecNormalize`` (a pickle, unpickled by
+``remap_vecnormalize``) run code when they are loaded.  They are the user's own
+files, never untrusted input: this module loads nothing else but ONNX models,
+which the core reads without running code (docs/THREAT_MODEL.md).
 
 Anything else (another algorithm, a custom features extractor that does not
 export, Discrete observations) is a one-line ConversionError naming what is
@@ -498,6 +505,13 @@ def export(algo: Any, path: Any = None, *,
            action_units: Sequence[Any] | None = None,
            dynamo: bool = True) -> onnx.ModelProto:
     """Export an SB3 algorithm's network(s) to an annotated ONNX model (see the module doc)."""
+    C.check_flag(dynamo, "dynamo=")
+    if action_units is not None:
+        C.check_ids(action_units, "action_units=")
+    if isinstance(obs_units, Mapping):
+        C.check_units(obs_units, "obs_units=")
+    elif obs_units is not None:
+        C.check_ids(obs_units, "obs_units=")
     spec = _spec(algo)
     kind, module = spec.kind, spec.module
     if len(spec.input_names) > MAX_INPUTS:
@@ -601,14 +615,18 @@ _TARGETS = {"dqn": (("q_net", "q_net_target"),),
 
 def load_weights(algo: Any, path_or_model: Any, *, strict: bool = True,
                  reset_optimizer: bool = True, continue_from: Any = None, **carry: Any) -> Any:
-    """Load an ONNX file (e.g. a surgery result) into ``algo``'s policy.
+    """Load a model into ``algo``'s policy: a path, an ``onnx.ModelProto`` or the ``Result`` of
+    ``onnx_surgery.surgery`` (the contract of every converter's ``load_weights``).
 
     All or nothing (see ``converters.torch.load_weights``).  The target networks
     become copies of the loaded ones; every optimiser is recreated with a fresh
     state (``reset_optimizer=False`` keeps them as they are).
-    ``continue_from=old_algo`` (with the surgery's Result): also carry the old
-    agent's training state, see ``converters.sb3_continue``; returns what was carried.
+    ``continue_from=old_algo``: also carry the old agent's training state, see
+    ``converters.sb3_continue``; returns what was carried.  Only this needs the
+    ``Result`` (a file has no plan, and the plan says where each old position went).
     """
+    C.check_flag(strict, "strict=")
+    C.check_flag(reset_optimizer, "reset_optimizer=")
     if continue_from is not None:
         from .sb3_continue import load_continuing
         return load_continuing(algo, path_or_model, continue_from, strict=strict, **carry)
@@ -666,6 +684,8 @@ def _ports(result: Any) -> tuple[Any, Any]:
 def remap_vecnormalize(old: Any, result: Any, new_env: Any) -> Any:
     """A VecNormalize around ``new_env`` holding ``old``'s observation statistics, remapped
     by the unit ids of the surgery ``result`` (a path to a saved VecNormalize or the object).
+    A path is unpickled, which runs the code it holds: pass only your own files, never
+    untrusted input (docs/THREAT_MODEL.md).
 
     Shared features keep their running mean and variance, new features (and new Dict keys)
     start at mean 0 and variance 1, so that a zero input stays zero after normalisation,

@@ -85,7 +85,7 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
     if type(old_algo) is not type(algo):
         raise ConversionError(f"continue_from: the old agent is a {type(old_algo).__name__}, "
                               f"the new one a {type(algo).__name__}")
-    want = dict(RECIPE, **{k: bool(v) for k, v in parts.items()})
+    want = dict(RECIPE, **{k: C.check_flag(v, f"{k}=") for k, v in parts.items()})
     # every check that can refuse runs before anything is loaded: a refusal leaves algo as it was.
     # A part asked for explicitly is refused when it cannot be carried; a part the recipe asks for by
     # default is skipped instead, and the result says why.

@@ -403,6 +403,13 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
     """
     if not isinstance(module, torch.nn.Module):
         raise ConversionError(f"expected a torch.nn.Module, got {type(module).__name__}")
+    C.check_units(units)
+    input_names, output_names = C.check_names(input_names, "input_names="), C.check_names(output_names, "output_names=")
+    C.check_flag(dynamo, "dynamo=")
+    C.check_flag(check, "check=")
+    C.check_opset(opset_version, "opset_version=", optional=True)
+    if not isinstance(dynamic_batch, (bool, Mapping)):
+        raise ConversionError(f"dynamic_batch={dynamic_batch!r}: True, False or {{input: axis}}")
     args = example_inputs if isinstance(example_inputs, tuple) else (
         tuple(example_inputs) if isinstance(example_inputs, list) else (example_inputs,))
     input_names = list(input_names) if input_names is not None else \
@@ -507,6 +514,9 @@ def load_weights(module: torch.nn.Module, path_or_model: Any, *, strict: bool = 
                  param_map: Any = None) -> list[str]:
     """Put the initializers of an ONNX model back into ``module``; returns the names loaded.
 
+    ``path_or_model``: a path, an ``onnx.ModelProto`` or the ``Result`` of
+    ``onnx_surgery.surgery`` (the same in every converter's ``load_weights``).
+
     The model's own ``onnx_surgery.param_map`` is used, or ``param_map`` (an
     exported ONNX file / ModelProto / the JSON object) when given.  With
     ``strict``, a module tensor without a value, or a mapped tensor the module
@@ -515,6 +525,7 @@ def load_weights(module: torch.nn.Module, path_or_model: Any, *, strict: bool = 
     """
     if not isinstance(module, torch.nn.Module):
         raise ConversionError(f"expected a torch.nn.Module, got {type(module).__name__}")
+    C.check_flag(strict, "strict=")
     model = C.load_model(path_or_model)
     entries = C.read_param_map(model, "torch", param_map)
     tensors = _tensors(module)

@@ -462,8 +462,8 @@ def verify(old: ModelView, new: ModelView, new_model: onnx.ModelProto, *, sample
     if not result.outputs:
         result.skipped = "the models share no output to compare"
     elif not any(o.compared for o in result.outputs) and all(o.ok for o in result.outputs):
-        result.skipped = (f"no shared output unit to compare: {', '.join(repr(o.name) for o in result.outputs)} "
-                          "share no unit id with the old model's outputs")
+        result.skipped = (f"no shared output unit to compare (no unit id of the new model's "
+                          f"{', '.join(repr(o.name) for o in result.outputs)} is in the old model's outputs)")
     clock.lap("compare")
     return result
 
