@@ -534,6 +534,15 @@ def one_case(c, base: Path) -> tuple[str, list[str]]:
 # --------------------------------------------------------------------------
 # the tests: a fixed set of seeded cases
 
+
+@pytest.fixture(autouse=True)
+def _own_working_folder(tmp_path, monkeypatch):
+    """The guard reports new files in the working folder: one no other test writes to, also when
+    pytest-xdist runs other tests beside these in the same checkout."""
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+
 CI_SEEDS = range(int(os.environ.get("ONNX_SURGERY_FUZZ_CASES", "2500")))   # about 30 s on 2 cores
 
 
