@@ -151,7 +151,7 @@ def surgery(*, init: object, noise: object, pairing: object, rename: object, pai
     choice(init, label("init", cli), INITS)
     noise_size = non_negative(noise, label("noise", cli))
     if noise_size and init != "clone":
-        raise OptionError(f"{label('noise', cli)}{'' if not cli else ' '}{noise!r}: noise is for --init clone only")
+        raise _fail(label("noise", cli), noise, "noise is for --init clone only", OptionError)
     choice(pairing, label("pairing", cli), PAIRINGS)
     max_bytes(max_bytes_value, label("max_bytes", cli))
     return (one_to_one(rename, label("rename", cli), "new port", "old port"),

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import sys
 
+
 def _feeds(sess, v: int, np) -> dict:
     feeds = {}
     for i in sess.get_inputs():
@@ -42,7 +43,7 @@ def run(model: bytes, samples: list[int]) -> dict:
         sess = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
         names = [o.name for o in sess.get_outputs()]
         runs = [sess.run(names, _feeds(sess, v, np)) for v in samples]
-    except Exception as exc:  # a model that does not run: the parent says what it needed
+    except Exception as exc:  # noqa: BLE001 - a model that does not run: the parent says what it needed
         return {"error": type(exc).__name__}
     return {"names": names, "shapes": [[list(np.shape(r[k])) for r in runs] for k in range(len(names))]}
 

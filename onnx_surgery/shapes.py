@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 
+from . import shape_probe
 from .errors import SurgeryError
 from .graph import GraphIndex
 
@@ -108,7 +109,7 @@ class RuntimeShapes:
             model.graph.output.append(onnx.helper.make_empty_tensor_value_info(name))
         try:
             data = model.SerializeToString()
-        except Exception as exc:  # (a model protobuf cannot serialise: over 2 GB, bad strings)
+        except Exception as exc:  # noqa: BLE001 - a model protobuf cannot serialise (over 2 GB, bad strings)
             self.error = f"the model cannot be handed to onnxruntime for its shapes ({type(exc).__name__})"
             return {}
         got, self.error = probe(data)
@@ -119,7 +120,7 @@ def probe(model: bytes) -> tuple[dict, str | None]:
     """Shapes of every output of `model` on the SAMPLES, from onnxruntime in a child process (see
     shape_probe.py): a native abort there ends the child, not the command. (shapes, None) or ({}, why)."""
     try:
-        code, answer = _forked(model) if sys.platform.startswith("linux") else _spawned(model)
+        code, answer = run_forked(model) if sys.platform.startswith("linux") else run_spawned(model)
     except OSError as exc:   # no process can be started (a sandbox, a limit)
         return {}, f"the shape probe could not start ({type(exc).__name__})"
     if code != 0:
@@ -134,9 +135,8 @@ def probe(model: bytes) -> tuple[dict, str | None]:
     return {n: (list(a), list(b)) for n, (a, b) in zip(out["names"], out["shapes"])}, None
 
 
-def _forked(model: bytes) -> tuple[int, bytes]:
+def run_forked(model: bytes) -> tuple[int, bytes]:
     """(exit code or -signal, answer) of shape_probe.run in a fork of this process."""
-    from . import shape_probe
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:   # the child: answer, and leave without running the parent's exit handlers
@@ -158,7 +158,8 @@ def _forked(model: bytes) -> tuple[int, bytes]:
     return (-os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)), b"".join(chunks)
 
 
-def _spawned(model: bytes) -> tuple[int, bytes]:
+def run_spawned(model: bytes) -> tuple[int, bytes]:
+    """(exit code or -signal, answer) of shape_probe.py run as a script (where forking is unsafe)."""
     proc = subprocess.run([sys.executable, str(PROBE), *map(str, SAMPLES)], input=model, capture_output=True,
                           check=False)
     return proc.returncode, proc.stdout

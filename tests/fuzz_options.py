@@ -34,7 +34,7 @@ T = 4   # tokens per sample in the attention pairs
 # attention pairs (torch's legacy exporter: the head split goes through Shape/Gather/Div, so the
 # shape probe runs too)
 
-def _attention_modules():
+def attention_modules():
     import torch
     from torch import nn
 
@@ -78,7 +78,7 @@ def attention_pairs() -> dict[str, tuple[bytes, bytes]]:
     if _ATTENTION:
         return _ATTENTION
     from helpers import torch_export
-    torch, SelfAttention, TiedTokens = _attention_modules()
+    torch, SelfAttention, TiedTokens = attention_modules()
     torch.backends.mha.set_fastpath_enabled(False)   # the fused kernels have no ONNX export
     specs = {
         # more heads of the same head dim (2 x 4 -> 4 x 4), one more feature, one more action

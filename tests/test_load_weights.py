@@ -56,6 +56,7 @@ def test_torch_load_weights_takes_every_form(torch_surgery, form, tmp_path):
 @pytest.mark.parametrize("form", FORMS)
 def test_keras_load_weights_takes_every_form(form, tmp_path):
     import keras
+
     from converters import keras as ck
 
     def dense(hidden: int) -> keras.Model:
@@ -74,6 +75,7 @@ def test_keras_load_weights_takes_every_form(form, tmp_path):
 def sb3_surgery():
     import gymnasium as gym
     from stable_baselines3 import DQN
+
     from converters import sb3 as cs
 
     def dqn(hidden: int):
@@ -158,6 +160,7 @@ def test_sb3_keywords(sb3_surgery):
 
 def test_keras_export_keywords():
     import keras
+
     from converters import keras as ck
     inp = keras.Input((3,), name="obs")
     model = keras.Model(inp, keras.layers.Dense(2, name="q")(inp))

@@ -18,10 +18,9 @@ T = 4
 @pytest.fixture(scope="module")
 def legacy_attention(tmp_path_factory) -> Path:
     """nn.MultiheadAttention under torch's legacy exporter: its head split needs the probe's shapes."""
-    import torch
-    from fuzz_options import _attention_modules
+    from fuzz_options import attention_modules
     from helpers import torch_export
-    torch, SelfAttention, _ = _attention_modules()
+    torch, SelfAttention, _ = attention_modules()
     torch.backends.mha.set_fastpath_enabled(False)
     torch.manual_seed(0)
     model = torch_export(SelfAttention(3, 8, 2, 2, False).eval(), (torch.randn(2, T, 3),), dynamo=False)
@@ -40,7 +39,7 @@ def test_probe_answers_as_an_in_process_run(legacy_attention):
     assert error is None
     here = shape_probe.run(data, list(shapes.SAMPLES))
     assert got == {n: tuple(s) for n, s in zip(here["names"], here["shapes"])}
-    assert shapes._spawned(data)[0] == 0   # the other platforms' way, a script, answers too
+    assert shapes.run_spawned(data)[0] == 0   # the other platforms' way, a script, answers too
 
 
 def test_a_native_abort_in_the_probe_is_a_one_line_error(legacy_attention, monkeypatch):
@@ -56,7 +55,7 @@ def test_the_command_survives_an_abort_in_the_probe(legacy_attention, tmp_path):
     code = ("import os, sys; from onnx_surgery import shape_probe, cli; "
             "shape_probe.run = lambda model, samples: os.abort(); sys.exit(cli.main(sys.argv[1:]))")
     r = subprocess.run([sys.executable, "-c", code, str(legacy_attention), str(legacy_attention), "-o",
-                        str(tmp_path / "out.onnx"), "--no-verify"], capture_output=True, text=True)
+                        str(tmp_path / "out.onnx"), "--no-verify"], capture_output=True, text=True, check=False)
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "signal 6" in lines[0] and not (tmp_path / "out.onnx").exists()
