@@ -1,6 +1,9 @@
 """Issue 14, the continue path across changed spaces: converters.sb3.load_weights(new, result,
 continue_from=old, replay_buffer=True) with a changed Box action space (SAC, TD3), Dict observations
-(DictReplayBuffer), image observations, and PPO's log_std (outside the graph) carried by action unit."""
+(DictReplayBuffer), image observations, and PPO's log_std (outside the graph) carried by action unit.
+
+Slow (about 2 minutes at load 13): each case builds and steps SB3 agents (SAC, TD3 with their
+critics, CNN policies) to fill a replay buffer before the surgery and the continue path."""
 from __future__ import annotations
 
 import warnings

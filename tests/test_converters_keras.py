@@ -1,4 +1,7 @@
-"""converters.keras: Keras 3 -> tf2onnx with ids and a parameter map, weights back with set_weights."""
+"""converters.keras: Keras 3 -> tf2onnx with ids and a parameter map, weights back with set_weights.
+
+Slow (about a minute): TensorFlow's import and tf2onnx's conversion of each model (a GRU's Loop is
+fused back into a GRU node)."""
 from __future__ import annotations
 
 import json

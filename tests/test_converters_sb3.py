@@ -1,5 +1,8 @@
 """converters.sb3: round trips of DQN, PPO, A2C and RecurrentPPO policies to annotated ONNX and back
-(the surgeries of every algorithm and policy family are in test_sb3_surgery.py)."""
+(the surgeries of every algorithm and policy family are in test_sb3_surgery.py).
+
+Slow (about a minute): each round trip builds an SB3 agent and exports it with the torch exporters
+(RecurrentPPO under dynamo: half a minute)."""
 from __future__ import annotations
 
 import json

@@ -1,4 +1,7 @@
-"""converters.torch: export with ids and a parameter map, load weights back (both exporters)."""
+"""converters.torch: export with ids and a parameter map, load weights back (both exporters).
+
+Slow (several minutes at load 13): every module kind is exported with both exporters and checked in
+onnxruntime; the dynamo exporter's traces of recurrent layers take most of it."""
 from __future__ import annotations
 
 import json

@@ -8,7 +8,9 @@ the tensors of an uninterrupted run), or, where one was there before, the previo
 is being written (after the temp file beside it appears); a few at any moment of the run. A killed run
 may leave its `.onnx-surgery-*.tmp` files and, with external data, a data file nothing names: never a
 partial output, never a model beside the wrong data.
-"""
+
+Slow (about 3 minutes at load 13, half of it in setup): each fixture writes a 100 MB output twice
+uninterrupted to learn how long writing takes, then each of the 20 runs starts the command on it."""
 from __future__ import annotations
 
 import hashlib

@@ -1,5 +1,8 @@
 """Default layer ids of fused recurrent nodes: their module's name under both torch exporters, so
-that the ids survive unrelated changes elsewhere in the graph (no annotations, no converter)."""
+that the ids survive unrelated changes elsewhere in the graph (no annotations, no converter).
+
+Slow (about 3 minutes at load 13): the dynamo exporter traces LSTM and GRU modules, whose
+decomposition into ONNX is the exporter's slowest path."""
 from __future__ import annotations
 
 import os
