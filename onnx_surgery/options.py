@@ -113,7 +113,7 @@ def items(values: Iterable[str], flag_name: str, left: str = "NAME", right: str 
     out: dict[str, str] = {}
     for item in values:
         if "=" not in item:
-            raise OptionError(f"{flag_name} {item!r}: write it as {left}={right}")
+            raise OptionError(f"{flag_name} {item!r}: write it as NAME=VALUE ({left}={right})")
         k, v = item.split("=", 1)
         if not k:
             raise OptionError(f"{flag_name} {item!r}: the name before '=' is empty")

@@ -37,7 +37,7 @@ COMMAND_CASES = [
     (SURGERY + ["--pairing", "magic"], "--pairing: invalid choice"),
     (SURGERY + ["--pair", "hidden.0=hidden.0", "--pair", "hidden.0=out"], "OLD 'hidden.0' is given twice"),
     (SURGERY + ["--pair", "hidden.0=out", "--pair", "out=out"], "NEW 'out' is given twice"),
-    (SURGERY + ["--pair", "hidden.0"], "write it as OLD=NEW"),
+    (SURGERY + ["--pair", "hidden.0"], "write it as NAME=VALUE (OLD=NEW)"),
     (SURGERY + ["--pair", "=out"], "the name before '=' is empty"),
     (SURGERY + ["--pair", "out="], "the name after '=' is empty"),
     (SURGERY + ["--rename", "obs=obs", "--rename", "obs=q"], "NEW 'obs' is given twice"),
@@ -61,7 +61,7 @@ COMMAND_CASES = [
     (["annotate", OLD, "-o", "a.onnx", "--axis", "obs=x"], "the axis must be an integer"),
     (["annotate", OLD, "-o", "a.onnx", "--units", "obs=a,b", "--units", "obs=c,d"], "TENSOR 'obs' is given twice"),
     (["annotate", OLD, "-o", "a.onnx", "--layer", "fc=x", "--layer", "fc=y"], "NODE_OR_WEIGHT 'fc' is given twice"),
-    (["annotate", OLD, "-o", "a.onnx", "--layer", "nothing"], "write it as NODE_OR_WEIGHT=ID"),
+    (["annotate", OLD, "-o", "a.onnx", "--layer", "nothing"], "write it as NAME=VALUE (NODE_OR_WEIGHT=ID)"),
     (["annotate", OLD, "-o", "a.onnx"], "nothing to write"),
     (["annotate", OLD], "the following arguments are required: -o"),
 ]
