@@ -28,6 +28,8 @@ class OutputDiff:
     max_abs_diff: float
     max_rel_diff: float
     ok: bool
+    atol: float = 0.0     # the rule applied: ok where |a - b| <= atol + rtol * |b| (a new, b old)
+    rtol: float = 0.0
 
     def as_dict(self) -> dict:
         return self.__dict__.copy()
@@ -41,8 +43,9 @@ class Verification:
     rtol: float
     outputs: list[OutputDiff] = field(default_factory=list)
     expected_preserved: bool = False
-    skipped: str | None = None
+    skipped: str | None = None    # what was not checked, when nothing was: then never preserved
     timings: dict = field(default_factory=dict)   # seconds: session, run (both models), weights, compare
+    of_surgery: bool = True       # False: two models compared as they are (the verify command), no surgery
 
     @property
     def max_abs_diff(self) -> float:
@@ -54,7 +57,10 @@ class Verification:
 
     @property
     def preserved(self) -> bool:
-        return self.skipped is None and bool(self.outputs) and all(o.ok for o in self.outputs)
+        """The shared outputs agree, and at least one shared unit was compared on at least one sample:
+        a check that compared nothing cannot fail, so it never passes."""
+        return (self.skipped is None and self.samples >= 1 and any(o.compared for o in self.outputs)
+                and all(o.ok for o in self.outputs))
 
     def as_dict(self) -> dict:
         return {"max_abs_diff": self.max_abs_diff, "max_rel_diff": self.max_rel_diff, "preserved": self.preserved,
@@ -434,6 +440,9 @@ def verify(old: ModelView, new: ModelView, new_model: onnx.ModelProto, *, sample
         result.outputs.append(_compare(name, port, old_port, out_new[name], out_old[old_port.name], atol, rtol))
     if not result.outputs:
         result.skipped = "the models share no output to compare"
+    elif not any(o.compared for o in result.outputs) and all(o.ok for o in result.outputs):
+        result.skipped = (f"no shared output unit to compare (no unit id of the new model's "
+                          f"{', '.join(repr(o.name) for o in result.outputs)} is in the old model's outputs)")
     clock.lap("compare")
     return result
 
@@ -448,19 +457,21 @@ def _compare(name: str, port: Port, old_port: Port, a: np.ndarray, b: np.ndarray
         compared = len(shared)
     else:
         compared = 1
-    if a.shape != b.shape:
-        return OutputDiff(name, old_port.name, 0, float("inf"), float("inf"), False)
-    a64, b64 = a.astype(np.float64), b.astype(np.float64)
-    diff = np.abs(a64 - b64)
     tol_a = max(atol, DTYPE_TOL.get(a.dtype, 0.0)) if a.dtype == np.float16 else atol
     tol_r = max(rtol, DTYPE_TOL.get(a.dtype, 0.0)) if a.dtype == np.float16 else rtol
+    if a.shape != b.shape:
+        return OutputDiff(name, old_port.name, 0, float("inf"), float("inf"), False, tol_a, tol_r)
+    if a.size == 0:   # no sample row, or no shared unit: nothing of this output was compared
+        compared = 0
+    a64, b64 = a.astype(np.float64), b.astype(np.float64)
+    diff = np.abs(a64 - b64)
     finite = np.isfinite(a64) & np.isfinite(b64)
     same_nonfinite = ~finite & (np.isnan(a64) & np.isnan(b64) | (a64 == b64))
     ok = bool(np.all((diff <= tol_a + tol_r * np.abs(b64)) & finite | same_nonfinite))
     max_abs = float(diff[finite].max()) if finite.any() else 0.0
     rel = diff[finite] / np.maximum(np.abs(b64[finite]), 1e-12)
     max_rel = float(rel.max()) if rel.size else 0.0
-    return OutputDiff(name, old_port.name, compared, max_abs, max_rel, ok)
+    return OutputDiff(name, old_port.name, compared, max_abs, max_rel, ok, tol_a, tol_r)
 
 
 class _Clock:
