@@ -38,12 +38,14 @@ EXTRA_PATHS = {"tests": ("tests", "tests/hostile")}
 # its layer).  Modules that are being moved by issue 20 sit where their new home does.
 # init holds pure initialisers (numpy only) that kinds/ start new layers with; clone plans copies
 # (the planner calls it, nothing after planning does); tensorplan/plan_value/plan_text are the plan
-# value the planner emits; perturb re-runs verification on the result, so it sits above verify.
+# value the planner emits; perturb re-runs verification on the result, so it sits above verify;
+# options (checks of option values, errors only) is used from the API down; shape_probe is the
+# child-process half of shapes.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("io", "contract", "errors", "progress", "attributes", "units", "init"),
+    ("io", "contract", "errors", "options", "progress", "attributes", "units", "init"),
     ("graph", "ids"),
     ("normalise",),
-    ("rules", "kinds", "propagate", "layers", "shapes", "heads"),
+    ("rules", "kinds", "propagate", "layers", "shapes", "shape_probe", "heads"),
     ("analyse",),
     ("pairing",),
     ("tensorplan", "plan_text"),
