@@ -16,9 +16,8 @@ import numpy as np
 import onnx
 from onnx import numpy_helper
 
-from onnx_surgery.contract import FROM_NAME, LAYER_ID, LAYER_ID_FROM, PARAM_MAP_FORMAT, PARAM_MAP_KEY, units_key
-
 from onnx_surgery import options as _options
+from onnx_surgery.contract import FROM_NAME, LAYER_ID, LAYER_ID_FROM, PARAM_MAP_FORMAT, PARAM_MAP_KEY, units_key
 
 from . import ConversionError
 
@@ -35,7 +34,7 @@ TRAINABLE_OPS = {
     "LayerNormalization": (1, 2),
     "InstanceNormalization": (1, 2),
     "Gather": (0,),
-    "Add": (0, 1),          # a learned table added to activations (positions)
+    "Add": (0, 1),  # a learned table added to activations (positions)
 }
 
 # torch gate order i,f,g,o -> ONNX i,o,f,c ; Keras i,f,c,o -> ONNX i,o,f,c
@@ -50,6 +49,7 @@ RNN_GATES = {"LSTM": 4, "GRU": 3, "RNN": 1}
 # --------------------------------------------------------------------------
 # metadata
 # --------------------------------------------------------------------------
+
 
 def set_meta(props: Any, key: str, value: str) -> None:
     """Set ``key`` in a repeated StringStringEntryProto (model or node)."""
@@ -73,6 +73,7 @@ def load_model(path_or_model: Any) -> onnx.ModelProto:
     """An ONNX ModelProto from a path, bytes, a ModelProto (not copied) or the Result of
     onnx_surgery.surgery (its model): the one contract of every converter's load_weights."""
     from onnx_surgery.api import Result
+
     if isinstance(path_or_model, Result):
         return path_or_model.model
     if isinstance(path_or_model, onnx.ModelProto):
@@ -98,15 +99,13 @@ def save_model(model: onnx.ModelProto, path: Any) -> None:
     tmp = f"{path}.tmp-{os.getpid()}"
     if model.ByteSize() > 2_000_000_000:
         location = os.path.basename(path) + ".data"
-        onnx.save_model(model, tmp, save_as_external_data=True, all_tensors_to_one_file=True,
-                        location=location)
+        onnx.save_model(model, tmp, save_as_external_data=True, all_tensors_to_one_file=True, location=location)
     else:
         onnx.save_model(model, tmp)
     os.replace(tmp, path)
 
 
-def write_param_map(model: onnx.ModelProto, framework: str, entries: list[dict],
-                    **extra: Any) -> None:
+def write_param_map(model: onnx.ModelProto, framework: str, entries: list[dict], **extra: Any) -> None:
     doc = {"format": PARAM_MAP_FORMAT, "framework": framework, **extra, "params": entries}
     set_meta(model.metadata_props, PARAM_MAP_KEY, json.dumps(doc))
 
@@ -134,8 +133,7 @@ def read_param_map(model: onnx.ModelProto, framework: str, reference: Any = None
     got = doc.get("framework", framework)
     if got != framework:
         raise ConversionError(
-            f"the parameter map was written by the {got} converter, not {framework}; "
-            f"use converters.{got}.load_weights"
+            f"the parameter map was written by the {got} converter, not {framework}; use converters.{got}.load_weights"
         )
     params = doc.get("params")
     if not isinstance(params, list):
@@ -145,6 +143,7 @@ def read_param_map(model: onnx.ModelProto, framework: str, reference: Any = None
 
 # --------------------------------------------------------------------------
 # keyword checks, before any export or load starts (onnx_surgery.options, raising ConversionError)
+
 
 def check_flag(value: Any, name: str) -> bool:
     return _options.flag(value, name, error=ConversionError)
@@ -190,16 +189,14 @@ def write_units(model: onnx.ModelProto, units: Mapping[str, Sequence[Any]] | Non
     for tensor, ids in units.items():
         if tensor not in names:
             raise ConversionError(
-                f"units given for '{tensor}', which is not a graph input or output "
-                f"(graph has {names})"
+                f"units given for '{tensor}', which is not a graph input or output (graph has {names})"
             )
         if isinstance(ids, (str, bytes)) or not isinstance(ids, Iterable):
             raise ConversionError(f"units for '{tensor}' must be a list of ids, got {ids!r}")
         ids = [str(i) for i in ids]
         width = _feature_width(model, tensor)
         if width is not None and width != len(ids):
-            raise ConversionError(
-                f"{len(ids)} units given for '{tensor}', whose feature axis has {width}")
+            raise ConversionError(f"{len(ids)} units given for '{tensor}', whose feature axis has {width}")
         if len(set(ids)) != len(ids):
             dup = next(i for i in ids if ids.count(i) > 1)
             raise ConversionError(f"units for '{tensor}' repeat the id '{dup}'")
@@ -219,6 +216,7 @@ def _feature_width(model: onnx.ModelProto, tensor: str) -> int | None:
 # --------------------------------------------------------------------------
 # graph helpers
 # --------------------------------------------------------------------------
+
 
 def rename_tensor(graph: onnx.GraphProto, old: str, new: str) -> None:
     """Rename a value everywhere in ``graph`` (and its subgraphs' outer references)."""
@@ -265,8 +263,12 @@ class InitializerIndex:
         self.arrays: dict[str, np.ndarray] = {}
         self._by_value: dict[tuple, list[str]] = {}
         for init in model.graph.initializer:
-            if init.data_type not in (onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE,
-                                      onnx.TensorProto.FLOAT16, onnx.TensorProto.BFLOAT16):
+            if init.data_type not in (
+                onnx.TensorProto.FLOAT,
+                onnx.TensorProto.DOUBLE,
+                onnx.TensorProto.FLOAT16,
+                onnx.TensorProto.BFLOAT16,
+            ):
                 continue
             arr = numpy_helper.to_array(init)
             self.arrays[init.name] = arr
@@ -354,6 +356,7 @@ def annotate_layers(model: onnx.ModelProto, init_layer: Mapping[str, str]) -> in
 # transforms
 # --------------------------------------------------------------------------
 
+
 def reorder_gates(x: np.ndarray, perm: Sequence[int], axis: int = 0) -> np.ndarray:
     """Split ``x`` into len(perm) equal blocks along ``axis``; block j of the result
     is block perm[j] of the input."""
@@ -429,12 +432,13 @@ def from_onnx(entry: Mapping[str, Any], arr: np.ndarray) -> np.ndarray:
                 f"{list(arr.shape)}, expected a 2-D matrix"
             )
         return np.ascontiguousarray(arr.T)
-    if t == "reshape":   # the framework shape is the entry's
+    if t == "reshape":  # the framework shape is the entry's
         shape = [int(d) for d in entry["shape"]]
         if int(np.prod(shape)) != arr.size:
             raise ConversionError(
                 f"parameter {entry['param']}: initializer {entry['initializer']} holds {arr.size} values, "
-                f"the framework tensor {shape} needs {int(np.prod(shape))}")
+                f"the framework tensor {shape} needs {int(np.prod(shape))}"
+            )
         return np.ascontiguousarray(arr.reshape(shape))
     if t == "permute":
         perm = entry["perm"]
@@ -448,7 +452,8 @@ def from_onnx(entry: Mapping[str, Any], arr: np.ndarray) -> np.ndarray:
             if out.shape[entry["expand"]] != 1:
                 raise ConversionError(
                     f"parameter {entry['param']}: initializer {entry['initializer']} has shape "
-                    f"{list(arr.shape)}, expected size 1 on the expanded axis")
+                    f"{list(arr.shape)}, expected size 1 on the expanded axis"
+                )
             out = np.squeeze(out, axis=entry["expand"])
         return np.ascontiguousarray(out)
     if t == "depthwise":
@@ -510,21 +515,30 @@ def rows_value(entry: Mapping[str, Any], arrays: Mapping[str, Any], current: np.
     out = np.array(current, copy=True)
     for part in entry["parts"]:
         if part["initializer"] not in arrays:
-            raise ConversionError(f"parameter {entry['param']}: initializer '{part['initializer']}' is not in the ONNX model")
+            raise ConversionError(
+                f"parameter {entry['param']}: initializer '{part['initializer']}' is not in the ONNX model"
+            )
         arr = numpy_helper.to_array(arrays[part["initializer"]])
         arr = arr.T if part.get("transpose") else arr
         a = int(part["start"])
         if arr.shape[1:] != out.shape[1:] or a + arr.shape[0] > out.shape[0]:
             raise ConversionError(
                 f"parameter {entry['param']} does not fit: ONNX initializer '{part['initializer']}' gives rows "
-                f"{a}:{a + arr.shape[0]} of shape {list(arr.shape)}, the model has {list(out.shape)}")
-        out[a:a + arr.shape[0]] = arr
+                f"{a}:{a + arr.shape[0]} of shape {list(arr.shape)}, the model has {list(out.shape)}"
+            )
+        out[a : a + arr.shape[0]] = arr
     return out
 
 
-def extract(entries: Sequence[Mapping[str, Any]], model: onnx.ModelProto, *,
-            wanted: Mapping[str, tuple[int, ...]], strict: bool,
-            framework: str, currents: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+def extract(
+    entries: Sequence[Mapping[str, Any]],
+    model: onnx.ModelProto,
+    *,
+    wanted: Mapping[str, tuple[int, ...]],
+    strict: bool,
+    framework: str,
+    currents: Mapping[str, np.ndarray] | None = None,
+) -> dict[str, np.ndarray]:
     """Framework values for the entries, validated against ``wanted`` shapes.
 
     ``wanted`` maps param name -> framework shape of the model being loaded.  Raises
@@ -556,9 +570,7 @@ def extract(entries: Sequence[Mapping[str, Any]], model: onnx.ModelProto, *,
             continue
         if init_name not in arrays:
             if strict:
-                raise ConversionError(
-                    f"parameter {name}: initializer '{init_name}' is not in the ONNX model"
-                )
+                raise ConversionError(f"parameter {name}: initializer '{init_name}' is not in the ONNX model")
             continue
         if entry.get("transform") == "rows":
             if currents is None or name not in currents:
@@ -578,7 +590,8 @@ def extract(entries: Sequence[Mapping[str, Any]], model: onnx.ModelProto, *,
             if copy in arrays and not np.array_equal(numpy_helper.to_array(arrays[copy]).T, value):
                 raise ConversionError(
                     f"parameter {name} is tied: initializers '{init_name}' and '{copy}' (its transpose) "
-                    f"no longer hold the same values, so they cannot be loaded into one tensor")
+                    f"no longer hold the same values, so they cannot be loaded into one tensor"
+                )
         values[name] = value
     if strict:
         for name in wanted:
@@ -595,13 +608,13 @@ def run_onnx(model: onnx.ModelProto, feeds: Mapping[str, np.ndarray]) -> list[np
 
     opts = ort.SessionOptions()
     opts.log_severity_level = 3
-    sess = ort.InferenceSession(model.SerializeToString(), opts,
-                                providers=["CPUExecutionProvider"])
+    sess = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
     return sess.run(None, dict(feeds))
 
 
-def compare_outputs(expected: Sequence[np.ndarray], got: Sequence[np.ndarray],
-                    names: Sequence[str], what: str, tol: float = 1e-4) -> None:
+def compare_outputs(
+    expected: Sequence[np.ndarray], got: Sequence[np.ndarray], names: Sequence[str], what: str, tol: float = 1e-4
+) -> None:
     for name, ref, out in zip(names, expected, got):
         ref = np.asarray(ref, dtype=np.float64)
         out = np.asarray(out, dtype=np.float64)
@@ -619,8 +632,9 @@ def compare_outputs(expected: Sequence[np.ndarray], got: Sequence[np.ndarray],
             )
 
 
-def unique_values(shape: Sequence[int], rng: np.random.Generator, positive: bool = False,
-                  dtype: Any = np.float32) -> np.ndarray:
+def unique_values(
+    shape: Sequence[int], rng: np.random.Generator, positive: bool = False, dtype: Any = np.float32
+) -> np.ndarray:
     """Random values that no other tensor will share (and that are never zero)."""
     if positive:
         arr = rng.uniform(0.5, 1.5, size=tuple(shape))
@@ -629,8 +643,12 @@ def unique_values(shape: Sequence[int], rng: np.random.Generator, positive: bool
     return arr.astype(dtype)
 
 
-def write_values(model: onnx.ModelProto, entries: Sequence[Mapping[str, Any]],
-                 originals: Mapping[str, np.ndarray], index: InitializerIndex) -> None:
+def write_values(
+    model: onnx.ModelProto,
+    entries: Sequence[Mapping[str, Any]],
+    originals: Mapping[str, np.ndarray],
+    index: InitializerIndex,
+) -> None:
     """Write the original framework values (transformed) into the initializers found for them."""
     work: dict[str, np.ndarray] = {}
     for entry in entries:
@@ -639,9 +657,10 @@ def write_values(model: onnx.ModelProto, entries: Sequence[Mapping[str, Any]],
         if entry.get("transform") == "rows":
             value = originals[entry["param"]]
             for part in entry["parts"]:
-                block = value[part["start"]:part["stop"]]
+                block = value[part["start"] : part["stop"]]
                 work[part["initializer"]] = np.ascontiguousarray(block.T if part["transpose"] else block).astype(
-                    index.arrays[part["initializer"]].dtype)
+                    index.arrays[part["initializer"]].dtype
+                )
             continue
         for init in [entry["initializer"], *entry.get("copies", [])]:
             current = work.get(init, index.arrays[init])
@@ -657,8 +676,10 @@ def write_values(model: onnx.ModelProto, entries: Sequence[Mapping[str, Any]],
 # parameters sliced at run time (a packed attention in_proj_weight split into q / kv blocks)
 # --------------------------------------------------------------------------
 
-def _constant_values(graph: onnx.GraphProto, names: Sequence[str], shapes: Mapping[str, list] | None = None
-                     ) -> dict[str, np.ndarray] | None:
+
+def _constant_values(
+    graph: onnx.GraphProto, names: Sequence[str], shapes: Mapping[str, list] | None = None
+) -> dict[str, np.ndarray] | None:
     """Values of tensors computed from initializers, Constants and the static part of shapes
     (onnx's reference evaluator on that subgraph; a Shape is evaluated with each symbolic dim at
     two values, and the result must not depend on it), or None when it depends on data."""
@@ -675,8 +696,13 @@ def _constant_values(graph: onnx.GraphProto, names: Sequence[str], shapes: Mappi
         node = producer.get(name)
         if node is None:
             return None
-        if node.op_type == "Shape" and shapes is not None and shapes.get(node.input[0]) is not None \
-                and len(node.input) == 1 and not node.attribute:
+        if (
+            node.op_type == "Shape"
+            and shapes is not None
+            and shapes.get(node.input[0]) is not None
+            and len(node.input) == 1
+            and not node.attribute
+        ):
             shaped[name] = shapes[node.input[0]]
             continue
         if node not in nodes:
@@ -686,10 +712,17 @@ def _constant_values(graph: onnx.GraphProto, names: Sequence[str], shapes: Mappi
     used = {i for n in order for i in n.input} | set(names)
     results = []
     for v in (3, 5):
-        feeds = [numpy_helper.from_array(np.array([d if isinstance(d, int) else v for d in dims], dtype=np.int64), n)
-                 for n, dims in shaped.items()]
-        sub = onnx.helper.make_graph(order, "fold", [], [onnx.helper.make_tensor_value_info(n, 0, None) for n in names],
-                                     [inits[i] for i in used if i in inits] + feeds)
+        feeds = [
+            numpy_helper.from_array(np.array([d if isinstance(d, int) else v for d in dims], dtype=np.int64), n)
+            for n, dims in shaped.items()
+        ]
+        sub = onnx.helper.make_graph(
+            order,
+            "fold",
+            [],
+            [onnx.helper.make_tensor_value_info(n, 0, None) for n in names],
+            [inits[i] for i in used if i in inits] + feeds,
+        )
         model = onnx.helper.make_model(sub, opset_imports=[onnx.helper.make_opsetid("", 18)])
         try:
             results.append(ReferenceEvaluator(model).run(None, {}))
@@ -727,15 +760,19 @@ def fold_weight_slices(model: onnx.ModelProto, params: set[str]) -> dict[str, li
     rename: dict[str, str] = {}
     shapes = None
     for k, node in enumerate(graph.node):
-        if node.op_type not in ("Slice", "Split") or not node.input or node.input[0] not in params \
-                or node.input[0] not in inits:
+        if (
+            node.op_type not in ("Slice", "Split")
+            or not node.input
+            or node.input[0] not in params
+            or node.input[0] not in inits
+        ):
             continue
         src = numpy_helper.to_array(inits[node.input[0]])
         shapes = shapes if shapes is not None else _static_shapes(model)
         found = _constant_values(graph, [i for i in node.input[1:] if i], shapes)
         if found is None and any(node.input[1:]):
             continue
-        bounds = found if found is not None else {}   # None only when there is nothing to read
+        bounds = found if found is not None else {}  # None only when there is nothing to read
         attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
         if node.op_type == "Split":
             if int(attrs.get("axis", 0)) % src.ndim:

@@ -96,12 +96,12 @@ _ACTIVATIONS = {"tanh": "Tanh", "sigmoid": "Sigmoid", "relu": "Relu"}
 # model walking
 # --------------------------------------------------------------------------
 
+
 def _check_model(model: Any) -> None:
     if not isinstance(model, keras.Model):
         raise ConversionError(f"expected a keras.Model, got {type(model).__name__}")
     if not model.built or not getattr(model, "inputs", None):
-        raise ConversionError(
-            "the Keras model has no defined inputs; build it with keras.Input(...) first")
+        raise ConversionError("the Keras model has no defined inputs; build it with keras.Input(...) first")
 
 
 def _owners(model: keras.Model) -> dict[int, keras.layers.Layer]:
@@ -156,8 +156,7 @@ def _fused_batchnorm() -> Iterator[None]:
 
     def batch_normalization(x, mean, variance, axis, offset=None, scale=None, epsilon=1e-3):
         rank = len(x.shape)
-        if axis not in (-1, rank - 1) or rank < 2 or x.dtype != tf.float32 \
-                or epsilon < 1.001e-5:
+        if axis not in (-1, rank - 1) or rank < 2 or x.dtype != tf.float32 or epsilon < 1.001e-5:
             return original(x, mean, variance, axis, offset, scale, epsilon)
         channels = x.shape[-1]
         if offset is None:
@@ -166,8 +165,8 @@ def _fused_batchnorm() -> Iterator[None]:
             scale = tf.ones([channels], x.dtype)
         y = x if rank == 4 else tf.reshape(x, [-1, 1, 1, channels])
         y, _, _ = tf.compat.v1.nn.fused_batch_norm(
-            y, scale, offset, mean=mean, variance=variance, epsilon=epsilon,
-            is_training=False, data_format="NHWC")
+            y, scale, offset, mean=mean, variance=variance, epsilon=epsilon, is_training=False, data_format="NHWC"
+        )
         if rank == 4:
             return y
         return tf.reshape(y, [-1, channels] if rank == 2 else tf.shape(x))
@@ -186,6 +185,7 @@ def _fused_batchnorm() -> Iterator[None]:
 # --------------------------------------------------------------------------
 # ONNX graph edits
 # --------------------------------------------------------------------------
+
 
 def _producers(graph: onnx.GraphProto) -> dict[str, onnx.NodeProto]:
     return {o: n for n in graph.node for o in n.output}
@@ -236,15 +236,25 @@ def _unwrap_2d_batchnorm(graph: onnx.GraphProto) -> None:
             continue
         pre = prod.get(bn.input[0])
         after = cons.get(bn.output[0], [])
-        if pre is None or pre.op_type != "Reshape" or len(after) != 1 \
-                or after[0].op_type != "Reshape" or len(cons.get(pre.output[0], [])) != 1:
+        if (
+            pre is None
+            or pre.op_type != "Reshape"
+            or len(after) != 1
+            or after[0].op_type != "Reshape"
+            or len(cons.get(pre.output[0], [])) != 1
+        ):
             continue
         post = after[0]
         shape_in = _const_value(graph, pre.input[1])
         shape_out = _const_value(graph, post.input[1])
-        if shape_in is None or shape_out is None or len(shape_in) != 4 \
-                or list(shape_in[2:]) != [1, 1] or len(shape_out) != 2 \
-                or int(shape_out[1]) != int(shape_in[1]):
+        if (
+            shape_in is None
+            or shape_out is None
+            or len(shape_in) != 4
+            or list(shape_in[2:]) != [1, 1]
+            or len(shape_out) != 2
+            or int(shape_out[1]) != int(shape_in[1])
+        ):
             continue
         bn.input[0] = pre.input[0]
         bn.output[0] = post.output[0]
@@ -270,14 +280,18 @@ def _fold_conv1d_bias(graph: onnx.GraphProto) -> None:
             if bias_name not in inits or sq is None or sq.op_type != "Squeeze":
                 continue
             conv = prod.get(sq.input[0])
-            if conv is None or conv.op_type != "Conv" or len(conv.input) > 2 \
-                    or conv.input[1] not in inits or len(cons.get(conv.output[0], [])) != 1 \
-                    or len(cons.get(sq.output[0], [])) != 1:
+            if (
+                conv is None
+                or conv.op_type != "Conv"
+                or len(conv.input) > 2
+                or conv.input[1] not in inits
+                or len(cons.get(conv.output[0], [])) != 1
+                or len(cons.get(sq.output[0], [])) != 1
+            ):
                 continue
             dims = list(inits[bias_name].dims)
             out_channels = inits[conv.input[1]].dims[0]
-            if len(dims) < 2 or dims[0] != 1 or dims[1] != out_channels \
-                    or any(d != 1 for d in dims[2:]):
+            if len(dims) < 2 or dims[0] != 1 or dims[1] != out_channels or any(d != 1 for d in dims[2:]):
                 continue
             bias = numpy_helper.to_array(inits[bias_name]).reshape(-1)
             new_name = f"{conv.name}/bias"
@@ -324,7 +338,7 @@ def _hoist_head_bias(graph: onnx.GraphProto) -> None:
     prod = _producers(graph)
     cons = _consumers(graph)
     inits = {i.name: i for i in graph.initializer}
-    before: dict[int, onnx.NodeProto] = {}   # id(Reshape) -> the Add that now runs before it
+    before: dict[int, onnx.NodeProto] = {}  # id(Reshape) -> the Add that now runs before it
     for add in graph.node:
         if add.op_type != "Add" or len(add.input) != 2:
             continue
@@ -334,9 +348,15 @@ def _hoist_head_bias(graph: onnx.GraphProto) -> None:
             if bias_name not in inits or rs is None or rs.op_type != "Reshape":
                 continue
             mm = prod.get(rs.input[0])
-            if mm is None or mm.op_type != "MatMul" or mm.input[1] not in inits \
-                    or len(inits[mm.input[1]].dims) != 2 or len(cons.get(mm.output[0], [])) != 1 \
-                    or len(cons.get(rs.output[0], [])) != 1 or len(cons.get(bias_name, [])) != 1:
+            if (
+                mm is None
+                or mm.op_type != "MatMul"
+                or mm.input[1] not in inits
+                or len(inits[mm.input[1]].dims) != 2
+                or len(cons.get(mm.output[0], [])) != 1
+                or len(cons.get(rs.output[0], [])) != 1
+                or len(cons.get(bias_name, [])) != 1
+            ):
                 continue
             dims = list(inits[bias_name].dims)
             if len(dims) != 2 or dims[0] * dims[1] != inits[mm.input[1]].dims[1]:
@@ -352,7 +372,7 @@ def _hoist_head_bias(graph: onnx.GraphProto) -> None:
         return
     moved = {id(a) for a in before.values()}
     nodes = []
-    for n in graph.node:   # keep the order topological: each Add just before its Reshape
+    for n in graph.node:  # keep the order topological: each Add just before its Reshape
         if id(n) in moved:
             continue
         if id(n) in before:
@@ -386,14 +406,12 @@ def _gru_fusable(layer: Any) -> str | None:
         return "stateful=True"
     if layer.return_state:
         return "return_state=True"
-    if _activation_name(layer.activation) is None or \
-            _activation_name(layer.recurrent_activation) is None:
+    if _activation_name(layer.activation) is None or _activation_name(layer.recurrent_activation) is None:
         return "an activation other than tanh/sigmoid/relu"
     return None
 
 
-def _fuse_gru(model: onnx.ModelProto, layer: Any, values: Mapping[str, np.ndarray],
-              opset: int) -> str | None:
+def _fuse_gru(model: onnx.ModelProto, layer: Any, values: Mapping[str, np.ndarray], opset: int) -> str | None:
     """Replace the tf2onnx Loop of Keras GRU ``layer`` by an ONNX GRU node.
 
     ``values`` are the (randomized) Keras variable values by path.  Returns None
@@ -408,16 +426,14 @@ def _fuse_gru(model: onnx.ModelProto, layer: Any, values: Mapping[str, np.ndarra
     consts = _constant_tensors(graph)
     # constant-only nodes (loop conditions) may be shared between layers by
     # tf2onnx's merge_duplication: keep them out of the group, DCE removes them
-    group = [n for n in graph.node if tag in n.name
-             and not all(o in consts for o in n.output)]
+    group = [n for n in graph.node if tag in n.name and not all(o in consts for o in n.output)]
     if not any(n.op_type == "Loop" for n in group):
         return None if any(n.op_type == "GRU" for n in group) else "no Loop node found"
     produced = {o for n in group for o in n.output}
     ext_in = []
     for n in group:
         for i in _node_inputs(n):
-            if i and i not in produced and i not in inits and i not in consts \
-                    and i not in ext_in:
+            if i and i not in produced and i not in inits and i not in consts and i not in ext_in:
                 ext_in.append(i)
     in_group = {id(n) for n in group}
     graph_outputs = {o.name for o in graph.output}
@@ -447,31 +463,40 @@ def _fuse_gru(model: onnx.ModelProto, layer: Any, values: Mapping[str, np.ndarra
     else:
         b = np.zeros((1, 6 * units), kernel.dtype)
     names = {k: f"{prefix}GRU/{k}" for k in ("W", "R", "B", "xt", "Y", "Y_h", "sq", "axes")}
-    new_inits = [numpy_helper.from_array(np.ascontiguousarray(w), names["W"]),
-                 numpy_helper.from_array(np.ascontiguousarray(r), names["R"]),
-                 numpy_helper.from_array(np.ascontiguousarray(b), names["B"])]
-    nodes = [helper.make_node("Transpose", [x], [names["xt"]], name=f"{prefix}GRU/transpose_in",
-                              perm=[1, 0, 2])]
-    nodes.append(helper.make_node(
-        "GRU", [names["xt"], names["W"], names["R"], names["B"]], [names["Y"], names["Y_h"]],
-        name=f"{prefix}GRU", hidden_size=units, direction="forward",
-        linear_before_reset=1 if layer.reset_after else 0,
-        activations=[_activation_name(layer.recurrent_activation),
-                     _activation_name(layer.activation)]))
+    new_inits = [
+        numpy_helper.from_array(np.ascontiguousarray(w), names["W"]),
+        numpy_helper.from_array(np.ascontiguousarray(r), names["R"]),
+        numpy_helper.from_array(np.ascontiguousarray(b), names["B"]),
+    ]
+    nodes = [helper.make_node("Transpose", [x], [names["xt"]], name=f"{prefix}GRU/transpose_in", perm=[1, 0, 2])]
+    nodes.append(
+        helper.make_node(
+            "GRU",
+            [names["xt"], names["W"], names["R"], names["B"]],
+            [names["Y"], names["Y_h"]],
+            name=f"{prefix}GRU",
+            hidden_size=units,
+            direction="forward",
+            linear_before_reset=1 if layer.reset_after else 0,
+            activations=[_activation_name(layer.recurrent_activation), _activation_name(layer.activation)],
+        )
+    )
     axis = 1 if layer.return_sequences else 0
     src = names["Y"] if layer.return_sequences else names["Y_h"]
     if opset >= 13:
         new_inits.append(numpy_helper.from_array(np.array([axis], np.int64), names["axes"]))
-        squeeze = helper.make_node("Squeeze", [src, names["axes"]],
-                                   [names["sq"] if layer.return_sequences else y],
-                                   name=f"{prefix}GRU/squeeze")
+        squeeze = helper.make_node(
+            "Squeeze", [src, names["axes"]], [names["sq"] if layer.return_sequences else y], name=f"{prefix}GRU/squeeze"
+        )
     else:
-        squeeze = helper.make_node("Squeeze", [src], [names["sq"] if layer.return_sequences else y],
-                                   name=f"{prefix}GRU/squeeze", axes=[axis])
+        squeeze = helper.make_node(
+            "Squeeze", [src], [names["sq"] if layer.return_sequences else y], name=f"{prefix}GRU/squeeze", axes=[axis]
+        )
     nodes.append(squeeze)
     if layer.return_sequences:
-        nodes.append(helper.make_node("Transpose", [names["sq"]], [y],
-                                      name=f"{prefix}GRU/transpose_out", perm=[1, 0, 2]))
+        nodes.append(
+            helper.make_node("Transpose", [names["sq"]], [y], name=f"{prefix}GRU/transpose_out", perm=[1, 0, 2])
+        )
     # insert where the first node reading x was, so the order stays topological
     position = next(i for i, n in enumerate(graph.node) if id(n) in in_group and x in _node_inputs(n))
     kept = [n for n in graph.node if id(n) not in in_group]
@@ -493,8 +518,13 @@ def _node_inputs(node: onnx.NodeProto) -> list[str]:
     """Explicit inputs plus the outer-scope names its subgraphs read."""
     names = list(node.input)
     for a in node.attribute:
-        subs = [a.g] if a.type == onnx.AttributeProto.GRAPH else \
-            list(a.graphs) if a.type == onnx.AttributeProto.GRAPHS else []
+        subs = (
+            [a.g]
+            if a.type == onnx.AttributeProto.GRAPH
+            else list(a.graphs)
+            if a.type == onnx.AttributeProto.GRAPHS
+            else []
+        )
         for g in subs:
             local = {i.name for i in g.input} | {i.name for i in g.initializer}
             for n in g.node:
@@ -531,6 +561,7 @@ def _remove_dead_nodes(graph: onnx.GraphProto) -> None:
 # matching
 # --------------------------------------------------------------------------
 
+
 def _conv_perm(ndim: int) -> list[int]:
     return [ndim - 1, ndim - 2, *range(ndim - 2)]
 
@@ -541,25 +572,23 @@ _RNN_LAYERS = (keras.layers.LSTM, keras.layers.GRU, keras.layers.SimpleRNN)
 def _rnn_fields(rnn: Any, v: Any, value: np.ndarray) -> tuple[dict, np.ndarray] | None:
     """(entry fields, the ONNX block of one direction) for a variable of an RNN layer."""
     cell = rnn.cell
-    op = "LSTM" if isinstance(rnn, keras.layers.LSTM) else \
-        "GRU" if isinstance(rnn, keras.layers.GRU) else "RNN"
+    op = "LSTM" if isinstance(rnn, keras.layers.LSTM) else "GRU" if isinstance(rnn, keras.layers.GRU) else "RNN"
     perm = C.LSTM_GATE_PERM if op == "LSTM" else C.KERAS_GRU_GATE_PERM if op == "GRU" else [0]
-    base = {"transform": "rnn", "op": op, "gates": len(perm), "gate_perm": perm,
-            "layout": "in_out", "direction": 0}
+    base = {"transform": "rnn", "op": op, "gates": len(perm), "gate_perm": perm, "layout": "in_out", "direction": 0}
     if v is cell.kernel or v is cell.recurrent_kernel:
         e = {**base, "slot": "W" if v is cell.kernel else "R"}
         return e, C.rnn_block(e, value)
     if getattr(cell, "bias", None) is not None and v is cell.bias:
         if value.ndim == 2:  # GRU reset_after: [2, 3H]
             return {**base, "slot": "B_rows"}, np.concatenate(
-                [C.reorder_gates(value[0], perm), C.reorder_gates(value[1], perm)])
+                [C.reorder_gates(value[0], perm), C.reorder_gates(value[1], perm)]
+            )
         blk = C.reorder_gates(value, perm)
         return {**base, "slot": "B_sum"}, np.concatenate([blk, np.zeros_like(blk)])
     return None
 
 
-def _candidates(layer: Any, v: Any, value: np.ndarray,
-                randoms: Mapping[str, np.ndarray]) -> list[dict]:
+def _candidates(layer: Any, v: Any, value: np.ndarray, randoms: Mapping[str, np.ndarray]) -> list[dict]:
     """Possible (entry fields, expected initializer array) for one variable."""
     out: list[dict] = []
     if isinstance(layer, _RNN_LAYERS):
@@ -584,8 +613,9 @@ def _candidates(layer: Any, v: Any, value: np.ndarray,
         out.append({"fields": {"transform": "transpose"}, "expected": np.ascontiguousarray(value.T)})
     if value.ndim >= 3:
         perm = _conv_perm(value.ndim)
-        out.append({"fields": {"transform": "permute", "perm": perm},
-                    "expected": np.ascontiguousarray(value.transpose(perm))})
+        out.append(
+            {"fields": {"transform": "permute", "perm": perm}, "expected": np.ascontiguousarray(value.transpose(perm))}
+        )
         out.append({"fields": {"transform": "depthwise"}, "expected": C.depthwise_to_onnx(value)})
     if value.ndim >= 2:
         # MultiHeadAttention: kernels [d, heads, head_dim] / [heads, head_dim, d] and biases
@@ -595,13 +625,16 @@ def _candidates(layer: Any, v: Any, value: np.ndarray,
             if flat.shape != value.shape:
                 out.append({"fields": {"transform": "reshape"}, "expected": np.ascontiguousarray(flat)})
     if value.ndim == 3:  # Conv1D through ExpandDims + Conv2D
-        out.append({"fields": {"transform": "permute", "perm": [3, 2, 0, 1], "expand": 0},
-                    "expected": np.ascontiguousarray(value[None].transpose(3, 2, 0, 1))})
+        out.append(
+            {
+                "fields": {"transform": "permute", "perm": [3, 2, 0, 1], "expand": 0},
+                "expected": np.ascontiguousarray(value[None].transpose(3, 2, 0, 1)),
+            }
+        )
     return out
 
 
-def _match(model: keras.Model, randoms: Mapping[str, np.ndarray],
-           index: C.InitializerIndex) -> list[dict]:
+def _match(model: keras.Model, randoms: Mapping[str, np.ndarray], index: C.InitializerIndex) -> list[dict]:
     owners = _owners(model)
     entries = []
     for i, v in enumerate(model.weights):
@@ -610,19 +643,27 @@ def _match(model: keras.Model, randoms: Mapping[str, np.ndarray],
         layer = owners.get(id(v))
         lname = layer.name if layer is not None else v.path.split("/")[0]
         if isinstance(layer, keras.layers.MultiHeadAttention) and v.path.count("/") >= 2:
-            lname = v.path.rsplit("/", 1)[0]   # one layer per projection: mha/query, mha/key, ...
+            lname = v.path.rsplit("/", 1)[0]  # one layer per projection: mha/query, mha/key, ...
         value = randoms[v.path]
-        entry: dict[str, Any] = {"param": v.path, "kind": "variable", "index": i,
-                                 "module": lname, "layer": lname, "shape": list(value.shape)}
+        entry: dict[str, Any] = {
+            "param": v.path,
+            "kind": "variable",
+            "index": i,
+            "module": lname,
+            "layer": lname,
+            "shape": list(value.shape),
+        }
         for cand in _candidates(layer, v, value, randoms):
             hits = index.find(cand["expected"])
             if hits:
                 entry.update(cand["fields"], initializer=hits[0], copies=hits[1:])
                 break
         else:
-            entry.update(initializer=None, transform="identity",
-                         reason="not an initializer of the converted graph (unused, folded "
-                                "by tf2onnx, or inside a Loop body)")
+            entry.update(
+                initializer=None,
+                transform="identity",
+                reason="not an initializer of the converted graph (unused, folded by tf2onnx, or inside a Loop body)",
+            )
         entries.append(entry)
     return entries
 
@@ -630,6 +671,7 @@ def _match(model: keras.Model, randoms: Mapping[str, np.ndarray],
 # --------------------------------------------------------------------------
 # export
 # --------------------------------------------------------------------------
+
 
 def _default_input_names(model: keras.Model) -> list[str]:
     names = []
@@ -663,15 +705,19 @@ def _as_list(x: Any) -> list:
     return [x]
 
 
-def export(model: Any, path: Any = None, *,
-           units: Mapping[str, Sequence[Any]] | None = None,
-           input_names: Sequence[str] | None = None,
-           output_names: Sequence[str] | None = None,
-           opset: int = 17,
-           fuse_gru: bool = True,
-           inputs_as_nchw: Sequence[str] | None = None,
-           example_inputs: Sequence[np.ndarray] | None = None,
-           check: bool = True) -> onnx.ModelProto:
+def export(
+    model: Any,
+    path: Any = None,
+    *,
+    units: Mapping[str, Sequence[Any]] | None = None,
+    input_names: Sequence[str] | None = None,
+    output_names: Sequence[str] | None = None,
+    opset: int = 17,
+    fuse_gru: bool = True,
+    inputs_as_nchw: Sequence[str] | None = None,
+    example_inputs: Sequence[np.ndarray] | None = None,
+    check: bool = True,
+) -> onnx.ModelProto:
     """Convert a built Keras model to an annotated ONNX model (saved to ``path`` if given).
 
     ``inputs_as_nchw``: input names whose ONNX input is channels-first (NCHW, as
@@ -693,15 +739,12 @@ def export(model: Any, path: Any = None, *,
     if len(input_names) != n_in:
         raise ConversionError(f"{len(input_names)} input_names for {n_in} model inputs")
     n_out = len(model.outputs)
-    output_names = list(output_names) if output_names is not None else \
-        [f"output_{i}" for i in range(n_out)]
+    output_names = list(output_names) if output_names is not None else [f"output_{i}" for i in range(n_out)]
     if len(output_names) != n_out:
         raise ConversionError(f"{len(output_names)} output_names for {n_out} model outputs")
     examples = list(example_inputs) if example_inputs is not None else _example_inputs(model)
-    reference = [np.asarray(o) for o in _as_list(
-        model(examples if n_in > 1 else examples[0], training=False))]
-    specs = [tf.TensorSpec((None, *t.shape[1:]), t.dtype, name=n)
-             for t, n in zip(model.inputs, input_names)]
+    reference = [np.asarray(o) for o in _as_list(model(examples if n_in > 1 else examples[0], training=False))]
+    specs = [tf.TensorSpec((None, *t.shape[1:]), t.dtype, name=n) for t, n in zip(model.inputs, input_names)]
     nchw = [n for n in (inputs_as_nchw or [])]
     unknown = [n for n in nchw if n not in input_names]
     if unknown:
@@ -719,12 +762,13 @@ def export(model: Any, path: Any = None, *,
             warnings.simplefilter("ignore")
             try:
                 onnx_model, _ = tf2onnx.convert.from_function(
-                    fn, input_signature=specs, opset=opset,
-                    inputs_as_nchw=list(nchw) or None)
+                    fn, input_signature=specs, opset=opset, inputs_as_nchw=list(nchw) or None
+                )
             except Exception as exc:
                 raise ConversionError(
                     f"tf2onnx could not convert {model.name}: {type(exc).__name__}: "
-                    f"{str(exc).splitlines()[0] if str(exc) else ''}") from exc
+                    f"{str(exc).splitlines()[0] if str(exc) else ''}"
+                ) from exc
         if fuse_gru:
             owners = _owners(model)
             layers = {id(owned): owned for owned in owners.values()}
@@ -742,14 +786,19 @@ def export(model: Any, path: Any = None, *,
         if loops:
             warnings.warn(
                 f"the converted graph has ONNX Loop nodes {loops} (a recurrent layer tf2onnx did "
-                f"not fuse); onnx-surgery cannot change the layers inside them", stacklevel=2)
+                f"not fuse); onnx-surgery cannot change the layers inside them",
+                stacklevel=2,
+            )
         index = C.InitializerIndex(onnx_model)
         entries = _match(model, randoms, index)
     C.write_values(onnx_model, entries, originals, index)
     missing = [e["param"] for e in entries if e.get("initializer") is None]
     if missing:
-        warnings.warn(f"Keras model {model.name}: no initializer holds {missing}; "
-                      f"load_weights(strict=True) will refuse this file", stacklevel=2)
+        warnings.warn(
+            f"Keras model {model.name}: no initializer holds {missing}; "
+            f"load_weights(strict=True) will refuse this file",
+            stacklevel=2,
+        )
     graph = onnx_model.graph
     for vi, name in zip(list(graph.input), input_names):
         C.rename_tensor(graph, vi.name, name)
@@ -781,8 +830,8 @@ def export(model: Any, path: Any = None, *,
 # load back
 # --------------------------------------------------------------------------
 
-def load_weights(model: Any, path_or_model: Any, *, strict: bool = True,
-                 param_map: Any = None) -> list[str]:
+
+def load_weights(model: Any, path_or_model: Any, *, strict: bool = True, param_map: Any = None) -> list[str]:
     """Put the initializers of an ONNX model back into a Keras model (``set_weights``).
 
     ``path_or_model``: a path, an ``onnx.ModelProto`` or the ``Result`` of
@@ -800,9 +849,11 @@ def load_weights(model: Any, path_or_model: Any, *, strict: bool = True,
     weights = list(model.weights)
     floats = [v for v in weights if _is_float(v)]
     paths = {v.path for v in floats}
-    if any(e["param"] not in paths for e in entries) and len(entries) == len(floats) \
-            and all(isinstance(e.get("index"), int) and e["index"] < len(weights)
-                    for e in entries):
+    if (
+        any(e["param"] not in paths for e in entries)
+        and len(entries) == len(floats)
+        and all(isinstance(e.get("index"), int) and e["index"] < len(weights) for e in entries)
+    ):
         for e in entries:
             e["param"] = weights[e["index"]].path
     wanted = {v.path: tuple(v.shape) for v in floats}

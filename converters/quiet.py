@@ -10,6 +10,7 @@ Two sources, each silenced as narrowly as it can be:
   around a conversion the descriptor is captured and every line but those info lines is written
   back: warnings and errors still reach the user.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -44,8 +45,11 @@ def quiet_torch_exporter() -> None:
 
 def without_tf_info(data: bytes) -> bytes:
     """``data`` (captured stderr) without TensorFlow's info lines."""
-    kept = [line for line in data.splitlines(keepends=True)
-            if not (TF_INFO_LINE.match(line) or line.startswith((TF_PRELUDE, TF_INFO_CONTINUATION)))]
+    kept = [
+        line
+        for line in data.splitlines(keepends=True)
+        if not (TF_INFO_LINE.match(line) or line.startswith((TF_PRELUDE, TF_INFO_CONTINUATION)))
+    ]
     return b"".join(kept)
 
 
@@ -70,4 +74,4 @@ def tf_info_silenced() -> Iterator[None]:
             capture.seek(0)
             rest = without_tf_info(capture.read())
             while rest:
-                rest = rest[os.write(fd, rest):]
+                rest = rest[os.write(fd, rest) :]

@@ -103,8 +103,7 @@ from . import _common as C
 from . import torch as _ct
 from .sb3_policies import HELP, MAX_INPUTS, POLICIES, SUPPORTED, Spec, example_obs, load_policy, policy_spec
 
-__all__ = ["export", "load_weights", "remap_vecnormalize", "SUPPORTED", "POLICIES",
-           "ConversionError"]
+__all__ = ["export", "load_weights", "remap_vecnormalize", "SUPPORTED", "POLICIES", "ConversionError"]
 
 # networks that end in their output layer: their last Linear is "<name>.out"
 _OUTPUT_STACKS = re.compile(r"(^|\.)(q_net|quantile_net|qf\d+|mu)$")
@@ -123,6 +122,7 @@ def _default_units(space: Any) -> list[str] | None:
 # --------------------------------------------------------------------------
 # role names
 # --------------------------------------------------------------------------
+
 
 def role_names(module: nn.Module) -> dict[str, str]:
     """Module name -> role name for every Linear / Conv2d inside an nn.Sequential."""
@@ -148,9 +148,8 @@ def role_names(module: nn.Module) -> dict[str, str]:
 
 def _role(layer: str, roles: Mapping[str, str]) -> str:
     # the longest module name that is the layer id or its prefix ("lstm.l0" of "lstm")
-    best = max((m for m in roles if layer == m or layer.startswith(m + ".")), key=len,
-               default=None)
-    return layer if best is None else roles[best] + layer[len(best):]
+    best = max((m for m in roles if layer == m or layer.startswith(m + ".")), key=len, default=None)
+    return layer if best is None else roles[best] + layer[len(best) :]
 
 
 def _relabel(model: onnx.ModelProto, roles: Mapping[str, str]) -> None:
@@ -170,6 +169,7 @@ def _relabel(model: onnx.ModelProto, roles: Mapping[str, str]) -> None:
 # export
 # --------------------------------------------------------------------------
 
+
 def _obs_unit_lists(spec: Spec, obs_units: Any) -> dict[str, list[str]]:
     if obs_units is None:
         given: dict[Any, Any] = {}
@@ -182,8 +182,10 @@ def _obs_unit_lists(spec: Spec, obs_units: Any) -> dict[str, list[str]]:
             raise ConversionError("the observation space is a Dict: give obs_units as {key: [ids]}")
         unknown = set(obs_units) - {o.key for o in spec.obs}
         if unknown:
-            raise ConversionError(f"obs_units names {sorted(unknown)}, which are not keys of the "
-                                  f"observation space {[o.key for o in spec.obs]}")
+            raise ConversionError(
+                f"obs_units names {sorted(unknown)}, which are not keys of the "
+                f"observation space {[o.key for o in spec.obs]}"
+            )
         given = dict(obs_units)
     out: dict[str, list[str]] = {}
     for inp in spec.obs:
@@ -194,16 +196,19 @@ def _obs_unit_lists(spec: Spec, obs_units: Any) -> dict[str, list[str]]:
         ids = [str(u) for u in ids]
         if len(ids) != width:
             what = "channels" if inp.image else "features"
-            raise ConversionError(f"{len(ids)} unit ids given for {inp.name!r}, which has "
-                                  f"{width} {what}")
+            raise ConversionError(f"{len(ids)} unit ids given for {inp.name!r}, which has {width} {what}")
         out[inp.name] = ids
     return out
 
 
-def export(algo: Any, path: Any = None, *,
-           obs_units: Sequence[Any] | Mapping[str, Sequence[Any]] | None = None,
-           action_units: Sequence[Any] | None = None,
-           dynamo: bool = True) -> onnx.ModelProto:
+def export(
+    algo: Any,
+    path: Any = None,
+    *,
+    obs_units: Sequence[Any] | Mapping[str, Sequence[Any]] | None = None,
+    action_units: Sequence[Any] | None = None,
+    dynamo: bool = True,
+) -> onnx.ModelProto:
     """Export an SB3 algorithm's network(s) to an annotated ONNX model (see the module doc)."""
     C.check_flag(dynamo, "dynamo=")
     if action_units is not None:
@@ -215,8 +220,10 @@ def export(algo: Any, path: Any = None, *,
     spec = policy_spec(algo)
     kind, module = spec.kind, spec.module
     if len(spec.input_names) > MAX_INPUTS:
-        raise ConversionError(f"{type(algo).__name__}: {len(spec.input_names)} graph inputs, "
-                              f"more than the {MAX_INPUTS} this converter exports ({HELP})")
+        raise ConversionError(
+            f"{type(algo).__name__}: {len(spec.input_names)} graph inputs, "
+            f"more than the {MAX_INPUTS} this converter exports ({HELP})"
+        )
     units = _obs_unit_lists(spec, obs_units)
     actions = list(action_units) if action_units is not None else _default_units(algo.action_space)
     inputs = _example_inputs(algo, spec)
@@ -224,7 +231,7 @@ def export(algo: Any, path: Any = None, *,
     if kind in ("sac", "tqc", "td3"):
         batch_axes["actions"] = 0
     elif kind == "recurrent":
-        batch_axes.update({n: 1 for n in spec.input_names[len(spec.obs):-1]})
+        batch_axes.update({n: 1 for n in spec.input_names[len(spec.obs) : -1]})
         batch_axes["episode_start"] = 0
     if actions is not None:
         actions = [str(u) for u in actions]
@@ -238,13 +245,19 @@ def export(algo: Any, path: Any = None, *,
         else:
             units[spec.output_names[0]] = actions
     try:
-        model = _ct.export(module, inputs, None, units=units, input_names=spec.input_names,
-                           output_names=spec.output_names, dynamo=dynamo,
-                           dynamic_batch=batch_axes)
+        model = _ct.export(
+            module,
+            inputs,
+            None,
+            units=units,
+            input_names=spec.input_names,
+            output_names=spec.output_names,
+            dynamo=dynamo,
+            dynamic_batch=batch_axes,
+        )
     except ConversionError as exc:
         line = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))  # the exporters colour their messages
-        raise ConversionError(f"{type(algo).__name__} with {type(algo.policy).__name__}: {line} "
-                              f"({HELP})") from None
+        raise ConversionError(f"{type(algo).__name__} with {type(algo.policy).__name__}: {line} ({HELP})") from None
     _check_other_inputs(algo, spec, model)
     _relabel(model, role_names(module))
     for inp in spec.obs:  # the unit axis, so that no inference behind the preprocessing is needed
@@ -264,8 +277,7 @@ def _example_inputs(algo: Any, spec: Spec, batch: int = 2, seed: int = 0) -> tup
     elif spec.kind == "recurrent":
         layers, _, hidden = algo.policy.lstm_hidden_state_shape
         n_states = 4 if spec.module.has_vf_states else 2
-        inputs += tuple(torch.randn(layers, batch, hidden, generator=gen).to(algo.device)
-                        for _ in range(n_states))
+        inputs += tuple(torch.randn(layers, batch, hidden, generator=gen).to(algo.device) for _ in range(n_states))
         inputs += (torch.tensor([float((seed + i) % 2) for i in range(batch)], device=algo.device),)
     return inputs
 
@@ -285,8 +297,7 @@ def _check_other_inputs(algo: Any, spec: Spec, model: onnx.ModelProto) -> None:
         for seed in (1, 2, 3):
             inputs = _example_inputs(algo, spec, batch=3, seed=seed)
             if seed == 3:  # all-zero observations too
-                inputs = tuple(torch.zeros_like(t) if i < len(spec.obs) else t
-                               for i, t in enumerate(inputs))
+                inputs = tuple(torch.zeros_like(t) if i < len(spec.obs) else t for i, t in enumerate(inputs))
             with torch.no_grad():
                 ref = [r.detach().cpu().numpy() for r in _ct.flatten_tensors(module(*inputs))]
             got = sess.run(None, {n: t.detach().cpu().numpy() for n, t in zip(spec.input_names, inputs)})
@@ -307,8 +318,16 @@ def _check_other_inputs(algo: Any, spec: Spec, model: onnx.ModelProto) -> None:
 # load back
 # --------------------------------------------------------------------------
 
-def load_weights(algo: Any, path_or_model: Any, *, strict: bool = True,
-                 reset_optimizer: bool = True, continue_from: Any = None, **carry: Any) -> Any:
+
+def load_weights(
+    algo: Any,
+    path_or_model: Any,
+    *,
+    strict: bool = True,
+    reset_optimizer: bool = True,
+    continue_from: Any = None,
+    **carry: Any,
+) -> Any:
     """Load a model into ``algo``'s policy: a path, an ``onnx.ModelProto`` or the ``Result`` of
     ``onnx_surgery.surgery`` (the contract of every converter's ``load_weights``).
 
@@ -323,6 +342,7 @@ def load_weights(algo: Any, path_or_model: Any, *, strict: bool = True,
     C.check_flag(reset_optimizer, "reset_optimizer=")
     if continue_from is not None:
         from .sb3_continue import load_continuing
+
         return load_continuing(algo, path_or_model, continue_from, strict=strict, **carry)
     return load_policy(algo, path_or_model, strict=strict, reset_optimizer=reset_optimizer)
 
@@ -331,11 +351,11 @@ def load_weights(algo: Any, path_or_model: Any, *, strict: bool = True,
 # VecNormalize
 # --------------------------------------------------------------------------
 
+
 def _ports(result: Any) -> tuple[Any, Any]:
     plan = getattr(result, "plan", result)
     if not (hasattr(plan, "old") and hasattr(plan, "new") and hasattr(plan.new, "inputs")):
-        raise ConversionError(
-            f"expected the Result (or Plan) of onnx_surgery.surgery, got {type(result).__name__}")
+        raise ConversionError(f"expected the Result (or Plan) of onnx_surgery.surgery, got {type(result).__name__}")
     return plan.old.inputs, plan.new.inputs
 
 
@@ -365,13 +385,19 @@ def remap_vecnormalize(old: Any, result: Any, new_env: Any) -> Any:
         if not isinstance(src, VecNormalize):
             raise ConversionError(f"{old!r} holds a {type(src).__name__}, not a VecNormalize")
     if not isinstance(new_env, VecEnv):
-        raise ConversionError(f"new_env must be a VecEnv (e.g. DummyVecEnv), got "
-                              f"{type(new_env).__name__}")
+        raise ConversionError(f"new_env must be a VecEnv (e.g. DummyVecEnv), got {type(new_env).__name__}")
     old_ports, new_ports = _ports(result)
-    out = VecNormalize(new_env, training=src.training, norm_obs=src.norm_obs,
-                       norm_reward=src.norm_reward, clip_obs=src.clip_obs,
-                       clip_reward=src.clip_reward, gamma=src.gamma, epsilon=src.epsilon,
-                       norm_obs_keys=_new_norm_keys(src, new_env))
+    out = VecNormalize(
+        new_env,
+        training=src.training,
+        norm_obs=src.norm_obs,
+        norm_reward=src.norm_reward,
+        clip_obs=src.clip_obs,
+        clip_reward=src.clip_reward,
+        gamma=src.gamma,
+        epsilon=src.epsilon,
+        norm_obs_keys=_new_norm_keys(src, new_env),
+    )
     out.ret_rms = copy.deepcopy(src.ret_rms)
     if not src.norm_obs:
         return out

@@ -47,6 +47,7 @@ left at the new agent's init and the returned ``log_std`` says so.
 
 Needs the surgery's Result (``onnx_surgery.surgery(...)``: it holds the plan); the spaces are matched
 by the unit ids of the ONNX ports (the observation inputs and the action output)."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -79,11 +80,14 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
         raise ConversionError(f"continue_from: unknown part(s) {unknown}; the parts are {list(PARTS)}")
     plan = getattr(result, "plan", None)
     if plan is None:
-        raise ConversionError("continue_from needs the surgery's Result (onnx_surgery.surgery(...)), "
-                              "not a file: the plan says where each old position went")
+        raise ConversionError(
+            "continue_from needs the surgery's Result (onnx_surgery.surgery(...)), "
+            "not a file: the plan says where each old position went"
+        )
     if type(old_algo) is not type(algo):
-        raise ConversionError(f"continue_from: the old agent is a {type(old_algo).__name__}, "
-                              f"the new one a {type(algo).__name__}")
+        raise ConversionError(
+            f"continue_from: the old agent is a {type(old_algo).__name__}, the new one a {type(algo).__name__}"
+        )
     want = dict(RECIPE, **{k: C.check_flag(v, f"{k}=") for k, v in parts.items()})
     # every check that can refuse runs before anything is loaded: a refusal leaves algo as it was.
     # A part asked for explicitly is refused when it cannot be carried; a part the recipe asks for by
@@ -115,7 +119,7 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
     model = result.model
     loaded = P.load_policy(algo, model, strict=strict, reset_optimizer=True)
     done: dict[str, Any] = {"loaded": list(loaded)}
-    if log_std is not None:   # part of the weights (outside the graph), not a switchable part
+    if log_std is not None:  # part of the weights (outside the graph), not a switchable part
         done["log_std"] = _carry_log_std(algo, old_algo, log_std, moments=want["optimizer"])
     if want["optimizer"]:
         done["optimizer"] = _carry_optimizer(algo, old_algo, plan, model)
@@ -147,17 +151,22 @@ def _prepare_log_std(algo, old_algo, plan) -> dict | None:
     if old_p.dim() != new_p.dim():
         return {"left": "gSDE in one agent only: the new agent's init kept", "new": n_new}
     if old_p.dim() == 2 and old_p.shape[0] != new_p.shape[0]:
-        return {"left": f"the gSDE features changed ({old_p.shape[0]} -> {new_p.shape[0]}): the new agent's "
-                        "init kept", "new": n_new}
+        return {
+            "left": f"the gSDE features changed ({old_p.shape[0]} -> {new_p.shape[0]}): the new agent's init kept",
+            "new": n_new,
+        }
     full = (getattr(old_algo.policy, "full_std", True), getattr(algo.policy, "full_std", True))
-    if old_p.dim() == 2 and not all(full):   # full_std=False: one column, whatever the actions
+    if old_p.dim() == 2 and not all(full):  # full_std=False: one column, whatever the actions
         if full[0] != full[1]:
             return {"left": "gSDE full_std differs: the new agent's init kept", "new": n_new}
         return {"index": np.zeros(1, dtype=np.int64)}
     a_old, a_new = _port_units(plan, "output", "action_mean")
     if (a_old is None or a_new is None) and old_p.shape[-1] != n_new:
-        return {"left": "the actions changed and the surgery paired no action_mean with unit ids: the new "
-                        "agent's init kept", "new": n_new}
+        return {
+            "left": "the actions changed and the surgery paired no action_mean with unit ids: the new "
+            "agent's init kept",
+            "new": n_new,
+        }
     return {"index": _index(a_old, a_new, int(old_p.shape[-1]), n_new, "action space")}
 
 
@@ -182,7 +191,7 @@ def _carry_log_std(algo, old_algo, prep: dict, *, moments: bool) -> dict:
                 moved = torch.zeros_like(new_p.detach())
                 moved[..., dst] = v[..., src].to(moved.device, moved.dtype)
                 state[k] = moved
-            else:   # step
+            else:  # step
                 state[k] = v.clone() if torch.is_tensor(v) else v
         algo.policy.optimizer.state[new_p] = state
         out["moments"] = True
@@ -214,8 +223,10 @@ def _check_optimizers(algo, old_algo) -> None:
     for old_h, new_h in zip(P.optimizer_holders(old_algo), P.optimizer_holders(algo)):
         old_opt, new_opt = old_h.optimizer, new_h.optimizer
         if type(old_opt) is not type(new_opt):
-            raise ConversionError(f"continue_from: optimiser {type(old_opt).__name__} in the old agent, "
-                                  f"{type(new_opt).__name__} in the new one")
+            raise ConversionError(
+                f"continue_from: optimiser {type(old_opt).__name__} in the old agent, "
+                f"{type(new_opt).__name__} in the new one"
+            )
 
 
 def _carry_one(old_opt, new_opt, old_mod, new_mod, plan, new_model) -> dict:
@@ -236,7 +247,7 @@ def _carry_one(old_opt, new_opt, old_mod, new_mod, plan, new_model) -> dict:
     for e in new_entries:
         name, init = e["param"], e.get("initializer")
         p = new_params.get(name)
-        if p is not None and id(p) not in in_opt:   # another optimiser's (SAC: actor / critic)
+        if p is not None and id(p) not in in_opt:  # another optimiser's (SAC: actor / critic)
             continue
         src = srcs.get(init) if init else None
         if p is None or src is None or not src.old_tensor or src.old_tensor not in by_init:
@@ -299,15 +310,17 @@ def _port_units(plan, kind: str, name: str | None = None):
 
 def _without(shape: tuple, axis: int) -> tuple:
     """`shape` without its `axis`: the part of an observation's shape the units do not touch."""
-    return shape[:axis] + shape[axis + 1:]
+    return shape[:axis] + shape[axis + 1 :]
 
 
 def _index(old_units, new_units, n_old: int, n_new: int, what: str) -> np.ndarray:
     """For each new position, the old one with the same unit id, or -1."""
     if old_units is None or new_units is None:
         if n_old != n_new:
-            raise ConversionError(f"continue_from: the {what} changed size ({n_old} -> {n_new}) and the "
-                                  "surgery paired no port with unit ids to match them by")
+            raise ConversionError(
+                f"continue_from: the {what} changed size ({n_old} -> {n_new}) and the "
+                "surgery paired no port with unit ids to match them by"
+            )
         return np.arange(n_new)
     where = {u: i for i, u in enumerate(old_units)}
     return np.array([where.get(u, -1) for u in new_units], dtype=np.int64)
@@ -330,8 +343,9 @@ def _obs_maps(plan, old_b, new_b) -> tuple[dict, list]:
     mapped as a Dict of one key, through the graph input ``obs`` (a Dict key: ``obs.<key>``)."""
     old_dict, new_dict = isinstance(old_b.obs_shape, dict), isinstance(new_b.obs_shape, dict)
     if old_dict != new_dict:
-        raise ConversionError("continue_from: the observation space changed between a Dict and a Box; "
-                              "the replay buffer cannot be carried")
+        raise ConversionError(
+            "continue_from: the observation space changed between a Dict and a Box; the replay buffer cannot be carried"
+        )
     old_shapes = dict(old_b.obs_shape) if old_dict else {None: tuple(old_b.obs_shape)}
     new_shapes = dict(new_b.obs_shape) if new_dict else {None: tuple(new_b.obs_shape)}
     key_of = {_obs_port(k): k for k in old_shapes}
@@ -350,13 +364,17 @@ def _obs_maps(plan, old_b, new_b) -> tuple[dict, list]:
         axis = new_port.axis - 1 if new_port is not None and new_port.axis else None  # no batch axis
         if axis is None or old_port is None or old_port.axis != new_port.axis:
             if old_shape != tuple(shape):
-                raise ConversionError(f"continue_from: observation {name!r} changed shape {list(old_shape)} -> "
-                                      f"{list(shape)} and has no unit axis to map it by")
+                raise ConversionError(
+                    f"continue_from: observation {name!r} changed shape {list(old_shape)} -> "
+                    f"{list(shape)} and has no unit axis to map it by"
+                )
             maps[key] = (old_key, np.arange(shape[0]) if shape else np.zeros(0, np.int64), 0)
             continue
         if len(old_shape) != len(shape) or _without(old_shape, axis) != _without(tuple(shape), axis):
-            raise ConversionError(f"continue_from: observation {name!r} changed shape {list(old_shape)} -> "
-                                  f"{list(shape)} beyond its unit axis {axis}; the replay buffer cannot be carried")
+            raise ConversionError(
+                f"continue_from: observation {name!r} changed shape {list(old_shape)} -> "
+                f"{list(shape)} beyond its unit axis {axis}; the replay buffer cannot be carried"
+            )
         idx = _index(old_port.units, new_port.units, old_shape[axis], shape[axis], f"observation {name!r}")
         maps[key] = (old_key, idx, axis)
     read = {m[0] for m in maps.values() if m is not None}
@@ -370,9 +388,9 @@ def _action_index(plan, old_b, new_b) -> tuple[str, np.ndarray]:
     old_s, new_s = old_b.action_space, new_b.action_space
     port = _action_port(plan)
     a_old, a_new = _port_units(plan, "output", port)
-    if port == "quantiles" and a_old is not None and a_new is not None:   # "<action>:q0" come first
-        a_old = [u.rsplit(":q", 1)[0] for u in a_old[:int(old_s.n)]]
-        a_new = [u.rsplit(":q", 1)[0] for u in a_new[:int(new_s.n)]]
+    if port == "quantiles" and a_old is not None and a_new is not None:  # "<action>:q0" come first
+        a_old = [u.rsplit(":q", 1)[0] for u in a_old[: int(old_s.n)]]
+        a_new = [u.rsplit(":q", 1)[0] for u in a_new[: int(new_s.n)]]
     if isinstance(new_s, gym.spaces.Discrete) and isinstance(old_s, gym.spaces.Discrete):
         a_idx = _index(a_old, a_new, int(old_s.n), int(new_s.n), "action space")
         to_new = np.full(int(old_s.n), -1, dtype=np.int64)
@@ -380,10 +398,14 @@ def _action_index(plan, old_b, new_b) -> tuple[str, np.ndarray]:
         return "discrete", to_new
     if isinstance(new_s, gym.spaces.Box) and isinstance(old_s, gym.spaces.Box):
         return "box", _index(a_old, a_new, old_b.action_dim, new_b.action_dim, "action space")
-    what = (f"is {type(new_s).__name__}" if type(old_s) is type(new_s)
-            else f"changed from {type(old_s).__name__} to {type(new_s).__name__}")
-    raise ConversionError(f"continue_from: the action space {what}; the replay buffer can be carried "
-                          "for Discrete and Box actions only")
+    what = (
+        f"is {type(new_s).__name__}"
+        if type(old_s) is type(new_s)
+        else f"changed from {type(old_s).__name__} to {type(new_s).__name__}"
+    )
+    raise ConversionError(
+        f"continue_from: the action space {what}; the replay buffer can be carried for Discrete and Box actions only"
+    )
 
 
 def _prepare_buffer(algo, old_algo, plan) -> dict:
@@ -393,10 +415,11 @@ def _prepare_buffer(algo, old_algo, plan) -> dict:
     old_b, new_b = old_algo.replay_buffer, algo.replay_buffer
     if new_b is None:
         raise ConversionError("continue_from: the new agent has no replay buffer")
-    for b in (old_b, new_b):   # HerReplayBuffer also keeps episode bounds: not mapped here
+    for b in (old_b, new_b):  # HerReplayBuffer also keeps episode bounds: not mapped here
         if type(b) not in (ReplayBuffer, DictReplayBuffer):
-            raise ConversionError(f"continue_from: a {type(b).__name__} cannot be carried (a ReplayBuffer "
-                                  "or DictReplayBuffer can)")
+            raise ConversionError(
+                f"continue_from: a {type(b).__name__} cannot be carried (a ReplayBuffer or DictReplayBuffer can)"
+            )
     if getattr(old_b, "optimize_memory_usage", False) or getattr(new_b, "optimize_memory_usage", False):
         raise ConversionError("continue_from: replay buffers with optimize_memory_usage are not supported")
     maps, dropped_keys = _obs_maps(plan, old_b, new_b)
@@ -408,8 +431,9 @@ def _carry_buffer(algo, old_algo, prep: dict) -> dict:
     old_b, new_b = old_algo.replay_buffer, algo.replay_buffer
     maps = prep["maps"]
     n = old_b.buffer_size if old_b.full else old_b.pos
-    order = np.concatenate([np.arange(old_b.pos, old_b.buffer_size), np.arange(old_b.pos)]) if old_b.full \
-        else np.arange(n)
+    order = (
+        np.concatenate([np.arange(old_b.pos, old_b.buffer_size), np.arange(old_b.pos)]) if old_b.full else np.arange(n)
+    )
     flat = lambda a: a[order].reshape(n * old_b.n_envs, *a.shape[2:])  # noqa: E731  oldest first
     as_dict = lambda o: o if isinstance(o, dict) else {None: o}  # noqa: E731
     act, rew, done = flat(old_b.actions), flat(old_b.rewards), flat(old_b.dones)
@@ -425,24 +449,28 @@ def _carry_buffer(algo, old_algo, prep: dict) -> dict:
         # stored scaled to [-1, 1] (SB3 scales every Box agent's actions), where 0 is the middle
         keep = np.ones(len(act), dtype=bool)
         act = _take_units(act, index, 0, (new_b.action_dim,), new_b.actions.dtype)
-        info["action_columns"] = {"carried": int((index >= 0).sum()), "new": int((index < 0).sum()),
-                                  "dropped": int(old_b.action_dim - len(set(index[index >= 0].tolist())))}
+        info["action_columns"] = {
+            "carried": int((index >= 0).sum()),
+            "new": int((index < 0).sum()),
+            "dropped": int(old_b.action_dim - len(set(index[index >= 0].tolist()))),
+        }
     new_shapes = as_dict(new_b.obs_shape)
     dtypes = {k: v.dtype for k, v in as_dict(new_b.observations).items()}
 
     def map_obs(stored) -> dict:
         old, out = as_dict(stored), {}
         for key, m in maps.items():
-            if m is None:   # a new key: zeros, as a new feature
+            if m is None:  # a new key: zeros, as a new feature
                 out[key] = np.zeros((int(keep.sum()), *new_shapes[key]), dtype=dtypes[key])
             else:
                 out[key] = _take_units(flat(old[m[0]])[keep], m[1], m[2], new_shapes[key], dtypes[key])
         return out
+
     obs, nxt = map_obs(old_b.observations), map_obs(old_b.next_observations)
     act, rew, done, tout = act[keep], rew[keep], done[keep], tout[keep]
     k = new_b.n_envs
     rows = min(len(act) // k, new_b.buffer_size)
-    take = slice(len(act) - rows * k, len(act))   # the most recent that fill whole rows
+    take = slice(len(act) - rows * k, len(act))  # the most recent that fill whole rows
     shape = lambda a: a[take].reshape(rows, k, *a.shape[1:])  # noqa: E731
     for key in maps:
         as_dict(new_b.observations)[key][:rows] = shape(obs[key])
@@ -457,14 +485,25 @@ def _carry_buffer(algo, old_algo, prep: dict) -> dict:
     carried = rows * k
     if hasattr(algo, "learning_starts"):
         algo.learning_starts = max(0, int(algo.learning_starts) - carried)
-    units = {_obs_port(key): ({"carried": 0, "new": int(new_shapes[key][0])} if m is None else
-                              {"carried": int((m[1] >= 0).sum()), "new": int((m[1] < 0).sum())})
-             for key, m in maps.items()}
+    units = {
+        _obs_port(key): (
+            {"carried": 0, "new": int(new_shapes[key][0])}
+            if m is None
+            else {"carried": int((m[1] >= 0).sum()), "new": int((m[1] < 0).sum())}
+        )
+        for key, m in maps.items()
+    }
     # unfit: the oldest that did not fit (a smaller new buffer; with k envs it takes whole rows of k)
-    return {"transitions": carried, "dropped_actions": int((~keep).sum()), "old": int(n * old_b.n_envs),
-            "unfit": int(keep.sum()) - carried,
-            "learning_starts": int(getattr(algo, "learning_starts", 0)), "observations": units,
-            "dropped_keys": prep["dropped_keys"], **info}
+    return {
+        "transitions": carried,
+        "dropped_actions": int((~keep).sum()),
+        "old": int(n * old_b.n_envs),
+        "unfit": int(keep.sum()) - carried,
+        "learning_starts": int(getattr(algo, "learning_starts", 0)),
+        "observations": units,
+        "dropped_keys": prep["dropped_keys"],
+        **info,
+    }
 
 
 def _obs_port(key: str | None) -> str:

@@ -4,6 +4,7 @@ outputs, the wrappers that name its networks, and loading weights back into them
 Shared by ``converters.sb3`` (export, load_weights) and ``converters.sb3_continue`` (carrying
 the training state), so that neither imports the other's internals.
 """
+
 from __future__ import annotations
 
 import copy
@@ -18,25 +19,30 @@ from torch import nn
 from . import ConversionError
 from . import torch as ct
 
-SUPPORTED = ("A2C", "PPO", "DQN", "SAC", "TD3", "DDPG", "QRDQN", "TQC", "MaskablePPO",
-             "RecurrentPPO")
-POLICIES = ("MlpPolicy", "CnnPolicy (NatureCNN)", "MultiInputPolicy (CombinedExtractor)",
-            "and their Lstm variants for RecurrentPPO")
-HELP = (f"supported: {', '.join(SUPPORTED)} with {', '.join(POLICIES)}; for anything else "
-         f"export the policy's modules with converters.torch")
-
+SUPPORTED = ("A2C", "PPO", "DQN", "SAC", "TD3", "DDPG", "QRDQN", "TQC", "MaskablePPO", "RecurrentPPO")
+POLICIES = (
+    "MlpPolicy",
+    "CnnPolicy (NatureCNN)",
+    "MultiInputPolicy (CombinedExtractor)",
+    "and their Lstm variants for RecurrentPPO",
+)
+HELP = (
+    f"supported: {', '.join(SUPPORTED)} with {', '.join(POLICIES)}; for anything else "
+    f"export the policy's modules with converters.torch"
+)
 
 
 # --------------------------------------------------------------------------
 # observations: one graph input per array the policy reads
 # --------------------------------------------------------------------------
 
+
 @dataclass
 class ObsInput:
-    name: str          # graph input name
-    key: str | None    # Dict key, None for a plain Box
-    space: Any         # the (sub)space after SB3's wrappers
-    image: bool        # channel-first image: unit axis 1
+    name: str  # graph input name
+    key: str | None  # Dict key, None for a plain Box
+    space: Any  # the (sub)space after SB3's wrappers
+    image: bool  # channel-first image: unit axis 1
 
     @property
     def axis(self) -> int:
@@ -54,14 +60,14 @@ def obs_inputs(algo: Any) -> list[ObsInput]:
         if not isinstance(sub, gym.spaces.Box):
             what = f"key {key!r} of the Dict space" if key else "the observation space"
             raise ConversionError(
-                f"{type(algo).__name__}: {what} is {type(sub).__name__}, only Box observations "
-                f"are supported ({HELP})")
-        image = len(sub.shape) == 3 and is_image_space(sub, check_channels=False,
-                                                       normalized_image=not normalize)
+                f"{type(algo).__name__}: {what} is {type(sub).__name__}, only Box observations are supported ({HELP})"
+            )
+        image = len(sub.shape) == 3 and is_image_space(sub, check_channels=False, normalized_image=not normalize)
         if len(sub.shape) != 1 and not image:
             raise ConversionError(
                 f"{type(algo).__name__}: observation {name!r} has shape {list(sub.shape)}; "
-                f"supported are 1-D Boxes and channel-first images ({HELP})")
+                f"supported are 1-D Boxes and channel-first images ({HELP})"
+            )
         return ObsInput(name, key, sub, image)
 
     if isinstance(space, gym.spaces.Dict):
@@ -69,8 +75,7 @@ def obs_inputs(algo: Any) -> list[ObsInput]:
     return [one("obs", None, space)]
 
 
-def example_obs(algo: Any, inputs: list[ObsInput], batch: int = 2,
-                 seed: int = 0) -> tuple[torch.Tensor, ...]:
+def example_obs(algo: Any, inputs: list[ObsInput], batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...]:
     out = []
     for i, inp in enumerate(inputs):
         space = copy.deepcopy(inp.space)  # do not touch the algo's RNG
@@ -93,9 +98,21 @@ class _Net(nn.Module):
         return dict(zip(self._keys, tensors))
 
     # named positional parameters, not *args: torch.export wants one dynamic shape per input
-    def forward(self, x0: torch.Tensor, x1: Any = None, x2: Any = None, x3: Any = None,
-                x4: Any = None, x5: Any = None, x6: Any = None, x7: Any = None, x8: Any = None,
-                x9: Any = None, x10: Any = None, x11: Any = None) -> Any:
+    def forward(
+        self,
+        x0: torch.Tensor,
+        x1: Any = None,
+        x2: Any = None,
+        x3: Any = None,
+        x4: Any = None,
+        x5: Any = None,
+        x6: Any = None,
+        x7: Any = None,
+        x8: Any = None,
+        x9: Any = None,
+        x10: Any = None,
+        x11: Any = None,
+    ) -> Any:
         args = [a for a in (x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11) if a is not None]
         return self.step(*args)
 
@@ -109,6 +126,7 @@ MAX_INPUTS = 12
 # --------------------------------------------------------------------------
 # wrappers: the algorithm's networks under their SB3 attribute names
 # --------------------------------------------------------------------------
+
 
 class _QNet(_Net):
     """DQN's q_net / QR-DQN's quantile_net: obs -> Q-values (flat quantiles)."""
@@ -167,7 +185,7 @@ class _OffPolicyActorCritic(_Net):
         super().__init__(keys)
         self.actor = policy.actor
         self.critic = policy.critic
-        self._squashed = squashed    # SAC/TQC: mean and log_std; TD3/DDPG: the action
+        self._squashed = squashed  # SAC/TQC: mean and log_std; TD3/DDPG: the action
         self._shared = policy.critic.features_extractor is policy.actor.features_extractor
 
     def step(self, *args: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -222,13 +240,11 @@ class _RecurrentActorCritic(_Net):
         else:
             pi_features, vf_features = features
         keep = (1.0 - episode_start).reshape(1, -1, 1)
-        out_pi, (h_pi_out, c_pi_out) = self.lstm_actor(
-            pi_features.unsqueeze(0), (keep * h_pi, keep * c_pi))
+        out_pi, (h_pi_out, c_pi_out) = self.lstm_actor(pi_features.unsqueeze(0), (keep * h_pi, keep * c_pi))
         latent_pi = out_pi.squeeze(0)
         vf_states: tuple[torch.Tensor, ...] = ()
         if self.lstm_critic is not None:
-            out_vf, (h_vf_out, c_vf_out) = self.lstm_critic(
-                vf_features.unsqueeze(0), (keep * h_vf, keep * c_vf))
+            out_vf, (h_vf_out, c_vf_out) = self.lstm_critic(vf_features.unsqueeze(0), (keep * h_vf, keep * c_vf))
             latent_vf = out_vf.squeeze(0)
             vf_states = (h_vf_out, c_vf_out)
         elif self.shared_lstm:
@@ -237,13 +253,13 @@ class _RecurrentActorCritic(_Net):
             latent_vf = self.critic(vf_features)
         latent_pi = self.mlp_extractor.forward_actor(latent_pi)
         latent_vf = self.mlp_extractor.forward_critic(latent_vf)
-        return (self.action_net(latent_pi), self.value_net(latent_vf), h_pi_out, c_pi_out,
-                *vf_states)
+        return (self.action_net(latent_pi), self.value_net(latent_vf), h_pi_out, c_pi_out, *vf_states)
 
 
 # --------------------------------------------------------------------------
 # which algorithm
 # --------------------------------------------------------------------------
+
 
 def _classes() -> dict[str, Any]:
     import stable_baselines3 as sb3
@@ -258,16 +274,24 @@ def _classes() -> dict[str, Any]:
     return found
 
 
-_KIND = {"RecurrentPPO": "recurrent", "DQN": "dqn", "QRDQN": "qrdqn", "PPO": "actor_critic",
-         "A2C": "actor_critic", "MaskablePPO": "actor_critic", "SAC": "sac", "TQC": "tqc",
-         "TD3": "td3", "DDPG": "td3"}
+_KIND = {
+    "RecurrentPPO": "recurrent",
+    "DQN": "dqn",
+    "QRDQN": "qrdqn",
+    "PPO": "actor_critic",
+    "A2C": "actor_critic",
+    "MaskablePPO": "actor_critic",
+    "SAC": "sac",
+    "TQC": "tqc",
+    "TD3": "td3",
+    "DDPG": "td3",
+}
 
 
 def algo_kind(algo: Any) -> str:
     classes = _classes()
     # the most derived class first (DDPG is a TD3, RecurrentPPO and MaskablePPO are not PPOs)
-    for name in ("RecurrentPPO", "MaskablePPO", "QRDQN", "TQC", "DDPG", "TD3", "SAC", "DQN",
-                 "PPO", "A2C"):
+    for name in ("RecurrentPPO", "MaskablePPO", "QRDQN", "TQC", "DDPG", "TD3", "SAC", "DQN", "PPO", "A2C"):
         cls = classes.get(name)
         if cls is not None and isinstance(algo, cls):
             kind = _KIND[name]
@@ -277,8 +301,8 @@ def algo_kind(algo: Any) -> str:
     policy = algo.policy
     if kind in ("sac", "tqc") and getattr(policy.actor, "use_sde", False):
         raise ConversionError(
-            f"{type(algo).__name__} with use_sde=True is not supported (its exploration noise "
-            f"is no layer); {HELP}")
+            f"{type(algo).__name__} with use_sde=True is not supported (its exploration noise is no layer); {HELP}"
+        )
     return kind
 
 
@@ -300,8 +324,7 @@ def policy_spec(algo: Any, kind: str | None = None) -> Spec:
     if kind == "dqn":
         return Spec(kind, _QNet(algo.q_net, "q_net", keys), obs, obs_names, ["q"])
     if kind == "qrdqn":
-        return Spec(kind, _QNet(algo.quantile_net, "quantile_net", keys), obs, obs_names,
-                     ["quantiles"])
+        return Spec(kind, _QNet(algo.quantile_net, "quantile_net", keys), obs, obs_names, ["quantiles"])
     action = action_output(algo)
     if kind == "actor_critic":
         return Spec(kind, _ActorCritic(policy, keys), obs, obs_names, [action, "value"])
@@ -329,14 +352,16 @@ def action_output(algo: Any) -> str:
 # load back
 # --------------------------------------------------------------------------
 
-_TARGETS = {"dqn": (("q_net", "q_net_target"),),
-            "qrdqn": (("quantile_net", "quantile_net_target"),),
-            "sac": (("critic", "critic_target"),), "tqc": (("critic", "critic_target"),),
-            "td3": (("critic", "critic_target"), ("actor", "actor_target"))}
+_TARGETS = {
+    "dqn": (("q_net", "q_net_target"),),
+    "qrdqn": (("quantile_net", "quantile_net_target"),),
+    "sac": (("critic", "critic_target"),),
+    "tqc": (("critic", "critic_target"),),
+    "td3": (("critic", "critic_target"), ("actor", "actor_target")),
+}
 
 
-def load_policy(algo: Any, path_or_model: Any, *, strict: bool = True,
-                reset_optimizer: bool = True) -> list[str]:
+def load_policy(algo: Any, path_or_model: Any, *, strict: bool = True, reset_optimizer: bool = True) -> list[str]:
     """Load an ONNX file into ``algo``'s policy and its target networks, carrying no training
     state (``converters.sb3.load_weights`` without ``continue_from``); returns what was loaded."""
     kind = algo_kind(algo)
@@ -358,8 +383,11 @@ def sync_targets(algo: Any, kind: str | None = None) -> None:
 def optimizer_holders(algo: Any) -> list[Any]:
     """The modules whose ``optimizer`` attribute trains the exported networks."""
     policy = algo.policy
-    holders = [m for m in (policy, getattr(policy, "actor", None), getattr(policy, "critic", None))
-               if m is not None and getattr(m, "optimizer", None) is not None]
+    holders = [
+        m
+        for m in (policy, getattr(policy, "actor", None), getattr(policy, "critic", None))
+        if m is not None and getattr(m, "optimizer", None) is not None
+    ]
     return list({id(h): h for h in holders}.values())
 
 

@@ -76,6 +76,7 @@ _LOCK = threading.Lock()
 # module tensors
 # --------------------------------------------------------------------------
 
+
 def _tensors(module: torch.nn.Module) -> dict[str, tuple[torch.Tensor, str]]:
     """Parameters and float buffers by state_dict name (not the non-persistent buffers, which
     are derived, not state: HF's rotary ``inv_freq``)."""
@@ -128,6 +129,7 @@ def _randomized(module: torch.nn.Module, seed: int = 20240613) -> Iterator[dict[
 # export
 # --------------------------------------------------------------------------
 
+
 def flatten_tensors(obj: Any) -> list[torch.Tensor]:
     """The tensors of a module's output (nested tuples, lists and dicts), in order."""
     if isinstance(obj, torch.Tensor):
@@ -142,8 +144,7 @@ def flatten_tensors(obj: Any) -> list[torch.Tensor]:
 def _default_input_names(module: torch.nn.Module, n: int) -> list[str]:
     try:
         sig = inspect.signature(module.forward)
-        names = [p.name for p in sig.parameters.values()
-                 if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+        names = [p.name for p in sig.parameters.values() if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
     except (TypeError, ValueError):
         names = []
     if len(names) >= n:
@@ -194,18 +195,23 @@ def _batch_axes(dynamic_batch: Any, names: Sequence[str]) -> dict[str, int | Non
     if isinstance(dynamic_batch, Mapping):
         unknown = set(dynamic_batch) - set(names)
         if unknown:
-            raise ConversionError(
-                f"dynamic_batch names {sorted(unknown)}, which are not inputs {list(names)}"
-            )
+            raise ConversionError(f"dynamic_batch names {sorted(unknown)}, which are not inputs {list(names)}")
         return {n: dynamic_batch.get(n, 0) for n in names}
     raise ConversionError("dynamic_batch must be True, False or a {input name: axis} mapping")
 
 
-def _run_exporter(module: torch.nn.Module, args: tuple, *, dynamo: bool,
-                  input_names: list[str], output_names: list[str],
-                  axes: dict[str, int | None], out_axes: dict[str, int],
-                  opset_version: int | None,
-                  extra_axes: Mapping[str, Mapping[int, str]] | None = None) -> onnx.ModelProto:
+def _run_exporter(
+    module: torch.nn.Module,
+    args: tuple,
+    *,
+    dynamo: bool,
+    input_names: list[str],
+    output_names: list[str],
+    axes: dict[str, int | None],
+    out_axes: dict[str, int],
+    opset_version: int | None,
+    extra_axes: Mapping[str, Mapping[int, str]] | None = None,
+) -> onnx.ModelProto:
     extra_axes = extra_axes or {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -227,8 +233,13 @@ def _run_exporter(module: torch.nn.Module, args: tuple, *, dynamo: bool,
                 for a, n in zip(args, input_names)
             )
             prog = torch.onnx.export(
-                module, targs, dynamo=True, optimize=False, verbose=False,
-                input_names=input_names, output_names=output_names,
+                module,
+                targs,
+                dynamo=True,
+                optimize=False,
+                verbose=False,
+                input_names=input_names,
+                output_names=output_names,
                 dynamic_shapes=tuple(dyn) if any_dynamic else None,
                 opset_version=opset_version,
             )
@@ -249,9 +260,16 @@ def _run_exporter(module: torch.nn.Module, args: tuple, *, dynamo: bool,
         if opset_version is not None:
             kwargs["opset_version"] = opset_version
         torch.onnx.export(
-            module, args, buf, dynamo=False, input_names=input_names,
-            output_names=output_names, dynamic_axes=dynamic_axes or None,
-            training=torch.onnx.TrainingMode.PRESERVE, do_constant_folding=True, **kwargs,
+            module,
+            args,
+            buf,
+            dynamo=False,
+            input_names=input_names,
+            output_names=output_names,
+            dynamic_axes=dynamic_axes or None,
+            training=torch.onnx.TrainingMode.PRESERVE,
+            do_constant_folding=True,
+            **kwargs,
         )
         return onnx.load_from_string(buf.getvalue())
 
@@ -264,8 +282,9 @@ def _rnn_op(mod: torch.nn.Module) -> str:
     return "RNN"
 
 
-def _match_rnn(mod_name: str, mod: torch.nn.Module, values: Mapping[str, np.ndarray],
-               index: C.InitializerIndex) -> list[dict]:
+def _match_rnn(
+    mod_name: str, mod: torch.nn.Module, values: Mapping[str, np.ndarray], index: C.InitializerIndex
+) -> list[dict]:
     op = _rnn_op(mod)
     perm = C.LSTM_GATE_PERM if op == "LSTM" else C.TORCH_GRU_GATE_PERM if op == "GRU" else [0]
     dirs = ["", "_reverse"] if mod.bidirectional else [""]
@@ -275,8 +294,15 @@ def _match_rnn(mod_name: str, mod: torch.nn.Module, values: Mapping[str, np.ndar
     lid = mod_name or type(mod).__name__.lower()  # the root module: "lstm"
     for k in range(mod.num_layers):
         layer = lid if mod.num_layers == 1 else f"{lid}.l{k}"
-        base = {"module": mod_name, "layer": layer, "transform": "rnn", "op": op,
-                "gates": len(perm), "gate_perm": perm, "layout": "out_in"}
+        base = {
+            "module": mod_name,
+            "layer": layer,
+            "transform": "rnn",
+            "op": op,
+            "gates": len(perm),
+            "gate_perm": perm,
+            "layout": "out_in",
+        }
         slots = [("W", "weight_ih"), ("R", "weight_hh")]
         if mod.bias:
             slots += [("Wb", "bias_ih"), ("Rb", "bias_hh")]
@@ -290,8 +316,8 @@ def _match_rnn(mod_name: str, mod: torch.nn.Module, values: Mapping[str, np.ndar
                 names[(slot, d)] = pname
                 if slot != "P":
                     blocks.setdefault(slot, []).append(
-                        C.rnn_block({"slot": slot, "gate_perm": perm, "layout": "out_in"},
-                                    values[pname]))
+                        C.rnn_block({"slot": slot, "gate_perm": perm, "layout": "out_in"}, values[pname])
+                    )
         # candidate ONNX arrays: stacked over directions, or one per direction
         found: dict[tuple[str, int], tuple[str, int, list[str]]] = {}
         stacked = {}
@@ -308,25 +334,35 @@ def _match_rnn(mod_name: str, mod: torch.nn.Module, values: Mapping[str, np.ndar
                     found[(slot, d)] = (hits[0], d, hits[1:])
                 continue
             for d in range(len(dirs)):
-                hits = index.find(arr[d:d + 1])
+                hits = index.find(arr[d : d + 1])
                 if hits:
                     found[(slot, d)] = (hits[0], 0, hits[1:])
         for (slot, d), pname in names.items():
-            entry = {"param": pname, "kind": "parameter", "shape": list(values[pname].shape),
-                     **base, "slot": slot, "direction": d}
+            entry = {
+                "param": pname,
+                "kind": "parameter",
+                "shape": list(values[pname].shape),
+                **base,
+                "slot": slot,
+                "direction": d,
+            }
             if (slot, d) in found:
                 init, dd, copies = found[(slot, d)]
                 entry.update(initializer=init, direction=dd, copies=copies)
             else:
-                entry.update(initializer=None,
-                             reason=f"no ONNX {op} input holds it (projection or unknown layout)"
-                             if slot == "P" else f"no ONNX {op} input matches its values")
+                entry.update(
+                    initializer=None,
+                    reason=f"no ONNX {op} input holds it (projection or unknown layout)"
+                    if slot == "P"
+                    else f"no ONNX {op} input matches its values",
+                )
             entries.append(entry)
     return entries
 
 
-def _match(module: torch.nn.Module, values: Mapping[str, np.ndarray],
-           index: C.InitializerIndex, kinds: Mapping[str, str]) -> list[dict]:
+def _match(
+    module: torch.nn.Module, values: Mapping[str, np.ndarray], index: C.InitializerIndex, kinds: Mapping[str, str]
+) -> list[dict]:
     entries: list[dict] = []
     done: set[str] = set()
     # the other names of a tied parameter (HF lm_head.weight is transformer.wte.weight)
@@ -343,9 +379,13 @@ def _match(module: torch.nn.Module, values: Mapping[str, np.ndarray],
         if name in done:
             continue
         mod_name, _ = _owner(name)
-        entry: dict[str, Any] = {"param": name, "kind": kinds[name], "module": mod_name,
-                                 "layer": mod_name or type(module).__name__.lower(),
-                                 "shape": list(value.shape)}
+        entry: dict[str, Any] = {
+            "param": name,
+            "kind": kinds[name],
+            "module": mod_name,
+            "layer": mod_name or type(module).__name__.lower(),
+            "shape": list(value.shape),
+        }
         hits = index.find(value)
         transform = "identity"
         if not hits and value.ndim == 2:
@@ -365,9 +405,11 @@ def _match(module: torch.nn.Module, values: Mapping[str, np.ndarray],
         elif parts:
             entry.update(initializer=parts[0]["initializer"], copies=[], transform="rows", parts=parts)
         else:
-            entry.update(initializer=None, transform="identity",
-                         reason="not an initializer of the exported graph (unused, or folded "
-                                "into a constant by the exporter)")
+            entry.update(
+                initializer=None,
+                transform="identity",
+                reason="not an initializer of the exported graph (unused, or folded into a constant by the exporter)",
+            )
         entries.append(entry)
     return entries
 
@@ -382,19 +424,24 @@ def _block_layer(entry: Mapping[str, Any], part: Mapping[str, Any]) -> str:
     if entry["param"].rsplit(".", 1)[-1] in ("in_proj_weight", "in_proj_bias") and rows % 3 == 0:
         e = rows // 3
         if a % e == 0 and b % e == 0:
-            return f"{entry['layer']}.{'qkv'[a // e:b // e]}"
+            return f"{entry['layer']}.{'qkv'[a // e : b // e]}"
     return f"{entry['layer']}.rows{a}-{b}"
 
 
-def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
-           units: Mapping[str, Sequence[Any]] | None = None,
-           input_names: Sequence[str] | None = None,
-           output_names: Sequence[str] | None = None,
-           dynamo: bool = True,
-           dynamic_batch: bool | Mapping[str, int | None] = True,
-           opset_version: int | None = None,
-           dynamic_axes: Mapping[str, Mapping[int, str]] | None = None,
-           check: bool = True) -> onnx.ModelProto:
+def export(
+    module: torch.nn.Module,
+    example_inputs: Any,
+    path: Any = None,
+    *,
+    units: Mapping[str, Sequence[Any]] | None = None,
+    input_names: Sequence[str] | None = None,
+    output_names: Sequence[str] | None = None,
+    dynamo: bool = True,
+    dynamic_batch: bool | Mapping[str, int | None] = True,
+    opset_version: int | None = None,
+    dynamic_axes: Mapping[str, Mapping[int, str]] | None = None,
+    check: bool = True,
+) -> onnx.ModelProto:
     """Export ``module`` to an annotated ONNX model (and save it to ``path`` if given).
 
     ``example_inputs``: a tensor or a tuple of positional inputs.  ``units``: unit
@@ -416,13 +463,14 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
     C.check_opset(opset_version, "opset_version=", optional=True)
     if not isinstance(dynamic_batch, (bool, Mapping)):
         raise ConversionError(f"dynamic_batch={dynamic_batch!r}: True, False or {{input: axis}}")
-    args = example_inputs if isinstance(example_inputs, tuple) else (
-        tuple(example_inputs) if isinstance(example_inputs, list) else (example_inputs,))
-    input_names = list(input_names) if input_names is not None else \
-        _default_input_names(module, len(args))
+    args = (
+        example_inputs
+        if isinstance(example_inputs, tuple)
+        else (tuple(example_inputs) if isinstance(example_inputs, list) else (example_inputs,))
+    )
+    input_names = list(input_names) if input_names is not None else _default_input_names(module, len(args))
     if len(input_names) != len(args):
-        raise ConversionError(
-            f"{len(input_names)} input_names for {len(args)} example inputs")
+        raise ConversionError(f"{len(input_names)} input_names for {len(args)} example inputs")
     was_training = {m: m.training for m in module.modules()}
     module.eval()
     try:
@@ -432,15 +480,20 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
             output_names = [f"output_{i}" for i in range(len(ref))]
         output_names = list(output_names)
         if len(output_names) != len(ref):
-            raise ConversionError(
-                f"{len(output_names)} output_names for {len(ref)} module outputs")
+            raise ConversionError(f"{len(output_names)} output_names for {len(ref)} module outputs")
         axes = _batch_axes(dynamic_batch, input_names)
         unknown = set(dynamic_axes or {}) - set(input_names)
         if unknown:
             raise ConversionError(f"dynamic_axes names {sorted(unknown)}, which are not inputs {list(input_names)}")
         out_axes: dict[str, int] = {}
-        first = next(((a, axes[n]) for a, n in zip(args, input_names)
-                      if isinstance(a, torch.Tensor) and axes.get(n) is not None), None)
+        first = next(
+            (
+                (a, axes[n])
+                for a, n in zip(args, input_names)
+                if isinstance(a, torch.Tensor) and axes.get(n) is not None
+            ),
+            None,
+        )
         if first is not None:
             ax = first[1]
             bsz = first[0].shape[ax]
@@ -455,16 +508,25 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
         with _LOCK, _randomized(module) as randoms:
             try:
                 with _no_fused_attention():
-                    model = _run_exporter(module, args, dynamo=dynamo, input_names=input_names,
-                                          output_names=output_names, axes=axes, out_axes=out_axes,
-                                          opset_version=opset_version, extra_axes=dynamic_axes)
+                    model = _run_exporter(
+                        module,
+                        args,
+                        dynamo=dynamo,
+                        input_names=input_names,
+                        output_names=output_names,
+                        axes=axes,
+                        out_axes=out_axes,
+                        opset_version=opset_version,
+                        extra_axes=dynamic_axes,
+                    )
             except ConversionError:
                 raise
             except Exception as exc:
                 line = next((ln for ln in str(exc).splitlines() if ln.strip()), "")
                 raise ConversionError(
                     f"torch.onnx.export (dynamo={dynamo}) failed for {type(module).__name__}: "
-                    f"{type(exc).__name__}: {line[:300]} (try dynamo={not dynamo})") from exc
+                    f"{type(exc).__name__}: {line[:300]} (try dynamo={not dynamo})"
+                ) from exc
             index = C.InitializerIndex(model)
             # a parameter sliced at run time (nn.MultiheadAttention's in_proj_weight cut into q and kv
             # blocks for cross-attention) gets one initializer per block, so each projection is a layer
@@ -478,8 +540,11 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
     C.write_values(model, entries, originals, index)
     missing = [e["param"] for e in entries if e.get("initializer") is None]
     if missing:
-        warnings.warn(f"{type(module).__name__}: no initializer holds {missing} (unused in "
-                      f"forward?); load_weights(strict=True) will refuse this file", stacklevel=2)
+        warnings.warn(
+            f"{type(module).__name__}: no initializer holds {missing} (unused in "
+            f"forward?); load_weights(strict=True) will refuse this file",
+            stacklevel=2,
+        )
     for vi in model.graph.input:
         ax = axes.get(vi.name)
         if ax is not None:
@@ -505,8 +570,7 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
                 feeds[n] = _np(a)
         got = C.run_onnx(model, feeds)
         names = [o.name for o in model.graph.output]
-        C.compare_outputs([_np(r) for r in ref], got, names,
-                          f"export of {type(module).__name__}")
+        C.compare_outputs([_np(r) for r in ref], got, names, f"export of {type(module).__name__}")
     if path is not None:
         C.save_model(model, path)
     return model
@@ -516,8 +580,10 @@ def export(module: torch.nn.Module, example_inputs: Any, path: Any = None, *,
 # load back
 # --------------------------------------------------------------------------
 
-def load_weights(module: torch.nn.Module, path_or_model: Any, *, strict: bool = True,
-                 param_map: Any = None) -> list[str]:
+
+def load_weights(
+    module: torch.nn.Module, path_or_model: Any, *, strict: bool = True, param_map: Any = None
+) -> list[str]:
     """Put the initializers of an ONNX model back into ``module``; returns the names loaded.
 
     ``path_or_model``: a path, an ``onnx.ModelProto`` or the ``Result`` of
@@ -536,8 +602,14 @@ def load_weights(module: torch.nn.Module, path_or_model: Any, *, strict: bool = 
     entries = C.read_param_map(model, "torch", param_map)
     tensors = _tensors(module)
     wanted = {n: tuple(t.shape) for n, (t, _) in tensors.items()}
-    values = C.extract(entries, model, wanted=wanted, strict=strict, framework="torch",
-                       currents={n: _np(t) for n, (t, _) in tensors.items()})
+    values = C.extract(
+        entries,
+        model,
+        wanted=wanted,
+        strict=strict,
+        framework="torch",
+        currents={n: _np(t) for n, (t, _) in tensors.items()},
+    )
     with torch.no_grad():
         for name, value in values.items():
             t = tensors[name][0]

@@ -1,5 +1,6 @@
 """One model as the tool sees it: layers, graph inputs and outputs with their unit ids,
 and the ids propagated through the whole graph."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -22,10 +23,11 @@ INDEX_TYPES = {onnx.TensorProto.INT64, onnx.TensorProto.INT32}
 @dataclass
 class Port:
     """A graph input or output: its name, the name it pairs with, its unit axis and declared unit ids."""
+
     name: str
     canonical: str
     axis: int | None
-    units: list[str] | None     # declared or positional, not namespaced
+    units: list[str] | None  # declared or positional, not namespaced
     rank: int | None
     shape: list | None
     elem_type: int
@@ -45,14 +47,21 @@ class ModelView:
     prop: Propagation
     where: str
     layer_by_id: dict[str, Layer] = field(default_factory=dict)
-    pairing: object = None      # pairing.Pairing of the new model's layers with the old model's
+    pairing: object = None  # pairing.Pairing of the new model's layers with the old model's
 
     def resolve(self, ids):
         return None if ids is None else self.table.resolve(ids)
 
 
-def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None = None,
-            new_layers_of: set[str] | None = None, data=None, pair=None) -> ModelView:
+def analyse(
+    model: onnx.ModelProto,
+    where: str,
+    *,
+    rename: dict[str, str] | None = None,
+    new_layers_of: set[str] | None = None,
+    data=None,
+    pair=None,
+) -> ModelView:
     """Read one model. For the new model, `rename` maps its port names to the old model's and
     `new_layers_of` is the old model's layer ids (layers missing there may become identities).
     `data`: the memory-mapped values of the model's large tensors (io.MappedData), if it was loaded so.
@@ -75,8 +84,9 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
 
     prop = Propagation(gi, layers, seeds, table)
     prop.run()
-    outputs = {vi.name: _output_port(gi, vi, prop, meta, rename.get(vi.name, vi.name), table)
-               for vi in model.graph.output}
+    outputs = {
+        vi.name: _output_port(gi, vi, prop, meta, rename.get(vi.name, vi.name), table) for vi in model.graph.output
+    }
 
     for layer in layers:
         layer.in_ids = table.resolve(layer.in_ids) if layer.in_ids is not None else None
@@ -86,8 +96,9 @@ def analyse(model: onnx.ModelProto, where: str, *, rename: dict[str, str] | None
     return view
 
 
-def _input_port(gi: GraphIndex, layers: list[Layer], vi: onnx.ValueInfoProto, meta: dict[str, str],
-                canonical: str, table: UnitTable) -> tuple[Port, TU | None]:
+def _input_port(
+    gi: GraphIndex, layers: list[Layer], vi: onnx.ValueInfoProto, meta: dict[str, str], canonical: str, table: UnitTable
+) -> tuple[Port, TU | None]:
     """A graph input, its unit axis (declared, else inferred from what reads it) and the unit ids it
     seeds propagation with (None: no unit axis)."""
     where = gi.where
@@ -100,7 +111,9 @@ def _input_port(gi: GraphIndex, layers: list[Layer], vi: onnx.ValueInfoProto, me
         axis = input_axis(gi, layers, vi.name, rank)
     elif axis is not None and rank is not None:
         if not -rank <= axis < rank:
-            raise SurgeryError(f"{where}: {contract.axis_key(vi.name)} = {axis} is outside the rank {rank} of that input")
+            raise SurgeryError(
+                f"{where}: {contract.axis_key(vi.name)} = {axis} is outside the rank {rank} of that input"
+            )
         axis %= rank
     declared = idmod.declared_units(meta, vi.name, where)
     port = Port(vi.name, canonical, axis, None, rank, shape, vi.type.tensor_type.elem_type)
@@ -109,14 +122,18 @@ def _input_port(gi: GraphIndex, layers: list[Layer], vi: onnx.ValueInfoProto, me
     size = shape[axis] if shape is not None else None
     if declared is not None:
         if isinstance(size, int) and len(declared) != size:
-            raise SurgeryError(f"{where}: input {vi.name!r} has {size} units along axis {axis}, "
-                               f"but its unit list has {len(declared)} ids")
+            raise SurgeryError(
+                f"{where}: input {vi.name!r} has {size} units along axis {axis}, "
+                f"but its unit list has {len(declared)} ids"
+            )
         port.units = declared
     elif isinstance(size, int):
         port.units = idmod.positional(size, f"{where}: input {vi.name!r}")
     else:
-        raise SurgeryError(f"{where}: input {vi.name!r} has no static size on its unit axis {axis}; "
-                           f"declare its units with onnx_surgery.units.{vi.name}")
+        raise SurgeryError(
+            f"{where}: input {vi.name!r} has no static size on its unit axis {axis}; "
+            f"declare its units with onnx_surgery.units.{vi.name}"
+        )
     return port, TU(axis, [table.add(port.uid(u), fixed=True) for u in port.units], rank)
 
 
@@ -135,18 +152,28 @@ def _mark_identities(gi: GraphIndex, layers: list[Layer], pairing, new_layers_of
         layer.identity = identity_possible(gi, layer)
 
 
-def _output_port(gi: GraphIndex, vi: onnx.ValueInfoProto, prop: Propagation, meta: dict[str, str],
-                 canonical: str, table: UnitTable) -> Port:
+def _output_port(
+    gi: GraphIndex, vi: onnx.ValueInfoProto, prop: Propagation, meta: dict[str, str], canonical: str, table: UnitTable
+) -> Port:
     """A graph output with the units propagation brought it, joined to its declared (or positional) ids."""
     where = gi.where
     tu = prop.units.get(vi.name)
     shape = gi.shape(vi.name)
     declared = idmod.declared_units(meta, vi.name, where)
-    port = Port(vi.name, canonical, tu.axis if tu else None, None, tu.rank if tu else (len(shape) if shape else None),
-                shape, vi.type.tensor_type.elem_type)
+    port = Port(
+        vi.name,
+        canonical,
+        tu.axis if tu else None,
+        None,
+        tu.rank if tu else (len(shape) if shape else None),
+        shape,
+        vi.type.tensor_type.elem_type,
+    )
     if tu is not None:
         if declared is not None and len(declared) != len(tu.ids):
-            raise SurgeryError(f"{where}: output {vi.name!r} has {len(tu.ids)} units, but its unit list has {len(declared)} ids")
+            raise SurgeryError(
+                f"{where}: output {vi.name!r} has {len(tu.ids)} units, but its unit list has {len(declared)} ids"
+            )
         port.units = declared if declared is not None else idmod.positional(len(tu.ids))
         for raw, unit in zip(tu.ids, port.units):
             if not table.is_fixed(raw):

@@ -1,4 +1,5 @@
 """The public API: surgery(old, new) and its pieces."""
+
 from __future__ import annotations
 
 import json
@@ -12,18 +13,18 @@ import numpy as np
 import onnx
 from numpy.typing import ArrayLike
 
-from . import contract
+from . import contract, options
 from . import ids as idmod
 from .analyse import ModelView, analyse, pair_ports
 from .apply import apply_plan
 from .errors import NotPreservedError, SurgeryError
-from . import options
 from .io import MAP_MIN_BYTES, LazyTensor, MappedData, ModelSource, load, save, tensor_header
 from .plan_value import Plan
 from .planner import make_plan, parse_new_units
 from .progress import Progress
 from .unchanged import UnchangedTensor
-from .verify import Verification, verify as _verify
+from .verify import Verification
+from .verify import verify as _verify
 
 
 @dataclass
@@ -34,14 +35,15 @@ class Result:
     the tensors one by one from `data` (initializer name -> values: memory-mapped arrays of the
     inputs, new arrays, or slabs computed as they are written), so the output is never whole
     in memory."""
-    _model: onnx.ModelProto          # the new model's graph; initializers in `data` hold only headers
+
+    _model: onnx.ModelProto  # the new model's graph; initializers in `data` hold only headers
     plan: Plan
     verification: Verification | None
     notes: list[str] = field(default_factory=list)
     inputs: tuple = ()
     data: dict | None = None
-    timings: dict = field(default_factory=dict)   # seconds: load, plan, apply, verify, save
-    progress: bool | None = None     # None: a progress bar when stderr is a terminal and it takes a while
+    timings: dict = field(default_factory=dict)  # seconds: load, plan, apply, verify, save
+    progress: bool | None = None  # None: a progress bar when stderr is a terminal and it takes a while
     perturbation: dict | None = None  # what an init lever (onnx_surgery.perturb) changed after the plan
 
     @property
@@ -65,9 +67,15 @@ class Result:
         else:
             # a new model that kept its weights in external data gets an output that does too
             external = any(t.data_location == onnx.TensorProto.EXTERNAL for t in self.plan.new.model.graph.initializer)
-            out = save(self._model, path, inputs=list(self.inputs), data=self.data, progress=Progress(self.progress),
-                       external=external or None)
-            for v in self.data.values():   # kept whole for verification: not needed any more
+            out = save(
+                self._model,
+                path,
+                inputs=list(self.inputs),
+                data=self.data,
+                progress=Progress(self.progress),
+                external=external or None,
+            )
+            for v in self.data.values():  # kept whole for verification: not needed any more
                 if isinstance(v, LazyTensor):
                     v.drop()
         self.timings["save"] = time.perf_counter() - start
@@ -85,10 +93,12 @@ class Result:
         """An array shaped like the old initializer feeding `new_tensor` (an optimiser moment, say),
         moved by the plan into `new_tensor`'s shape; new positions zero (onnx_surgery.remap)."""
         from .remap import remap_like
+
         return remap_like(self.plan, new_tensor, old_array)
 
     def __str__(self) -> str:
         from .report import result_text
+
         return result_text(self)
 
 
@@ -103,8 +113,16 @@ def _load_mapped(source, what: str, max_bytes):
     return model, (data if data.arrays else None)
 
 
-def analyse_pair(old, new, *, rename: dict[str, str] | None = None, max_bytes: int | None = None,
-                 timings: dict | None = None, pairing: str | None = "auto", pairs: dict[str, str] | None = None):
+def analyse_pair(
+    old,
+    new,
+    *,
+    rename: dict[str, str] | None = None,
+    max_bytes: int | None = None,
+    timings: dict | None = None,
+    pairing: str | None = "auto",
+    pairs: dict[str, str] | None = None,
+):
     """Load and read both models: (old view, new view). pairing: ids, names or auto (see pairing.py;
     None: by layer id only, for a comparison that needs no pairs); pairs: old layer id -> new layer id."""
     start = time.perf_counter()
@@ -117,39 +135,57 @@ def analyse_pair(old, new, *, rename: dict[str, str] | None = None, max_bytes: i
     explicit = dict(idmod.renames(idmod.props(new_m)))
     explicit.update(rename or {})
     try:
-        inputs = pair_ports(list(old_v.inputs), [i.name for i in new_m.graph.input if i.name not in {t.name for t in new_m.graph.initializer}],
-                            explicit, "input")
+        inputs = pair_ports(
+            list(old_v.inputs),
+            [i.name for i in new_m.graph.input if i.name not in {t.name for t in new_m.graph.initializer}],
+            explicit,
+            "input",
+        )
         outputs = pair_ports(list(old_v.outputs), [o.name for o in new_m.graph.output], explicit, "output")
-    except SurgeryError as exc:   # a rename (--rename or the new model's metadata) that names no old port
+    except SurgeryError as exc:  # a rename (--rename or the new model's metadata) that names no old port
         raise SurgeryError(f"{_name(new, 'new')}: {exc} ({_name(old, 'old')})") from None
     ports = {**inputs, **outputs}
     pair = None
     if pairing is not None:
         from .pairing import check_mode, pair_graphs
+
         check_mode(pairing)
-        pair = lambda gi, layers: pair_graphs(old_v.gi, old_v.layers, gi, layers, ports,  # noqa: E731
-                                              mode=pairing, manual=pairs)
+
+        def pair_new(gi, layers):  # the new model's layers against the old ones, once analyse has found them
+            return pair_graphs(old_v.gi, old_v.layers, gi, layers, ports, mode=pairing, manual=pairs)
+
+        pair = pair_new
     elif pairs:
         raise SurgeryError("pairs= needs a pairing mode (ids, names or auto)")
-    new_v = analyse(new_m, _name(new, "new"), rename=ports, new_layers_of=set(old_v.layer_by_id),
-                    data=new_d, pair=pair)
+    new_v = analyse(new_m, _name(new, "new"), rename=ports, new_layers_of=set(old_v.layer_by_id), data=new_d, pair=pair)
     if timings is not None:
         timings["analyse"] = time.perf_counter() - start
     return old_v, new_v
 
 
-def plan(old: ModelSource, new: ModelSource, *, init: str = "preserve", new_units: str = "keep",
-         rename: dict[str, str] | None = None, max_bytes: int | None = None,
-         timings: dict | None = None, noise: float = 0.0, pairing: str = "auto",
-         pairs: dict[str, str] | None = None) -> Plan:
+def plan(
+    old: ModelSource,
+    new: ModelSource,
+    *,
+    init: str = "preserve",
+    new_units: str = "keep",
+    rename: dict[str, str] | None = None,
+    max_bytes: int | None = None,
+    timings: dict | None = None,
+    noise: float = 0.0,
+    pairing: str = "auto",
+    pairs: dict[str, str] | None = None,
+) -> Plan:
     """The plan of a surgery. pairing: how layers pair (ids, names, auto: ids, then names, then the
     structure of both graphs); pairs: old layer id -> new layer id, set by hand (--pair OLD=NEW)."""
-    rename, pairs = options.surgery(init=init, noise=noise, pairing=pairing, rename=rename, pairs=pairs,
-                                    max_bytes_value=max_bytes)
-    parse_new_units(new_units)   # a bad spec fails before anything is loaded
+    rename, pairs = options.surgery(
+        init=init, noise=noise, pairing=pairing, rename=rename, pairs=pairs, max_bytes_value=max_bytes
+    )
+    parse_new_units(new_units)  # a bad spec fails before anything is loaded
     timings = {} if timings is None else timings
-    old_v, new_v = analyse_pair(old, new, rename=rename, max_bytes=max_bytes, timings=timings, pairing=pairing,
-                                pairs=pairs)
+    old_v, new_v = analyse_pair(
+        old, new, rename=rename, max_bytes=max_bytes, timings=timings, pairing=pairing, pairs=pairs
+    )
     start = time.perf_counter()
     p = make_plan(old_v, new_v, init=init, new_units=new_units, noise=noise)
     # planning: reading layers, propagating unit ids through both graphs, pairing (not loading)
@@ -161,6 +197,7 @@ def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
     """The new model without the values of its large initializers, and those values by name
     (the new model's own, until the plan replaces them): no copy of a whole model."""
     from .io import copy_except
+
     model, gi = new.model, new.gi
     out = onnx.ModelProto()
     copy_except(model, out, {"graph"})
@@ -175,10 +212,26 @@ def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
     return out, data
 
 
-def surgery(old: ModelSource, new: ModelSource, *, init: str = "preserve", new_units: str = "keep", verify: bool = True, samples: int | None = None,
-            seed: int = 0, atol: float = 1e-5, rtol: float = 1e-5, rename: dict[str, str] | None = None,
-            strict: bool = False, max_bytes: int | None = None, progress: bool | None = None, noise: float = 0.0,
-            perturb: str | dict[str, Any] | None = None, pairing: str = "auto", pairs: dict[str, str] | None = None) -> Result:
+def surgery(
+    old: ModelSource,
+    new: ModelSource,
+    *,
+    init: str = "preserve",
+    new_units: str = "keep",
+    verify: bool = True,
+    samples: int | None = None,
+    seed: int = 0,
+    atol: float = 1e-5,
+    rtol: float = 1e-5,
+    rename: dict[str, str] | None = None,
+    strict: bool = False,
+    max_bytes: int | None = None,
+    progress: bool | None = None,
+    noise: float = 0.0,
+    perturb: str | dict[str, Any] | None = None,
+    pairing: str = "auto",
+    pairs: dict[str, str] | None = None,
+) -> Result:
     """Carry the old model's weights into the new model.
 
     old, new: paths or onnx.ModelProto (never modified). Returns a Result whose `model` is the new
@@ -197,18 +250,29 @@ def surgery(old: ModelSource, new: ModelSource, *, init: str = "preserve", new_u
     pairing: ids, names or auto (default: explicit ids, then names, then the structure of both graphs
     where names leave layers unpaired or contradict it); pairs: old layer id -> new layer id by hand."""
     from . import perturb as _perturb
+
     samples, seed, atol, rtol = options.verification(samples=samples, seed_value=seed, atol=atol, rtol=rtol)
     options.flag(verify, "verify=")
     options.flag(strict, "strict=")
     if progress is not None:
         options.flag(progress, "progress=")
     options.surgery(init=init, noise=noise, pairing=pairing, rename=rename, pairs=pairs, max_bytes_value=max_bytes)
-    lever = _perturb.parse(perturb)   # a bad spec fails before any work
-    if lever is not None and lever["mode"] == "small":   # the stated tolerance is what "preserved" means then
+    lever = _perturb.parse(perturb)  # a bad spec fails before any work
+    if lever is not None and lever["mode"] == "small":  # the stated tolerance is what "preserved" means then
         atol = max(atol, lever["tolerance"])
     timings: dict = {}
-    p = plan(old, new, init=init, new_units=new_units, rename=rename, max_bytes=max_bytes, timings=timings, noise=noise,
-             pairing=pairing, pairs=pairs)
+    p = plan(
+        old,
+        new,
+        init=init,
+        new_units=new_units,
+        rename=rename,
+        max_bytes=max_bytes,
+        timings=timings,
+        noise=noise,
+        pairing=pairing,
+        pairs=pairs,
+    )
     start = time.perf_counter()
     out, data = _output_model(p.new)
     applied = apply_plan(p, out, data)
@@ -224,27 +288,60 @@ def surgery(old: ModelSource, new: ModelSource, *, init: str = "preserve", new_u
     return result
 
 
-def _verify_result(result: Result, out: onnx.ModelProto, data: dict | None, *, samples: int | None, seed: int,
-                   atol: float, rtol: float, strict: bool) -> None:
+def _verify_result(
+    result: Result,
+    out: onnx.ModelProto,
+    data: dict | None,
+    *,
+    samples: int | None,
+    seed: int,
+    atol: float,
+    rtol: float,
+    strict: bool,
+) -> None:
     """surgery()'s check of its result (`out` with the values in `data`) on onnxruntime, against the
     result's plan (a lever that moves the function says so in a new plan); with strict, a surgery
     expected to preserve the old function that does not, or that could not be verified, raises
     NotPreservedError."""
     p = result.plan
     start = time.perf_counter()
-    result.verification = _verify(p.old, p.new, out, samples=samples, seed=seed, atol=atol, rtol=rtol,
-                                  expected=p.expected_preserved, data=data, progress=Progress(result.progress))
+    result.verification = _verify(
+        p.old,
+        p.new,
+        out,
+        samples=samples,
+        seed=seed,
+        atol=atol,
+        rtol=rtol,
+        expected=p.expected_preserved,
+        data=data,
+        progress=Progress(result.progress),
+    )
     result.timings["verify"] = time.perf_counter() - start
     v = result.verification
     if strict and p.expected_preserved and not v.preserved:
-        why = (f"could not be verified ({v.skipped})" if v.skipped else
-               f"differs by {v.max_abs_diff:.3g} (atol {atol:g}, rtol {rtol:g})")
-        raise NotPreservedError(f"the surgery was expected to preserve the old function but {why}; nothing written "
-                                "(use --force to write anyway)", result)
+        why = (
+            f"could not be verified ({v.skipped})"
+            if v.skipped
+            else f"differs by {v.max_abs_diff:.3g} (atol {atol:g}, rtol {rtol:g})"
+        )
+        raise NotPreservedError(
+            f"the surgery was expected to preserve the old function but {why}; nothing written "
+            "(use --force to write anyway)",
+            result,
+        )
 
 
-def verify_models(old: ModelSource, new: ModelSource, *, samples: int | None = None, seed: int = 0, atol: float = 1e-5,
-                  rtol: float = 1e-5, rename: dict[str, str] | None = None) -> Verification:
+def verify_models(
+    old: ModelSource,
+    new: ModelSource,
+    *,
+    samples: int | None = None,
+    seed: int = 0,
+    atol: float = 1e-5,
+    rtol: float = 1e-5,
+    rename: dict[str, str] | None = None,
+) -> Verification:
     """Compare two models on shared unit ids, as surgery() does after applying a plan."""
     samples, seed, atol, rtol = options.verification(samples=samples, seed_value=seed, atol=atol, rtol=rtol)
     rename = options.one_to_one(rename, "rename=", "new port", "old port")
@@ -278,24 +375,45 @@ def _id_list(value, what: str) -> list:
 def view_dict(view: ModelView) -> dict:
     def port(p):
         return {"name": p.name, "axis": p.axis, "shape": p.shape, "units": p.units}
+
     layers = []
     for layer in view.layers:
         node = view.gi.node(layer.node)
-        layers.append({"id": layer.id, "kind": layer.kind, "node": node.name, "op": node.op_type,
-                       "tensors": {s.name: {"name": s.tensor or None, "shape": list(s.shape), "axes": list(s.roles)}
-                                   for s in layer.slots.values()},
-                       "in_units": layer.in_ids, "out_units": layer.out_ids})
-    return {"inputs": [port(p) for p in view.inputs.values()], "outputs": [port(p) for p in view.outputs.values()],
-            "layers": layers}
+        layers.append(
+            {
+                "id": layer.id,
+                "kind": layer.kind,
+                "node": node.name,
+                "op": node.op_type,
+                "tensors": {
+                    s.name: {"name": s.tensor or None, "shape": list(s.shape), "axes": list(s.roles)}
+                    for s in layer.slots.values()
+                },
+                "in_units": layer.in_ids,
+                "out_units": layer.out_ids,
+            }
+        )
+    return {
+        "inputs": [port(p) for p in view.inputs.values()],
+        "outputs": [port(p) for p in view.outputs.values()],
+        "layers": layers,
+    }
 
 
-def annotate(model: ModelSource, *, units: dict[str, list[str]] | None = None, layers: dict[str, str] | None = None,
-             axes: dict[str, int] | None = None) -> onnx.ModelProto:
+def annotate(
+    model: ModelSource,
+    *,
+    units: dict[str, list[str]] | None = None,
+    layers: dict[str, str] | None = None,
+    axes: dict[str, int] | None = None,
+) -> onnx.ModelProto:
     """A copy of `model` with unit ids of inputs/outputs and layer ids written into its metadata.
 
     layers maps a node name or a weight (initializer) name to a layer id."""
     units = {options.name(k, "units="): _id_list(v, f"units= {k!r}") for k, v in _mapping(units, "units=").items()}
-    layers = {options.name(k, "layers="): options.name(v, f"layers= {k!r}") for k, v in _mapping(layers, "layers=").items()}
+    layers = {
+        options.name(k, "layers="): options.name(v, f"layers= {k!r}") for k, v in _mapping(layers, "layers=").items()
+    }
     axes = {options.name(k, "axes="): options.integer(v, f"axes= {k!r}") for k, v in _mapping(axes, "axes=").items()}
     m = load(model)
     out = onnx.ModelProto()
@@ -303,8 +421,10 @@ def annotate(model: ModelSource, *, units: dict[str, list[str]] | None = None, l
     gi_names = {i.name for i in out.graph.input} | {o.name for o in out.graph.output}
     for tensor, ids in (units or {}).items():
         if tensor not in gi_names:
-            raise SurgeryError(f"--units {tensor}=...: the model has no input or output named {tensor!r} "
-                               f"(it has {', '.join(sorted(gi_names))})")
+            raise SurgeryError(
+                f"--units {tensor}=...: the model has no input or output named {tensor!r} "
+                f"(it has {', '.join(sorted(gi_names))})"
+            )
         ids = [str(u) for u in ids]
         idmod.check_distinct(ids, f"--units {tensor}")
         idmod.set_prop(out, contract.units_key(tensor), json.dumps(ids))

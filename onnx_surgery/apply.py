@@ -1,5 +1,6 @@
 """Applying a plan: numpy remaps with the index maps, fills and clone shares of its tensor plans,
 and the init strategies of new layers. The plan is only read; what apply finds goes in Applied."""
+
 from __future__ import annotations
 
 import itertools
@@ -27,7 +28,7 @@ class Applier:
         self.data = data
         self.inits = {t.name: t for t in out_model.graph.initializer}
         self.initializers = set(self.inits)
-        self.counted: dict[str, np.ndarray] = {}   # old rows whose NaN/Inf a slab has counted
+        self.counted: dict[str, np.ndarray] = {}  # old rows whose NaN/Inf a slab has counted
         self.notes_out: list[str] | None = None
         for node in out_model.graph.node:  # weights held by Constant nodes are written in place
             if node.op_type == "Constant" and node.output and node.output[0] in plan.new.gi.weights:
@@ -35,14 +36,14 @@ class Applier:
                     if at.name == "value":
                         self.inits.setdefault(node.output[0], at.t)
         self.old_gi = plan.old.gi
-        self.written: dict[str, tuple] = {}   # new tensor -> (old tensor, maps) of its first use
+        self.written: dict[str, tuple] = {}  # new tensor -> (old tensor, maps) of its first use
         self.refused: set[str] = set()
         self.notes: list[str] = []
         self.nan_counts: dict[str, int] = {}
-        self.inserts: dict[int, list] = {}     # node index -> nodes to add right after it
-        self.drop_nodes: set[str] = set()      # outputs of Identity nodes replaced by initializers
-        self.disagree: list[str] = []          # tied tensors whose remaps disagree (the plan did not know)
-        self.created: dict[tuple[str, str], str] = {}   # (layer id, slot) -> name of a tensor added
+        self.inserts: dict[int, list] = {}  # node index -> nodes to add right after it
+        self.drop_nodes: set[str] = set()  # outputs of Identity nodes replaced by initializers
+        self.disagree: list[str] = []  # tied tensors whose remaps disagree (the plan did not know)
+        self.created: dict[tuple[str, str], str] = {}  # (layer id, slot) -> name of a tensor added
 
     def run(self) -> None:
         # a tensor used by several slots: tied weights (one remap for all) or copies an exporter merged
@@ -64,7 +65,7 @@ class Applier:
             sources = {r[2] for r in results if r is not None}
             if len(sources) > 1 and sum(slot.new_tensor == tensor for lp, slot in items) <= 1:
                 # separate tensors in the old model that the exporter merged in the new one: untie them
-                for (lp, slot), r in zip(items, results):
+                for (_, slot), r in zip(items, results):
                     if r is None:
                         continue
                     if slot.new_tensor == tensor:
@@ -74,7 +75,9 @@ class Applier:
                 self.notes.append(f"tensor {tensor!r} was shared by the exporter; its uses get their own copies")
                 continue
             layers = ", ".join(repr(lp.id) for lp, _ in items)
-            note = f"tensor {tensor!r} is shared by layers {layers} whose remaps disagree; it keeps the new model's values"
+            note = (
+                f"tensor {tensor!r} is shared by layers {layers} whose remaps disagree; it keeps the new model's values"
+            )
             self.disagree.append(note)
         for lp in self.plan.layers:
             for slot in lp.slots:
@@ -103,7 +106,9 @@ class Applier:
         # a tensor is computed when it is written, slab by slab in a buffer the allocator reuses: a large one
         # must be (memory), a smaller one gains too (each new page of a whole tensor costs a page fault), unless
         # its slabs would not add up to the whole (clone noise is drawn per slab)
-        lazy = self.data is not None and (big or (new.nbytes >= LAZY_BYTES and not (self.plan.noise and lp.cloned is not None)))
+        lazy = self.data is not None and (
+            big or (new.nbytes >= LAZY_BYTES and not (self.plan.noise and lp.cloned is not None))
+        )
         slabs = lazy and RemappedTensor.possible(self, lp, slot, new)
         # a large tensor counts its NaN/Inf as the slabs read the old values (one pass, not two); a smaller one
         # now, so that its note is there before it is written, keeping its pages mapped for the slabs
@@ -118,7 +123,7 @@ class Applier:
         neither verification nor writing copies it in user space."""
         if not slot.old_tensor or lp.new_outputs or slot.old_tensor not in (self.old_gi.data or ()):
             return None
-        if lp.share or (lp.cloned is not None and len(lp.cloned)):   # --init clone rescales or perturbs it
+        if lp.share or (lp.cloned is not None and len(lp.cloned)):  # --init clone rescales or perturbs it
             return None
         old = self.old_gi.array(slot.old_tensor)
         old_roles = slot.old_roles or slot.roles
@@ -130,9 +135,12 @@ class Applier:
         if any(m is None or len(m) != n or not np.array_equal(m, np.arange(n)) for m, n in zip(maps, shape)):
             return None
         if np.issubdtype(old.dtype, np.floating):
-            self._old_array(lp, slot, new.dtype)   # counts its NaN/Inf
-        return (UnchangedTensor(self.old_gi, self.old_gi.inits[slot.old_tensor]), tuple(m.tobytes() for m in maps) + _share_key(tp),
-                slot.old_tensor)
+            self._old_array(lp, slot, new.dtype)  # counts its NaN/Inf
+        return (
+            UnchangedTensor(self.old_gi, self.old_gi.inits[slot.old_tensor]),
+            tuple(m.tobytes() for m in maps) + _share_key(tp),
+            slot.old_tensor,
+        )
 
     def _count_rows(self, name: str, old: np.ndarray, ax: int, m: np.ndarray) -> None:
         """NaN/Inf in the old rows (along `ax`) a slab copies, each old row counted once."""
@@ -147,7 +155,7 @@ class Applier:
         bad = _nonfinite(block)
         if bad:
             self.nan_counts[name] = self.nan_counts.get(name, 0) + bad
-            if self.notes_out is not None:   # found after apply_plan returned: while the output is written
+            if self.notes_out is not None:  # found after apply_plan returned: while the output is written
                 note = _nan_note(name, self.nan_counts[name])
                 prefix = f"old tensor {name!r} holds "
                 self.notes_out[:] = [n for n in self.notes_out if not n.startswith(prefix)]
@@ -177,9 +185,11 @@ class Applier:
         old_roles_full = slot.old_roles if slot.old_tensor else slot.roles
         old_roles, old_shape = core_axes(old_roles_full, old.shape)
         if sorted(roles) != sorted(old_roles):
-            raise SurgeryError(f"layer {lp.id!r}: tensor {slot.new_tensor!r} has axes {roles} but the old {slot.old_tensor!r} has {old_roles}")
+            raise SurgeryError(
+                f"layer {lp.id!r}: tensor {slot.new_tensor!r} has axes {roles} but the old {slot.old_tensor!r} has {old_roles}"
+            )
         old = old.reshape(old_shape).transpose([old_roles.index(r) for r in roles])
-        out = new.reshape(new_shape)   # a view; copied below, only where the new values are kept
+        out = new.reshape(new_shape)  # a view; copied below, only where the new values are kept
         tp = self.tensor(lp, slot)
         maps = []
         for axis, role in enumerate(roles):
@@ -187,8 +197,10 @@ class Applier:
             if m is None or len(m) != out.shape[axis]:
                 if m is None:
                     return None
-                raise SurgeryError(f"layer {lp.id!r}: tensor {slot.new_tensor!r} axis {axis} ({role}) has {out.shape[axis]} "
-                                   f"positions but the layer has {len(m)} units there")
+                raise SurgeryError(
+                    f"layer {lp.id!r}: tensor {slot.new_tensor!r} axis {axis} ({role}) has {out.shape[axis]} "
+                    f"positions but the layer has {len(m)} units there"
+                )
             maps.append(m)
         key = None
         lo = 0
@@ -196,7 +208,7 @@ class Applier:
             key = tuple(m.tobytes() for m in maps) + _share_key(tp)
             ax = _slab_axis(out.shape)
             lo = rows[0]
-            maps[ax] = maps[ax][rows[0]:rows[1]]
+            maps[ax] = maps[ax][rows[0] : rows[1]]
             out = out[(slice(None),) * ax + (slice(rows[0], rows[1]),)]
         out, old = _move_values(out, old, maps, tp)
         if tp.share or tp.noisy is not None:
@@ -213,7 +225,7 @@ class Applier:
     def _init_new(self, lp: LayerPlan, slot: SlotPlan, new: np.ndarray):
         layer = lp.new
         out = np.array(new, copy=True)
-        if lp.zero:   # the last projection of a new residual block: it adds nothing
+        if lp.zero:  # the last projection of a new residual block: it adds nothing
             out[...] = 0
             return out, ("zero",), ""
         if not layer.identity:
@@ -234,7 +246,7 @@ class Applier:
         layer = lp.new
         old = self.old_gi.array(slot.old_tensor)
         old = old.reshape(core_axes(slot.old_roles, old.shape)[1])
-        maps = self.tensor(lp, slot).maps   # the out units' map, when the old tensor has that axis
+        maps = self.tensor(lp, slot).maps  # the out units' map, when the old tensor has that axis
         m = maps[0] if maps else None
         n_new = len(layer.out_ids) * slot.gates
         dtype = np.dtype(helper.tensor_dtype_to_np_dtype(self.inits[layer.slots["weight"].tensor].data_type))
@@ -282,7 +294,9 @@ def _rewrite_nodes(graph: onnx.GraphProto, inserts: dict[int, list], drop: set[s
     graph.node.extend(copies)
 
 
-def _move_values(src: np.ndarray, old: np.ndarray, maps: list[np.ndarray], tp: TensorPlan) -> tuple[np.ndarray, np.ndarray]:
+def _move_values(
+    src: np.ndarray, old: np.ndarray, maps: list[np.ndarray], tp: TensorPlan
+) -> tuple[np.ndarray, np.ndarray]:
     """A new array: the old values where every axis maps a position, the fills of the tensor plan,
     and the new values (`src`) elsewhere. `maps` is updated for a mean fill, which also appends its
     virtual old unit to the old array returned."""
@@ -296,9 +310,9 @@ def _move_values(src: np.ndarray, old: np.ndarray, maps: list[np.ndarray], tp: T
             idx = (slice(None),) * a + (r if r is not None else miss,)
             out[idx] = src[idx]
     for fill in tp.fills:
-        if fill.value == "zero":   # the rest of the uncovered positions keep the new model's values
+        if fill.value == "zero":  # the rest of the uncovered positions keep the new model's values
             zeros_(out, fill.axis, np.flatnonzero(maps[fill.axis] < 0) if fill.positions is None else fill.positions)
-        elif fill.value == "mean":   # a virtual old unit at the end, the mean of those the axis copies
+        elif fill.value == "mean":  # a virtual old unit at the end, the mean of those the axis copies
             axis = fill.axis
             used = np.unique(maps[axis][maps[axis] >= 0])
             old = np.concatenate([old, np.take(old, used, axis=axis).mean(axis=axis, keepdims=True)], axis=axis)
@@ -311,8 +325,9 @@ def _move_values(src: np.ndarray, old: np.ndarray, maps: list[np.ndarray], tp: T
     return out, old
 
 
-def _wire_input(graph: onnx.GraphProto, node: onnx.NodeProto, pos: int | None, name: str, inits: dict,
-                layer_id: str) -> onnx.NodeProto | None:
+def _wire_input(
+    graph: onnx.GraphProto, node: onnx.NodeProto, pos: int | None, name: str, inits: dict, layer_id: str
+) -> onnx.NodeProto | None:
     """Make the created tensor `name` the node's input `pos`; for a MatMul's bias (pos None), the
     Add to insert after the node, which then writes an intermediate output."""
     if pos is None:
@@ -339,7 +354,7 @@ def _share_and_perturb(out: np.ndarray, roles: tuple[str, ...], tp: TensorPlan, 
         if not s.divide:
             continue
         if rows is not None and rows[0] == axis:
-            d = d[rows[1]:rows[1] + out.shape[axis]]
+            d = d[rows[1] : rows[1] + out.shape[axis]]
         shape = [1] * out.ndim
         shape[axis] = len(d)
         out /= d.reshape(shape).astype(out.dtype)
@@ -385,6 +400,7 @@ class Applied:
     """What apply found, beside the weights it wrote: its notes (a list that tensors computed later,
     slab by slab, still add their NaN notes to) and the plan amended with what it learnt (tied
     tensors whose remaps disagree, names of the tensors it created). The plan it read is unchanged."""
+
     notes: list[str]
     plan: Plan
 
@@ -399,7 +415,7 @@ def apply_plan(plan: Plan, out_model: onnx.ModelProto, data: dict | None = None)
     notes = list(applier.notes)
     for name, n in applier.nan_counts.items():
         notes.append(_nan_note(name, n))
-    applier.notes_out = notes   # tensors computed later (slabs) add their NaN notes here
+    applier.notes_out = notes  # tensors computed later (slabs) add their NaN notes here
     found = tuple(applier.disagree)
     amended = plan.amended(reasons=found, notes=found, created=applier.created) if found or applier.created else plan
     return Applied(notes, amended)
@@ -409,8 +425,8 @@ def _nan_note(name: str, n: int) -> str:
     return f"old tensor {name!r} holds {n} NaN or Inf value(s), copied as they are"
 
 
-SLAB_BYTES = 1 << 26   # with a data dict, remapped tensors above this are computed slab by slab when written
-LAZY_BYTES = 1 << 20   # and those above this too, when their slabs add up to the whole (see Applier._compute)
+SLAB_BYTES = 1 << 26  # with a data dict, remapped tensors above this are computed slab by slab when written
+LAZY_BYTES = 1 << 20  # and those above this too, when their slabs add up to the whole (see Applier._compute)
 
 
 def _nonfinite(a: np.ndarray, release=None) -> int:
@@ -420,7 +436,7 @@ def _nonfinite(a: np.ndarray, release=None) -> int:
     bad = 0
     step = max(1, SLAB_BYTES // max(1, flat.itemsize))
     for lo in range(0, flat.size, step):
-        s = flat[lo:lo + step]
+        s = flat[lo : lo + step]
         # NaN and Inf propagate into a sum (one pass; an overflow only leads to the exact count below)
         if not (np.isfinite(s.sum()) if flat.itemsize >= 4 else np.isfinite(s.min()) and np.isfinite(s.max())):
             bad += int(s.size - np.count_nonzero(np.isfinite(s)))
@@ -441,12 +457,12 @@ def _block_copy(out: np.ndarray, old: np.ndarray, sel_new: list, sel_old: list) 
     positions are a few runs on both sides (units added at the end, or a width cloned n times:
     [0..k, 0..k]) is cut into those runs, so that only an axis of scattered positions is gathered."""
     pieces = [_runs(sn, so) for sn, so in zip(sel_new, sel_old)]
-    while math.prod(len(p) for p in pieces if p is not None) > MAX_BLOCKS:   # the most cut axis is gathered
+    while math.prod(len(p) for p in pieces if p is not None) > MAX_BLOCKS:  # the most cut axis is gathered
         pieces[max((a for a, p in enumerate(pieces) if p is not None), key=lambda a: len(pieces[a]))] = None
     fancy = [a for a, p in enumerate(pieces) if p is None]
     for a in fancy:
         pieces[a] = [(sel_new[a], sel_old[a])]
-    if len(fancy) > 1:   # scattered on several axes: an outer product of index arrays (np.ix_)
+    if len(fancy) > 1:  # scattered on several axes: an outer product of index arrays (np.ix_)
         for k, a in enumerate(fancy):
             shape = [1] * len(fancy)
             shape[k] = -1
@@ -456,8 +472,8 @@ def _block_copy(out: np.ndarray, old: np.ndarray, sel_new: list, sel_old: list) 
         out[tuple(c[0] for c in combo)] = old[tuple(c[1] for c in combo)]
 
 
-MAX_RUNS = 16     # an axis cut into more runs than this is gathered whole instead
-MAX_BLOCKS = 64   # and at most this many blocks per copy
+MAX_RUNS = 16  # an axis cut into more runs than this is gathered whole instead
+MAX_BLOCKS = 64  # and at most this many blocks per copy
 
 
 def _runs(sn: np.ndarray, so: np.ndarray):
@@ -469,8 +485,10 @@ def _runs(sn: np.ndarray, so: np.ndarray):
     if len(breaks) >= MAX_RUNS:
         return None
     bounds = [0, *breaks.tolist(), len(sn)]
-    return [(slice(int(sn[lo]), int(sn[lo]) + hi - lo), slice(int(so[lo]), int(so[lo]) + hi - lo))
-            for lo, hi in zip(bounds[:-1], bounds[1:])]
+    return [
+        (slice(int(sn[lo]), int(sn[lo]) + hi - lo), slice(int(so[lo]), int(so[lo]) + hi - lo))
+        for lo, hi in zip(bounds[:-1], bounds[1:])
+    ]
 
 
 def _slab_axis(shape) -> int:
@@ -483,10 +501,11 @@ class RemappedTensor:
     a tensor larger than memory is never whole; array() computes it whole (verification, Result.model).
     An io.LazyTensor."""
 
-    def __init__(self, applier: Applier, lp: LayerPlan, slot: SlotPlan, new: np.ndarray, old: np.ndarray,
-                 counted: bool = False):
+    def __init__(
+        self, applier: Applier, lp: LayerPlan, slot: SlotPlan, new: np.ndarray, old: np.ndarray, counted: bool = False
+    ):
         self.applier, self.lp, self.slot, self.new, self.old = applier, lp, slot, new, old
-        self.count = not counted   # the old values' NaN/Inf are counted by the slabs unless counted before
+        self.count = not counted  # the old values' NaN/Inf are counted by the slabs unless counted before
         self.shape, self.dtype, self.nbytes = new.shape, new.dtype, new.nbytes
         core = core_axes(slot.roles, new.shape)[1]
         self.rows = core[_slab_axis(core)]
@@ -504,7 +523,7 @@ class RemappedTensor:
 
     @classmethod
     def make(cls, applier, lp, slot, new, old, counted: bool = False):
-        first = applier._remap(lp, slot, new, old, rows=(0, 0))   # checks the layout, gives the key
+        first = applier._remap(lp, slot, new, old, rows=(0, 0))  # checks the layout, gives the key
         if first is None:
             return None
         return cls(applier, lp, slot, new, old, counted), first[1], first[2]
@@ -525,7 +544,7 @@ class RemappedTensor:
         """Compute it whole once and keep it (verification runs on it, then it is written)."""
         self._prefetch()
         self._whole = self.array()
-        self._release()   # the inputs' pages: the tensor is computed, they are not needed again
+        self._release()  # the inputs' pages: the tensor is computed, they are not needed again
         return self._whole
 
     def drop(self) -> None:
@@ -550,7 +569,7 @@ class RemappedTensor:
             flat = self._whole.reshape(-1)
             step = max(1, limit // flat.itemsize)
             for lo in range(0, flat.size, step):
-                yield flat[lo:lo + step]
+                yield flat[lo : lo + step]
             return
         step = max(1, limit // self.row_bytes)
         self._prefetch()

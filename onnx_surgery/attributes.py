@@ -7,6 +7,7 @@ inside the rank wherever the rank is known, known strings). After `check_attribu
 returns values of the schema's type, so no later module casts an attribute blindly; where a rank
 becomes known only during propagation, `axis` checks an axis against it by the same rule.
 """
+
 from __future__ import annotations
 
 import onnx
@@ -16,23 +17,69 @@ from .errors import SurgeryError
 _A = onnx.AttributeProto
 TYPE_NAMES = {v: k for k, v in _A.AttributeType.items()}
 # the field that holds the value of each attribute type
-_FIELD = {_A.FLOAT: "f", _A.INT: "i", _A.STRING: "s", _A.TENSOR: "t", _A.GRAPH: "g", _A.SPARSE_TENSOR: "sparse_tensor",
-          _A.TYPE_PROTO: "tp", _A.FLOATS: "floats", _A.INTS: "ints", _A.STRINGS: "strings", _A.TENSORS: "tensors",
-          _A.GRAPHS: "graphs", _A.SPARSE_TENSORS: "sparse_tensors", _A.TYPE_PROTOS: "type_protos"}
-_SCALAR_FIELDS = {"f": _A.FLOAT, "i": _A.INT, "s": _A.STRING, "t": _A.TENSOR, "g": _A.GRAPH,
-                  "sparse_tensor": _A.SPARSE_TENSOR, "tp": _A.TYPE_PROTO}
-_LIST_FIELDS = {"floats": _A.FLOATS, "ints": _A.INTS, "strings": _A.STRINGS, "tensors": _A.TENSORS,
-                "graphs": _A.GRAPHS, "sparse_tensors": _A.SPARSE_TENSORS, "type_protos": _A.TYPE_PROTOS}
+_FIELD = {
+    _A.FLOAT: "f",
+    _A.INT: "i",
+    _A.STRING: "s",
+    _A.TENSOR: "t",
+    _A.GRAPH: "g",
+    _A.SPARSE_TENSOR: "sparse_tensor",
+    _A.TYPE_PROTO: "tp",
+    _A.FLOATS: "floats",
+    _A.INTS: "ints",
+    _A.STRINGS: "strings",
+    _A.TENSORS: "tensors",
+    _A.GRAPHS: "graphs",
+    _A.SPARSE_TENSORS: "sparse_tensors",
+    _A.TYPE_PROTOS: "type_protos",
+}
+_SCALAR_FIELDS = {
+    "f": _A.FLOAT,
+    "i": _A.INT,
+    "s": _A.STRING,
+    "t": _A.TENSOR,
+    "g": _A.GRAPH,
+    "sparse_tensor": _A.SPARSE_TENSOR,
+    "tp": _A.TYPE_PROTO,
+}
+_LIST_FIELDS = {
+    "floats": _A.FLOATS,
+    "ints": _A.INTS,
+    "strings": _A.STRINGS,
+    "tensors": _A.TENSORS,
+    "graphs": _A.GRAPHS,
+    "sparse_tensors": _A.SPARSE_TENSORS,
+    "type_protos": _A.TYPE_PROTOS,
+}
 
 CONV = ("Conv", "ConvTranspose")
 POOL = ("MaxPool", "AveragePool", "LpPool")
 RECURRENT = ("LSTM", "GRU", "RNN")
-REDUCE = ("ReduceMean", "ReduceMax", "ReduceMin", "ReduceSum", "ReduceProd", "ReduceL1", "ReduceL2",
-          "ReduceLogSum", "ReduceLogSumExp", "ReduceSumSquare")
-FLAGS = {"transA": ("Gemm",), "transB": ("Gemm",), "layout": RECURRENT, "linear_before_reset": ("GRU",),
-         "input_forget": ("LSTM",), "keepdims": REDUCE, "noop_with_empty_axes": REDUCE}
-STRINGS = {"auto_pad": (CONV + POOL, {b"NOTSET", b"SAME_UPPER", b"SAME_LOWER", b"VALID"}),
-           "direction": (RECURRENT, {b"forward", b"reverse", b"bidirectional"})}
+REDUCE = (
+    "ReduceMean",
+    "ReduceMax",
+    "ReduceMin",
+    "ReduceSum",
+    "ReduceProd",
+    "ReduceL1",
+    "ReduceL2",
+    "ReduceLogSum",
+    "ReduceLogSumExp",
+    "ReduceSumSquare",
+)
+FLAGS = {
+    "transA": ("Gemm",),
+    "transB": ("Gemm",),
+    "layout": RECURRENT,
+    "linear_before_reset": ("GRU",),
+    "input_forget": ("LSTM",),
+    "keepdims": REDUCE,
+    "noop_with_empty_axes": REDUCE,
+}
+STRINGS = {
+    "auto_pad": (CONV + POOL, {b"NOTSET", b"SAME_UPPER", b"SAME_LOWER", b"VALID"}),
+    "direction": (RECURRENT, {b"forward", b"reverse", b"bidirectional"}),
+}
 # ops whose `axis` (one axis of input 0) the tool follows; Flatten's axis may also equal the rank
 AXIS_OPS = ("Gather", "Softmax", "LogSoftmax", "Hardmax", "Concat", "Split", "LayerNormalization", "Flatten")
 
@@ -87,15 +134,15 @@ def check_attributes(model: onnx.ModelProto, where: str) -> None:
     node that does not fit its schema at the model's opset, or a value the tool could not use."""
     opset = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), None)
     if opset is None:
-        return   # refused by io.check_header
+        return  # refused by io.check_header
     ranks = _ranks(model)
     funcs = {(f.domain, f.name) for f in model.functions}
-    specs: dict[str, dict[str, int] | None] = {}   # op -> attribute name -> type (pybind copies schema.attributes)
+    specs: dict[str, dict[str, int] | None] = {}  # op -> attribute name -> type (pybind copies schema.attributes)
 
     def walk(nodes, scope: str, top: bool) -> None:
         for node in nodes:
             if node.domain not in ("", "ai.onnx") or (node.domain, node.op_type) in funcs:
-                continue   # other domains and local functions: no ONNX schema (their weights are refused by name)
+                continue  # other domains and local functions: no ONNX schema (their weights are refused by name)
             if node.op_type not in specs:
                 try:
                     schema = onnx.defs.get_schema(node.op_type, opset, "")
@@ -132,7 +179,9 @@ def _check_type(a: _A, want: int | None, label: str, opset: int) -> None:
         raise SurgeryError(f"{label}: attribute {name!r} must be of type {type_name(want)}, found {found}")
     if any(t != want for t in held):
         other = next(t for t in held if t != want)
-        raise SurgeryError(f"{label}: attribute {name!r} must be of type {type_name(want)}, found a {type_name(other)} value in it")
+        raise SurgeryError(
+            f"{label}: attribute {name!r} must be of type {type_name(want)}, found a {type_name(other)} value in it"
+        )
 
 
 def _get(node, name: str):
@@ -159,13 +208,22 @@ def _check_values(node, label: str, ranks: dict[str, int]) -> None:
             bad(name, v[:40], "one of " + ", ".join(s.decode() for s in sorted(allowed)))
     if op in CONV + POOL:
         w_rank = ranks.get(node.input[1]) if op in CONV and len(node.input) > 1 else None
-        spatial = w_rank - 2 if w_rank is not None and w_rank >= 3 else (data_rank - 2 if data_rank and data_rank >= 3 else None)
+        spatial = (
+            w_rank - 2
+            if w_rank is not None and w_rank >= 3
+            else (data_rank - 2 if data_rank and data_rank >= 3 else None)
+        )
         if op in CONV:
             g = _get(node, "group")
             if g is not None and g < 1:
                 bad("group", g, "at least 1")
-        for name, lo, per in (("kernel_shape", 1, 1), ("strides", 1, 1), ("dilations", 1, 1), ("pads", 0, 2),
-                              ("output_padding", 0, 1)):
+        for name, lo, per in (
+            ("kernel_shape", 1, 1),
+            ("strides", 1, 1),
+            ("dilations", 1, 1),
+            ("pads", 0, 2),
+            ("output_padding", 0, 1),
+        ):
             v = _get(node, name)
             if v is None:
                 continue

@@ -1,4 +1,5 @@
 """The onnx-surgery command: a thin layer over the Python API."""
+
 from __future__ import annotations
 
 import argparse
@@ -45,53 +46,101 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 def _verify_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("verification")
-    g.add_argument("--samples", type=int, default=None,
-                   help="random samples (batch rows) fed to both models (default: enough that every unit sees 64 input "
-                        "vectors, counting sequence steps and image positions; at least 4)")
+    g.add_argument(
+        "--samples",
+        type=int,
+        default=None,
+        help="random samples (batch rows) fed to both models (default: enough that every unit sees 64 input "
+        "vectors, counting sequence steps and image positions; at least 4)",
+    )
     g.add_argument("--seed", type=int, default=0, help="seed of the random samples (default 0)")
     g.add_argument("--atol", type=float, default=1e-5, help="absolute tolerance (default 1e-5)")
     g.add_argument("--rtol", type=float, default=1e-5, help="relative tolerance (default 1e-5)")
 
 
 def _rename_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rename", action="append", default=[], metavar="NEW=OLD",
-                   help="pair the new model's input or output NEW with the old model's OLD (repeatable)")
+    p.add_argument(
+        "--rename",
+        action="append",
+        default=[],
+        metavar="NEW=OLD",
+        help="pair the new model's input or output NEW with the old model's OLD (repeatable)",
+    )
 
 
 def main_parser() -> argparse.ArgumentParser:
-    p = Parser(prog="onnx-surgery", description=MAIN_HELP,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(prog="onnx-surgery", description=MAIN_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("old", metavar="OLD", help="the trained model (.onnx)")
     p.add_argument("new", metavar="NEW", help="the changed, untrained model (.onnx)")
-    p.add_argument("-o", "--output", metavar="OUT", help="where to write the result (default: NEW's stem + .surgery.onnx beside NEW)")
-    p.add_argument("--init", choices=["preserve", "keep", "clone"], default="preserve",
-                   help="preserve (default): new inputs and new units start with zero influence, new layers as identity; "
-                        "keep: only copy, everything else keeps the new model's initialisation (Canal and Taschin 2020); "
-                        "clone: new hidden units copy old units and the weights that read them are shared between "
-                        "the copies (Net2WiderNet; exact through norms for an integer growth factor)")
-    p.add_argument("--noise", type=float, default=0.0, metavar="S",
-                   help="with --init clone: add noise of relative size S to the copies to break their symmetry")
-    p.add_argument("--new-units", default="keep", metavar="keep|zero|mean|copy:ID",
-                   help="new output units (an added action): keep their new initialisation (default), zero them, "
-                        "the mean of the old units, or a copy of old unit ID")
-    p.add_argument("--perturb", default=None, metavar="small:TOL|shrink:L:S",
-                   help="an init lever for the training that follows: small:TOL gives the zeroed columns of new inputs "
-                        "and units random values moving the outputs by at most TOL; shrink:L:S makes every weight "
-                        "L x its value + S x the new model's own (shrink and perturb, not preserving)")
+    p.add_argument(
+        "-o",
+        "--output",
+        metavar="OUT",
+        help="where to write the result (default: NEW's stem + .surgery.onnx beside NEW)",
+    )
+    p.add_argument(
+        "--init",
+        choices=["preserve", "keep", "clone"],
+        default="preserve",
+        help="preserve (default): new inputs and new units start with zero influence, new layers as identity; "
+        "keep: only copy, everything else keeps the new model's initialisation (Canal and Taschin 2020); "
+        "clone: new hidden units copy old units and the weights that read them are shared between "
+        "the copies (Net2WiderNet; exact through norms for an integer growth factor)",
+    )
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="with --init clone: add noise of relative size S to the copies to break their symmetry",
+    )
+    p.add_argument(
+        "--new-units",
+        default="keep",
+        metavar="keep|zero|mean|copy:ID",
+        help="new output units (an added action): keep their new initialisation (default), zero them, "
+        "the mean of the old units, or a copy of old unit ID",
+    )
+    p.add_argument(
+        "--perturb",
+        default=None,
+        metavar="small:TOL|shrink:L:S",
+        help="an init lever for the training that follows: small:TOL gives the zeroed columns of new inputs "
+        "and units random values moving the outputs by at most TOL; shrink:L:S makes every weight "
+        "L x its value + S x the new model's own (shrink and perturb, not preserving)",
+    )
     p.add_argument("--report", metavar="REPORT.json", help="write the plan and verification as JSON")
-    p.add_argument("--picture", metavar="PLAN.png", help="draw each layer's weights coloured by origin: copied, zero, new (needs matplotlib)")
+    p.add_argument(
+        "--picture",
+        metavar="PLAN.png",
+        help="draw each layer's weights coloured by origin: copied, zero, new (needs matplotlib)",
+    )
     p.add_argument("--dry-run", action="store_true", help="print the plan; write nothing")
     p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime comparison")
     p.add_argument("--force", action="store_true", help="write the output even when a preserving surgery differs")
     p.add_argument("-q", "--quiet", action="store_true", help="print only errors (no plan, no progress bar)")
-    p.add_argument("--max-bytes", type=int, default=None, help="refuse models whose tensors need more bytes (default: 80%% of memory)")
+    p.add_argument(
+        "--max-bytes",
+        type=int,
+        default=None,
+        help="refuse models whose tensors need more bytes (default: 80%% of memory)",
+    )
     _rename_arg(p)
-    p.add_argument("--pairing", choices=["ids", "names", "auto"], default="auto",
-                   help="how layers pair: ids (onnx_surgery.layer_id only), names (ids, then equal names), "
-                        "auto (default: ids, then names, then the structure of both graphs where names leave "
-                        "layers unpaired or contradict it)")
-    p.add_argument("--pair", action="append", default=[], metavar="OLD=NEW",
-                   help="pair the old model's layer OLD with the new model's layer NEW by hand (repeatable)")
+    p.add_argument(
+        "--pairing",
+        choices=["ids", "names", "auto"],
+        default="auto",
+        help="how layers pair: ids (onnx_surgery.layer_id only), names (ids, then equal names), "
+        "auto (default: ids, then names, then the structure of both graphs where names leave "
+        "layers unpaired or contradict it)",
+    )
+    p.add_argument(
+        "--pair",
+        action="append",
+        default=[],
+        metavar="OLD=NEW",
+        help="pair the old model's layer OLD with the new model's layer NEW by hand (repeatable)",
+    )
     _verify_args(p)
     _common(p)
     p.add_argument("--version", action="version", version=f"onnx-surgery {__version__}")
@@ -99,7 +148,10 @@ def main_parser() -> argparse.ArgumentParser:
 
 
 def inspect_parser() -> argparse.ArgumentParser:
-    p = Parser(prog="onnx-surgery inspect", description="Show layers, their ids, kinds, shapes and unit ids as onnx-surgery sees them.")
+    p = Parser(
+        prog="onnx-surgery inspect",
+        description="Show layers, their ids, kinds, shapes and unit ids as onnx-surgery sees them.",
+    )
     p.add_argument("model", metavar="MODEL")
     p.add_argument("--json", action="store_true", help="print JSON")
     _common(p)
@@ -110,21 +162,34 @@ def annotate_parser() -> argparse.ArgumentParser:
     p = Parser(
         prog="onnx-surgery annotate",
         description="Write unit ids and layer ids into a model's metadata (the annotation contract).",
-        epilog="example: onnx-surgery annotate old.onnx -o old.ann.onnx --units obs=cart_velocity,pole_angle --layer fc1.weight=encoder")
+        epilog="example: onnx-surgery annotate old.onnx -o old.ann.onnx --units obs=cart_velocity,pole_angle --layer fc1.weight=encoder",
+    )
     p.add_argument("model", metavar="MODEL")
     p.add_argument("-o", "--output", metavar="OUT", required=True)
-    p.add_argument("--units", action="append", default=[], metavar="TENSOR=id,id,...",
-                   help="unit ids of a graph input or output, in order (repeatable)")
-    p.add_argument("--layer", action="append", default=[], metavar="NODE_OR_WEIGHT=ID",
-                   help="the layer id of a node, given by node name or weight name (repeatable)")
+    p.add_argument(
+        "--units",
+        action="append",
+        default=[],
+        metavar="TENSOR=id,id,...",
+        help="unit ids of a graph input or output, in order (repeatable)",
+    )
+    p.add_argument(
+        "--layer",
+        action="append",
+        default=[],
+        metavar="NODE_OR_WEIGHT=ID",
+        help="the layer id of a node, given by node name or weight name (repeatable)",
+    )
     p.add_argument("--axis", action="append", default=[], metavar="TENSOR=AXIS", help="the unit axis of a graph input")
     _common(p)
     return p
 
 
 def verify_parser() -> argparse.ArgumentParser:
-    p = Parser(prog="onnx-surgery verify",
-                                description="Run OLD and NEW in onnxruntime on the same samples (new input units zero) and compare shared outputs.")
+    p = Parser(
+        prog="onnx-surgery verify",
+        description="Run OLD and NEW in onnxruntime on the same samples (new input units zero) and compare shared outputs.",
+    )
     p.add_argument("old", metavar="OLD")
     p.add_argument("new", metavar="NEW")
     p.add_argument("--json", action="store_true")
@@ -143,10 +208,20 @@ def _checked_main(args: argparse.Namespace) -> tuple[dict[str, str], dict[str, s
     _verification(args)
     rename = options.items(args.rename, "--rename", "NEW", "OLD")
     pairs = options.items(args.pair, "--pair", "OLD", "NEW")
-    options.surgery(init=args.init, noise=args.noise, pairing=args.pairing, rename=rename, pairs=pairs,
-                    max_bytes_value=args.max_bytes, cli=True)
-    written = [(flag, Path(v).absolute()) for flag, v in (("-o", args.output), ("--report", args.report),
-                                                          ("--picture", args.picture)) if v]
+    options.surgery(
+        init=args.init,
+        noise=args.noise,
+        pairing=args.pairing,
+        rename=rename,
+        pairs=pairs,
+        max_bytes_value=args.max_bytes,
+        cli=True,
+    )
+    written = [
+        (flag, Path(v).absolute())
+        for flag, v in (("-o", args.output), ("--report", args.report), ("--picture", args.picture))
+        if v
+    ]
     for i, (flag, path) in enumerate(written):
         for flag2, path2 in written[:i]:
             if path == path2:
@@ -160,12 +235,23 @@ def _default_output(new: str) -> Path:
 
 
 def run_main(args) -> int:
+    from .api import plan as make_plan
+    from .api import surgery
     from .report import plan_table, result_text
-    from .api import plan as make_plan, surgery
+
     rename, pairs = _checked_main(args)
     if args.dry_run:
-        p = make_plan(args.old, args.new, init=args.init, new_units=args.new_units, rename=rename, max_bytes=args.max_bytes,
-                      noise=args.noise, pairing=args.pairing, pairs=pairs)
+        p = make_plan(
+            args.old,
+            args.new,
+            init=args.init,
+            new_units=args.new_units,
+            rename=rename,
+            max_bytes=args.max_bytes,
+            noise=args.noise,
+            pairing=args.pairing,
+            pairs=pairs,
+        )
         if args.picture:
             _picture(p, args.picture, [args.old, args.new])
         if not args.quiet:
@@ -175,14 +261,30 @@ def run_main(args) -> int:
         return 0
     out = Path(args.output) if args.output else _default_output(args.new)
     from .io import check_output_path
+
     check_output_path(out, [args.old, args.new])
     if args.report:
         check_output_path(Path(args.report), [args.old, args.new, out])
     try:
-        result = surgery(args.old, args.new, init=args.init, new_units=args.new_units, verify=not args.no_verify,
-                         samples=args.samples, seed=args.seed, atol=args.atol, rtol=args.rtol, rename=rename,
-                         strict=not args.force, max_bytes=args.max_bytes, progress=False if args.quiet else None,
-                         noise=args.noise, perturb=args.perturb, pairing=args.pairing, pairs=pairs)
+        result = surgery(
+            args.old,
+            args.new,
+            init=args.init,
+            new_units=args.new_units,
+            verify=not args.no_verify,
+            samples=args.samples,
+            seed=args.seed,
+            atol=args.atol,
+            rtol=args.rtol,
+            rename=rename,
+            strict=not args.force,
+            max_bytes=args.max_bytes,
+            progress=False if args.quiet else None,
+            noise=args.noise,
+            perturb=args.perturb,
+            pairing=args.pairing,
+            pairs=pairs,
+        )
     except NotPreservedError as exc:
         if not args.quiet and exc.result is not None:
             print(result_text(exc.result))
@@ -203,28 +305,34 @@ def run_main(args) -> int:
 def _picture(plan, path, inputs):
     from .io import check_output_path
     from .picture import save_picture
+
     check_output_path(Path(path), inputs)
     save_picture(plan, path)
 
 
 def _write_report(path, data, inputs):
     from .io import atomic_write_text
+
     atomic_write_text(Path(path), json.dumps(data, indent=2, default=str) + "\n", inputs)
 
 
 def run_inspect(args) -> int:
-    from .report import inspect_text
     from .api import inspect
+    from .report import inspect_text
+
     d = inspect(args.model)
     print(json.dumps(d, indent=2) if args.json else inspect_text(d))
     return 0
 
 
 def run_annotate(args) -> int:
-    from .io import save
     from .api import annotate
-    units = {k: [u for u in v.split(",") if u != ""]
-             for k, v in options.items(args.units, "--units", "TENSOR", "IDS", unique=False).items()}
+    from .io import save
+
+    units = {
+        k: [u for u in v.split(",") if u != ""]
+        for k, v in options.items(args.units, "--units", "TENSOR", "IDS", unique=False).items()
+    }
     layers = options.items(args.layer, "--layer", "NODE_OR_WEIGHT", "ID", unique=False)
     axes = {}
     for k, v in options.items(args.axis, "--axis", "TENSOR", "AXIS", unique=False).items():
@@ -241,18 +349,23 @@ def run_annotate(args) -> int:
 
 
 def run_verify(args) -> int:
-    from .report import verification_text
     from .api import verify_models
+    from .report import verification_text
+
     _verification(args)
     rename = options.items(args.rename, "--rename", "NEW", "OLD")
-    v = verify_models(args.old, args.new, samples=args.samples, seed=args.seed, atol=args.atol, rtol=args.rtol,
-                      rename=rename)
+    v = verify_models(
+        args.old, args.new, samples=args.samples, seed=args.seed, atol=args.atol, rtol=args.rtol, rename=rename
+    )
     print(json.dumps(v.as_dict(), indent=2) if args.json else verification_text(v))
     return 0 if v.preserved else 1
 
 
-COMMANDS = {"inspect": (inspect_parser, run_inspect), "annotate": (annotate_parser, run_annotate),
-            "verify": (verify_parser, run_verify)}
+COMMANDS = {
+    "inspect": (inspect_parser, run_inspect),
+    "annotate": (annotate_parser, run_annotate),
+    "verify": (verify_parser, run_verify),
+}
 
 
 def one_line(exc: BaseException) -> str:
@@ -284,8 +397,11 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # a bug: say so in one line, keep the traceback behind --debug
         if getattr(args, "debug", False):
             traceback.print_exc()
-        print(f"onnx-surgery: internal error: {type(exc).__name__}: {one_line(exc)} (run with --debug for a traceback and "
-              "please report it)", file=sys.stderr)
+        print(
+            f"onnx-surgery: internal error: {type(exc).__name__}: {one_line(exc)} (run with --debug for a traceback and "
+            "please report it)",
+            file=sys.stderr,
+        )
         return 70
 
 

@@ -6,6 +6,7 @@ clones it the same way. A norm over cloned units keeps its statistics only when 
 has the same number of copies (mean and variance of [x, x] are those of x); otherwise the plan says so.
 A projection that shares its weight with an embedding table (tied embeddings) cannot divide that
 weight (the table wants copies): the 1/n goes into the gain and bias of the norm that feeds it."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -94,14 +95,14 @@ def plan_clones(old, new, plans, reasons: list[str], noise: float) -> dict[str, 
         if not layer.kind_spec.reads_indices and lp.in_map is not None:
             lp.in_map, _ = _patch(lp.in_map, layer.in_ids, lp.old.in_ids, src, table)
         lp.out_map, lp.cloned = _patch(lp.out_map, layer.out_ids, lp.old.out_ids, src, table)
-        if layer.tied:   # a norm or depthwise conv: its units are its input's, copied with them
+        if layer.tied:  # a norm or depthwise conv: its units are its input's, copied with them
             lp.cloned = np.flatnonzero(copies(lp.out_map) > 1)
         if layer.kind_spec.reads_indices:
             lp.units["out"] = count_units(lp.out_map, len(lp.old.out_ids))
         else:
             lp.units["in"] = count_units(lp.in_map, len(lp.old.in_ids))
             lp.units["out"] = count_units(lp.out_map, len(lp.old.out_ids))
-    for lp in plans:   # the divisors, once every map points at its copies
+    for lp in plans:  # the divisors, once every map points at its copies
         if lp.status != "transferred" or not lp.copy:
             continue
         layer = lp.new
@@ -109,22 +110,30 @@ def plan_clones(old, new, plans, reasons: list[str], noise: float) -> dict[str, 
             if lp.id in tied:
                 norm = tied[lp.id]
                 if norm is None:
-                    reasons.append(f"layer {lp.id!r} shares its weight with an embedding table and reads cloned units, "
-                                   "but no norm right before it can take the 1/n share; --init clone is not exact there")
+                    reasons.append(
+                        f"layer {lp.id!r} shares its weight with an embedding table and reads cloned units, "
+                        "but no norm right before it can take the 1/n share; --init clone is not exact there"
+                    )
                 else:
                     norm.share["out"] = copies(norm.out_map)
-                    norm.notes.append(f"gain and bias divided by the number of copies: they feed the tied projection {lp.id!r}")
+                    norm.notes.append(
+                        f"gain and bias divided by the number of copies: they feed the tied projection {lp.id!r}"
+                    )
             else:
                 lp.share["in"] = copies(lp.in_map)
         if layer.kind_spec.recurrent and copies(lp.out_map).max() > 1:
             lp.share["self"] = copies(lp.out_map)
         if len(lp.cloned) and not layer.tied:
             counts = np.bincount(lp.out_map[lp.out_map >= 0])
-            lp.notes.append(f"clone: {len(lp.cloned)} new unit(s) copy old units (up to {counts.max()} copies each); "
-                            "the weights that read them are shared between the copies")
+            lp.notes.append(
+                f"clone: {len(lp.cloned)} new unit(s) copy old units (up to {counts.max()} copies each); "
+                "the weights that read them are shared between the copies"
+            )
     if noise:
-        reasons.append(f"--noise {noise:g}: the cloned units' incoming weights get noise of relative size {noise:g} "
-                       "to break their symmetry")
+        reasons.append(
+            f"--noise {noise:g}: the cloned units' incoming weights get noise of relative size {noise:g} "
+            "to break their symmetry"
+        )
     return src
 
 
@@ -134,7 +143,9 @@ def _tied_projections(new, plans) -> dict:
     gi = new.gi
     alias = gi.weight_alias
     base = lambda t: alias.get(t, t)  # noqa: E731
-    tables = {base(lp.new.slots["table"].tensor) for lp in plans if lp.new is not None and lp.new.kind_spec.reads_indices}
+    tables = {
+        base(lp.new.slots["table"].tensor) for lp in plans if lp.new is not None and lp.new.kind_spec.reads_indices
+    }
     by_node = {}
     for lp in plans:
         if lp.new is not None:
@@ -145,7 +156,9 @@ def _tied_projections(new, plans) -> dict:
         layer = lp.new
         if layer is None or layer.kind_spec.reads_indices or "weight" not in layer.slots:
             continue
-        if base(layer.slots["weight"].tensor) not in tables and not any(_tied(gi, layer.slots["weight"], t) for t in tables):
+        if base(layer.slots["weight"].tensor) not in tables and not any(
+            _tied(gi, layer.slots["weight"], t) for t in tables
+        ):
             continue
         t, norm = layer.data_input, None
         while t in gi.producer and len(gi.consumers.get(t, [])) == 1:
@@ -177,8 +190,10 @@ def mixer_reason(where: str, ids: list[str], old_ids: set[str], src: dict[str, s
     sources = [u if u in old_ids else source_of(u, src, table) for u in ids]
     _, counts = np.unique(np.array(sources, dtype=object).astype(str), return_counts=True)
     if counts.min() != counts.max():
-        return (f"{where} spans units copied unevenly ({counts.min()} to {counts.max()} copies): a norm keeps its statistics "
-                "only for an integer growth factor of its width (every unit the same number of copies)")
+        return (
+            f"{where} spans units copied unevenly ({counts.min()} to {counts.max()} copies): a norm keeps its statistics "
+            "only for an integer growth factor of its width (every unit the same number of copies)"
+        )
     return None
 
 
@@ -195,4 +210,4 @@ def _tied(gi, slot, table: str) -> bool:
     t = gi.array(table)
     # block by block: no temporary the size of the table (fresh pages), a transposed read that stays in cache
     step = max(1, (1 << 22) // max(1, shape[1]))
-    return all(np.array_equal(w[lo:lo + step], t[lo:lo + step]) for lo in range(0, shape[0], step))
+    return all(np.array_equal(w[lo : lo + step], t[lo : lo + step]) for lo in range(0, shape[0], step))

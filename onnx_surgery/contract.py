@@ -69,6 +69,7 @@ Transforms:
 This module holds names only (standard library, no logic beyond building a key), so that
 anything, the core, a converter, a benchmark, can import it.
 """
+
 from __future__ import annotations
 
 LAYER_ID = "onnx_surgery.layer_id"

@@ -1,4 +1,5 @@
 """A read-only index over one ONNX graph: producers, consumers, constants, shapes, order."""
+
 from __future__ import annotations
 
 import heapq
@@ -12,7 +13,12 @@ from onnx import numpy_helper
 from .errors import SurgeryError
 
 _SMALL = 4096
-FLOAT_TYPES = (onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE, onnx.TensorProto.FLOAT16, onnx.TensorProto.BFLOAT16)  # initializers up to this many bytes keep their data for shape inference
+FLOAT_TYPES = (
+    onnx.TensorProto.FLOAT,
+    onnx.TensorProto.DOUBLE,
+    onnx.TensorProto.FLOAT16,
+    onnx.TensorProto.BFLOAT16,
+)  # initializers up to this many bytes keep their data for shape inference
 
 
 def tensor_array(tensor: onnx.TensorProto) -> np.ndarray:
@@ -61,6 +67,7 @@ def _dims(type_proto) -> list | None:
 @dataclass
 class Findings:
     """What the exporter normalisations (onnx_surgery.normalise) found in one graph, for layer finding."""
+
     # node index -> layer id from the exporter's module scopes; outranks ids derived from names
     scoped_ids: dict[int, str] = field(default_factory=dict)
     # weight -> the module its name gives ('fc1.weight' -> 'fc1'); after scopes, before node names
@@ -77,7 +84,7 @@ class GraphIndex:
     def __init__(self, model: onnx.ModelProto, where: str = "model", data=None):
         self.model = model
         self.where = where
-        self.data = data    # io.MappedData: memory-mapped values of large initializers, or None
+        self.data = data  # io.MappedData: memory-mapped values of large initializers, or None
         graph = model.graph
         self.graph = graph
         self.inits: dict[str, onnx.TensorProto] = {}
@@ -95,7 +102,9 @@ class GraphIndex:
                 if not out:
                     continue
                 if out in self.producer or out in self.inits or out in self.input_names:
-                    raise SurgeryError(f"{where}: tensor {out!r} is produced twice (node {node.name or node.op_type!r})")
+                    raise SurgeryError(
+                        f"{where}: tensor {out!r} is produced twice (node {node.name or node.op_type!r})"
+                    )
                 self.producer[out] = k
             for inp in node.input:
                 if inp:
@@ -106,8 +115,8 @@ class GraphIndex:
                         self.constants[node.output[0]] = attr.t
         # trainable tensors: the initializers and what the exporter normalisations add (normalise/)
         self.weights: dict[str, onnx.TensorProto] = dict(self.inits)
-        self.weight_alias: dict[str, str] = {}   # another name of a weight -> the weight it reads
-        self.found = Findings()                  # filled by onnx_surgery.normalise.normalise
+        self.weight_alias: dict[str, str] = {}  # another name of a weight -> the weight it reads
+        self.found = Findings()  # filled by onnx_surgery.normalise.normalise
         self.order = self._topological_order()
         self.shapes, self.elem_types = self._infer_shapes()
         self._const_cache: dict[str, np.ndarray] = {}
@@ -122,7 +131,9 @@ class GraphIndex:
                 if name in known:
                     continue
                 if name not in self.producer:
-                    raise SurgeryError(f"{self.where}: node {node.name or node.op_type!r} reads {name!r}, which nothing produces")
+                    raise SurgeryError(
+                        f"{self.where}: node {node.name or node.op_type!r} reads {name!r}, which nothing produces"
+                    )
                 need += 1
             indeg[k] = need
         ready = [k for k, d in indeg.items() if d == 0]

@@ -3,6 +3,7 @@ the batch axis (`batch*heads`) and merged back. A grid is ((axis, n, inner, whol
 tensor's C order (outer first); a TU's `ids` list its cells in that order. `inner` is the static
 size inside the units on that axis (1 unless other dims were merged below them), `whole` says the
 axis holds nothing else (no batch merged outside them)."""
+
 from __future__ import annotations
 
 import re
@@ -70,8 +71,10 @@ def reshape_grid(tu: TU, in_shape: list[int], out_shape: list[int]):
             if hi <= lo:
                 continue
             if lo % st_out[b] or hi % lo or (st_out[b] * out_shape[b]) % hi or lo % lo_all:
-                raise SurgeryError(f"reshape from {list(in_shape)} to {list(out_shape)} cuts {n} units where their "
-                                   "count does not divide")
+                raise SurgeryError(
+                    f"reshape from {list(in_shape)} to {list(out_shape)} cuts {n} units where their "
+                    "count does not divide"
+                )
             k_in, k = lo // st_out[b], hi // lo
             new.append((b, k, k_in, k * k_in == out_shape[b]))
             cut.append(k)
@@ -101,7 +104,7 @@ def split_names(ids: list[str], grid, g: int, cut: list[int]) -> dict[str, str] 
         if m is None or int(m.group(3)) != p:
             return None
         if p >= total:
-            np.unravel_index(p, cut)   # raises, as for any position the cut does not hold
+            np.unravel_index(p, cut)  # raises, as for any position the cut does not hold
         out[uid] = m.group(1) + m.group(2) + ".".join(map(str, d))
     return out
 

@@ -3,6 +3,7 @@
 The keys and what they mean are in ``contract.py``; this module reads and checks them and
 derives the defaults where a model has none.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,9 +30,13 @@ def parse_id_list(text: str, where: str) -> list[str]:
     try:
         value = json.loads(text)
     except ValueError as exc:
-        raise SurgeryError(f"{where}: unit ids are not valid JSON ({getattr(exc, 'msg', exc)}); write a JSON list such as [\"x\", \"y\"]") from None
+        raise SurgeryError(
+            f'{where}: unit ids are not valid JSON ({getattr(exc, "msg", exc)}); write a JSON list such as ["x", "y"]'
+        ) from None
     except RecursionError:
-        raise SurgeryError(f"{where}: unit ids are nested too deeply; write a flat JSON list such as [\"x\", \"y\"]") from None
+        raise SurgeryError(
+            f'{where}: unit ids are nested too deeply; write a flat JSON list such as ["x", "y"]'
+        ) from None
     if not isinstance(value, list) or not all(isinstance(v, (str, int)) and not isinstance(v, bool) for v in value):
         raise SurgeryError(f"{where}: unit ids must be a JSON list of strings")
     ids = [str(v) for v in value]
@@ -64,10 +69,10 @@ def declared_axis(meta: dict[str, str], tensor: str, where: str) -> int | None:
 
 def renames(meta: dict[str, str]) -> dict[str, str]:
     """new name -> old name, from the model's metadata."""
-    return {k[len(RENAME_PREFIX):]: v for k, v in meta.items() if k.startswith(RENAME_PREFIX)}
+    return {k[len(RENAME_PREFIX) :]: v for k, v in meta.items() if k.startswith(RENAME_PREFIX)}
 
 
-MAX_UNITS = 1 << 24   # units on one axis: more is a hostile or broken shape, not a network
+MAX_UNITS = 1 << 24  # units on one axis: more is a hostile or broken shape, not a network
 
 
 def check_count(n: int, where: str) -> None:
@@ -88,8 +93,13 @@ def scope_from_name(name: str) -> str | None:
     return None
 
 
-def default_layer_id(node, weight_name: str | None, exporter_scope: str | None = None,
-                     weight_module: str | None = None, exporter_name: str | None = None) -> str:
+def default_layer_id(
+    node,
+    weight_name: str | None,
+    exporter_scope: str | None = None,
+    weight_module: str | None = None,
+    exporter_name: str | None = None,
+) -> str:
     """The layer id where no annotation says otherwise (see README, 'Defaults'), from what the
     normalisation passes found, in this order: `exporter_scope` (the module an exporter recorded for
     the node), `weight_module` (the module its weight's name gives), the scope in the node's name, then

@@ -1,4 +1,5 @@
 """Small pure initialisers, named by what they do (like torch.nn.init)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,7 +13,9 @@ def zeros_(a: np.ndarray, axis: int, positions: np.ndarray) -> None:
         a[tuple(index)] = 0
 
 
-def eye_(a: np.ndarray, out_axis: int, in_axis: int, pairs: list[tuple[int, int]], centre: tuple[int, ...] = ()) -> None:
+def eye_(
+    a: np.ndarray, out_axis: int, in_axis: int, pairs: list[tuple[int, int]], centre: tuple[int, ...] = ()
+) -> None:
     """Zero `a`, then put a one at (out j, in i[, the centre tap]) for each pair: a dense eye
     or a conv dirac. The centre, not a corner, so that a same-padded kernel is an exact identity."""
     a[...] = 0

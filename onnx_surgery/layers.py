@@ -1,6 +1,7 @@
 """Finding the layers of a graph: the walk over its nodes, asking the registered kinds
 (onnx_surgery/kinds/) about each node, then the layer ids. Layouts and what each kind
 means live in its own file there."""
+
 from __future__ import annotations
 
 import onnx
@@ -44,10 +45,15 @@ class LayerFinder:
                 continue
             op = node.op_type
             if (op in UNSUPPORTED and any(self._is_weight(i) for i in node.input)) or (
-                    op == "DequantizeLinear" and self._is_weight(node.input[0]) and len(self._init_shape(node.input[0])) >= 2):
+                op == "DequantizeLinear"
+                and self._is_weight(node.input[0])
+                and len(self._init_shape(node.input[0])) >= 2
+            ):
                 what = UNSUPPORTED.get(op, "quantized weight (QDQ)")
-                raise SurgeryError(f"{gi.where}: {gi.node_label(k)} is a {what}; quantized layers are not supported, "
-                                   "run the surgery on the float model and quantize afterwards")
+                raise SurgeryError(
+                    f"{gi.where}: {gi.node_label(k)} is a {what}; quantized layers are not supported, "
+                    "run the surgery on the float model and quantize afterwards"
+                )
             layer = None
             if op in ("Loop", "Scan", "If", "SequenceMap"):
                 self._refuse_weights_in_subgraph(k, node)
@@ -71,17 +77,26 @@ class LayerFinder:
             meta = idmod.props(node)
             weight = layer.slots.get("weight") or layer.slots.get("table") or layer.slots.get("scale")
             tensor = weight.tensor if weight else None
-            found = gi.found   # what the exporter normalisations found (normalise.normalise)
-            lid = idmod.default_layer_id(node, tensor, found.scoped_ids.get(layer.node),
-                                         found.param_modules.get(tensor or ""), found.named_ids.get(layer.node))
+            found = gi.found  # what the exporter normalisations found (normalise.normalise)
+            lid = idmod.default_layer_id(
+                node,
+                tensor,
+                found.scoped_ids.get(layer.node),
+                found.param_modules.get(tensor or ""),
+                found.named_ids.get(layer.node),
+            )
             explicit[id(layer)] = contract.LAYER_ID in meta
             if contract.OUT_UNITS in meta:
-                layer.out_units_override = idmod.parse_id_list(meta[contract.OUT_UNITS], f"{gi.where}: {gi.node_label(layer.node)} out_units")
+                layer.out_units_override = idmod.parse_id_list(
+                    meta[contract.OUT_UNITS], f"{gi.where}: {gi.node_label(layer.node)} out_units"
+                )
             if lid in seen:
                 other = seen[lid]
                 if explicit[id(layer)] and explicit[id(other)]:
-                    raise SurgeryError(f"{gi.where}: layer id {lid!r} is given to two layers "
-                                       f"({gi.node_label(other.node)} and {gi.node_label(layer.node)}); layer ids must be unique")
+                    raise SurgeryError(
+                        f"{gi.where}: layer id {lid!r} is given to two layers "
+                        f"({gi.node_label(other.node)} and {gi.node_label(layer.node)}); layer ids must be unique"
+                    )
                 # a derived default that repeats (a module called twice) gets a suffix
                 n = 2
                 while f"{lid}#{n}" in seen:
@@ -102,7 +117,8 @@ class LayerFinder:
         if uses:
             raise SurgeryError(
                 f"{gi.where}: {gi.node_label(k)} holds weights inside its body ({uses[0]!r}); layers inside Loop, Scan and If "
-                "are not supported (tf2onnx turns Keras GRU into a Loop: use converters.keras.export, or LSTM)")
+                "are not supported (tf2onnx turns Keras GRU into a Loop: use converters.keras.export, or LSTM)"
+            )
 
     def _refuse_weights_in_custom_op(self, k, node) -> None:
         """A node of another domain (a model-local function, an onnxruntime contrib op) that holds weights."""
@@ -113,12 +129,16 @@ class LayerFinder:
         if fn is not None:
             uses += _own_weights(fn)
             if uses:
-                raise SurgeryError(f"{gi.where}: {gi.node_label(k)} calls the model-local function {node.domain}.{node.op_type} "
-                                   f"with weights ({uses[0]!r}); layers inside model-local functions are not supported "
-                                   "(export with functions inlined)")
+                raise SurgeryError(
+                    f"{gi.where}: {gi.node_label(k)} calls the model-local function {node.domain}.{node.op_type} "
+                    f"with weights ({uses[0]!r}); layers inside model-local functions are not supported "
+                    "(export with functions inlined)"
+                )
         elif uses:
-            raise SurgeryError(f"{gi.where}: {gi.node_label(k)} of domain {node.domain!r} holds weights ({uses[0]!r}); "
-                               "onnx-surgery transfers only standard ONNX layers (export without fused or custom ops)")
+            raise SurgeryError(
+                f"{gi.where}: {gi.node_label(k)} of domain {node.domain!r} holds weights ({uses[0]!r}); "
+                "onnx-surgery transfers only standard ONNX layers (export without fused or custom ops)"
+            )
 
 
 def _own_weights(g) -> list[str]:

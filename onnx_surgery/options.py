@@ -5,6 +5,7 @@ and `samples=0` are refused alike: one line naming the option as the caller wrot
 on the command line, `samples=` in Python), before anything is loaded or written.
 
 Every check returns the value it accepted, normalised (an int, a float, a dict of str)."""
+
 from __future__ import annotations
 
 import math
@@ -28,8 +29,7 @@ def _fail(name: str, value: object, why: str, error: type[SurgeryError]) -> Surg
     return error(f"{name}{sep}{value!r}: {why}")
 
 
-def integer(value: object, name: str, *, minimum: int | None = None,
-            error: type[SurgeryError] = OptionError) -> int:
+def integer(value: object, name: str, *, minimum: int | None = None, error: type[SurgeryError] = OptionError) -> int:
     """An integer (not a bool, not a float) of at least `minimum`."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise _fail(name, value, "must be an integer", error)
@@ -88,8 +88,9 @@ def names(values: object, what: str, *, error: type[SurgeryError] = OptionError)
     return out
 
 
-def one_to_one(mapping: object, what: str, left: str, right: str, *,
-               error: type[SurgeryError] = OptionError) -> dict[str, str]:
+def one_to_one(
+    mapping: object, what: str, left: str, right: str, *, error: type[SurgeryError] = OptionError
+) -> dict[str, str]:
     """A mapping of names to names, at most once per name on either side: pairing one layer (or port)
     with two others would let the last one win silently."""
     if mapping is None:
@@ -106,8 +107,9 @@ def one_to_one(mapping: object, what: str, left: str, right: str, *,
     return {str(k): str(v) for k, v in mapping.items()}
 
 
-def items(values: Iterable[str], flag_name: str, left: str = "NAME", right: str = "VALUE", *,
-          unique: bool = True) -> dict[str, str]:
+def items(
+    values: Iterable[str], flag_name: str, left: str = "NAME", right: str = "VALUE", *, unique: bool = True
+) -> dict[str, str]:
     """Repeated NAME=VALUE arguments of the command as a dict; with `unique`, each name on either
     side at most once (`--pair fc1=fc1 --pair fc1=out` is refused, not decided by the last one)."""
     out: dict[str, str] = {}
@@ -137,16 +139,28 @@ def max_bytes(value: object, name: str, *, error: type[SurgeryError] = OptionErr
 def verification(*, samples: object, seed_value: object, atol: object, rtol: object, cli: bool = False) -> tuple:
     """The options of a verification: (samples or None for the default, seed, atol, rtol)."""
     n = None if samples is None else count(samples, label("samples", cli))
-    return (n, seed(seed_value, label("seed", cli)), non_negative(atol, label("atol", cli)),
-            non_negative(rtol, label("rtol", cli)))
+    return (
+        n,
+        seed(seed_value, label("seed", cli)),
+        non_negative(atol, label("atol", cli)),
+        non_negative(rtol, label("rtol", cli)),
+    )
 
 
 INITS = ("preserve", "keep", "clone")
 PAIRINGS = ("ids", "names", "auto")
 
 
-def surgery(*, init: object, noise: object, pairing: object, rename: object, pairs: object, max_bytes_value: object,
-            cli: bool = False) -> tuple[dict[str, str], dict[str, str]]:
+def surgery(
+    *,
+    init: object,
+    noise: object,
+    pairing: object,
+    rename: object,
+    pairs: object,
+    max_bytes_value: object,
+    cli: bool = False,
+) -> tuple[dict[str, str], dict[str, str]]:
     """The options of a plan (not its verification): returns (rename, pairs), checked one to one."""
     choice(init, label("init", cli), INITS)
     noise_size = non_negative(noise, label("noise", cli))
@@ -154,5 +168,7 @@ def surgery(*, init: object, noise: object, pairing: object, rename: object, pai
         raise _fail(label("noise", cli), noise, "noise is for --init clone only", OptionError)
     choice(pairing, label("pairing", cli), PAIRINGS)
     max_bytes(max_bytes_value, label("max_bytes", cli))
-    return (one_to_one(rename, label("rename", cli), "new port", "old port"),
-            one_to_one(pairs, label("pair", cli) if cli else "pairs=", "old layer", "new layer"))
+    return (
+        one_to_one(rename, label("rename", cli), "new port", "old port"),
+        one_to_one(pairs, label("pair", cli) if cli else "pairs=", "old layer", "new layer"),
+    )

@@ -18,6 +18,7 @@ a shared name is a bonus that a contradiction with the ports or sizes outweighs.
 alignments pair a layer with two parallel, interchangeable layers, nothing tells them apart: stop
 and say how to settle it.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -30,9 +31,8 @@ from .graph import GraphIndex
 from .kinds import Layer
 from .rules import ops_with
 
-
 MODES = ("ids", "names", "auto")
-HOW = ("manual", "id", "name", "structure")   # how a pair was made, strongest first
+HOW = ("manual", "id", "name", "structure")  # how a pair was made, strongest first
 
 # ops whose outputs are shapes, not data: a path through them does not make a layer read a tensor
 _SHAPE_OPS = ops_with("reads_shape") | ops_with("from_shape")
@@ -50,7 +50,7 @@ _EQUAL, _GROWN, _SHRUNK = 2.0, 1.0, -10.0
 class Pair:
     old: str
     new: str
-    how: str            # manual | id | name | structure
+    how: str  # manual | id | name | structure
     why: str
 
     def as_dict(self):
@@ -60,9 +60,9 @@ class Pair:
 @dataclass
 class Pairing:
     mode: str
-    pairs: dict[str, Pair] = field(default_factory=dict)      # new layer id -> pair
+    pairs: dict[str, Pair] = field(default_factory=dict)  # new layer id -> pair
     old_ids: set[str] = field(default_factory=set)
-    unpaired: dict[str, str] = field(default_factory=dict)    # new layer id -> why no old layer fits
+    unpaired: dict[str, str] = field(default_factory=dict)  # new layer id -> why no old layer fits
 
     def units_key(self, layer_id: str) -> str:
         """The name a new layer's hidden unit ids are made from: its partner's, so that the units of a
@@ -79,15 +79,16 @@ class Pairing:
 @dataclass
 class _Info:
     """A layer's place in its graph."""
+
     layer: Layer
     idx: int
-    explicit: bool                 # a user-given onnx_surgery.layer_id (not a converter's copy of a name)
-    label: str                     # the weight or node name, for `annotate --layer`
-    reads: frozenset = frozenset()     # shared graph inputs read with no layer in between
-    writes: frozenset = frozenset()    # shared graph outputs written with no layer in between
-    ins: frozenset = frozenset()       # shared graph inputs it depends on
-    outs: frozenset = frozenset()      # shared graph outputs it feeds
-    can_identity: bool = False         # could start as an exact identity if it were new
+    explicit: bool  # a user-given onnx_surgery.layer_id (not a converter's copy of a name)
+    label: str  # the weight or node name, for `annotate --layer`
+    reads: frozenset = frozenset()  # shared graph inputs read with no layer in between
+    writes: frozenset = frozenset()  # shared graph outputs written with no layer in between
+    ins: frozenset = frozenset()  # shared graph inputs it depends on
+    outs: frozenset = frozenset()  # shared graph outputs it feeds
+    can_identity: bool = False  # could start as an exact identity if it were new
     preds: set = field(default_factory=set)
     anc: set = field(default_factory=set)
 
@@ -131,8 +132,15 @@ def structure(gi: GraphIndex, layers: list[Layer], canonical: dict[str, str], sh
         meta = idmod.props(node)
         explicit = contract.LAYER_ID in meta and meta.get(contract.LAYER_ID_FROM) != contract.FROM_NAME
         w = layer.slots.get("weight") or layer.slots.get("table") or layer.slots.get("scale")
-        infos.append(_Info(layer, i, explicit, (w.tensor if w and w.tensor else node.name) or layer.id,
-                           can_identity=exact_identity_possible(gi, layer)))
+        infos.append(
+            _Info(
+                layer,
+                i,
+                explicit,
+                (w.tensor if w and w.tensor else node.name) or layer.id,
+                can_identity=exact_identity_possible(gi, layer),
+            )
+        )
 
     def walk(start: list[str], own: int | None):
         """Layers and graph outputs reached from `start` without passing through another layer."""
@@ -251,8 +259,9 @@ def _align(olds: list[_Info], news: list[_Info], fixed: dict[int, int]):
     return F[m][n], pairs[::-1]
 
 
-def pair_layers(old_infos: list[_Info], new_infos: list[_Info], *, mode: str = "auto",
-                manual: dict[str, str] | None = None) -> Pairing:
+def pair_layers(
+    old_infos: list[_Info], new_infos: list[_Info], *, mode: str = "auto", manual: dict[str, str] | None = None
+) -> Pairing:
     """Pair the layers of two graphs (see the module docstring). manual: old id -> new id."""
     check_mode(mode)
     m = _Matching(mode, old_infos, new_infos)
@@ -274,7 +283,7 @@ class _Matching:
         self.old_infos, self.new_infos = old_infos, new_infos
         self.old_by = {i.layer.id: i for i in old_infos}
         self.new_by = {i.layer.id: i for i in new_infos}
-        self.taken_old: dict[str, str] = {}   # old id -> new id
+        self.taken_old: dict[str, str] = {}  # old id -> new id
 
     def add(self, o: _Info, n: _Info, how: str, why: str) -> None:
         self.res.pairs[n.layer.id] = Pair(o.layer.id, n.layer.id, how, why)
@@ -284,28 +293,45 @@ class _Matching:
         old_by, new_by = self.old_by, self.new_by
         for old_id, new_id in manual.items():
             if old_id not in old_by:
-                raise SurgeryError(f"--pair {old_id}={new_id}: the old model has no layer {old_id!r} "
-                                   f"(its layers: {', '.join(old_by)})")
+                raise SurgeryError(
+                    f"--pair {old_id}={new_id}: the old model has no layer {old_id!r} (its layers: {', '.join(old_by)})"
+                )
             if new_id not in new_by:
-                raise SurgeryError(f"--pair {old_id}={new_id}: the new model has no layer {new_id!r} "
-                                   f"(its layers: {', '.join(new_by)})")
+                raise SurgeryError(
+                    f"--pair {old_id}={new_id}: the new model has no layer {new_id!r} (its layers: {', '.join(new_by)})"
+                )
             if old_id in self.taken_old or new_id in self.res.pairs:
-                raise SurgeryError(f"--pair {old_id}={new_id}: {old_id if old_id in self.taken_old else new_id!r} "
-                                   "is already paired by another --pair")
+                raise SurgeryError(
+                    f"--pair {old_id}={new_id}: {old_id if old_id in self.taken_old else new_id!r} "
+                    "is already paired by another --pair"
+                )
             self.add(old_by[old_id], new_by[new_id], "manual", f"--pair {old_id}={new_id}")
 
     def by_ids(self) -> None:
         """A user's id is law both ways: it pairs with the same id only, and never by name or structure."""
         for n in self.new_infos:
             o = self.old_by.get(n.layer.id)
-            if o is None:   # the recurrent `X` <-> `X.l0` rule, for ids as for names
+            if o is None:  # the recurrent `X` <-> `X.l0` rule, for ids as for names
                 alt = n.layer.id[:-3] if n.layer.id.endswith(".l0") else n.layer.id + ".l0"
                 o = self.old_by.get(alt) if alt not in self.new_by else None
-            if n.layer.id in self.res.pairs or o is None or o.layer.id in self.taken_old or not (o.explicit or n.explicit):
+            if (
+                n.layer.id in self.res.pairs
+                or o is None
+                or o.layer.id in self.taken_old
+                or not (o.explicit or n.explicit)
+            ):
                 continue
-            self.add(o, n, "id", f"onnx_surgery.layer_id {n.layer.id!r}" + (
-                " in both models" if o.explicit and n.explicit else
-                f" in the {'old' if o.explicit else 'new'} model, the same name in the other"))
+            self.add(
+                o,
+                n,
+                "id",
+                f"onnx_surgery.layer_id {n.layer.id!r}"
+                + (
+                    " in both models"
+                    if o.explicit and n.explicit
+                    else f" in the {'old' if o.explicit else 'new'} model, the same name in the other"
+                ),
+            )
 
     def by_names(self) -> None:
         for n in self.new_infos:
@@ -313,8 +339,14 @@ class _Matching:
                 continue
             o = _name_partner(n, self.old_infos, self.taken_old, self.new_by)
             if o is not None:
-                self.add(o, n, "name", f"same name {o.layer.id!r}" if o.layer.id == n.layer.id else
-                         f"recurrent {o.layer.id!r} continues as {n.layer.id!r}")
+                self.add(
+                    o,
+                    n,
+                    "name",
+                    f"same name {o.layer.id!r}"
+                    if o.layer.id == n.layer.id
+                    else f"recurrent {o.layer.id!r} continues as {n.layer.id!r}",
+                )
 
     def by_structure(self) -> None:
         """Align each group of layers with the same ports; names and fixed pairs count in the score."""
@@ -325,7 +357,7 @@ class _Matching:
             groups.setdefault(o.sig, ([], []))[0].append(o)
         for n in self.new_infos:
             groups.setdefault(n.sig, ([], []))[1].append(n)
-        for sig, (olds, news) in groups.items():
+        for olds, news in groups.values():
             if not olds or not news:
                 continue
             free_o = [o for o in olds if o.layer.id not in taken_old]
@@ -359,8 +391,10 @@ class _Matching:
                 continue
             why = f"same name {o.layer.id!r}; the structure does not place it"
             if o.sig != n.sig:
-                why += (f" (old: depends on {_ports(o.ins)}, feeds {_ports(o.outs)}; new: depends on {_ports(n.ins)}, "
-                        f"feeds {_ports(n.outs)})")
+                why += (
+                    f" (old: depends on {_ports(o.ins)}, feeds {_ports(o.outs)}; new: depends on {_ports(n.ins)}, "
+                    f"feeds {_ports(n.outs)})"
+                )
             elif _score(o, n) is not None:
                 why += f" ({o.shape()} -> {n.shape()})"
             self.add(o, n, "name", why)
@@ -394,8 +428,14 @@ def _compatible_name(o: _Info, n: _Info, new_by) -> bool:
 def _names_agree(olds: list[_Info], news: list[_Info]) -> bool:
     """The quick path: the same names in the same order, each pair of one kind with the same ports."""
     return len(olds) == len(news) and all(
-        o.layer.id == n.layer.id and not o.explicit and not n.explicit and _compatible(o.layer, n.layer)
-        and o.reads == n.reads and o.writes == n.writes for o, n in zip(olds, news))
+        o.layer.id == n.layer.id
+        and not o.explicit
+        and not n.explicit
+        and _compatible(o.layer, n.layer)
+        and o.reads == n.reads
+        and o.writes == n.writes
+        for o, n in zip(olds, news)
+    )
 
 
 def _name_why(o: _Info, n: _Info) -> str:
@@ -406,8 +446,7 @@ def _structure_why(o: _Info, n: _Info, old_by, new_by) -> str:
     why = f"same place in the graph: {n.shape()} ({o.shape()} in the old model), {n.place()}"
     same = new_by.get(o.layer.id)
     if same is not None and same is not n:
-        why += (f"; the new layer named {o.layer.id!r} is {same.shape()}, {same.place()}, "
-                "so the name does not pair them")
+        why += f"; the new layer named {o.layer.id!r} is {same.shape()}, {same.place()}, so the name does not pair them"
     return why
 
 
@@ -434,7 +473,7 @@ def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
             if s1 is None or q is not None and q.how in ("manual", "id"):
                 continue
             if not _parallel(n, n2):
-                if q is None and s1 >= here:   # a tie along one path: say so
+                if q is None and s1 >= here:  # a tie along one path: say so
                     p.why += f"; new layer {n2.layer.id!r} ({n2.shape()}) fits as well and is the one left new"
                 continue
             o2 = old_by[q.old] if q is not None else None
@@ -443,7 +482,8 @@ def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
                     f"ambiguous pairing: old layer {o.layer.id!r} ({o.shape()}) fits new layers {n.layer.id!r} and "
                     f"{n2.layer.id!r} equally (parallel, same kind, sizes and ports; nothing tells them apart); settle it "
                     f"with --pair {o.layer.id}={n.layer.id} or --pair {o.layer.id}={n2.layer.id}, or give both models "
-                    f"the same ids with onnx-surgery annotate NEW --layer {n.label}={o.layer.id}")
+                    f"the same ids with onnx-surgery annotate NEW --layer {n.label}={o.layer.id}"
+                )
         for o2 in old_infos:
             if o2 is o or o2.sig != o.sig or not _parallel(o, o2) or o2.layer.id in partner_of_old:
                 continue
@@ -453,7 +493,8 @@ def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
                     f"ambiguous pairing: new layer {n.layer.id!r} ({n.shape()}) fits old layers {o.layer.id!r} and "
                     f"{o2.layer.id!r} equally (parallel, same kind, sizes and ports; nothing tells them apart); settle it "
                     f"with --pair {o.layer.id}={n.layer.id} or --pair {o2.layer.id}={n.layer.id}, or give both models "
-                    f"the same ids with onnx-surgery annotate NEW --layer {n.label}={o.layer.id}")
+                    f"the same ids with onnx-surgery annotate NEW --layer {n.label}={o.layer.id}"
+                )
 
 
 def _gain(o, n, o2, n2) -> float:
@@ -497,8 +538,11 @@ def _swap_once(res: Pairing, old_infos, new_infos, old_by, new_by) -> bool:
 
 
 def _repair(res: Pairing, o: _Info, n: _Info, old_by, new_by) -> None:
-    how, why = ("name", _name_why(o, n)) if _same_name(o.layer.id, n.layer.id) else \
-        ("structure", _structure_why(o, n, old_by, new_by) + "; parallel layers, paired by the better fit")
+    how, why = (
+        ("name", _name_why(o, n))
+        if _same_name(o.layer.id, n.layer.id)
+        else ("structure", _structure_why(o, n, old_by, new_by) + "; parallel layers, paired by the better fit")
+    )
     res.pairs[n.layer.id] = Pair(o.layer.id, n.layer.id, how, why)
 
 
@@ -509,13 +553,22 @@ def _parallel(a: _Info, b: _Info) -> bool:
 def _finish(res: Pairing, old_infos, new_infos, taken_old) -> None:
     for n in new_infos:
         if n.layer.id not in res.pairs:
-            res.unpaired[n.layer.id] = {"ids": "no old layer carries the same onnx_surgery.layer_id",
-                                        "names": "no old layer has this name"}.get(
-                res.mode, "no unpaired old layer of its kind fits its place in the graph")
+            res.unpaired[n.layer.id] = {
+                "ids": "no old layer carries the same onnx_surgery.layer_id",
+                "names": "no old layer has this name",
+            }.get(res.mode, "no unpaired old layer of its kind fits its place in the graph")
 
 
-def pair_graphs(old_gi: GraphIndex, old_layers: list[Layer], new_gi: GraphIndex, new_layers: list[Layer],
-                rename: dict[str, str], *, mode: str = "auto", manual: dict[str, str] | None = None) -> Pairing:
+def pair_graphs(
+    old_gi: GraphIndex,
+    old_layers: list[Layer],
+    new_gi: GraphIndex,
+    new_layers: list[Layer],
+    rename: dict[str, str],
+    *,
+    mode: str = "auto",
+    manual: dict[str, str] | None = None,
+) -> Pairing:
     """Pair two graphs' layers; `rename` maps the new model's port names to the old model's."""
     old_ports = set(old_gi.input_names) | set(old_gi.output_names)
     new_canon = {p: rename.get(p, p) for p in list(new_gi.input_names) + list(new_gi.output_names)}

@@ -10,6 +10,7 @@
                   own initial value (a fresh initialisation: the noise). Does not preserve the function.
 
 The result's verification is run again on the changed weights and `Result.perturbation` says what was done."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -37,8 +38,9 @@ def parse(spec) -> dict | None:
         elif parts[0] == "shrink" and nums is not None and len(nums) <= 2:
             d = {"mode": "shrink", "shrink": nums[0] if nums else 0.8, "noise": nums[1] if len(nums) > 1 else 0.2}
         else:
-            raise SurgeryError(f"--perturb {spec!r}: use small[:TOL] or shrink[:SHRINK[:NOISE]] "
-                               "(e.g. small:0.01, shrink:0.8:0.2)")
+            raise SurgeryError(
+                f"--perturb {spec!r}: use small[:TOL] or shrink[:SHRINK[:NOISE]] (e.g. small:0.01, shrink:0.8:0.2)"
+            )
     mode = d.get("mode")
     if mode not in MODES:
         raise SurgeryError(f"perturb mode {mode!r}: use one of {', '.join(MODES)}")
@@ -54,9 +56,9 @@ def parse(spec) -> dict | None:
 def _values(result) -> dict:
     """The result's initializer values as arrays (new arrays: the result's own are not changed in place)."""
     from onnx import numpy_helper
+
     if result.data is not None:
-        return {k: (v.array() if isinstance(v, LazyTensor) else np.array(v))
-                for k, v in result.data.items()}
+        return {k: (v.array() if isinstance(v, LazyTensor) else np.array(v)) for k, v in result.data.items()}
     return {t.name: numpy_helper.to_array(t) for t in result.model.graph.initializer}
 
 
@@ -65,14 +67,19 @@ def _store(result, values: dict) -> None:
         result.data.update(values)
         return
     from onnx import numpy_helper
+
     for t in result.model.graph.initializer:
         if t.name in values:
-            t.CopyFrom(numpy_helper.from_array(np.ascontiguousarray(values[t.name]).astype(
-                numpy_helper.to_array(t).dtype), t.name))
+            t.CopyFrom(
+                numpy_helper.from_array(
+                    np.ascontiguousarray(values[t.name]).astype(numpy_helper.to_array(t).dtype), t.name
+                )
+            )
 
 
 def _outputs(result, values: dict, feeds: dict) -> list[np.ndarray]:
     from .verify import headers_only, session
+
     model = result._model if result.data is not None else result.model
     if result.data is None:
         model = headers_only(model, values)
@@ -82,6 +89,7 @@ def _outputs(result, values: dict, feeds: dict) -> list[np.ndarray]:
 def _active_feeds(plan, samples: int, seed: int) -> dict:
     """The verification's inputs for the new model, with its new input units drawn too."""
     from .verify import make_feeds
+
     _, feeds = make_feeds(plan.old, plan.new, samples, seed)
     rng = np.random.default_rng(seed + 1)
     out = {}
@@ -111,6 +119,7 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
     result.perturbation) what was done. samples None: at least 64, as many as the verification uses."""
     from .remap import sources
     from .verify import auto_samples
+
     d = parse(spec)
     if d is None:
         return None
@@ -120,17 +129,21 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
     values = _values(result)
     new_gi = plan.new.gi
     floats = [n for n in srcs if n in values and values[n].dtype.kind == "f"]
-    own = {n: np.asarray(new_gi.array(n)) for n in floats}   # the new model's own initial values
+    own = {n: np.asarray(new_gi.array(n)) for n in floats}  # the new model's own initial values
     rng = np.random.default_rng(seed)
     info = dict(d)
     if d["mode"] == "shrink":
         lam, sig = float(d["shrink"]), float(d["noise"])
-        changed = {n: (lam * values[n].astype(np.float64) + sig * own[n].astype(np.float64)).astype(values[n].dtype)
-                   for n in floats}
+        changed = {
+            n: (lam * values[n].astype(np.float64) + sig * own[n].astype(np.float64)).astype(values[n].dtype)
+            for n in floats
+        }
         info.update(tensors=len(changed), preserves=False)
         # the plan is a value: the result gets a new one that says why it is not preserved any more
-        why = (f"shrink and perturb ({lam:g} x the surgery's weights + {sig:g} x the new model's own) "
-               "moves the function by design")
+        why = (
+            f"shrink and perturb ({lam:g} x the surgery's weights + {sig:g} x the new model's own) "
+            "moves the function by design"
+        )
         plan = result.plan = plan.amended(reasons=(why,))
     else:
         changed = _small(result, plan, float(d["tolerance"]), srcs, values, own, samples, seed, rng, info)
@@ -141,23 +154,46 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
     result.notes.append(describe(info))
     if result.verification is not None:
         from .verify import verify as _verify
+
         v = result.verification
         data = dict(result.data) if result.data is not None else None
-        result.verification = _verify(plan.old, plan.new, result._model if data is not None else result.model,
-                                      samples=v.samples, seed=v.seed, atol=v.atol, rtol=v.rtol,
-                                      expected=plan.expected_preserved, data=data)
+        result.verification = _verify(
+            plan.old,
+            plan.new,
+            result._model if data is not None else result.model,
+            samples=v.samples,
+            seed=v.seed,
+            atol=v.atol,
+            rtol=v.rtol,
+            expected=plan.expected_preserved,
+            data=data,
+        )
     return info
 
 
-def _small(result, plan, tol: float, srcs: dict, values: dict[str, np.ndarray], own: dict[str, np.ndarray],
-           samples: int, seed: int, rng: np.random.Generator, info: dict) -> dict[str, np.ndarray] | None:
+def _small(
+    result,
+    plan,
+    tol: float,
+    srcs: dict,
+    values: dict[str, np.ndarray],
+    own: dict[str, np.ndarray],
+    samples: int,
+    seed: int,
+    rng: np.random.Generator,
+    info: dict,
+) -> dict[str, np.ndarray] | None:
     """small:TOL: the zeroed positions get the new model's own values scaled down until the outputs move
     by at most `tol`; the changed tensors, or None when the surgery zeroed nothing (said in `info`)."""
-    masks = {n: srcs[n].zeroed() for n in own}   # own: the new model's values of the float tensors
+    masks = {n: srcs[n].zeroed() for n in own}  # own: the new model's values of the float tensors
     masks = {n: m for n, m in masks.items() if m.any()}
     if not masks:
-        info.update(scale=0.0, max_abs_change=0.0, positions=0,
-                    note="the surgery zeroed nothing (no new inputs or units): nothing to perturb")
+        info.update(
+            scale=0.0,
+            max_abs_change=0.0,
+            positions=0,
+            note="the surgery zeroed nothing (no new inputs or units): nothing to perturb",
+        )
         result.perturbation = info
         result.notes.append("perturb small: nothing to perturb (no zeroed positions)")
         return None
@@ -176,8 +212,10 @@ def _small(result, plan, tol: float, srcs: dict, values: dict[str, np.ndarray], 
         for n in masks:
             trial[n] = np.where(masks[n], s * noise[n], values[n]).astype(values[n].dtype)
         got = _outputs(result, trial, feeds)
-        return max(float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64)))) if a.size else 0.0
-                   for a, b in zip(got, ref)), trial
+        return max(
+            float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64)))) if a.size else 0.0
+            for a, b in zip(got, ref)
+        ), trial
 
     s = 1.0
     delta, trial = change(s)
@@ -189,15 +227,24 @@ def _small(result, plan, tol: float, srcs: dict, values: dict[str, np.ndarray], 
     if not delta <= tol:
         raise SurgeryError(f"perturb small: could not keep the outputs within {tol:g} (change {delta:.3g})")
     changed = {n: trial[n] for n in masks}
-    info.update(scale=s, max_abs_change=delta, positions=int(sum(m.sum() for m in masks.values())),
-                tensors=len(changed), measured_on=f"{samples} random inputs, new input units active")
+    info.update(
+        scale=s,
+        max_abs_change=delta,
+        positions=int(sum(m.sum() for m in masks.values())),
+        tensors=len(changed),
+        measured_on=f"{samples} random inputs, new input units active",
+    )
     return changed
 
 
 def describe(info: dict) -> str:
     if info["mode"] == "shrink":
-        return (f"perturb shrink: {info['tensors']} tensor(s) = {info['shrink']:g} x the surgery's values "
-                f"+ {info['noise']:g} x the new model's own initial values (shrink and perturb; not preserving)")
-    return (f"perturb small: {info.get('positions', 0)} zeroed position(s) in {info.get('tensors', 0)} tensor(s) "
-            f"= {info.get('scale', 0):.3g} x the new model's own values; outputs moved by "
-            f"{info.get('max_abs_change', 0):.3g} <= {info['tolerance']:g} with the new inputs active")
+        return (
+            f"perturb shrink: {info['tensors']} tensor(s) = {info['shrink']:g} x the surgery's values "
+            f"+ {info['noise']:g} x the new model's own initial values (shrink and perturb; not preserving)"
+        )
+    return (
+        f"perturb small: {info.get('positions', 0)} zeroed position(s) in {info.get('tensors', 0)} tensor(s) "
+        f"= {info.get('scale', 0):.3g} x the new model's own values; outputs moved by "
+        f"{info.get('max_abs_change', 0):.3g} <= {info['tolerance']:g} with the new inputs active"
+    )

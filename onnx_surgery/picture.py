@@ -1,6 +1,7 @@
 """A picture of a plan: one panel per layer, its weight matrix coloured by where each block came from.
 
 matplotlib is imported only here, only when a picture is asked for (it is not a core dependency)."""
+
 from __future__ import annotations
 
 import os
@@ -23,7 +24,7 @@ def block_map(lp: LayerPlan, init: str) -> np.ndarray | None:
         return None
     n_out = len(layer.out_ids or [])
     n_in = len(layer.in_ids) if layer.in_ids is not None else layer.kind_spec.index_rows(layer)
-    if lp.status == "new" or not lp.copy or lp.in_map is None or lp.out_map is None:   # no maps: nothing copied
+    if lp.status == "new" or not lp.copy or lp.in_map is None or lp.out_map is None:  # no maps: nothing copied
         grid = np.full((n_out, n_in), NEW)
         if layer.identity:
             grid[:] = ZERO
@@ -42,6 +43,7 @@ def block_map(lp: LayerPlan, init: str) -> np.ndarray | None:
 def save_picture(plan: Plan, path: str | os.PathLike[str]) -> None:
     try:
         import matplotlib
+
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
         from matplotlib.colors import ListedColormap
@@ -68,9 +70,11 @@ def save_picture(plan: Plan, path: str | os.PathLike[str]) -> None:
         ax.set_ylabel(f"output units ({grid.shape[0]})", fontsize=8)
         ax.set_xticks([])
         ax.set_yticks([])
-    for ax in list(axes.flat)[len(panels):]:
+    for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
-    fig.legend(handles=[Patch(color=c, label=name) for c, name in zip(COLOURS, LABELS)], loc="lower center", ncol=2, fontsize=8)
+    fig.legend(
+        handles=[Patch(color=c, label=name) for c, name in zip(COLOURS, LABELS)], loc="lower center", ncol=2, fontsize=8
+    )
     verdict = "expected to preserve the old function" if plan.expected_preserved else "not expected to preserve"
     fig.suptitle(f"onnx-surgery plan (--init {plan.init}): {verdict}", fontsize=10)
     fig.tight_layout(rect=(0, 0.08, 1, 0.95))

@@ -1,5 +1,6 @@
 """The plan as a table of text (what `Plan.__str__`, `--dry-run` and the report print): one place
 for it below the plan, so that the plan value can print itself without reaching up to report."""
+
 from __future__ import annotations
 
 
@@ -29,8 +30,11 @@ def plan_table(plan) -> str:
         inn = lp.units.get("in") or lp.units.get("vocab")
         rows.append([lp.id, lp.kind, status, paired_text(lp), units_text(inn), units_text(lp.units.get("out"))])
     out = [table(rows, ["layer", "kind", "status", "paired by", "input units", "output units"])]
-    why = [f"  {lp.id} <- {lp.old.id} ({lp.paired_by}): {lp.pairing_why}" for lp in plan.layers
-           if lp.paired_by in ("structure", "manual") or (lp.paired_by and lp.old.id != lp.id)]
+    why = [
+        f"  {lp.id} <- {lp.old.id} ({lp.paired_by}): {lp.pairing_why}"
+        for lp in plan.layers
+        if lp.paired_by in ("structure", "manual") or (lp.paired_by and lp.old.id != lp.id)
+    ]
     if why:
         out.append(f"pairing ({getattr(plan, 'pairing', 'auto')}):\n" + "\n".join(why))
     port_lines = []
@@ -42,7 +46,9 @@ def plan_table(plan) -> str:
             if p.removed:
                 extra.append(f"{len(p.removed)} removed ({short_ids(p.removed)})")
             ren = f" (old {p.old_name!r})" if p.old_name != p.name else ""
-            port_lines.append(f"  {p.kind} {p.name!r}{ren}: {p.shared} shared units" + (", " + ", ".join(extra) if extra else ""))
+            port_lines.append(
+                f"  {p.kind} {p.name!r}{ren}: {p.shared} shared units" + (", " + ", ".join(extra) if extra else "")
+            )
         else:
             port_lines.append(f"  {p.kind} {p.name!r}: {p.status}")
     out.append("ports:\n" + "\n".join(port_lines))
@@ -52,8 +58,10 @@ def plan_table(plan) -> str:
     if plan.expected_preserved:
         out.append(f"init {plan.init}: expected to preserve the old function on shared units")
     else:
-        out.append(f"init {plan.init}: not expected to preserve the old function, because\n" +
-                   "\n".join(f"  - {r}" for r in plan.reasons))
+        out.append(
+            f"init {plan.init}: not expected to preserve the old function, because\n"
+            + "\n".join(f"  - {r}" for r in plan.reasons)
+        )
     return "\n\n".join(out)
 
 

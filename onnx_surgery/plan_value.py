@@ -6,6 +6,7 @@ new value with `amended`, never edits this one.
 
 to_json / from_json carry everything apply reads except the two analysed models, which from_json
 takes again: a plan read back applies to the same bytes."""
+
 from __future__ import annotations
 
 import json
@@ -43,66 +44,118 @@ class SlotPlan:
     roles: tuple
     old_roles: tuple
     gates: int
-    create: bool = False        # the new model lacks this tensor (a dropped bias): add it
+    create: bool = False  # the new model lacks this tensor (a dropped bias): add it
 
 
 @dataclass(frozen=True, eq=False)
 class LayerPlan:
     id: str
     kind: str
-    status: str                 # transferred | new | removed
+    status: str  # transferred | new | removed
     new: Layer | None
     old: Layer | None
-    units: MappingProxyType     # key (in, out, vocab) -> Units
+    units: MappingProxyType  # key (in, out, vocab) -> Units
     slots: tuple[SlotPlan, ...]
     notes: tuple[str, ...]
     in_map: np.ndarray | None
     out_map: np.ndarray | None
-    new_outputs: tuple[int, ...]   # out positions that are new graph-output units
+    new_outputs: tuple[int, ...]  # out positions that are new graph-output units
     exact_identity: bool
-    zero: bool                  # a new layer writing into a residual stream: starts at zero
+    zero: bool  # a new layer writing into a residual stream: starts at zero
     copy: bool
-    share: MappingProxyType     # --init clone: role -> divisor per position
-    cloned: np.ndarray | None   # --init clone: out positions that are copies
-    paired_by: str | None       # manual | id | name | structure (pairing.py); None: no partner
+    share: MappingProxyType  # --init clone: role -> divisor per position
+    cloned: np.ndarray | None  # --init clone: out positions that are copies
+    paired_by: str | None  # manual | id | name | structure (pairing.py); None: no partner
     pairing_why: str
 
     def as_dict(self) -> dict:
-        d = {"id": self.id, "kind": self.kind, "status": self.status,
-             "source": self.old.id if (self.old is not None and self.status == "transferred") else None,
-             "paired_by": self.paired_by, "pairing": self.pairing_why,
-             "units": {k: v.as_dict() for k, v in self.units.items()},
-             "tensors": [{"slot": s.name, "new": s.new_tensor or None, "old": s.old_tensor or None, "created": s.create}
-                         for s in self.slots],
-             "notes": list(self.notes)}
+        d = {
+            "id": self.id,
+            "kind": self.kind,
+            "status": self.status,
+            "source": self.old.id if (self.old is not None and self.status == "transferred") else None,
+            "paired_by": self.paired_by,
+            "pairing": self.pairing_why,
+            "units": {k: v.as_dict() for k, v in self.units.items()},
+            "tensors": [
+                {"slot": s.name, "new": s.new_tensor or None, "old": s.old_tensor or None, "created": s.create}
+                for s in self.slots
+            ],
+            "notes": list(self.notes),
+        }
         if self.status == "new":
-            d["init"] = "zero" if self.zero else "identity" if self.new is not None and self.new.identity else "new model's own"
+            d["init"] = (
+                "zero" if self.zero else "identity" if self.new is not None and self.new.identity else "new model's own"
+            )
         return d
 
     def to_value(self) -> dict:
         """Everything in it, as JSON values (layers by id)."""
-        return {"id": self.id, "kind": self.kind, "status": self.status,
-                "new": self.new.id if self.new is not None else None,
-                "old": self.old.id if self.old is not None else None,
-                "units": {k: v.as_dict() for k, v in self.units.items()},
-                "slots": [{"name": s.name, "new_tensor": s.new_tensor, "old_tensor": s.old_tensor, "roles": list(s.roles),
-                           "old_roles": list(s.old_roles), "gates": s.gates, "create": s.create} for s in self.slots],
-                "notes": list(self.notes), "in_map": int_list(self.in_map), "out_map": int_list(self.out_map),
-                "new_outputs": list(self.new_outputs), "exact_identity": self.exact_identity, "zero": self.zero,
-                "copy": self.copy, "share": {k: int_list(v) for k, v in self.share.items()}, "cloned": int_list(self.cloned),
-                "paired_by": self.paired_by, "pairing_why": self.pairing_why}
+        return {
+            "id": self.id,
+            "kind": self.kind,
+            "status": self.status,
+            "new": self.new.id if self.new is not None else None,
+            "old": self.old.id if self.old is not None else None,
+            "units": {k: v.as_dict() for k, v in self.units.items()},
+            "slots": [
+                {
+                    "name": s.name,
+                    "new_tensor": s.new_tensor,
+                    "old_tensor": s.old_tensor,
+                    "roles": list(s.roles),
+                    "old_roles": list(s.old_roles),
+                    "gates": s.gates,
+                    "create": s.create,
+                }
+                for s in self.slots
+            ],
+            "notes": list(self.notes),
+            "in_map": int_list(self.in_map),
+            "out_map": int_list(self.out_map),
+            "new_outputs": list(self.new_outputs),
+            "exact_identity": self.exact_identity,
+            "zero": self.zero,
+            "copy": self.copy,
+            "share": {k: int_list(v) for k, v in self.share.items()},
+            "cloned": int_list(self.cloned),
+            "paired_by": self.paired_by,
+            "pairing_why": self.pairing_why,
+        }
 
     @classmethod
     def from_value(cls, d: dict, old: ModelView, new: ModelView) -> LayerPlan:
-        return cls(d["id"], d["kind"], d["status"], new.layer_by_id[d["new"]] if d["new"] is not None else None,
-                   old.layer_by_id[d["old"]] if d["old"] is not None else None,
-                   MappingProxyType({k: Units(**u) for k, u in d["units"].items()}),
-                   tuple(SlotPlan(s["name"], s["new_tensor"], s["old_tensor"], tuple(s["roles"]), tuple(s["old_roles"]),
-                                  s["gates"], s["create"]) for s in d["slots"]),
-                   tuple(d["notes"]), int_array(d["in_map"]), int_array(d["out_map"]), tuple(d["new_outputs"]),
-                   d["exact_identity"], d["zero"], d["copy"],
-                   MappingProxyType({k: int_array(v) for k, v in d["share"].items()}), int_array(d["cloned"]),
-                   d["paired_by"], d["pairing_why"])
+        return cls(
+            d["id"],
+            d["kind"],
+            d["status"],
+            new.layer_by_id[d["new"]] if d["new"] is not None else None,
+            old.layer_by_id[d["old"]] if d["old"] is not None else None,
+            MappingProxyType({k: Units(**u) for k, u in d["units"].items()}),
+            tuple(
+                SlotPlan(
+                    s["name"],
+                    s["new_tensor"],
+                    s["old_tensor"],
+                    tuple(s["roles"]),
+                    tuple(s["old_roles"]),
+                    s["gates"],
+                    s["create"],
+                )
+                for s in d["slots"]
+            ),
+            tuple(d["notes"]),
+            int_array(d["in_map"]),
+            int_array(d["out_map"]),
+            tuple(d["new_outputs"]),
+            d["exact_identity"],
+            d["zero"],
+            d["copy"],
+            MappingProxyType({k: int_array(v) for k, v in d["share"].items()}),
+            int_array(d["cloned"]),
+            d["paired_by"],
+            d["pairing_why"],
+        )
 
 
 def freeze_layer(**fields: Any) -> LayerPlan:
@@ -111,7 +164,11 @@ def freeze_layer(**fields: Any) -> LayerPlan:
     f["units"] = MappingProxyType(dict(f["units"]))
     f["slots"] = tuple(f["slots"])
     f["notes"] = tuple(f["notes"])
-    f["in_map"], f["out_map"], f["cloned"] = maybe_frozen(f["in_map"]), maybe_frozen(f["out_map"]), maybe_frozen(f["cloned"])
+    f["in_map"], f["out_map"], f["cloned"] = (
+        maybe_frozen(f["in_map"]),
+        maybe_frozen(f["out_map"]),
+        maybe_frozen(f["cloned"]),
+    )
     f["new_outputs"] = tuple(int(j) for j in f["new_outputs"])
     f["share"] = MappingProxyType({k: maybe_frozen(v) for k, v in f["share"].items()})
     return LayerPlan(**f)
@@ -119,10 +176,10 @@ def freeze_layer(**fields: Any) -> LayerPlan:
 
 @dataclass(frozen=True)
 class PortPlan:
-    kind: str                   # input | output
-    name: str                   # in the new model (old name for removed ports)
+    kind: str  # input | output
+    name: str  # in the new model (old name for removed ports)
     old_name: str | None
-    status: str                 # paired | new | removed
+    status: str  # paired | new | removed
     shared: int = 0
     added: tuple[str, ...] = ()
     removed: tuple[str, ...] = ()
@@ -132,8 +189,15 @@ class PortPlan:
         object.__setattr__(self, "removed", tuple(self.removed))
 
     def as_dict(self) -> dict:
-        return {"kind": self.kind, "name": self.name, "old_name": self.old_name, "status": self.status,
-                "shared_units": self.shared, "new_units": list(self.added), "removed_units": list(self.removed)}
+        return {
+            "kind": self.kind,
+            "name": self.name,
+            "old_name": self.old_name,
+            "status": self.status,
+            "shared_units": self.shared,
+            "new_units": list(self.added),
+            "removed_units": list(self.removed),
+        }
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,25 +211,39 @@ class Plan:
     notes: tuple[str, ...]
     old: ModelView
     new: ModelView
-    noise: float = 0.0          # --init clone --noise: relative size of the noise on the copies
+    noise: float = 0.0  # --init clone --noise: relative size of the noise on the copies
     pairing: str = "auto"
-    tensors: tuple[TensorPlan, ...] = ()   # one per slot of a kept layer, in layer order
+    tensors: tuple[TensorPlan, ...] = ()  # one per slot of a kept layer, in layer order
 
     def to_dict(self) -> dict:
         """The report's form (--report)."""
-        return {"init": self.init, "new_units": self.new_units, "noise": self.noise, "pairing": self.pairing,
-                "layers": [lp.as_dict() for lp in self.layers],
-                "ports": [p.as_dict() for p in self.ports],
-                "expected_preserved": self.expected_preserved,
-                "not_preserved_because": list(self.reasons), "notes": list(self.notes)}
+        return {
+            "init": self.init,
+            "new_units": self.new_units,
+            "noise": self.noise,
+            "pairing": self.pairing,
+            "layers": [lp.as_dict() for lp in self.layers],
+            "ports": [p.as_dict() for p in self.ports],
+            "expected_preserved": self.expected_preserved,
+            "not_preserved_because": list(self.reasons),
+            "notes": list(self.notes),
+        }
 
     def to_json(self) -> str:
         """The whole value (every map), for from_json: the report's keys and more."""
-        d = {"version": JSON_VERSION, "init": self.init, "new_units": self.new_units, "noise": self.noise,
-             "pairing": self.pairing, "layers": [lp.to_value() for lp in self.layers],
-             "ports": [p.as_dict() for p in self.ports], "expected_preserved": self.expected_preserved,
-             "not_preserved_because": list(self.reasons), "notes": list(self.notes),
-             "tensors": [t.to_dict() for t in self.tensors]}
+        d = {
+            "version": JSON_VERSION,
+            "init": self.init,
+            "new_units": self.new_units,
+            "noise": self.noise,
+            "pairing": self.pairing,
+            "layers": [lp.to_value() for lp in self.layers],
+            "ports": [p.as_dict() for p in self.ports],
+            "expected_preserved": self.expected_preserved,
+            "not_preserved_because": list(self.reasons),
+            "notes": list(self.notes),
+            "tensors": [t.to_dict() for t in self.tensors],
+        }
         return json.dumps(d, indent=2)
 
     @classmethod
@@ -174,11 +252,32 @@ class Plan:
         d = json.loads(text)
         if d.get("version") != JSON_VERSION:
             raise ValueError(f"plan JSON version {d.get('version')!r}: this onnx-surgery reads version {JSON_VERSION}")
-        ports = tuple(PortPlan(p["kind"], p["name"], p["old_name"], p["status"], p["shared_units"],
-                               tuple(p["new_units"]), tuple(p["removed_units"])) for p in d["ports"])
-        return cls(d["init"], d["new_units"], tuple(LayerPlan.from_value(lp, old, new) for lp in d["layers"]), ports,
-                   d["expected_preserved"], tuple(d["not_preserved_because"]), tuple(d["notes"]), old, new,
-                   d["noise"], d["pairing"], tuple(TensorPlan.from_dict(t) for t in d["tensors"]))
+        ports = tuple(
+            PortPlan(
+                p["kind"],
+                p["name"],
+                p["old_name"],
+                p["status"],
+                p["shared_units"],
+                tuple(p["new_units"]),
+                tuple(p["removed_units"]),
+            )
+            for p in d["ports"]
+        )
+        return cls(
+            d["init"],
+            d["new_units"],
+            tuple(LayerPlan.from_value(lp, old, new) for lp in d["layers"]),
+            ports,
+            d["expected_preserved"],
+            tuple(d["not_preserved_because"]),
+            tuple(d["notes"]),
+            old,
+            new,
+            d["noise"],
+            d["pairing"],
+            tuple(TensorPlan.from_dict(t) for t in d["tensors"]),
+        )
 
     def tensor(self, layer: str, slot: str) -> TensorPlan:
         return self._by_use()[(layer, slot)]
@@ -187,22 +286,41 @@ class Plan:
         cache = self.__dict__.get("_uses")
         if cache is None:
             cache = {(t.layer, t.slot): t for t in self.tensors}
-            object.__setattr__(self, "_uses", cache)   # a derived index, not part of the value
+            object.__setattr__(self, "_uses", cache)  # a derived index, not part of the value
         return cache
 
-    def amended(self, *, reasons: tuple[str, ...] = (), notes: tuple[str, ...] = (),
-                created: dict[tuple[str, str], str] | None = None) -> Plan:
+    def amended(
+        self,
+        *,
+        reasons: tuple[str, ...] = (),
+        notes: tuple[str, ...] = (),
+        created: dict[tuple[str, str], str] | None = None,
+    ) -> Plan:
         """A new plan with what a later phase found: reasons it is not preserved (each also sets
         expected_preserved False), notes, and the names of tensors apply created ((layer, slot) -> name)."""
         layers, tensors = self.layers, self.tensors
         if created:
-            layers = tuple(replace(lp, slots=tuple(replace(s, new_tensor=created[(lp.id, s.name)])
-                                                   if (lp.id, s.name) in created else s for s in lp.slots))
-                           for lp in self.layers)
-            tensors = tuple(replace(t, name=created[(t.layer, t.slot)]) if (t.layer, t.slot) in created else t
-                            for t in self.tensors)
-        return replace(self, layers=layers, tensors=tensors, reasons=self.reasons + tuple(reasons),
-                       notes=self.notes + tuple(notes), expected_preserved=self.expected_preserved and not reasons)
+            layers = tuple(
+                replace(
+                    lp,
+                    slots=tuple(
+                        replace(s, new_tensor=created[(lp.id, s.name)]) if (lp.id, s.name) in created else s
+                        for s in lp.slots
+                    ),
+                )
+                for lp in self.layers
+            )
+            tensors = tuple(
+                replace(t, name=created[(t.layer, t.slot)]) if (t.layer, t.slot) in created else t for t in self.tensors
+            )
+        return replace(
+            self,
+            layers=layers,
+            tensors=tensors,
+            reasons=self.reasons + tuple(reasons),
+            notes=self.notes + tuple(notes),
+            expected_preserved=self.expected_preserved and not reasons,
+        )
 
     def __str__(self) -> str:
         return plan_table(self)

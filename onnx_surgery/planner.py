@@ -1,4 +1,5 @@
 """Pairing layers by id and computing, for every tensor, where each new position comes from."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
@@ -26,9 +27,10 @@ def id_map(new_ids: list[str], old_ids: list[str]) -> np.ndarray:
 @dataclass
 class LayerDraft:
     """A layer's plan while planning (and clone.plan_clones) fill it in; make_plan freezes it."""
+
     id: str
     kind: str
-    status: str                 # transferred | new | removed
+    status: str  # transferred | new | removed
     new: Layer | None
     old: Layer | None
     units: dict[str, Units] = field(default_factory=dict)
@@ -36,13 +38,13 @@ class LayerDraft:
     notes: list[str] = field(default_factory=list)
     in_map: np.ndarray | None = None
     out_map: np.ndarray | None = None
-    new_outputs: list[int] = field(default_factory=list)   # out positions that are new graph-output units
+    new_outputs: list[int] = field(default_factory=list)  # out positions that are new graph-output units
     exact_identity: bool = False
-    zero: bool = False          # a new layer writing into a residual stream: starts at zero
+    zero: bool = False  # a new layer writing into a residual stream: starts at zero
     copy: bool = True
-    share: dict[str, np.ndarray] = field(default_factory=dict)   # --init clone: role -> divisor per position
-    cloned: np.ndarray | None = None                              # --init clone: out positions that are copies
-    paired_by: str | None = None    # manual | id | name | structure (pairing.py); None: no partner
+    share: dict[str, np.ndarray] = field(default_factory=dict)  # --init clone: role -> divisor per position
+    cloned: np.ndarray | None = None  # --init clone: out positions that are copies
+    paired_by: str | None = None  # manual | id | name | structure (pairing.py); None: no partner
     pairing_why: str = ""
 
     def freeze(self) -> LayerPlan:
@@ -61,8 +63,15 @@ def _suffixes(ids: list[str]) -> set[str]:
     return {u.rsplit("/", 1)[1] for u in ids if "@" in u and "/" in u.rsplit("@", 1)[-1]}
 
 
-def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_units: str = "keep",
-              port_map: dict[str, str] | None = None, noise: float = 0.0) -> Plan:
+def make_plan(
+    old: ModelView,
+    new: ModelView,
+    *,
+    init: str = "preserve",
+    new_units: str = "keep",
+    port_map: dict[str, str] | None = None,
+    noise: float = 0.0,
+) -> Plan:
     mode, copy_id = _check_options(old, new, init, new_units, noise)
     reasons: list[str] = []
     notes: list[str] = list(dict.fromkeys(old.prop.notes + new.prop.notes))
@@ -78,14 +87,32 @@ def make_plan(old: ModelView, new: ModelView, *, init: str = "preserve", new_uni
     for lid, hd in new.prop.head_dims.items():
         old_hd = old.prop.head_dims.get(lid)
         if old_hd is not None and old_hd != hd:
-            reasons.append(f"attention over the units of {lid!r}: head_dim changed ({old_hd} -> {hd}); each head's dot "
-                           "products and the 1/sqrt(head_dim) scale change, so only the overlap of each head is copied")
+            reasons.append(
+                f"attention over the units of {lid!r}: head_dim changed ({old_hd} -> {hd}); each head's dot "
+                "products and the 1/sqrt(head_dim) scale change, so only the overlap of each head is copied"
+            )
     expected = not reasons
     layers = tuple(lp.freeze() for lp in plans)
-    tensors = tuple(plan_tensor(lp, slot, new.gi.weights, old.gi.weights, init=init, new_units=mode, noise=noise)
-                    for lp in layers if lp.status != "removed" for slot in lp.slots)
-    return Plan(init, new_units, layers, tuple(ports), expected, tuple(dict.fromkeys(reasons)), tuple(notes), old, new,
-                noise, pairing=pairing.mode, tensors=tensors)
+    tensors = tuple(
+        plan_tensor(lp, slot, new.gi.weights, old.gi.weights, init=init, new_units=mode, noise=noise)
+        for lp in layers
+        if lp.status != "removed"
+        for slot in lp.slots
+    )
+    return Plan(
+        init,
+        new_units,
+        layers,
+        tuple(ports),
+        expected,
+        tuple(dict.fromkeys(reasons)),
+        tuple(notes),
+        old,
+        new,
+        noise,
+        pairing=pairing.mode,
+        tensors=tensors,
+    )
 
 
 def _check_options(old: ModelView, new: ModelView, init: str, new_units: str, noise: float) -> tuple[str, str | None]:
@@ -98,14 +125,19 @@ def _check_options(old: ModelView, new: ModelView, init: str, new_units: str, no
     if copy_id is not None and not any(p.units and copy_id in p.units for p in old.outputs.values()):
         raise SurgeryError(f"--new-units copy:{copy_id}: the old model has no output unit {copy_id!r}")
     if not new.layers:
-        raise SurgeryError(f"{new.where}: has no layer onnx-surgery can transfer (Gemm, MatMul, Conv, LSTM, GRU, norms, embeddings)")
+        raise SurgeryError(
+            f"{new.where}: has no layer onnx-surgery can transfer (Gemm, MatMul, Conv, LSTM, GRU, norms, embeddings)"
+        )
     if not old.layers:
-        raise SurgeryError(f"{old.where}: has no layer onnx-surgery can transfer (Gemm, MatMul, Conv, LSTM, GRU, norms, embeddings)")
+        raise SurgeryError(
+            f"{old.where}: has no layer onnx-surgery can transfer (Gemm, MatMul, Conv, LSTM, GRU, norms, embeddings)"
+        )
     return mode, copy_id
 
 
-def _plan_layers(old: ModelView, new: ModelView, pairing, mode: str, copy_id: str | None,
-                 reasons: list[str]) -> list[LayerDraft]:
+def _plan_layers(
+    old: ModelView, new: ModelView, pairing, mode: str, copy_id: str | None, reasons: list[str]
+) -> list[LayerDraft]:
     """A draft per layer: the new model's (transferred or new), then the old model's that are gone."""
     plans: list[LayerDraft] = []
     partner = {nid: old.layer_by_id[p.old] for nid, p in pairing.pairs.items()}
@@ -129,10 +161,12 @@ def _plan_layers(old: ModelView, new: ModelView, pairing, mode: str, copy_id: st
             plans.append(lp)
             reasons.append(f"layer {layer.id!r} of the old model is not in the new model")
     if not any(lp.old is not None and lp.new is not None for lp in plans):
-        raise SurgeryError(f"{old.where} and {new.where} have no layer in common (old: {', '.join(old.layer_by_id)}; "
-                           f"new: {', '.join(new.layer_by_id)}); give paired layers the same onnx_surgery.layer_id "
-                           f"or pair them with --pair OLD=NEW" + ("" if pairing.mode == "auto" else
-                                                                  f" (pairing {pairing.mode}; --pairing auto also pairs by structure)"))
+        raise SurgeryError(
+            f"{old.where} and {new.where} have no layer in common (old: {', '.join(old.layer_by_id)}; "
+            f"new: {', '.join(new.layer_by_id)}); give paired layers the same onnx_surgery.layer_id "
+            f"or pair them with --pair OLD=NEW"
+            + ("" if pairing.mode == "auto" else f" (pairing {pairing.mode}; --pairing auto also pairs by structure)")
+        )
     return plans
 
 
@@ -162,8 +196,14 @@ def _pairing(old: ModelView, new: ModelView):
     """The new view's pairing (api.analyse_pair makes it); for views read without one, by name."""
     if new.pairing is not None:
         return new.pairing
-    return pair_graphs(old.gi, old.layers, new.gi, new.layers, {p.name: p.canonical for p in
-                       list(new.inputs.values()) + list(new.outputs.values())}, mode="names")
+    return pair_graphs(
+        old.gi,
+        old.layers,
+        new.gi,
+        new.layers,
+        {p.name: p.canonical for p in list(new.inputs.values()) + list(new.outputs.values())},
+        mode="names",
+    )
 
 
 def _streams(new: ModelView, plans: list[LayerDraft]) -> list[str]:
@@ -180,8 +220,10 @@ def _streams(new: ModelView, plans: list[LayerDraft]) -> list[str]:
         names = ", ".join(lp.id for lp in members)
         line = f"residual stream: layers {names} write the same {len(ids)} units"
         if fresh:
-            line += (f"; {fresh} are new: every layer that reads the stream has zero weights for them, so they "
-                     "have no influence on the old units")
+            line += (
+                f"; {fresh} are new: every layer that reads the stream has zero weights for them, so they "
+                "have no influence on the old units"
+            )
         notes.append(line)
     return notes
 
@@ -200,10 +242,19 @@ def _plan_ports(old: ModelView, new: ModelView, port_map: dict[str, str], reason
             paired_old.add(old_port.name)
             new_u, old_u = port.units or [], old_port.units or []
             old_set, new_set = set(old_u), set(new_u)
-            pp = PortPlan(kind, name, old_port.name, "paired", shared=len(new_set & old_set),
-                          added=[u for u in new_u if u not in old_set], removed=[u for u in old_u if u not in new_set])
+            pp = PortPlan(
+                kind,
+                name,
+                old_port.name,
+                "paired",
+                shared=len(new_set & old_set),
+                added=[u for u in new_u if u not in old_set],
+                removed=[u for u in old_u if u not in new_set],
+            )
             if pp.removed:
-                reasons.append(f"{kind} {name!r} lost unit(s) {', '.join(pp.removed[:5])}{'...' if len(pp.removed) > 5 else ''}")
+                reasons.append(
+                    f"{kind} {name!r} lost unit(s) {', '.join(pp.removed[:5])}{'...' if len(pp.removed) > 5 else ''}"
+                )
             if (port.axis is None) != (old_port.axis is None):
                 raise SurgeryError(f"{kind} {name!r}: carries a unit axis in one model and none in the other")
             out.append(pp)
@@ -236,7 +287,7 @@ def _behind_zero(view: ModelView, layer: Layer, zero: set[str]) -> list[str]:
             if j in node_layer:
                 through.add(node_layer[j])
                 continue
-            if gi.node(j).op_type in READS_SHAPE:   # reads no values
+            if gi.node(j).op_type in READS_SHAPE:  # reads no values
                 continue
             todo.extend(o for o in gi.node(j).output if o)
     return sorted(through)
@@ -252,17 +303,23 @@ def _plan_new_layer(new: ModelView, lp: LayerDraft, reasons: list[str], zero: se
         if layer.kind_spec.new_starts_at_zero:
             lp.notes.append(layer.kind_spec.new_starts_at_zero)
             return
-        lp.notes.append("new layer writing into a residual stream: starts at zero (weights and bias), so its block adds nothing")
+        lp.notes.append(
+            "new layer writing into a residual stream: starts at zero (weights and bias), so its block adds nothing"
+        )
         return
     behind = _behind_zero(new, layer, zero) if zero else []
     if behind and not layer.identity:
-        lp.notes.append(f"new layer, keeps the new model's initialisation: it reaches the outputs only through "
-                        f"zero-initialised layer(s) {', '.join(behind)}")
+        lp.notes.append(
+            f"new layer, keeps the new model's initialisation: it reaches the outputs only through "
+            f"zero-initialised layer(s) {', '.join(behind)}"
+        )
         return
     if layer.identity:
         lp.exact_identity = identity_is_exact(new.gi, layer)
-        lp.notes.append("new layer, initialised as identity" + ("" if lp.exact_identity else
-                        " (not exact: a non-idempotent activation follows it)"))
+        lp.notes.append(
+            "new layer, initialised as identity"
+            + ("" if lp.exact_identity else " (not exact: a non-idempotent activation follows it)")
+        )
         if not lp.exact_identity:
             reasons.append(f"new layer {layer.id!r} is an identity only up to the activation that follows it")
     else:
@@ -278,8 +335,10 @@ def _plan_pair(lp: LayerDraft, mode: str, copy_id, old: ModelView, new: ModelVie
         lp.status = "new"
         lp.notes.append(f"kind changed from {src.kind} to {layer.kind}: initialised, not copied")
         reasons.append(f"layer {layer.id!r} changed kind ({src.kind} -> {layer.kind})")
-        lp.units = {"in": Units(0, len(layer.in_ids or []), len(src.in_ids or [])),
-                    "out": Units(0, len(layer.out_ids or []), len(src.out_ids or []))}
+        lp.units = {
+            "in": Units(0, len(layer.in_ids or []), len(src.in_ids or [])),
+            "out": Units(0, len(layer.out_ids or []), len(src.out_ids or [])),
+        }
         return
     why_not = layer.kind_spec.incompatible(layer, src)
     if why_not:
@@ -296,8 +355,11 @@ def _plan_pair(lp: LayerDraft, mode: str, copy_id, old: ModelView, new: ModelVie
     lp.out_map = id_map(layer.out_ids, src.out_ids)
     lp.units["out"] = count_units(lp.out_map, len(src.out_ids))
     table = new.table
-    lp.new_outputs = [j for j in np.flatnonzero(lp.out_map < 0).tolist() if table.is_fixed(layer.out_ids[j])
-                      and _is_output_unit(new, layer.out_ids[j])]
+    lp.new_outputs = [
+        j
+        for j in np.flatnonzero(lp.out_map < 0).tolist()
+        if table.is_fixed(layer.out_ids[j]) and _is_output_unit(new, layer.out_ids[j])
+    ]
     if mode == "copy" and lp.new_outputs:
         target = _old_output_uid(old, copy_id)
         pos = src.out_ids.index(target) if target in src.out_ids else -1
@@ -311,8 +373,10 @@ def _plan_pair(lp: LayerDraft, mode: str, copy_id, old: ModelView, new: ModelVie
         old_s = _suffixes([u for u, m in zip(src.in_ids, _used(lp.in_map, len(src.in_ids))) if not m])
         new_s = _suffixes([u for u, m in zip(layer.in_ids, lp.in_map) if m < 0])
         if old_s and new_s and old_s != new_s:
-            lp.notes.append(f"its flattened inputs come from a {'/'.join(sorted(old_s))} map in the old model and a "
-                            f"{'/'.join(sorted(new_s))} map in the new one: those features have no partner")
+            lp.notes.append(
+                f"its flattened inputs come from a {'/'.join(sorted(old_s))} map in the old model and a "
+                f"{'/'.join(sorted(new_s))} map in the new one: those features have no partner"
+            )
     change = spec.shape_change(layer, src)
     if change:
         lp.notes.append(change[0])
@@ -324,7 +388,9 @@ def _plan_pair(lp: LayerDraft, mode: str, copy_id, old: ModelView, new: ModelVie
         create = not slot.tensor and bool(old_slot.tensor)
         lp.slots.append(SlotPlan(name, slot.tensor, old_slot.tensor, slot.roles, old_slot.roles, slot.gates, create))
         if create:
-            lp.notes.append(f"the new model has no {name} (an exporter dropped it); one is added holding the old values")
+            lp.notes.append(
+                f"the new model has no {name} (an exporter dropped it); one is added holding the old values"
+            )
 
 
 def _used(m: np.ndarray, n: int) -> np.ndarray:
@@ -342,4 +408,3 @@ def _old_output_uid(old: ModelView, unit: str) -> str | None:
         if p.units and unit in p.units:
             return p.uid(unit)
     return None
-

@@ -3,13 +3,14 @@
 Progress(None) shows itself only when stderr is a terminal and the work has lasted more
 than a moment (MOMENT seconds); Progress(False) (the command's --quiet) never does;
 Progress(True) always does, on the stream it is given (tests)."""
+
 from __future__ import annotations
 
 import sys
 import time
 
-MOMENT = 0.5      # seconds of work before a bar appears
-REFRESH = 0.1     # seconds between redraws
+MOMENT = 0.5  # seconds of work before a bar appears
+REFRESH = 0.1  # seconds between redraws
 WIDTH = 24
 
 
@@ -63,8 +64,10 @@ class Progress:
         frac = self.done / self.total if self.total else 1.0
         filled = int(WIDTH * min(1.0, frac))
         name = self.current if len(self.current) <= 32 else "..." + self.current[-29:]
-        line = (f"\r{self.label} [{'#' * filled}{'.' * (WIDTH - filled)}] {self.count}/{self.tensors} tensors, "
-                f"{_size(self.done)} of {_size(self.total)}  {name}")
+        line = (
+            f"\r{self.label} [{'#' * filled}{'.' * (WIDTH - filled)}] {self.count}/{self.tensors} tensors, "
+            f"{_size(self.done)} of {_size(self.total)}  {name}"
+        )
         try:
             self.stream.write(line.ljust(100)[:120])
             self.stream.flush()

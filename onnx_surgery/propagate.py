@@ -6,6 +6,7 @@ them the first layer reading it takes as units (`input_axis`).
 A rule gets the node and the units of its inputs (a TU or None for each) and returns the units of
 its outputs. An op that is not in the registry is an error when one of its inputs carries units,
 and ignored otherwise (shape arithmetic)."""
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -33,6 +34,7 @@ def walk(gi: GraphIndex, values: dict[str, Any], step: Callable[[int, Any, list]
 
 # -- unit mode ---------------------------------------------------------------------------------
 
+
 class Propagation:
     def __init__(self, gi: GraphIndex, layers: list[Layer], inputs: dict[str, TU | None], table: UnitTable):
         self.gi = gi
@@ -42,9 +44,9 @@ class Propagation:
         for layer in layers:
             for k in layer.nodes:
                 self.layer_of[k] = layer
-        self.mixers: list[tuple[str, list[str]]] = []   # (where, ids) of ops that mix all units of an axis
+        self.mixers: list[tuple[str, list[str]]] = []  # (where, ids) of ops that mix all units of an axis
         self.notes: list[str] = []
-        self.head_dims: dict[str, int] = {}   # layer whose units an attention contracts -> head_dim
+        self.head_dims: dict[str, int] = {}  # layer whose units an attention contracts -> head_dim
         self.shapes = RuntimeShapes(gi)
 
     def rename(self, names: dict[str, str] | None) -> None:
@@ -81,16 +83,20 @@ class Propagation:
                 carried = next(i for i, t in zip(node.input, ins) if t)
                 raise SurgeryError(
                     f"{self.gi.where}: {self.gi.node_label(k)} ({node.op_type}) reads unit-carrying tensor {carried!r} "
-                    "and onnx-surgery has no rule for this op; see README 'Supported ops'")
+                    "and onnx-surgery has no rule for this op; see README 'Supported ops'"
+                )
             if not props(node.op_type).grid and any(t is not None and t.grid for t in ins):
                 raise SurgeryError(
                     f"{self.gi.where}: {self.gi.node_label(k)} ({node.op_type}) reads attention heads (units spread "
-                    "over several axes) and onnx-surgery has no rule for this op on them")
+                    "over several axes) and onnx-surgery has no rule for this op on them"
+                )
             outs = fn(self, k, node, ins)
         for name, tu in zip(node.output, outs):
             if name and tu is not None and isinstance(tu.rank, int) and not 0 <= tu.axis < tu.rank:
-                raise SurgeryError(f"{self.gi.where}: {self.gi.node_label(k)}: output {name!r} is declared with rank "
-                                   f"{tu.rank} but carries units on axis {tu.axis}; the model's shapes contradict each other")
+                raise SurgeryError(
+                    f"{self.gi.where}: {self.gi.node_label(k)}: output {name!r} is declared with rank "
+                    f"{tu.rank} but carries units on axis {tu.axis}; the model's shapes contradict each other"
+                )
         return outs
 
     # -- layers ----------------------------------------------------------------
@@ -111,24 +117,37 @@ class Propagation:
             if tu is None:
                 layer.in_ids = self.new_ids(f"{layer.key}.in", layer.in_size)
             else:
-                if axis is None:   # only a kind that reads indices has no input axis, and it took the branch above
-                    raise SurgeryError(f"{where} reads its input units on axis None, but they are on axis {tu.axis} "
-                                       "of its input; state the axis with onnx_surgery.axis.<input>")
+                if axis is None:  # only a kind that reads indices has no input axis, and it took the branch above
+                    raise SurgeryError(
+                        f"{where} reads its input units on axis None, but they are on axis {tu.axis} "
+                        "of its input; state the axis with onnx_surgery.axis.<input>"
+                    )
                 if tu.grid and axis != 0 and all(g[0] == 0 for g in tu.grid):
                     # units a reshape folded into the samples and never took out again (channels into the
                     # batch axis): they cannot be followed, so what reads them is initialised, not copied
-                    self.notes.append(f"{where}: its input mixes the unit axis with the batch axis (a reshape folded "
-                                      "the units into the samples); its inputs have no partner and are initialised, "
-                                      "not copied")
-                    tu = TU(axis, self.new_ids(f"?{self.gi.where}:{layer.key}.in", layer.in_size),
-                            self.rank(layer.data_input, tu.rank))
+                    self.notes.append(
+                        f"{where}: its input mixes the unit axis with the batch axis (a reshape folded "
+                        "the units into the samples); its inputs have no partner and are initialised, "
+                        "not copied"
+                    )
+                    tu = TU(
+                        axis,
+                        self.new_ids(f"?{self.gi.where}:{layer.key}.in", layer.in_size),
+                        self.rank(layer.data_input, tu.rank),
+                    )
                 if tu.grid:
-                    raise SurgeryError(f"{where} reads units spread over several axes (attention heads not merged back)")
+                    raise SurgeryError(
+                        f"{where} reads units spread over several axes (attention heads not merged back)"
+                    )
                 if tu.axis != axis:
-                    raise SurgeryError(f"{where} reads its input units on axis {axis}, but they are on axis {tu.axis} "
-                                       "of its input; state the axis with onnx_surgery.axis.<input>")
+                    raise SurgeryError(
+                        f"{where} reads its input units on axis {axis}, but they are on axis {tu.axis} "
+                        "of its input; state the axis with onnx_surgery.axis.<input>"
+                    )
                 if len(tu.ids) != layer.attrs.in_size:
-                    raise SurgeryError(f"{where} has {layer.attrs.in_size} inputs but its input carries {len(tu.ids)} unit ids")
+                    raise SurgeryError(
+                        f"{where} has {layer.attrs.in_size} inputs but its input carries {len(tu.ids)} unit ids"
+                    )
                 layer.in_ids = tu.ids
         if layer.tied or layer.identity:
             if layer.in_ids is None:
@@ -138,7 +157,9 @@ class Propagation:
                 raise SurgeryError(f"{where}: {layer.out_size} parameters per unit but {len(out)} input units")
         elif layer.out_units_override is not None:
             if len(layer.out_units_override) != layer.out_size:
-                raise SurgeryError(f"{where}: out_units lists {len(layer.out_units_override)} ids for {layer.out_size} units")
+                raise SurgeryError(
+                    f"{where}: out_units lists {len(layer.out_units_override)} ids for {layer.out_size} units"
+                )
             out = [self.table.add(f"{layer.key}:{u}") for u in layer.out_units_override]
         else:
             out = self.new_ids(layer.key, layer.out_size)
@@ -161,10 +182,12 @@ class Propagation:
 
 # -- axis mode ---------------------------------------------------------------------------------
 
+
 class AxisMap(NamedTuple):
     """How a tensor's axes are a graph input's: `axes[i]` is the input's axis that axis i holds (None
     for one it does not), and `path` the consumer positions that lead there from the input, so that
     (len(path), path) orders tensors breadth first, nearest the input first."""
+
     axes: list
     path: tuple
 

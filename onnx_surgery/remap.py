@@ -3,6 +3,7 @@
 The plan's remaps move the old weights; the same index maps move anything shaped like an old
 initializer the plan touched (an optimiser's moment tensors, an importance mask): copied positions
 get the old values, every other position `fill` (zero: no history there)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -18,14 +19,15 @@ from .tensorplan import WEIGHT_SLOTS, core_axes
 @dataclass
 class Source:
     """How one new initializer is filled from one old one."""
+
     new_tensor: str
-    old_tensor: str               # "" when the new tensor has no source (a new layer)
+    old_tensor: str  # "" when the new tensor has no source (a new layer)
     new_shape: tuple
     old_shape: tuple
-    slot: str                     # weight, bias, ...
-    maps: list | None = None      # per core axis of the new tensor: old position or -1
+    slot: str  # weight, bias, ...
+    maps: list | None = None  # per core axis of the new tensor: old position or -1
     roles: tuple = ()
-    perm: tuple = ()              # core axes of the old tensor, in the new tensor's order
+    perm: tuple = ()  # core axes of the old tensor, in the new tensor's order
     old_core: tuple = ()
     new_core: tuple = ()
 
@@ -36,8 +38,10 @@ class Source:
         if self.maps is None:
             return out
         if tuple(a.shape) != tuple(self.old_shape):
-            raise SurgeryError(f"remap of {self.new_tensor!r}: got an array of shape {list(a.shape)}, "
-                               f"expected the old tensor {self.old_tensor!r}'s {list(self.old_shape)}")
+            raise SurgeryError(
+                f"remap of {self.new_tensor!r}: got an array of shape {list(a.shape)}, "
+                f"expected the old tensor {self.old_tensor!r}'s {list(self.old_shape)}"
+            )
         src = a.reshape(self.old_core).transpose(self.perm)
         core = out.reshape(self.new_core)
         sel_new = [np.flatnonzero(m >= 0) for m in self.maps]
@@ -47,7 +51,7 @@ class Source:
 
     def copied(self) -> np.ndarray:
         """Boolean mask of the new tensor: True where a value comes from the old tensor."""
-        if self.maps is None:   # no source (a new layer): new_core is not set
+        if self.maps is None:  # no source (a new layer): new_core is not set
             return np.zeros(self.new_shape, dtype=bool)
         mask = np.zeros(self.new_core, dtype=bool)
         sel = [np.flatnonzero(m >= 0) for m in self.maps]
@@ -58,7 +62,7 @@ class Source:
     def zeroed(self) -> np.ndarray:
         """Positions `preserve` zeroes: a weight's columns (kernel taps) of new inputs, so that the
         new inputs and new units start with no influence."""
-        if self.maps is None or self.slot not in WEIGHT_SLOTS:   # a new layer's init is its own
+        if self.maps is None or self.slot not in WEIGHT_SLOTS:  # a new layer's init is its own
             return np.zeros(self.new_shape, dtype=bool)
         mask = np.zeros(self.new_core, dtype=bool)
         for axis, role in enumerate(self.roles):
@@ -74,15 +78,16 @@ def sources(plan: Plan) -> dict[str, Source]:
     the plan's tensor plans (the first use of a tied tensor)."""
     out: dict[str, Source] = {}
     for tp in plan.tensors:
-        if not tp.name or tp.name in out or tp.create or tp.shape is None:   # shape None: computed by the graph
+        if not tp.name or tp.name in out or tp.create or tp.shape is None:  # shape None: computed by the graph
             continue
         src = Source(tp.name, "", tp.shape, (), tp.slot)
         if tp.init == "copy" and tp.source and tp.old_shape is not None and tp.maps is not None and tp.complete():
             roles, new_core = core_axes(tp.roles, tp.shape)
             old_roles, old_core = core_axes(tp.old_roles, tp.old_shape)
             perm = tuple(old_roles.index(r) for r in roles)
-            src = Source(tp.name, tp.source, tp.shape, tp.old_shape, tp.slot, list(tp.maps), roles, perm,
-                         old_core, new_core)
+            src = Source(
+                tp.name, tp.source, tp.shape, tp.old_shape, tp.slot, list(tp.maps), roles, perm, old_core, new_core
+            )
         out[tp.name] = src
     return out
 
@@ -104,6 +109,8 @@ def remap_like(plan: Plan, new_tensor: str, old_array: ArrayLike) -> np.ndarray:
     """`old_array`, shaped like the old initializer that feeds `new_tensor`, moved into its shape."""
     srcs = sources(plan)
     if new_tensor not in srcs:
-        raise SurgeryError(f"remap_like: {new_tensor!r} is not an initializer the surgery touched "
-                           f"(those are {', '.join(sorted(srcs)) or 'none'})")
+        raise SurgeryError(
+            f"remap_like: {new_tensor!r} is not an initializer the surgery touched "
+            f"(those are {', '.join(sorted(srcs)) or 'none'})"
+        )
     return srcs[new_tensor].remap(old_array)

@@ -1,4 +1,5 @@
 """Human-readable text for plans, results and inspections."""
+
 from __future__ import annotations
 
 from .plan_text import plan_table, short_ids, table
@@ -15,23 +16,33 @@ def verification_text(v) -> str:
         return f"verification: nothing was checked: {v.skipped}\nverdict: NOT VERIFIED"
     lines = [f"verification ({v.samples} samples, seed {v.seed}; a: the new model's output, b: the old one's):"]
     for o in v.outputs:
-        lines.append(f"  {o.name}: {o.compared} shared units, max abs diff {o.max_abs_diff:.3g}, "
-                     f"max rel diff {o.max_rel_diff:.3g}, ok where |a - b| <= {o.atol:g} + {o.rtol:g} * |b|: "
-                     f"{'ok' if o.ok else 'DIFFERS'}")
+        lines.append(
+            f"  {o.name}: {o.compared} shared units, max abs diff {o.max_abs_diff:.3g}, "
+            f"max rel diff {o.max_rel_diff:.3g}, ok where |a - b| <= {o.atol:g} + {o.rtol:g} * |b|: "
+            f"{'ok' if o.ok else 'DIFFERS'}"
+        )
     lines.append("verdict: " + _verdict(v))
     return "\n".join(lines)
 
 
 def _verdict(v) -> str:
     if not v.of_surgery:
-        return ("AGREE: the two models compute the same function on shared units" if v.preserved else
-                "DIFFER: the two models' shared outputs differ")
+        return (
+            "AGREE: the two models compute the same function on shared units"
+            if v.preserved
+            else "DIFFER: the two models' shared outputs differ"
+        )
     if v.expected_preserved:
-        return ("PRESERVED: the new model computes the old function on shared units" if v.preserved else
-                "FAILED: expected to preserve, but the outputs differ")
+        return (
+            "PRESERVED: the new model computes the old function on shared units"
+            if v.preserved
+            else "FAILED: expected to preserve, but the outputs differ"
+        )
     if v.preserved:
-        return ("UNCHANGED ON THESE SAMPLES: not expected to preserve the old function (see above), "
-                "yet the shared outputs agree")
+        return (
+            "UNCHANGED ON THESE SAMPLES: not expected to preserve the old function (see above), "
+            "yet the shared outputs agree"
+        )
     return "changed, as expected for this surgery (reported, not judged)"
 
 

@@ -10,6 +10,7 @@ script (`python shape_probe.py 3 5 < model.onnx`: every free dimension 3 in the 
 second; about a second, onnxruntime's import), which needs only numpy and onnxruntime and imports
 nothing of the package. Either way the answer is JSON: {"names": [...], "shapes": [[dims per
 sample], ...]} or {"error": ...}."""
+
 from __future__ import annotations
 
 import json
@@ -26,8 +27,9 @@ def _feeds(sess, v: int, np) -> dict:
         elif "bool" in i.type:
             feeds[i.name] = np.zeros(dims, dtype=bool)
         else:
-            feeds[i.name] = np.random.default_rng(0).standard_normal(dims).astype(
-                np.float64 if "double" in i.type else np.float32)
+            feeds[i.name] = (
+                np.random.default_rng(0).standard_normal(dims).astype(np.float64 if "double" in i.type else np.float32)
+            )
     return feeds
 
 
@@ -35,10 +37,11 @@ def run(model: bytes, samples: list[int]) -> dict:
     """{"names": [...], "shapes": [[dims per sample], ...]} or {"error": the exception's type}."""
     import numpy as np
     import onnxruntime as ort
+
     opts = ort.SessionOptions()
     opts.log_severity_level = 4
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-    opts.intra_op_num_threads = 1   # a probe of a small model: threads cost more than they bring
+    opts.intra_op_num_threads = 1  # a probe of a small model: threads cost more than they bring
     try:
         sess = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
         names = [o.name for o in sess.get_outputs()]

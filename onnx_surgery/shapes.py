@@ -7,6 +7,7 @@ differs between them depends on the batch (or sequence) and one that agrees is s
 
 onnxruntime runs the model in a child process (shape_probe.py): a native abort there (onnxruntime
 can abort on inputs no check here rules out) ends the child, and the command says so in one line."""
+
 from __future__ import annotations
 
 import ast
@@ -24,11 +25,17 @@ from . import shape_probe
 from .errors import SurgeryError
 from .graph import GraphIndex
 
-SAMPLES = (3, 5)   # the size of every free dimension in the probe's two runs
+SAMPLES = (3, 5)  # the size of every free dimension in the probe's two runs
 PROBE = Path(__file__).with_name("shape_probe.py")
-MAX_RUN_BYTES = 1 << 29   # running a model to learn its shapes: only small models
-_OPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul, ast.FloorDiv: operator.floordiv,
-        ast.Div: operator.floordiv, ast.Mod: operator.mod}
+MAX_RUN_BYTES = 1 << 29  # running a model to learn its shapes: only small models
+_OPS = {
+    ast.Add: operator.add,
+    ast.Sub: operator.sub,
+    ast.Mult: operator.mul,
+    ast.FloorDiv: operator.floordiv,
+    ast.Div: operator.floordiv,
+    ast.Mod: operator.mod,
+}
 
 
 def _eval_dim(text: str, value: int) -> int | None:
@@ -49,6 +56,7 @@ def _eval_dim(text: str, value: int) -> int | None:
                 return None
             return _OPS[type(n.op)](a, b)
         return None
+
     out = ev(tree)
     return out if isinstance(out, int) and out >= 0 else None
 
@@ -93,11 +101,13 @@ class RuntimeShapes:
         gi = self.gi
         size = sum(int(np.prod(t.dims)) * 4 for t in gi.inits.values())
         if size > MAX_RUN_BYTES:
-            self.error = "the model is too large to run for its shapes; export it with static shapes (torch: dynamo=True)"
+            self.error = (
+                "the model is too large to run for its shapes; export it with static shapes (torch: dynamo=True)"
+            )
             return {}
         model = onnx.ModelProto()
         model.CopyFrom(gi.model)
-        for t in model.graph.initializer:   # tensors memory-mapped from the model's file hold only headers here
+        for t in model.graph.initializer:  # tensors memory-mapped from the model's file hold only headers here
             if gi.data is not None and t.name in gi.data:
                 arr = np.ascontiguousarray(gi.array(t.name))
                 del t.external_data[:]
@@ -121,7 +131,7 @@ def probe(model: bytes) -> tuple[dict, str | None]:
     shape_probe.py): a native abort there ends the child, not the command. (shapes, None) or ({}, why)."""
     try:
         code, answer = run_forked(model) if sys.platform.startswith("linux") else run_spawned(model)
-    except OSError as exc:   # no process can be started (a sandbox, a limit)
+    except OSError as exc:  # no process can be started (a sandbox, a limit)
         return {}, f"the shape probe could not start ({type(exc).__name__})"
     if code != 0:
         how = f"signal {-code}" if code < 0 else f"exit {code}"
@@ -139,13 +149,13 @@ def run_forked(model: bytes) -> tuple[int, bytes]:
     """(exit code or -signal, answer) of shape_probe.run in a fork of this process."""
     r, w = os.pipe()
     pid = os.fork()
-    if pid == 0:   # the child: answer, and leave without running the parent's exit handlers
+    if pid == 0:  # the child: answer, and leave without running the parent's exit handlers
         code = 1
         try:
             os.close(r)
             data = json.dumps(shape_probe.run(model, list(SAMPLES))).encode()
             while data:
-                data = data[os.write(w, data):]
+                data = data[os.write(w, data) :]
             code = 0
         finally:
             os._exit(code)
@@ -160,8 +170,9 @@ def run_forked(model: bytes) -> tuple[int, bytes]:
 
 def run_spawned(model: bytes) -> tuple[int, bytes]:
     """(exit code or -signal, answer) of shape_probe.py run as a script (where forking is unsafe)."""
-    proc = subprocess.run([sys.executable, str(PROBE), *map(str, SAMPLES)], input=model, capture_output=True,
-                          check=False)
+    proc = subprocess.run(
+        [sys.executable, str(PROBE), *map(str, SAMPLES)], input=model, capture_output=True, check=False
+    )
     return proc.returncode, proc.stdout
 
 

@@ -3,6 +3,7 @@
 A map is an int64 array over the positions of one axis of the new tensor: the old position it
 copies, or -1 (uncovered: filled as the tensor's plan says). Planning builds them; apply, the
 optimiser-state remap and perturb only read them."""
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -43,8 +44,9 @@ def core_axes(roles: Sequence[str], shape: Sequence[int]) -> tuple[tuple[str, ..
     return tuple(roles[i] for i in keep), tuple(int(shape[i]) for i in keep)
 
 
-def axis_map(role: str, new_n: int, old_n: int, in_map: np.ndarray | None, out_map: np.ndarray | None,
-             gates: int) -> np.ndarray | None:
+def axis_map(
+    role: str, new_n: int, old_n: int, in_map: np.ndarray | None, out_map: np.ndarray | None, gates: int
+) -> np.ndarray | None:
     """The map of one axis by its role, from the layer's unit maps; None when it cannot be mapped
     (a recurrent layer's direction axis whose size changed)."""
     if role in ("in", "vocab"):
@@ -78,37 +80,40 @@ def maybe_frozen(a: Any) -> np.ndarray | None:
 @dataclass(frozen=True, eq=False)
 class Fill:
     """What fills positions of one axis that the map leaves uncovered, and why."""
-    axis: int                        # core axis of the new tensor
-    value: str                       # zero | mean (of the old units the axis copies)
-    positions: np.ndarray | None     # None: every position whose map is -1
+
+    axis: int  # core axis of the new tensor
+    value: str  # zero | mean (of the old units the axis copies)
+    positions: np.ndarray | None  # None: every position whose map is -1
     why: str
 
 
 @dataclass(frozen=True, eq=False)
 class Share:
     """--init clone: per position of one axis, its number of copies."""
-    axis: int                        # core axis of the new tensor
+
+    axis: int  # core axis of the new tensor
     divisors: np.ndarray
-    divide: bool                     # this tensor's values are divided by them (they read cloned units)
+    divide: bool  # this tensor's values are divided by them (they read cloned units)
 
 
 @dataclass(frozen=True, eq=False)
 class TensorPlan:
     """Where every position of one use of a new initializer comes from (a tensor tied between
     layers has one per use: apply checks that they agree)."""
-    name: str                        # the new tensor; "" for one apply creates (an exporter dropped it)
-    layer: str                       # layer id
-    slot: str                        # weight, bias, recurrence, ...
-    source: str | None               # the old tensor it copies from; None: nothing is copied
-    roles: tuple[str, ...]           # axis roles of the new tensor, every axis
-    old_roles: tuple[str, ...]       # of the old tensor (as the slot declares them)
-    gates: int                       # blocks on the out axis
-    shape: tuple[int, ...] | None    # the new tensor's shape; None: not a weight of the graph
+
+    name: str  # the new tensor; "" for one apply creates (an exporter dropped it)
+    layer: str  # layer id
+    slot: str  # weight, bias, recurrence, ...
+    source: str | None  # the old tensor it copies from; None: nothing is copied
+    roles: tuple[str, ...]  # axis roles of the new tensor, every axis
+    old_roles: tuple[str, ...]  # of the old tensor (as the slot declares them)
+    gates: int  # blocks on the out axis
+    shape: tuple[int, ...] | None  # the new tensor's shape; None: not a weight of the graph
     old_shape: tuple[int, ...] | None
-    maps: tuple[np.ndarray | None, ...] | None   # per core axis (core_axes): old position or -1
-    init: str                        # copy | zero | identity | own (the new model's initialisation)
+    maps: tuple[np.ndarray | None, ...] | None  # per core axis (core_axes): old position or -1
+    init: str  # copy | zero | identity | own (the new model's initialisation)
     why: str
-    fills: tuple[Fill, ...] = ()     # uncovered positions not listed keep the new model's values
+    fills: tuple[Fill, ...] = ()  # uncovered positions not listed keep the new model's values
     share: tuple[Share, ...] = ()
     noisy: np.ndarray | None = None  # --init clone --noise: positions along the out axis that get noise
     create: bool = False
@@ -121,24 +126,47 @@ class TensorPlan:
         return len(self.maps) == len(n) and all(m is not None and len(m) == k for m, k in zip(self.maps, n))
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "layer": self.layer, "slot": self.slot, "source": self.source,
-                "roles": list(self.roles), "old_roles": list(self.old_roles), "gates": self.gates,
-                "shape": int_list(self.shape), "old_shape": int_list(self.old_shape),
-                "maps": None if self.maps is None else [int_list(m) for m in self.maps],
-                "init": self.init, "why": self.why,
-                "fills": [{"axis": f.axis, "value": f.value, "positions": int_list(f.positions), "why": f.why}
-                          for f in self.fills],
-                "share": [{"axis": s.axis, "divisors": int_list(s.divisors), "divide": s.divide} for s in self.share],
-                "noisy": int_list(self.noisy), "create": self.create}
+        return {
+            "name": self.name,
+            "layer": self.layer,
+            "slot": self.slot,
+            "source": self.source,
+            "roles": list(self.roles),
+            "old_roles": list(self.old_roles),
+            "gates": self.gates,
+            "shape": int_list(self.shape),
+            "old_shape": int_list(self.old_shape),
+            "maps": None if self.maps is None else [int_list(m) for m in self.maps],
+            "init": self.init,
+            "why": self.why,
+            "fills": [
+                {"axis": f.axis, "value": f.value, "positions": int_list(f.positions), "why": f.why} for f in self.fills
+            ],
+            "share": [{"axis": s.axis, "divisors": int_list(s.divisors), "divide": s.divide} for s in self.share],
+            "noisy": int_list(self.noisy),
+            "create": self.create,
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> TensorPlan:
-        return cls(d["name"], d["layer"], d["slot"], d["source"], tuple(d["roles"]), tuple(d["old_roles"]),
-                   d["gates"], int_tuple(d["shape"]), int_tuple(d["old_shape"]),
-                   None if d["maps"] is None else tuple(int_array(m) for m in d["maps"]), d["init"], d["why"],
-                   tuple(Fill(f["axis"], f["value"], int_array(f["positions"]), f["why"]) for f in d["fills"]),
-                   tuple(Share(s["axis"], int_array_of(s["divisors"]), s["divide"]) for s in d["share"]),
-                   int_array(d["noisy"]), d["create"])
+        return cls(
+            d["name"],
+            d["layer"],
+            d["slot"],
+            d["source"],
+            tuple(d["roles"]),
+            tuple(d["old_roles"]),
+            d["gates"],
+            int_tuple(d["shape"]),
+            int_tuple(d["old_shape"]),
+            None if d["maps"] is None else tuple(int_array(m) for m in d["maps"]),
+            d["init"],
+            d["why"],
+            tuple(Fill(f["axis"], f["value"], int_array(f["positions"]), f["why"]) for f in d["fills"]),
+            tuple(Share(s["axis"], int_array_of(s["divisors"]), s["divide"]) for s in d["share"]),
+            int_array(d["noisy"]),
+            d["create"],
+        )
 
 
 def int_list(a: Sequence[int] | np.ndarray | None) -> list[int] | None:
@@ -157,53 +185,108 @@ def int_array_of(a: Sequence[int]) -> np.ndarray:
     return frozen(np.asarray(a, dtype=np.int64).reshape(-1))
 
 
-def plan_tensor(lp: Any, slot: Any, new_weights: Mapping[str, Any], old_weights: Mapping[str, Any], *,
-                init: str, new_units: str, noise: float) -> TensorPlan:
+def plan_tensor(
+    lp: Any,
+    slot: Any,
+    new_weights: Mapping[str, Any],
+    old_weights: Mapping[str, Any],
+    *,
+    init: str,
+    new_units: str,
+    noise: float,
+) -> TensorPlan:
     """The tensor plan of one slot of a layer plan (lp: a planner.LayerPlan, slot: its SlotPlan);
     the weights map names to TensorProtos (GraphIndex.weights): only their headers are read."""
     shape = _dims(new_weights, slot.new_tensor)
     old_shape = _dims(old_weights, slot.old_tensor)
-    base: dict[str, Any] = {"name": slot.new_tensor, "layer": lp.id, "slot": slot.name, "roles": tuple(slot.roles),
-                            "old_roles": tuple(slot.old_roles), "gates": slot.gates, "shape": shape,
-                            "create": slot.create}
+    base: dict[str, Any] = {
+        "name": slot.new_tensor,
+        "layer": lp.id,
+        "slot": slot.name,
+        "roles": tuple(slot.roles),
+        "old_roles": tuple(slot.old_roles),
+        "gates": slot.gates,
+        "shape": shape,
+        "create": slot.create,
+    }
     if lp.status == "new":
         how = "zero" if lp.zero else "identity" if lp.new.identity else "own"
-        why = {"zero": "a new layer writing into a stream starts at zero: it adds nothing",
-               "identity": "a new layer starts as an identity", "own": "a new layer keeps the new model's initialisation"}
+        why = {
+            "zero": "a new layer writing into a stream starts at zero: it adds nothing",
+            "identity": "a new layer starts as an identity",
+            "own": "a new layer keeps the new model's initialisation",
+        }
         return TensorPlan(source=None, old_shape=None, maps=None, init=how, why=why[how], **base)
     if slot.create:
-        old_roles = core_axes(slot.old_roles, old_shape)[0] if old_shape is not None and len(old_shape) == len(slot.old_roles) \
+        old_roles = (
+            core_axes(slot.old_roles, old_shape)[0]
+            if old_shape is not None and len(old_shape) == len(slot.old_roles)
             else ()
+        )
         out_map = (frozen(gated(lp.out_map, slot.gates, len(lp.old.out_ids))),) if "out" in old_roles else None
-        return TensorPlan(source=slot.old_tensor, old_shape=old_shape, maps=out_map, init="copy",
-                          why="the new model lacks it: added holding the old values", **base)
+        return TensorPlan(
+            source=slot.old_tensor,
+            old_shape=old_shape,
+            maps=out_map,
+            init="copy",
+            why="the new model lacks it: added holding the old values",
+            **base,
+        )
     if not lp.copy:
-        return TensorPlan(source=None, old_shape=old_shape, maps=None, init="own",
-                          why="the layer is not copied (its structure changed)", **base)
-    if not slot.old_tensor:   # the old model has none (a zero bias an exporter dropped): it is zero
+        return TensorPlan(
+            source=None,
+            old_shape=old_shape,
+            maps=None,
+            init="own",
+            why="the layer is not copied (its structure changed)",
+            **base,
+        )
+    if not slot.old_tensor:  # the old model has none (a zero bias an exporter dropped): it is zero
         old_shape = tuple(len(lp.old.out_ids) * slot.gates if r == "out" else 1 for r in slot.roles)
     maps, fills, share, noisy = _copy_layout(lp, slot, shape, old_shape, init=init, new_units=new_units, noise=noise)
-    return TensorPlan(source=slot.old_tensor or None, old_shape=old_shape, maps=maps, init="copy",
-                      why="copied from the old tensor where the maps say", fills=fills, share=share, noisy=noisy, **base)
+    return TensorPlan(
+        source=slot.old_tensor or None,
+        old_shape=old_shape,
+        maps=maps,
+        init="copy",
+        why="copied from the old tensor where the maps say",
+        fills=fills,
+        share=share,
+        noisy=noisy,
+        **base,
+    )
 
 
-def _copy_layout(lp: Any, slot: Any, shape: tuple[int, ...] | None, old_shape: tuple[int, ...] | None, *,
-                 init: str, new_units: str, noise: float) -> tuple[tuple[np.ndarray | None, ...] | None,
-                                                                   tuple[Fill, ...], tuple[Share, ...], Any]:
+def _copy_layout(
+    lp: Any,
+    slot: Any,
+    shape: tuple[int, ...] | None,
+    old_shape: tuple[int, ...] | None,
+    *,
+    init: str,
+    new_units: str,
+    noise: float,
+) -> tuple[tuple[np.ndarray | None, ...] | None, tuple[Fill, ...], tuple[Share, ...], Any]:
     """How a copied tensor takes the old values: its index maps per core axis, the fills of the
     positions they leave, the clone shares, and the cloned positions that get noise."""
     maps: tuple[np.ndarray | None, ...] | None = None
     fills: tuple[Fill, ...] = ()
     share: tuple[Share, ...] = ()
     noisy = None
-    if shape is None or old_shape is None or len(shape) != len(slot.roles) or \
-            len(old_shape) != len(slot.old_roles if slot.old_tensor else slot.roles):
+    if (
+        shape is None
+        or old_shape is None
+        or len(shape) != len(slot.roles)
+        or len(old_shape) != len(slot.old_roles if slot.old_tensor else slot.roles)
+    ):
         return maps, fills, share, noisy
     roles, new_core = core_axes(slot.roles, shape)
     old_roles, old_core = core_axes(slot.old_roles if slot.old_tensor else slot.roles, old_shape)
     if sorted(roles) == sorted(old_roles):
-        maps = tuple(maybe_frozen(axis_map(r, new_core[a], old_core[old_roles.index(r)], lp.in_map, lp.out_map, slot.gates))
-                     for a, r in enumerate(roles))
+        maps = tuple(
+            maybe_frozen(axis_map(r, new_core[a], old_core[old_roles.index(r)], lp.in_map, lp.out_map, slot.gates))
+            for a, r in enumerate(roles)
+        )
         fills = _fills(lp, slot, roles, maps, init, new_units)
     share = tuple(Share(a, lp.share[r], slot.name in SHARED_SLOTS[r]) for a, r in enumerate(roles) if r in lp.share)
     if noise and lp.cloned is not None and len(lp.cloned) and slot.name in WEIGHT_SLOTS and "out" in roles:
@@ -212,8 +295,9 @@ def _copy_layout(lp: Any, slot: Any, shape: tuple[int, ...] | None, old_shape: t
     return maps, fills, share, noisy
 
 
-def _fills(lp: Any, slot: Any, roles: tuple[str, ...], maps: tuple[np.ndarray | None, ...], init: str,
-           new_units: str) -> tuple[Fill, ...]:
+def _fills(
+    lp: Any, slot: Any, roles: tuple[str, ...], maps: tuple[np.ndarray | None, ...], init: str, new_units: str
+) -> tuple[Fill, ...]:
     out = []
     if init in ("preserve", "clone") and slot.name in WEIGHT_SLOTS:
         for axis, role in enumerate(roles):
@@ -227,8 +311,14 @@ def _fills(lp: Any, slot: Any, roles: tuple[str, ...], maps: tuple[np.ndarray | 
             pos = np.concatenate([np.array(lp.new_outputs) + g * h for g in range(slot.gates)])
             out.append(Fill(axis, "zero", frozen(pos), "--new-units zero: new output units start at zero"))
         elif new_units == "mean" and slot.gates == 1 and m is not None and bool((m >= 0).any()):
-            out.append(Fill(axis, "mean", frozen(np.array(lp.new_outputs, dtype=np.int64)),
-                            "--new-units mean: new output units start as the mean of the old ones"))
+            out.append(
+                Fill(
+                    axis,
+                    "mean",
+                    frozen(np.array(lp.new_outputs, dtype=np.int64)),
+                    "--new-units mean: new output units start as the mean of the old ones",
+                )
+            )
     return tuple(out)
 
 

@@ -1,5 +1,6 @@
 """A tensor of the new model that the surgery leaves as it is: read (or memory-mapped) only when
 the writer asks for its bytes, so that an untouched tensor is never copied in user space."""
+
 from __future__ import annotations
 
 from collections.abc import Iterator
@@ -41,5 +42,5 @@ class UnchangedTensor:
         flat = np.ascontiguousarray(self.gi.array(self.name)).reshape(-1)
         step = max(1, limit // max(1, flat.itemsize))
         for lo in range(0, flat.size, step):
-            yield flat[lo:lo + step]
+            yield flat[lo : lo + step]
             self.gi.release(self.name)

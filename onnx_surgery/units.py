@@ -1,5 +1,6 @@
 """Unit ids as a union-find: ops that add or multiply two streams position by
 position (a residual `x + f(x)`) make their units one and the same."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -10,6 +11,7 @@ from .errors import SurgeryError
 @dataclass
 class TU:
     """The units a tensor carries: one id per position along `axis` of a tensor of rank `rank`."""
+
     axis: int
     ids: list[str]
     rank: int
@@ -36,7 +38,7 @@ class UnitTable:
     def find(self, uid: str) -> str:
         parent = self.parent
         root = parent.get(uid)
-        if root is None or root == uid:   # unknown, or a representative: most calls
+        if root is None or root == uid:  # unknown, or a representative: most calls
             return uid
         while parent[root] != root:
             root = parent[root]
@@ -68,12 +70,16 @@ class UnitTable:
 
     def unify(self, a: list[str], b: list[str], where: str) -> None:
         if len(a) != len(b):
-            raise SurgeryError(f"{where}: operands carry {len(a)} and {len(b)} units; a residual stream must have the same width "
-                               "in every block that writes to it")
+            raise SurgeryError(
+                f"{where}: operands carry {len(a)} and {len(b)} units; a residual stream must have the same width "
+                "in every block that writes to it"
+            )
         bad = [(x, y) for x, y in zip(a, b) if not self.union(x, y)]
         if bad:
-            raise SurgeryError(f"{where}: operands carry different declared unit ids ({_short(a)} vs {_short(b)}); "
-                               "position k of both must be the same unit")
+            raise SurgeryError(
+                f"{where}: operands carry different declared unit ids ({_short(a)} vs {_short(b)}); "
+                "position k of both must be the same unit"
+            )
 
     def rename(self, uid: str, new: str) -> bool:
         """Make `new` the name of uid's class (a unit renamed by where it sits in a head split);

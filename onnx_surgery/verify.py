@@ -2,6 +2,7 @@
 
 Shared input ids get the same random values, new input ids get zero (so the new
 model sees exactly what the old one saw); shared output ids are compared."""
+
 from __future__ import annotations
 
 import os
@@ -28,7 +29,7 @@ class OutputDiff:
     max_abs_diff: float
     max_rel_diff: float
     ok: bool
-    atol: float = 0.0     # the rule applied: ok where |a - b| <= atol + rtol * |b| (a new, b old)
+    atol: float = 0.0  # the rule applied: ok where |a - b| <= atol + rtol * |b| (a new, b old)
     rtol: float = 0.0
 
     def as_dict(self) -> dict:
@@ -43,9 +44,9 @@ class Verification:
     rtol: float
     outputs: list[OutputDiff] = field(default_factory=list)
     expected_preserved: bool = False
-    skipped: str | None = None    # what was not checked, when nothing was: then never preserved
-    timings: dict = field(default_factory=dict)   # seconds: session, run (both models), weights, compare
-    of_surgery: bool = True       # False: two models compared as they are (the verify command), no surgery
+    skipped: str | None = None  # what was not checked, when nothing was: then never preserved
+    timings: dict = field(default_factory=dict)  # seconds: session, run (both models), weights, compare
+    of_surgery: bool = True  # False: two models compared as they are (the verify command), no surgery
 
     @property
     def max_abs_diff(self) -> float:
@@ -59,23 +60,36 @@ class Verification:
     def preserved(self) -> bool:
         """The shared outputs agree, and at least one shared unit was compared on at least one sample:
         a check that compared nothing cannot fail, so it never passes."""
-        return (self.skipped is None and self.samples >= 1 and any(o.compared for o in self.outputs)
-                and all(o.ok for o in self.outputs))
+        return (
+            self.skipped is None
+            and self.samples >= 1
+            and any(o.compared for o in self.outputs)
+            and all(o.ok for o in self.outputs)
+        )
 
     def as_dict(self) -> dict:
-        return {"max_abs_diff": self.max_abs_diff, "max_rel_diff": self.max_rel_diff, "preserved": self.preserved,
-                "expected_preserved": self.expected_preserved, "samples": self.samples, "seed": self.seed,
-                "atol": self.atol, "rtol": self.rtol, "skipped": self.skipped,
-                "timings": {k: round(v, 4) for k, v in self.timings.items()},
-                "outputs": [o.as_dict() for o in self.outputs]}
+        return {
+            "max_abs_diff": self.max_abs_diff,
+            "max_rel_diff": self.max_rel_diff,
+            "preserved": self.preserved,
+            "expected_preserved": self.expected_preserved,
+            "samples": self.samples,
+            "seed": self.seed,
+            "atol": self.atol,
+            "rtol": self.rtol,
+            "skipped": self.skipped,
+            "timings": {k: round(v, 4) for k, v in self.timings.items()},
+            "outputs": [o.as_dict() for o in self.outputs],
+        }
 
 
-IN_MEMORY = "onnx-surgery-in-memory"   # external data location of tensors handed to onnxruntime as arrays
+IN_MEMORY = "onnx-surgery-in-memory"  # external data location of tensors handed to onnxruntime as arrays
 
 
 def headers_only(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
     """The model with the initializers in `values` as external-data headers onnxruntime replaces."""
     from .io import copy_except, tensor_header
+
     out = onnx.ModelProto()
     copy_except(model, out, {"graph"})
     copy_except(model.graph, out.graph, {"initializer"})
@@ -95,6 +109,7 @@ def headers_only(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
 def _weights_as_inputs(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
     """The model with the initializers in `values` turned into graph inputs of the same type and shape."""
     from .io import copy_except
+
     out = onnx.ModelProto()
     copy_except(model, out, {"graph"})
     copy_except(model.graph, out.graph, {"initializer"})
@@ -130,7 +145,7 @@ def session(model: onnx.ModelProto, values: dict | None = None):
     try:
         return _session(model, values)
     except SurgeryError:
-        if not _uses_bf16(model):   # (onnxruntime has neither bfloat16 CPU kernels nor bfloat16 OrtValues)
+        if not _uses_bf16(model):  # (onnxruntime has neither bfloat16 CPU kernels nor bfloat16 OrtValues)
             raise
     up_values = {k: _f32(v) for k, v in values.items()} if values else values
     return _Upcast(_session(_bf16_as_f32(model), up_values))
@@ -142,7 +157,8 @@ _BF16 = onnx.TensorProto.BFLOAT16
 def _uses_bf16(model: onnx.ModelProto) -> bool:
     g = model.graph
     return any(t.data_type == _BF16 for t in g.initializer) or any(
-        vi.type.tensor_type.elem_type == _BF16 for vi in list(g.input) + list(g.output))
+        vi.type.tensor_type.elem_type == _BF16 for vi in list(g.input) + list(g.output)
+    )
 
 
 def _f32(value):
@@ -153,6 +169,7 @@ def _f32(value):
 def _bf16_as_f32(model: onnx.ModelProto) -> onnx.ModelProto:
     """The model with every bfloat16 tensor, type and cast made float32."""
     from onnx import numpy_helper
+
     m = onnx.ModelProto()
     m.CopyFrom(model)
 
@@ -174,7 +191,7 @@ def _bf16_as_f32(model: onnx.ModelProto) -> onnx.ModelProto:
 
     def fix_tensor(t):
         if t.data_location == onnx.TensorProto.EXTERNAL or (not t.raw_data and not t.int32_data):
-            t.data_type = onnx.TensorProto.FLOAT   # a header: its values come as arrays (cast by _f32)
+            t.data_type = onnx.TensorProto.FLOAT  # a header: its values come as arrays (cast by _f32)
             return
         t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t).astype(np.float32), t.name))
 
@@ -196,25 +213,28 @@ def _session(model: onnx.ModelProto, values: dict | None = None):
     """An onnxruntime session. `values`: arrays of initializers that `model` holds only the headers
     of (memory-mapped or computed); onnxruntime uses them where they are, without a copy."""
     import onnxruntime as ort
+
     opts = ort.SessionOptions()
-    opts.log_severity_level = 4   # fatal only: the command prints one line per error
+    opts.log_severity_level = 4  # fatal only: the command prints one line per error
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     try:
         if values:
             arrays = {k: np.ascontiguousarray(v) for k, v in values.items()}
-            try:   # the weights as graph inputs, fed on each run: onnxruntime reads the arrays in place
-                sess = ort.InferenceSession(_weights_as_inputs(model, arrays).SerializeToString(), opts,
-                                            providers=["CPUExecutionProvider"])
+            try:  # the weights as graph inputs, fed on each run: onnxruntime reads the arrays in place
+                sess = ort.InferenceSession(
+                    _weights_as_inputs(model, arrays).SerializeToString(), opts, providers=["CPUExecutionProvider"]
+                )
                 return _Fed(sess, arrays)
             except Exception:  # an op that needs a constant there: hand them over as initializers (a copy)
                 pass
             names = [t.name for t in model.graph.initializer if t.name in arrays]
             ortvalues = [ort.OrtValue.ortvalue_from_numpy(arrays[n]) for n in names]
-            opts.add_session_config_entry("session.disable_prepacking", "1")   # prepacking copies weights
+            opts.add_session_config_entry("session.disable_prepacking", "1")  # prepacking copies weights
             opts.add_external_initializers(names, ortvalues)
-            sess = ort.InferenceSession(headers_only(model, arrays).SerializeToString(), opts,
-                                        providers=["CPUExecutionProvider"])
-            sess._onnx_surgery_keep = (arrays, ortvalues)   # the buffers must live as long as the session
+            sess = ort.InferenceSession(
+                headers_only(model, arrays).SerializeToString(), opts, providers=["CPUExecutionProvider"]
+            )
+            sess._onnx_surgery_keep = (arrays, ortvalues)  # the buffers must live as long as the session
             return sess
         if model.ByteSize() < 2**31 - 2**20:
             return ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
@@ -230,20 +250,22 @@ def _np_type(elem_type: int):
     return np.dtype(onnx.helper.tensor_dtype_to_np_dtype(elem_type))
 
 
-MAX_FEED_VALUES = 1 << 26   # values in one input of the verification samples
+MAX_FEED_VALUES = 1 << 26  # values in one input of the verification samples
 
 
 def _check_feed(shape: list[int], where: str, name: str) -> list[int]:
     n = int(np.prod(shape, dtype=object)) if shape else 1
     if n > MAX_FEED_VALUES:
-        raise SurgeryError(f"{where}: input {name!r} of shape {shape} needs {n} values for the verification samples, more "
-                           f"than {MAX_FEED_VALUES}; give it smaller static dims, lower --samples, or use --no-verify")
+        raise SurgeryError(
+            f"{where}: input {name!r} of shape {shape} needs {n} values for the verification samples, more "
+            f"than {MAX_FEED_VALUES}; give it smaller static dims, lower --samples, or use --no-verify"
+        )
     return shape
 
 
 BATCH_NAMES = {"batch", "batch_size", "N", "n"}
-VECTORS = 64    # input vectors each unit sees by default: batch rows x sequence steps x spatial positions
-MIN_ROWS = 4    # and never fewer batch rows than this
+VECTORS = 64  # input vectors each unit sees by default: batch rows x sequence steps x spatial positions
+MIN_ROWS = 4  # and never fewer batch rows than this
 
 
 def _is_batch_name(d) -> bool:
@@ -295,8 +317,11 @@ def auto_samples(view: ModelView) -> int:
 
 
 def _vocab(view: ModelView, name: str) -> int | None:
-    sizes = [layer.kind_spec.index_rows(layer) for layer in view.layers
-             if layer.kind_spec.reads_indices and _reaches(view, name, layer.data_input)]
+    sizes = [
+        layer.kind_spec.index_rows(layer)
+        for layer in view.layers
+        if layer.kind_spec.reads_indices and _reaches(view, name, layer.data_input)
+    ]
     return min(sizes) if sizes else None
 
 
@@ -318,19 +343,21 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
     for name, port in new.inputs.items():
         old_port = old_by_name.get(port.canonical)
         dtype = _np_type(port.elem_type)
-        shape = _check_feed(_concrete(port.shape, old_port.shape if old_port else None, samples, sizes_new), new.where, name)
+        shape = _check_feed(
+            _concrete(port.shape, old_port.shape if old_port else None, samples, sizes_new), new.where, name
+        )
         if np.issubdtype(dtype, np.integer):
             # every token id both tables hold (2 where no embedding reads the input)
             vocab = min([v for v in (_vocab(new, name), _vocab(old, old_port.name) if old_port else None) if v] or [2])
             if dtype == np.uint8 and port.axis is not None:
-                vocab = 256   # an image with a unit (channel) axis, not indices: every pixel value
+                vocab = 256  # an image with a unit (channel) axis, not indices: every pixel value
             value = rng.integers(0, vocab, size=shape).astype(dtype)
         elif dtype == np.bool_:
             value = rng.random(shape) < 0.5
         else:
             value = rng.standard_normal(shape).astype(dtype)
         if old_port is None:
-            feeds_new[name] = np.zeros_like(value)   # a new input starts with no influence
+            feeds_new[name] = np.zeros_like(value)  # a new input starts with no influence
             continue
         if port.axis is None:
             feeds_new[name] = value
@@ -338,8 +365,10 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
             continue
         old_shape = _check_feed(_concrete(old_port.shape, shape, samples, sizes_old), old.where, old_port.name)
         if len(old_shape) != len(shape):
-            raise SurgeryError(f"{new.where}: input {name!r} has rank {len(shape)}, but rank {len(old_shape)} in {old.where}; "
-                               "the models cannot be compared on the same samples (use --no-verify)")
+            raise SurgeryError(
+                f"{new.where}: input {name!r} has rank {len(shape)}, but rank {len(old_shape)} in {old.where}; "
+                "the models cannot be compared on the same samples (use --no-verify)"
+            )
         pos_new = {u: i for i, u in enumerate(port.units)}
         shared_old = [i for i, u in enumerate(old_port.units) if u in pos_new]
         shared_new = [pos_new[old_port.units[i]] for i in shared_old]
@@ -353,15 +382,19 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
         # the unit axis may sit elsewhere in the old model (Keras NHWC against torch NCHW)
         block = np.moveaxis(value[tuple(index)], port.axis, old_port.axis)
         if block.shape != old_value[tuple(oindex)].shape:
-            raise SurgeryError(f"{new.where}: input {name!r}: shape {list(value.shape)} in the new model and {list(old_value.shape)} in "
-                               "the old one differ beyond the unit axis; the models cannot be compared on the same samples")
+            raise SurgeryError(
+                f"{new.where}: input {name!r}: shape {list(value.shape)} in the new model and {list(old_value.shape)} in "
+                "the old one differ beyond the unit axis; the models cannot be compared on the same samples"
+            )
         old_value[tuple(oindex)] = block
         feeds_new[name] = new_value
         feeds_old[old_port.name] = old_value
     missing = [n for n in old.inputs if n not in feeds_old]
-    for n in missing:   # an input the new model dropped: give the old model zeros
+    for n in missing:  # an input the new model dropped: give the old model zeros
         port = old.inputs[n]
-        feeds_old[n] = np.zeros(_check_feed(_concrete(port.shape, None, samples, sizes_old), old.where, n), dtype=_np_type(port.elem_type))
+        feeds_old[n] = np.zeros(
+            _check_feed(_concrete(port.shape, None, samples, sizes_old), old.where, n), dtype=_np_type(port.elem_type)
+        )
     return feeds_old, feeds_new
 
 
@@ -392,9 +425,19 @@ def _whole(data: dict, progress) -> dict:
     return out
 
 
-def verify(old: ModelView, new: ModelView, new_model: onnx.ModelProto, *, samples: int | None = None, seed: int = 0,
-           atol: float = 1e-5, rtol: float = 1e-5, expected: bool = False, data: dict | None = None,
-           progress=None) -> Verification:
+def verify(
+    old: ModelView,
+    new: ModelView,
+    new_model: onnx.ModelProto,
+    *,
+    samples: int | None = None,
+    seed: int = 0,
+    atol: float = 1e-5,
+    rtol: float = 1e-5,
+    expected: bool = False,
+    data: dict | None = None,
+    progress=None,
+) -> Verification:
     """`data`: values of initializers that new_model holds only the headers of (see surgery.Result);
     memory-mapped models are run from their mapped arrays. samples None: auto_samples(new).
 
@@ -432,7 +475,9 @@ def verify(old: ModelView, new: ModelView, new_model: onnx.ModelProto, *, sample
     except SurgeryError as exc:
         raise SurgeryError(f"{where}: {exc}") from None
     except Exception as exc:
-        raise SurgeryError(f"{where}: onnxruntime failed to run the model: {(str(exc).strip() or type(exc).__name__).splitlines()[0]}") from None
+        raise SurgeryError(
+            f"{where}: onnxruntime failed to run the model: {(str(exc).strip() or type(exc).__name__).splitlines()[0]}"
+        ) from None
     for name, port in new.outputs.items():
         old_port = old.outputs.get(port.canonical)
         if old_port is None or name not in out_new:
@@ -441,14 +486,17 @@ def verify(old: ModelView, new: ModelView, new_model: onnx.ModelProto, *, sample
     if not result.outputs:
         result.skipped = "the models share no output to compare"
     elif not any(o.compared for o in result.outputs) and all(o.ok for o in result.outputs):
-        result.skipped = (f"no shared output unit to compare (no unit id of the new model's "
-                          f"{', '.join(repr(o.name) for o in result.outputs)} is in the old model's outputs)")
+        result.skipped = (
+            f"no shared output unit to compare (no unit id of the new model's "
+            f"{', '.join(repr(o.name) for o in result.outputs)} is in the old model's outputs)"
+        )
     clock.lap("compare")
     return result
 
 
-def _compare(name: str, port: Port, old_port: Port, a: np.ndarray, b: np.ndarray, atol: float,
-             rtol: float) -> OutputDiff:
+def _compare(
+    name: str, port: Port, old_port: Port, a: np.ndarray, b: np.ndarray, atol: float, rtol: float
+) -> OutputDiff:
     """One output of the new model (a) against the old one's (b), on their shared units."""
     if port.axis is not None and port.units and old_port.units:
         new_units = set(port.units)
@@ -461,7 +509,7 @@ def _compare(name: str, port: Port, old_port: Port, a: np.ndarray, b: np.ndarray
     tol_r = max(rtol, DTYPE_TOL.get(a.dtype, 0.0)) if a.dtype == np.float16 else rtol
     if a.shape != b.shape:
         return OutputDiff(name, old_port.name, 0, float("inf"), float("inf"), False, tol_a, tol_r)
-    if a.size == 0:   # no sample row, or no shared unit: nothing of this output was compared
+    if a.size == 0:  # no sample row, or no shared unit: nothing of this output was compared
         compared = 0
     a64, b64 = a.astype(np.float64), b.astype(np.float64)
     diff = np.abs(a64 - b64)

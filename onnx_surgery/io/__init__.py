@@ -16,6 +16,7 @@ Loading never follows external data outside the model's own folder and checks ev
 tensor's offset and length against the file before reading it. Saving writes beside the
 destination and renames into place, so a crash leaves either no output or a complete one; it
 refuses to write over an input. External data gets a file name of its own on every write."""
+
 from __future__ import annotations
 
 import sys

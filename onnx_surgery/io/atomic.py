@@ -6,6 +6,7 @@ Each write gives its data file a name of its own, `<output>.<16 hex>.data`, and 
 it. The data file is complete and renamed before the model is renamed over the old one, and the
 data files of earlier writes (that name and the older `<output>.data`) are removed only after:
 a kill at any moment leaves a model beside the data it names."""
+
 from __future__ import annotations
 
 import errno
@@ -20,10 +21,16 @@ import onnx
 from ..errors import SurgeryError
 from .external import external_files
 
-TEMP_PREFIX = ".onnx-surgery-"   # temporary files beside an output (a crash may leave them behind)
+TEMP_PREFIX = ".onnx-surgery-"  # temporary files beside an output (a crash may leave them behind)
 # O_EXCL: never an existing file; O_NOFOLLOW: never through a symlink planted under the name
-_TEMP_FLAGS = (os.O_RDWR | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
-               | getattr(os, "O_BINARY", 0))
+_TEMP_FLAGS = (
+    os.O_RDWR
+    | os.O_CREAT
+    | os.O_EXCL
+    | getattr(os, "O_NOFOLLOW", 0)
+    | getattr(os, "O_CLOEXEC", 0)
+    | getattr(os, "O_BINARY", 0)
+)
 
 
 def temp_file(folder: Path, suffix: str) -> tuple[int, str]:
@@ -56,7 +63,11 @@ def check_output_path(out: str | os.PathLike, inputs: Iterable) -> None:
     out = Path(out)
     try:
         _check_output_path(out, inputs)
-    except (OSError, ValueError, RuntimeError) as exc:  # a name the system cannot take (NUL byte, too long, a symlink loop)
+    except (
+        OSError,
+        ValueError,
+        RuntimeError,
+    ) as exc:  # a name the system cannot take (NUL byte, too long, a symlink loop)
         raise SurgeryError(f"{out}: cannot write there: {getattr(exc, 'strerror', None) or exc}") from None
 
 
@@ -98,8 +109,14 @@ def _earlier_data_files(out: Path, folder: Path, keep: str, inputs: Iterable) ->
         names = os.listdir(folder)
     except OSError:
         return []
-    return [folder / n for n in names if n != keep and pattern.fullmatch(n)
-            and os.path.realpath(folder / n) not in protected and (folder / n).is_file()]
+    return [
+        folder / n
+        for n in names
+        if n != keep
+        and pattern.fullmatch(n)
+        and os.path.realpath(folder / n) not in protected
+        and (folder / n).is_file()
+    ]
 
 
 def _fsync_folder(folder: Path) -> None:
@@ -115,8 +132,9 @@ def _fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
-def publish(out: Path, folder: Path, tmp_model: str, tmp_data: str | None, data_name: str | None,
-            inputs: Iterable) -> None:
+def publish(
+    out: Path, folder: Path, tmp_model: str, tmp_data: str | None, data_name: str | None, inputs: Iterable
+) -> None:
     """Rename the written temp files into place: the data first, the model last, then drop older data files."""
     keep = data_name if tmp_data and data_name else ""
     if tmp_data and data_name:
@@ -156,4 +174,3 @@ def atomic_write_text(path: Path, text: str, inputs: Iterable = ()) -> None:
     finally:
         if tmp and os.path.exists(tmp):
             os.unlink(tmp)
-

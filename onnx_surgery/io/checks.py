@@ -1,6 +1,7 @@
 """What a model must be before anything is computed from it: valid UTF-8 text, a graph, opsets and
 operators that ONNX or onnxruntime knows, tensor types and dims that make sense, and values whose
 sizes match their shapes (all within --max-bytes)."""
+
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
@@ -60,18 +61,24 @@ def check_inline_sizes(model: onnx.ModelProto, where: str, max_bytes: int, mappe
             if tensor.HasField("raw_data"):
                 raise SurgeryError(f"{label}: a string tensor cannot hold raw_data")
             if len(tensor.string_data) != tensor_numel(tensor):
-                raise SurgeryError(f"{label}: shape {list(tensor.dims)} needs {tensor_numel(tensor)} strings, the file holds {len(tensor.string_data)}")
+                raise SurgeryError(
+                    f"{label}: shape {list(tensor.dims)} needs {tensor_numel(tensor)} strings, the file holds {len(tensor.string_data)}"
+                )
         elif mapped is not None and tensor.name in mapped and not tensor.HasField("raw_data"):
             pass  # memory-mapped: its length was checked against the shape when it was mapped
         elif tensor.HasField("raw_data"):
             if len(tensor.raw_data) != need:
-                raise SurgeryError(f"{label}: shape {list(tensor.dims)} needs {need} bytes, the file holds {len(tensor.raw_data)}")
+                raise SurgeryError(
+                    f"{label}: shape {list(tensor.dims)} needs {need} bytes, the file holds {len(tensor.raw_data)}"
+                )
         else:
             want, held = _values_held(tensor)
             if want != held:
                 raise SurgeryError(f"{label}: shape {list(tensor.dims)} needs {want} values, the file holds {held}")
     if total > max_bytes:
-        raise SurgeryError(f"{where}: tensors need {total} bytes, over --max-bytes {max_bytes}; raise --max-bytes if this is intended")
+        raise SurgeryError(
+            f"{where}: tensors need {total} bytes, over --max-bytes {max_bytes}; raise --max-bytes if this is intended"
+        )
 
 
 def _string_fields(desc) -> tuple[list, list]:
@@ -98,7 +105,7 @@ def _check_text(msg) -> None:
     strings, messages = _string_fields(msg.DESCRIPTOR)
     for name in strings:
         value = getattr(msg, name)
-        for v in ([value] if isinstance(value, (str, bytes)) else value):
+        for v in [value] if isinstance(value, (str, bytes)) else value:
             if not isinstance(v, str):
                 raise _BadText(f"{msg.DESCRIPTOR.name}.{name} {bytes(v)[:40]!r}")
     for name, repeated in messages:
@@ -113,7 +120,9 @@ def check_structure(model: onnx.ModelProto, where: str) -> None:
     try:
         _check_text(model)
     except UnicodeDecodeError as exc:
-        raise SurgeryError(f"{where}: holds a name or text that is not valid UTF-8 ({exc.reason} at byte {exc.start})") from None
+        raise SurgeryError(
+            f"{where}: holds a name or text that is not valid UTF-8 ({exc.reason} at byte {exc.start})"
+        ) from None
     except _BadText as exc:
         raise SurgeryError(f"{where}: holds a name or text that is not valid UTF-8 ({exc})") from None
     if not model.HasField("graph") or (len(model.graph.node) == 0 and len(model.graph.initializer) == 0):
@@ -131,7 +140,7 @@ RUNTIME_DOMAINS = ("com.microsoft", "com.microsoft.nchwc", "com.ms.internal.nhwc
 def _known_domains() -> dict[str, int]:
     """ONNX's domains with the newest opset this onnx knows."""
     out: dict[str, int] = {}
-    for (domain, version) in onnx.helper.OP_SET_ID_VERSION_MAP:
+    for domain, version in onnx.helper.OP_SET_ID_VERSION_MAP:
         out[domain] = max(out.get(domain, 0), version)
     out["ai.onnx"] = out[""] = max(out.get("ai.onnx", 0), onnx.defs.onnx_opset_version())
     return out
@@ -166,8 +175,10 @@ def _with_domain(node, domain: str):
 def check_header(model: onnx.ModelProto, where: str) -> None:
     """IR version, opsets, operator domains and operators: refuse what neither ONNX nor onnxruntime knows."""
     if model.ir_version > onnx.IR_VERSION:
-        raise SurgeryError(f"{where}: IR version {model.ir_version} is newer than this onnx reads ({onnx.IR_VERSION}); "
-                           "export with an older opset or upgrade onnx")
+        raise SurgeryError(
+            f"{where}: IR version {model.ir_version} is newer than this onnx reads ({onnx.IR_VERSION}); "
+            "export with an older opset or upgrade onnx"
+        )
     if model.ir_version < 3:
         raise SurgeryError(f"{where}: IR version {model.ir_version} is missing or too old (at least 3 is needed)")
     known = _known_domains()
@@ -181,36 +192,42 @@ def check_header(model: onnx.ModelProto, where: str) -> None:
     schema_error = getattr(onnx.defs, "SchemaError", Exception)
     ctx = onnx.checker.C.CheckerContext()
     ctx.ir_version = model.ir_version
-    ctx.opset_imports = {**opsets, "ai.onnx": opsets[""]}   # the two names of ONNX's domain
+    ctx.opset_imports = {**opsets, "ai.onnx": opsets[""]}  # the two names of ONNX's domain
 
     def check_nodes(nodes, scope: str) -> None:
         for node in nodes:
             domain = "" if node.domain == "ai.onnx" else node.domain
             label = f"{where}: {scope}node {(node.name or node.op_type)[:80]!r} ({node.op_type[:80]})"
             if domain not in opsets and domain not in local:
-                raise SurgeryError(f"{label} uses operator domain {node.domain!r}, which the model does not declare in its opsets")
+                raise SurgeryError(
+                    f"{label} uses operator domain {node.domain!r}, which the model does not declare in its opsets"
+                )
             if (node.domain, node.op_type) in funcs:
                 pass
             elif domain in known:
                 try:
                     onnx.defs.get_schema(node.op_type, opsets[domain], domain)
                 except schema_error:
-                    raise SurgeryError(f"{label}: {node.op_type[:80]!r} is not an operator of opset {opsets[domain]} "
-                                       f"of domain {node.domain or 'ai.onnx'!r}") from None
+                    raise SurgeryError(
+                        f"{label}: {node.op_type[:80]!r} is not an operator of opset {opsets[domain]} "
+                        f"of domain {node.domain or 'ai.onnx'!r}"
+                    ) from None
                 if not any(True for _ in _subgraphs(node)):  # attributes and input counts against the schema
                     try:
-                        if node.domain == "ai.onnx":   # the checker knows ONNX's schemas under "" only
+                        if node.domain == "ai.onnx":  # the checker knows ONNX's schemas under "" only
                             node = _with_domain(node, "")
                         onnx.checker.check_node(node, ctx)
                     except onnx.checker.ValidationError as exc:
                         raise SurgeryError(f"{label}: {first_line(exc)}") from None
             elif domain not in RUNTIME_DOMAINS:
-                raise SurgeryError(f"{label} uses operator domain {node.domain!r}, which neither ONNX nor onnxruntime defines "
-                                   "and no local function provides")
+                raise SurgeryError(
+                    f"{label} uses operator domain {node.domain!r}, which neither ONNX nor onnxruntime defines "
+                    "and no local function provides"
+                )
             for g in _subgraphs(node):
                 check_nodes(g.node, f"{scope}{node.op_type} body: ")
 
-    check_attributes(model, where)   # before onnx's checker: its messages name neither expected nor found type
+    check_attributes(model, where)  # before onnx's checker: its messages name neither expected nor found type
     check_nodes(model.graph.node, "")
     _check_ports(model, where)
 
@@ -224,8 +241,10 @@ def _declared_opsets(model: onnx.ModelProto, where: str, known: dict[str, int]) 
             raise SurgeryError(f"{where}: declares the opset of domain {op.domain or 'ai.onnx'!r} twice")
         opsets[domain] = op.version
         if domain in known and not 1 <= op.version <= known[domain]:
-            raise SurgeryError(f"{where}: opset {op.version} of domain {op.domain or 'ai.onnx'!r} is unknown "
-                               f"(this onnx knows 1..{known[domain]})")
+            raise SurgeryError(
+                f"{where}: opset {op.version} of domain {op.domain or 'ai.onnx'!r} is unknown "
+                f"(this onnx knows 1..{known[domain]})"
+            )
     return opsets
 
 
@@ -237,13 +256,22 @@ def _check_ports(model: onnx.ModelProto, where: str) -> None:
             if kind == "input" and vi.name in inits:
                 continue
             if not vi.type.HasField("tensor_type"):
-                raise SurgeryError(f"{where}: {kind} {vi.name[:80]!r} is not a tensor (sequences and maps are not supported)")
+                raise SurgeryError(
+                    f"{where}: {kind} {vi.name[:80]!r} is not a tensor (sequences and maps are not supported)"
+                )
             elem = vi.type.tensor_type.elem_type
             if elem_bits(elem) is None:
                 raise SurgeryError(f"{where}: {kind} {vi.name[:80]!r} has unknown element type {elem}")
-    for kind, infos in (("input", model.graph.input), ("output", model.graph.output), ("value_info", model.graph.value_info)):
+    for kind, infos in (
+        ("input", model.graph.input),
+        ("output", model.graph.output),
+        ("value_info", model.graph.value_info),
+    ):
         for vi in infos:
-            if vi.type.HasField("tensor_type") and any(d.HasField("dim_value") and d.dim_value < 0
-                                                       for d in vi.type.tensor_type.shape.dim):
-                raise SurgeryError(f"{where}: {kind} {vi.name[:80]!r} declares a negative dimension "
-                                   f"{[d.dim_value if d.HasField('dim_value') else d.dim_param for d in vi.type.tensor_type.shape.dim]}")
+            if vi.type.HasField("tensor_type") and any(
+                d.HasField("dim_value") and d.dim_value < 0 for d in vi.type.tensor_type.shape.dim
+            ):
+                raise SurgeryError(
+                    f"{where}: {kind} {vi.name[:80]!r} declares a negative dimension "
+                    f"{[d.dim_value if d.HasField('dim_value') else d.dim_param for d in vi.type.tensor_type.shape.dim]}"
+                )

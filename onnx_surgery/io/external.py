@@ -1,6 +1,7 @@
 """External data, contained: a model's external tensors are read only from regular files inside its own
 folder (no absolute path, no '..', no symlink out, no hard link), and only the bytes their offset and
 length name, checked against the file and the shape before anything is read."""
+
 from __future__ import annotations
 
 import os
@@ -21,8 +22,10 @@ def _external_info(tensor: onnx.TensorProto, model_path: Path) -> dict[str, str]
     info: dict[str, str] = {}
     for e in tensor.external_data:
         if e.key not in EXTERNAL_KEYS:
-            raise SurgeryError(f"{model_path}: tensor {tensor.name!r}: unknown external data key {e.key[:40]!r} "
-                               f"(allowed: {', '.join(EXTERNAL_KEYS)})")
+            raise SurgeryError(
+                f"{model_path}: tensor {tensor.name!r}: unknown external data key {e.key[:40]!r} "
+                f"(allowed: {', '.join(EXTERNAL_KEYS)})"
+            )
         if e.key in info:
             raise SurgeryError(f"{model_path}: tensor {tensor.name!r}: external data key {e.key!r} is given twice")
         info[e.key] = e.value
@@ -34,7 +37,9 @@ def _safe_external_path(base: Path, location: str, model_path: Path, tensor: str
     if "\0" in location:
         raise SurgeryError(f"{where}: external data location {location!r} holds a NUL byte; refused")
     if not location or os.path.isabs(location) or location.startswith(("/", "\\")) or ":" in location[:3]:
-        raise SurgeryError(f"{where}: external data location {location!r} must be a relative path inside the model's folder")
+        raise SurgeryError(
+            f"{where}: external data location {location!r} must be a relative path inside the model's folder"
+        )
     parts = Path(location).parts
     if any(p in ("..", "") for p in parts):
         raise SurgeryError(f"{where}: external data location {location!r} leaves the model's folder ('..' is refused)")
@@ -43,16 +48,22 @@ def _safe_external_path(base: Path, location: str, model_path: Path, tensor: str
         real_base = base.resolve()
         real = path.resolve()
         if real_base not in real.parents and real != real_base:
-            raise SurgeryError(f"{where}: external data {location!r} resolves outside the model's folder (symlink); refused")
+            raise SurgeryError(
+                f"{where}: external data {location!r} resolves outside the model's folder (symlink); refused"
+            )
         if not real.exists():
             raise SurgeryError(f"{where}: external data file {location!r} is missing beside the model")
         st = real.stat()
     except (OSError, RuntimeError) as exc:  # RuntimeError: a symlink loop (pathlib)
-        raise SurgeryError(f"{where}: external data location {location[:80]!r}: {getattr(exc, 'strerror', None) or exc}") from None
+        raise SurgeryError(
+            f"{where}: external data location {location[:80]!r}: {getattr(exc, 'strerror', None) or exc}"
+        ) from None
     if not stat.S_ISREG(st.st_mode):
         raise SurgeryError(f"{where}: external data {location!r} is not a regular file")
     if st.st_nlink > 1:
-        raise SurgeryError(f"{where}: external data file {location!r} has several hard links; copy it into the model's folder first")
+        raise SurgeryError(
+            f"{where}: external data file {location!r} has several hard links; copy it into the model's folder first"
+        )
     return real
 
 
@@ -83,17 +94,24 @@ def load_external(model: onnx.ModelProto, model_path: Path, max_bytes: int, mapp
             offset = int(info.get("offset", 0))
             length = int(info["length"]) if "length" in info else size - offset
         except ValueError:
-            raise SurgeryError(f"{model_path}: tensor {tensor.name!r}: external data offset/length are not integers") from None
+            raise SurgeryError(
+                f"{model_path}: tensor {tensor.name!r}: external data offset/length are not integers"
+            ) from None
         need = tensor_nbytes(tensor)
         if offset < 0 or length < 0 or offset + length > size:
             raise SurgeryError(
                 f"{model_path}: tensor {tensor.name!r}: external data asks for bytes {offset}..{offset + length} "
-                f"but {path.name} has {size}")
+                f"but {path.name} has {size}"
+            )
         if length != need:
-            raise SurgeryError(f"{model_path}: tensor {tensor.name!r}: shape needs {need} bytes, external data holds {length}")
+            raise SurgeryError(
+                f"{model_path}: tensor {tensor.name!r}: shape needs {need} bytes, external data holds {length}"
+            )
         total += length
         if total > max_bytes:
-            raise SurgeryError(f"{model_path}: tensors need more than --max-bytes {max_bytes} bytes; raise --max-bytes if this is intended")
+            raise SurgeryError(
+                f"{model_path}: tensors need more than --max-bytes {max_bytes} bytes; raise --max-bytes if this is intended"
+            )
         found.append((tensor, path, offset, length))
     if found and mapped is not None:
         try:
@@ -104,7 +122,9 @@ def load_external(model: onnx.ModelProto, model_path: Path, max_bytes: int, mapp
         try:
             ext.load_external_data_for_model(model, str(base))
         except Exception as exc:  # noqa: BLE001 - onnx's own checks (it re-checks what we checked) or a file changed meanwhile
-            raise SurgeryError(f"{model_path}: cannot read external data: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+            raise SurgeryError(
+                f"{model_path}: cannot read external data: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
+            ) from None
 
 
 def external_files(model_path: str | os.PathLike) -> set[Path]:

@@ -4,6 +4,7 @@ A surgery's output values are numpy arrays (new values, or read-only views of me
 inputs) or lazy tensors: a tensor of the new model left as it is, read when written (api), or a
 remapped tensor computed slab by slab as it is written (apply). Verification, saving and the init
 levers ask for what they need through this protocol (onnx-ir's TensorProtocol plays the same part)."""
+
 from __future__ import annotations
 
 from collections.abc import Iterator
@@ -17,7 +18,7 @@ import numpy as np
 class LazyTensor(Protocol):
     """A tensor value computed or read on demand."""
 
-    nbytes: int   # bytes of its values, C order
+    nbytes: int  # bytes of its values, C order
 
     def __array__(self, dtype: Any = None, copy: bool | None = None) -> np.ndarray:
         """The whole value (np.asarray)."""
@@ -53,4 +54,4 @@ def iter_chunks(value: np.ndarray | LazyTensor, limit: int) -> Iterator[np.ndarr
     flat = np.ascontiguousarray(value).reshape(-1)
     step = max(1, limit // max(1, flat.itemsize))
     for lo in range(0, flat.size, step):
-        yield flat[lo:lo + step]
+        yield flat[lo : lo + step]

@@ -1,5 +1,6 @@
 """load(): a model from a path, checked before anything is computed from it (see checks.py and
 external.py), its large tensors memory-mapped on request (see mapped.py)."""
+
 from __future__ import annotations
 
 import os
@@ -21,8 +22,9 @@ from .tensors import all_tensors, first_line
 ModelSource = str | os.PathLike | onnx.ModelProto
 
 
-def load(source: ModelSource, *, what: str = "model", max_bytes: int | None = None,
-         mapped: MappedData | None = None) -> onnx.ModelProto:
+def load(
+    source: ModelSource, *, what: str = "model", max_bytes: int | None = None, mapped: MappedData | None = None
+) -> onnx.ModelProto:
     """Load a model from a path (safely) or accept a ModelProto as it is.
 
     With `mapped` (a MappedData), the payloads of large tensors are not parsed: they stay in
@@ -49,7 +51,9 @@ def load(source: ModelSource, *, what: str = "model", max_bytes: int | None = No
         if size == 0:
             raise SurgeryError(f"{path}: file is empty, not an ONNX model")
         if size > limits.PROTOBUF_LIMIT:
-            raise SurgeryError(f"{path}: file is over 2 GB; protobuf cannot hold it (save the weights as external data)")
+            raise SurgeryError(
+                f"{path}: file is over 2 GB; protobuf cannot hold it (save the weights as external data)"
+            )
         parsed = parse_mapped(path, mapped, where) if mapped is not None else None
         model = parsed if parsed is not None else _parse_whole(path)
         check_structure(model, where)
@@ -58,8 +62,10 @@ def load(source: ModelSource, *, what: str = "model", max_bytes: int | None = No
         check_structure(model, where)
         for tensor in all_tensors(model):
             if ext.uses_external_data(tensor):
-                raise SurgeryError(f"{where}: tensor {tensor.name!r} keeps its data in an external file; "
-                                   "pass the model's path, or load it with its external data first")
+                raise SurgeryError(
+                    f"{where}: tensor {tensor.name!r} keeps its data in an external file; "
+                    "pass the model's path, or load it with its external data first"
+                )
     check_inline_sizes(model, where, max_bytes, mapped)
     return model
 
@@ -78,4 +84,3 @@ def _parse_whole(path: Path) -> onnx.ModelProto:
     except Exception as exc:  # noqa: BLE001 - protobuf raises assorted types on garbage
         raise SurgeryError(f"{path}: not an ONNX model (cannot parse: {type(exc).__name__})") from None
     return model
-

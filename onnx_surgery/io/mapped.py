@@ -5,6 +5,7 @@ the message, and every read of `raw_data` copies it again. Instead, load(..., ma
 scans the file's wire format, parses only the small parts (graph, nodes, tensor headers) and leaves
 the payload of each large tensor where it is: a read-only numpy view of the memory-mapped file (the
 .onnx file itself, or its external data file, after the same safety checks)."""
+
 from __future__ import annotations
 
 import mmap
@@ -114,7 +115,7 @@ def parse_mapped(path: Path, mapped: MappedData, where: str) -> onnx.ModelProto 
             keep, raw = [], None
             for num, wt, fs, vs, ve in fields(mm, s, e):
                 if num == TENSOR_RAW_DATA and wt == 2:
-                    raw = (fs, vs, ve)   # the last one wins, as in protobuf
+                    raw = (fs, vs, ve)  # the last one wins, as in protobuf
                 else:
                     keep.append(mm[fs:ve])
             t = model.graph.initializer.add()
@@ -124,12 +125,12 @@ def parse_mapped(path: Path, mapped: MappedData, where: str) -> onnx.ModelProto 
             if raw[2] - raw[1] >= limits.MAP_MIN_BYTES and t.data_type in MAPPABLE and not t.external_data:
                 found.append((t, raw[1], raw[2] - raw[1]))
             else:
-                t.raw_data = mm[raw[1]:raw[2]]
+                t.raw_data = mm[raw[1] : raw[2]]
     except (DecodeError, RuntimeError, ValueError, IndexError, UnicodeDecodeError):
         return None
     for t, offset, length in found:
         if any(d < 0 for d in t.dims) or length != tensor_nbytes(t):
-            t.raw_data = mm[offset:offset + length]   # left to the usual checks, which refuse it
+            t.raw_data = mm[offset : offset + length]  # left to the usual checks, which refuse it
             continue
         mapped.add(t, path, offset, length)
     return model
@@ -146,4 +147,3 @@ def map_external(model: onnx.ModelProto, base: Path, found: list, mapped: Mapped
                 tensor.raw_data = fh.read(length)
             del tensor.external_data[:]
             tensor.data_location = onnx.TensorProto.DEFAULT
-

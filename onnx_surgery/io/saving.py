@@ -1,4 +1,5 @@
 """save(): a model written atomically, whole, or tensor by tensor from given values (streaming.py)."""
+
 from __future__ import annotations
 
 import os
@@ -24,8 +25,15 @@ if TYPE_CHECKING:
     from ..progress import Progress
 
 
-def save(model: onnx.ModelProto, path: str | os.PathLike, *, inputs: tuple | list = (), data: dict | None = None,
-         progress: Progress | None = None, external: bool | None = None) -> Path:
+def save(
+    model: onnx.ModelProto,
+    path: str | os.PathLike,
+    *,
+    inputs: tuple | list = (),
+    data: dict | None = None,
+    progress: Progress | None = None,
+    external: bool | None = None,
+) -> Path:
     """Write atomically. Models over 2 GB put their tensors in `<name>.<16 hex>.data` beside the output.
 
     `data` maps initializer names to their values (arrays or LazyTensors): those are written from there, tensor by tensor, whatever the model holds;
@@ -70,4 +78,3 @@ def save(model: onnx.ModelProto, path: str | os.PathLike, *, inputs: tuple | lis
             if leftover and os.path.exists(leftover):
                 os.unlink(leftover)
     return out
-

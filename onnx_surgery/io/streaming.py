@@ -2,6 +2,7 @@
 of memory-mapped inputs, lazy tensors), chunk by chunk, so that no whole-model buffer is ever built.
 Up to 2 GB in one file; above (or when asked), the values go to `<name>.<16 hex>.data` beside it,
 4 KiB aligned. Both files are published atomically (atomic.py)."""
+
 from __future__ import annotations
 
 import errno
@@ -22,6 +23,7 @@ from .wire import GRAPH_INITIALIZER, MODEL_GRAPH, TENSOR_RAW_DATA, key_len
 
 if TYPE_CHECKING:
     from ..progress import Progress
+
 
 class _Copier:
     """Writes a value whose bytes lie in a file as they are (an untouched tensor of either model) inside
@@ -54,7 +56,7 @@ class _Copier:
                 wb.wrote(n)
                 if progress is not None:
                     progress.advance(n)
-        except OSError:   # another file system, an old kernel: write from user space instead
+        except OSError:  # another file system, an old kernel: write from user space instead
             if progress is not None and done:
                 progress.advance(-done)
             os.lseek(dst, start, os.SEEK_SET)
@@ -69,7 +71,9 @@ class _Copier:
             try:
                 return os.copy_file_range(src, dst, count, offset)
             except OSError as exc:
-                if exc.errno not in (errno.EXDEV, errno.ENOSYS, errno.EOPNOTSUPP, errno.EINVAL) or not hasattr(os, "sendfile"):
+                if exc.errno not in (errno.EXDEV, errno.ENOSYS, errno.EOPNOTSUPP, errno.EINVAL) or not hasattr(
+                    os, "sendfile"
+                ):
                     raise
         return os.sendfile(dst, src, offset, count)
 
@@ -79,8 +83,9 @@ class _Copier:
         self.fds.clear()
 
 
-def _write_value(fh: BinaryIO, value: np.ndarray | LazyTensor, wb: _Writeback, progress: Progress | None,
-                 copier: _Copier) -> None:
+def _write_value(
+    fh: BinaryIO, value: np.ndarray | LazyTensor, wb: _Writeback, progress: Progress | None, copier: _Copier
+) -> None:
     """One tensor's bytes at the file's position: copied inside the kernel when they lie in a file."""
     if copier.copy(fh, value, wb, progress):
         return
@@ -123,8 +128,15 @@ class _Writeback:
             self.pending = 0
 
 
-def save_streaming(model: onnx.ModelProto, out: Path, folder: Path, data: dict, progress: Progress | None,
-                   external: bool | None = None, inputs: tuple | list = ()) -> Path:
+def save_streaming(
+    model: onnx.ModelProto,
+    out: Path,
+    folder: Path,
+    data: dict,
+    progress: Progress | None,
+    external: bool | None = None,
+    inputs: tuple | list = (),
+) -> Path:
     """Write `model` with the values of the tensors in `data` taken from there, tensor by tensor.
     Up to 2 GB in one file; above, in `<name>.<16 hex>.data` beside it (4 KiB aligned)."""
     graph = model.graph
@@ -170,8 +182,16 @@ def save_streaming(model: onnx.ModelProto, out: Path, folder: Path, data: dict, 
     return out
 
 
-def _write_data_file(fh: BinaryIO, graph: onnx.GraphProto, headers: list, sizes: dict, data: dict, data_name: str,
-                     progress: Progress | None, copier: _Copier) -> None:
+def _write_data_file(
+    fh: BinaryIO,
+    graph: onnx.GraphProto,
+    headers: list,
+    sizes: dict,
+    data: dict,
+    data_name: str,
+    progress: Progress | None,
+    copier: _Copier,
+) -> None:
     """The external data file: the given values and the model's own large inline tensors, 4 KiB aligned;
     their headers then name it, and their sizes are set to -1 (written externally)."""
     offset = 0
@@ -181,7 +201,7 @@ def _write_data_file(fh: BinaryIO, graph: onnx.GraphProto, headers: list, sizes:
         n = sizes.get(t.name)
         if n is None and (not t.HasField("raw_data") or len(t.raw_data) < limits.EXTERNAL_MIN_BYTES):
             continue
-        if n is None:   # an inline tensor of the model itself
+        if n is None:  # an inline tensor of the model itself
             value, n = np.frombuffer(t.raw_data, np.uint8), len(t.raw_data)
             h = tensor_header(t)
         else:
@@ -197,7 +217,7 @@ def _write_data_file(fh: BinaryIO, graph: onnx.GraphProto, headers: list, sizes:
         offset += n
         if progress is not None:
             progress.tensor_done(t.name)
-        sizes[t.name] = -1   # written externally
+        sizes[t.name] = -1  # written externally
 
 
 def _pieces(graph: onnx.GraphProto, headers: list, sizes: dict) -> list[tuple[bytes, str | None, int]]:
@@ -215,8 +235,15 @@ def _pieces(graph: onnx.GraphProto, headers: list, sizes: dict) -> list[tuple[by
     return pieces
 
 
-def _write_model_file(fh: BinaryIO, head: onnx.ModelProto, g: onnx.GraphProto, pieces: list, data: dict,
-                      progress: Progress | None, copier: _Copier) -> None:
+def _write_model_file(
+    fh: BinaryIO,
+    head: onnx.ModelProto,
+    g: onnx.GraphProto,
+    pieces: list,
+    data: dict,
+    progress: Progress | None,
+    copier: _Copier,
+) -> None:
     """The model file: the model's fields, then the graph's, then each initializer with its values."""
     wb = _Writeback(fh)
     _write_all(fh, np.frombuffer(head.SerializeToString(), np.uint8))

@@ -1,5 +1,6 @@
 """Facts about a TensorProto that every job of io needs: element sizes, byte counts, its header
 without its values, and every tensor of a model (onnx keeps that walk private)."""
+
 from __future__ import annotations
 
 from collections.abc import Iterable
@@ -13,13 +14,48 @@ from ..errors import SurgeryError
 
 _T = onnx.TensorProto
 # element sizes in bits of the types ONNX packs below a byte
-SUB_BYTE_BITS = {getattr(_T, n): b for n, b in (("INT4", 4), ("UINT4", 4), ("FLOAT4E2M1", 4), ("INT2", 2), ("UINT2", 2),
-                                                ("FLOAT6E2M3", 6), ("FLOAT6E3M2", 6)) if hasattr(_T, n)}
+SUB_BYTE_BITS = {
+    getattr(_T, n): b
+    for n, b in (
+        ("INT4", 4),
+        ("UINT4", 4),
+        ("FLOAT4E2M1", 4),
+        ("INT2", 2),
+        ("UINT2", 2),
+        ("FLOAT6E2M3", 6),
+        ("FLOAT6E3M2", 6),
+    )
+    if hasattr(_T, n)
+}
 # types whose raw bytes are a numpy array as they are: these are memory-mapped
-MAPPABLE = {getattr(_T, n) for n in ("FLOAT", "DOUBLE", "FLOAT16", "INT8", "UINT8", "INT16", "UINT16", "INT32",
-                                     "UINT32", "INT64", "UINT64", "BOOL")}
-DATA_FIELDS = {"raw_data", "external_data", "data_location", "float_data", "int32_data", "int64_data", "double_data",
-               "uint64_data", "string_data"}
+MAPPABLE = {
+    getattr(_T, n)
+    for n in (
+        "FLOAT",
+        "DOUBLE",
+        "FLOAT16",
+        "INT8",
+        "UINT8",
+        "INT16",
+        "UINT16",
+        "INT32",
+        "UINT32",
+        "INT64",
+        "UINT64",
+        "BOOL",
+    )
+}
+DATA_FIELDS = {
+    "raw_data",
+    "external_data",
+    "data_location",
+    "float_data",
+    "int32_data",
+    "int64_data",
+    "double_data",
+    "uint64_data",
+    "string_data",
+}
 
 
 def all_tensors(model: onnx.ModelProto) -> Iterable[onnx.TensorProto]:
@@ -78,7 +114,9 @@ def copy_except(src: Message, dst: Message, skip: set[str]) -> None:
             else:
                 setattr(dst, fd.name, value)
         except (UnicodeDecodeError, TypeError, ValueError) as exc:
-            raise SurgeryError(f"field {fd.name!r} of the model cannot be copied ({first_line(exc)}); is its text valid UTF-8?") from None
+            raise SurgeryError(
+                f"field {fd.name!r} of the model cannot be copied ({first_line(exc)}); is its text valid UTF-8?"
+            ) from None
 
 
 def tensor_header(tensor: onnx.TensorProto) -> onnx.TensorProto:

@@ -1,5 +1,6 @@
 """The protobuf wire format, the little of it io needs: walk the fields of a message in a buffer
 without parsing it (to map large payloads in place), and write the key and length of a field."""
+
 from __future__ import annotations
 
 from collections.abc import Iterator
@@ -62,4 +63,3 @@ def varint(n: int) -> bytes:
         else:
             out.append(b)
             return bytes(out)
-

@@ -5,6 +5,7 @@ For an op several kinds look at, the order below is the order they are asked in
 with a `LayerKind` subclass and one `register` line (or a `register` call from
 outside, as tests/test_kinds.py does).
 """
+
 from __future__ import annotations
 
 from .base import (

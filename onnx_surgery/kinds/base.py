@@ -16,6 +16,7 @@ keeps its kind's name (reports and JSON print it) and reaches the object
 through `layer.kind_spec`. The defaults below are those of a kind that is
 only copied: no identity start, nothing to check between old and new.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
@@ -25,12 +26,13 @@ import onnx
 
 from ..graph import GraphIndex
 
-ROLES = ("in", "out", "self", "dir", "vocab", "none")   # and k0, k1, ... for kernel taps
+ROLES = ("in", "out", "self", "dir", "vocab", "none")  # and k0, k1, ... for kernel taps
 
 
 @dataclass(frozen=True)
 class LayerAttrs:
     """A kind's typed attributes; every kind has the sizes, its subclass adds its own."""
+
     in_size: int | None = None
     out_size: int | None = None
 
@@ -43,30 +45,30 @@ class LayerAttrs:
 
 @dataclass
 class Slot:
-    name: str                 # weight, bias, recurrence, scale, mean, var, initial_h, initial_c, peephole, table
-    tensor: str               # initializer name; "" when the model has none (a dropped bias)
+    name: str  # weight, bias, recurrence, scale, mean, var, initial_h, initial_c, peephole, table
+    tensor: str  # initializer name; "" when the model has none (a dropped bias)
     roles: tuple[str, ...]
-    gates: int = 1            # blocks on the 'out' axis
+    gates: int = 1  # blocks on the 'out' axis
     shape: tuple[int, ...] = ()
 
 
 @dataclass
 class Layer:
     id: str
-    kind: str                 # the registered kind's name (kinds/__init__.py lists them)
-    node: int                 # index of the main node
-    nodes: list[int]          # main node plus the Add of a MatMul's bias
-    data_input: str           # tensor carrying the input units
-    in_axis: int | None       # axis of data_input carrying units (None: embedding indices)
+    kind: str  # the registered kind's name (kinds/__init__.py lists them)
+    node: int  # index of the main node
+    nodes: list[int]  # main node plus the Add of a MatMul's bias
+    data_input: str  # tensor carrying the input units
+    in_axis: int | None  # axis of data_input carrying units (None: embedding indices)
     out_tensors: list[tuple[str, int]]
     slots: dict[str, Slot]
-    tied: bool = False        # output units are the input units (norms, depthwise conv)
+    tied: bool = False  # output units are the input units (norms, depthwise conv)
     attrs: LayerAttrs = field(default_factory=LayerAttrs)
     out_units_override: list[str] | None = None
     # filled by propagation:
     in_ids: list[str] | None = None
     out_ids: list[str] | None = None
-    identity: bool = False    # a new layer initialised as identity (its output units are its input units)
+    identity: bool = False  # a new layer initialised as identity (its output units are its input units)
     units_key: str | None = None  # what its hidden unit ids are named after (its old partner's id); default: id
 
     @property
@@ -87,22 +89,23 @@ class Layer:
 
 
 def _size(layer: Layer, side: str, n: int | None) -> int:
-    if n is None:   # every kind finds both sizes; int(None) raised this same TypeError before
+    if n is None:  # every kind finds both sizes; int(None) raised this same TypeError before
         raise TypeError(f"layer {layer.id!r} ({layer.kind}) has no {side}put size")
     return int(n)
 
 
 class LayerKind:
     """One layer kind: how it is found, and what the phases after finding ask of it."""
+
     name: str = ""
-    ops: tuple[str, ...] = ()              # op types whose nodes `find` looks at
+    ops: tuple[str, ...] = ()  # op types whose nodes `find` looks at
     slots: dict[str, tuple[str, ...]] = {}  # the slots it may hold -> the roles their axes may take ("k": taps)
-    gates: int = 1                         # blocks of units on the 'out' axis of its weights
+    gates: int = 1  # blocks of units on the 'out' axis of its weights
     reads_indices: bool = False  # its input is indices, not units (an embedding)
-    recurrent: bool = False      # reads its own units back (a 'self' axis)
+    recurrent: bool = False  # reads its own units back (a 'self' axis)
     zero_in_residual: bool = False  # a new one writing into `x + f(x)` starts at zero
-    new_starts_at_zero: str = ""    # non-empty: a new one always starts at zero, and why
-    mixer: str = ""              # non-empty: it mixes its units (what to call it in a clone check)
+    new_starts_at_zero: str = ""  # non-empty: a new one always starts at zero, and why
+    mixer: str = ""  # non-empty: it mixes its units (what to call it in a clone check)
 
     def find(self, gi: GraphIndex, k: int, node: onnx.NodeProto) -> Layer | None:
         """The layer node `k` is the main node of, or None."""
@@ -179,6 +182,7 @@ def kinds_for_op(op: str) -> list[LayerKind]:
 
 
 # -- helpers the kinds' `find` share -------------------------------------------
+
 
 def init_shape(gi: GraphIndex, name: str) -> list[int]:
     return [int(d) for d in gi.weights[name].dims]

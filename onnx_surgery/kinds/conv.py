@@ -1,4 +1,5 @@
 """Convolutions: Conv (plain, depthwise, grouped) and ConvTranspose."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -15,7 +16,7 @@ from .dense import eye_or_zero, sizes_or_layout
 @dataclass(frozen=True)
 class ConvAttrs(LayerAttrs):
     group: int = 1
-    grouped: bool = False          # groups that are neither 1 nor depthwise: copied as is, not remapped
+    grouped: bool = False  # groups that are neither 1 nor depthwise: copied as is, not remapped
     kernel: tuple[int, ...] = ()
     pads: tuple[int, ...] | None = None
     strides: tuple[int, ...] | None = None
@@ -43,7 +44,7 @@ class Conv(LayerKind):
         shape = init_shape(gi, w)
         if len(shape) < 3:
             return None
-        group = attr(node, "group", 1)   # at least 1 (attributes.py)
+        group = attr(node, "group", 1)  # at least 1 (attributes.py)
         spatial = tuple(f"k{i}" for i in range(len(shape) - 2))
         if self.transpose:
             in_size, out_size = shape[0], shape[1] * group
@@ -60,15 +61,31 @@ class Conv(LayerKind):
             roles = None  # grouped convolution: see plan
         bias = node.input[2] if len(node.input) > 2 and is_weight(gi, node.input[2]) else ""
         if bias and init_shape(gi, bias) != [out_size]:
-            raise SurgeryError(f"{gi.where}: {gi.node_label(k)}: its bias {bias!r} has shape {init_shape(gi, bias)}; "
-                               f"{node.op_type} takes a 1-D bias of its {out_size} output channels")
-        slots = {"weight": Slot("weight", w, roles or tuple("none" for _ in shape), shape=tuple(shape)),
-                 "bias": Slot("bias", bias, ("out",) if tied or roles else ("none",),
-                              shape=tuple(init_shape(gi, bias)) if bias else ())}
+            raise SurgeryError(
+                f"{gi.where}: {gi.node_label(k)}: its bias {bias!r} has shape {init_shape(gi, bias)}; "
+                f"{node.op_type} takes a 1-D bias of its {out_size} output channels"
+            )
+        slots = {
+            "weight": Slot("weight", w, roles or tuple("none" for _ in shape), shape=tuple(shape)),
+            "bias": Slot(
+                "bias",
+                bias,
+                ("out",) if tied or roles else ("none",),
+                shape=tuple(init_shape(gi, bias)) if bias else (),
+            ),
+        }
         auto_pad = attr(node, "auto_pad", b"NOTSET")
-        attrs = ConvAttrs(in_size, out_size, group, roles is None, tuple(shape[2:]), _ints(attr(node, "pads")),
-                          _ints(attr(node, "strides")), _ints(attr(node, "dilations")),
-                          auto_pad.decode() if isinstance(auto_pad, bytes) else auto_pad)
+        attrs = ConvAttrs(
+            in_size,
+            out_size,
+            group,
+            roles is None,
+            tuple(shape[2:]),
+            _ints(attr(node, "pads")),
+            _ints(attr(node, "strides")),
+            _ints(attr(node, "dilations")),
+            auto_pad.decode() if isinstance(auto_pad, bytes) else auto_pad,
+        )
         return Layer("", self.name, k, [k], node.input[0], 1, [(node.output[0], 1)], slots, tied=tied, attrs=attrs)
 
     def identity_possible(self, layer: Layer) -> bool:

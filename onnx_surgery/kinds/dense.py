@@ -1,4 +1,5 @@
 """Dense layers: Gemm, and MatMul by a 2-D weight with its bias Add (tf2onnx's Tensordot too)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -13,7 +14,7 @@ from .base import Layer, LayerAttrs, LayerKind, Slot, bias_roles, init_shape, is
 
 @dataclass(frozen=True)
 class DenseAttrs(LayerAttrs):
-    op: str = "Gemm"              # Gemm | MatMul
+    op: str = "Gemm"  # Gemm | MatMul
     alpha: float = 1.0
     beta: float = 1.0
     bias_node: int | None = None  # the Add after a MatMul that holds the bias
@@ -32,7 +33,7 @@ def bias_add(gi: GraphIndex, out: str, size: int) -> tuple[int | None, str | Non
         return None, None
     j = users[0]
     node = gi.node(j)
-    reshaped = gi.found.tensordot.get(out)   # a Tensordot's Reshape between MatMul and bias (normalise/tf2onnx.py)
+    reshaped = gi.found.tensordot.get(out)  # a Tensordot's Reshape between MatMul and bias (normalise/tf2onnx.py)
     if reshaped is not None and (gi.shape(reshaped) or [None])[-1] == size:
         out, j = reshaped, gi.consumers[reshaped][0]
         node = gi.node(j)
@@ -74,8 +75,17 @@ class Dense(LayerKind):
         slots = dense_slots(w, shape, trans_b, bias, b_shape)
         if bias and (not b_shape or b_shape[-1] != out_size):  # a scalar or [M, 1] bias: broadcast, copied as is
             slots["bias"].roles = tuple("none" for _ in b_shape)
-        return Layer("", self.name, k, [k], node.input[0], 0 if trans_a else 1, [(node.output[0], 1)], slots,
-                     attrs=DenseAttrs(in_size, out_size, "Gemm", attr(node, "alpha", 1.0), attr(node, "beta", 1.0)))
+        return Layer(
+            "",
+            self.name,
+            k,
+            [k],
+            node.input[0],
+            0 if trans_a else 1,
+            [(node.output[0], 1)],
+            slots,
+            attrs=DenseAttrs(in_size, out_size, "Gemm", attr(node, "alpha", 1.0), attr(node, "beta", 1.0)),
+        )
 
     def _matmul(self, gi: GraphIndex, k: int, node: onnx.NodeProto) -> Layer | None:
         a, b = node.input[0], node.input[1]
@@ -89,9 +99,18 @@ class Dense(LayerKind):
         nodes = [k] if j is None else [k, j]
         out = node.output[0] if j is None else gi.node(j).output[0]
         slots = dense_slots(b, shape, False, bias or "", init_shape(gi, bias) if bias else [])
-        out_rank = len(gi.shape(out) or [0] * in_rank)   # a Tensordot's Reshape sits between MatMul and bias
-        return Layer("", self.name, k, nodes, a, in_rank - 1, [(out, out_rank - 1)], slots,
-                     attrs=DenseAttrs(shape[0], shape[1], "MatMul", bias_node=j))
+        out_rank = len(gi.shape(out) or [0] * in_rank)  # a Tensordot's Reshape sits between MatMul and bias
+        return Layer(
+            "",
+            self.name,
+            k,
+            nodes,
+            a,
+            in_rank - 1,
+            [(out, out_rank - 1)],
+            slots,
+            attrs=DenseAttrs(shape[0], shape[1], "MatMul", bias_node=j),
+        )
 
     def identity_possible(self, layer: Layer) -> bool:
         a = _attrs(layer)

@@ -1,4 +1,5 @@
 """Recurrent layers: LSTM, GRU and RNN, whose weights hold one block of hidden units per gate."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -18,7 +19,7 @@ class RecurrentAttrs(LayerAttrs):
     linear_before_reset: int = 0
 
 
-OptionalInputs = dict[int, tuple[str, tuple[str, ...], int]]   # input -> (slot, roles, blocks of hidden units)
+OptionalInputs = dict[int, tuple[str, tuple[str, ...], int]]  # input -> (slot, roles, blocks of hidden units)
 _LSTM_ONLY: OptionalInputs = {6: ("initial_c", ("dir", "none", "out"), 1), 7: ("peephole", ("dir", "out"), 3)}
 
 
@@ -28,9 +29,12 @@ class Recurrent(LayerKind):
     def __init__(self, op: str, gates: int, extra: OptionalInputs | None = None, reset_order: bool = False):
         self.name, self.ops, self.gates = op.lower(), (op,), gates
         # its optional inputs beyond W and R; the bias holds W's and R's gates
-        self.optional: OptionalInputs = {3: ("bias", ("dir", "out"), 2 * gates), 5: ("initial_h", ("dir", "none", "out"), 1),
-                                   **(extra or {})}
-        self.reset_order = reset_order     # linear_before_reset changes what the weights mean (GRU)
+        self.optional: OptionalInputs = {
+            3: ("bias", ("dir", "out"), 2 * gates),
+            5: ("initial_h", ("dir", "none", "out"), 1),
+            **(extra or {}),
+        }
+        self.reset_order = reset_order  # linear_before_reset changes what the weights mean (GRU)
         self.slots = {"weight": ("dir", "out", "in"), "recurrence": ("dir", "out", "self")}
         self.slots.update({name: roles for name, roles, _ in self.optional.values()})
 
@@ -41,13 +45,22 @@ class Recurrent(LayerKind):
         w_shape = init_shape(gi, node.input[1])
         r_shape = init_shape(gi, node.input[2])
         where = f"{gi.where}: {gi.node_label(k)}"
-        if len(w_shape) != 3 or len(r_shape) != 3 or w_shape[1] % gates or r_shape[:2] != w_shape[:2] \
-                or r_shape[2] * gates != w_shape[1]:
-            raise SurgeryError(f"{where}: weights of shapes {w_shape} and {r_shape} do not make "
-                               f"a {node.op_type} (W [directions, {gates}*hidden, inputs], R [directions, {gates}*hidden, hidden])")
+        if (
+            len(w_shape) != 3
+            or len(r_shape) != 3
+            or w_shape[1] % gates
+            or r_shape[:2] != w_shape[:2]
+            or r_shape[2] * gates != w_shape[1]
+        ):
+            raise SurgeryError(
+                f"{where}: weights of shapes {w_shape} and {r_shape} do not make "
+                f"a {node.op_type} (W [directions, {gates}*hidden, inputs], R [directions, {gates}*hidden, hidden])"
+            )
         hidden = attr(node, "hidden_size", w_shape[1] // gates)
         if hidden != w_shape[1] // gates:
-            raise SurgeryError(f"{where}: hidden_size {hidden!r} does not match its weights ({w_shape[1] // gates} units)")
+            raise SurgeryError(
+                f"{where}: hidden_size {hidden!r} does not match its weights ({w_shape[1] // gates} units)"
+            )
         if attr(node, "layout", 0) != 0:
             raise SurgeryError(f"{where} uses layout=1 (batch-first); only layout 0 is supported")
         slots = {
@@ -58,9 +71,11 @@ class Recurrent(LayerKind):
             if len(node.input) > idx and is_weight(gi, node.input[idx]):
                 shape = init_shape(gi, node.input[idx])
                 if len(shape) != len(roles) or shape[0] != w_shape[0] or shape[-1] != g * hidden:
-                    raise SurgeryError(f"{where}: its {name} {node.input[idx]!r} has shape "
-                                       f"{shape}; {node.op_type} needs [{w_shape[0]}, {'batch, ' if len(roles) == 3 else ''}"
-                                       f"{g * hidden}]")
+                    raise SurgeryError(
+                        f"{where}: its {name} {node.input[idx]!r} has shape "
+                        f"{shape}; {node.op_type} needs [{w_shape[0]}, {'batch, ' if len(roles) == 3 else ''}"
+                        f"{g * hidden}]"
+                    )
                 slots[name] = Slot(name, node.input[idx], roles, g, tuple(shape))
             elif name == "bias":
                 slots[name] = Slot(name, "", roles, g)

@@ -1,4 +1,5 @@
 """A norm's gain or bias exported in pieces: Mul or Add by a per-unit vector."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -13,7 +14,7 @@ FLOATS = (onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE, onnx.TensorProto.FLOA
 
 @dataclass(frozen=True)
 class ScaleAttrs(LayerAttrs):
-    op: str = "Mul"    # Mul: a gain (slot scale); Add: a bias (slot bias)
+    op: str = "Mul"  # Mul: a gain (slot scale); Add: a bias (slot bias)
 
 
 class Scale(LayerKind):
@@ -39,10 +40,19 @@ class Scale(LayerKind):
         if not in_shape or not out_shape or in_shape[-1] != shape[0] or out_shape[-1] != shape[0]:
             return None
         name = "scale" if node.op_type == "Mul" else "bias"
-        return Layer("", self.name, k, [k], data, len(in_shape) - 1, [(node.output[0], len(out_shape) - 1)],
-                     {name: Slot(name, w, ("out",), shape=tuple(shape))},
-                     tied=True, attrs=ScaleAttrs(shape[0], shape[0], node.op_type))
+        return Layer(
+            "",
+            self.name,
+            k,
+            [k],
+            data,
+            len(in_shape) - 1,
+            [(node.output[0], len(out_shape) - 1)],
+            {name: Slot(name, w, ("out",), shape=tuple(shape))},
+            tied=True,
+            attrs=ScaleAttrs(shape[0], shape[0], node.op_type),
+        )
 
     def gain_for_tied(self, layer: Layer) -> bool:
         assert isinstance(layer.attrs, ScaleAttrs)
-        return layer.attrs.op == "Mul"   # an RMSNorm's gain
+        return layer.attrs.op == "Mul"  # an RMSNorm's gain

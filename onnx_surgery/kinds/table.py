@@ -1,4 +1,5 @@
 """A learned table added to activations: position embeddings [T, d] folded into a constant."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -18,6 +19,7 @@ class TableAttrs(LayerAttrs):
 class Table(LayerKind):
     """An exporter folds `pos.weight[:T]` or `pos(arange(T))` into such a constant. Rows are
     positions, copied where both tables have them; columns are the units of the stream it is added to."""
+
     name = "table"
     ops = ("Add",)
     slots = {"table": ("none", "out")}
@@ -29,7 +31,7 @@ class Table(LayerKind):
         for j in (0, 1):
             w, x = node.input[j], node.input[1 - j]
             nodes = [k]
-            sliced = leading_rows(gi, w)   # `pos.weight[:T]` with T read from the input's shape
+            sliced = leading_rows(gi, w)  # `pos.weight[:T]` with T read from the input's shape
             if sliced is not None:
                 nodes, w = [gi.producer[w], k], sliced
             if not is_weight(gi, w) or is_weight(gi, x) or gi.is_const(x):
@@ -46,9 +48,18 @@ class Table(LayerKind):
                 continue
             rank = len(x_shape)
             roles = ("none",) * (len(shape) - 1) + ("out",)
-            return Layer("", self.name, k, nodes, x, rank - 1, [(node.output[0], rank - 1)],
-                         {"table": Slot("table", w, roles, shape=tuple(shape))}, tied=True,
-                         attrs=TableAttrs(shape[-1], shape[-1], shape[-2]))
+            return Layer(
+                "",
+                self.name,
+                k,
+                nodes,
+                x,
+                rank - 1,
+                [(node.output[0], rank - 1)],
+                {"table": Slot("table", w, roles, shape=tuple(shape))},
+                tied=True,
+                attrs=TableAttrs(shape[-1], shape[-1], shape[-2]),
+            )
         return None
 
 
@@ -65,6 +76,10 @@ def leading_rows(gi: GraphIndex, name: str) -> str | None:
     steps = gi.const(node.input[4]) if len(node.input) > 4 and node.input[4] else np.array([1])
     if starts is None or axes is None or steps is None or len(init_shape(gi, node.input[0])) != 2:
         return None
-    if np.ravel(starts).tolist() != [0] or np.ravel(axes).tolist() not in ([0], [-2]) or np.ravel(steps).tolist() != [1]:
+    if (
+        np.ravel(starts).tolist() != [0]
+        or np.ravel(axes).tolist() not in ([0], [-2])
+        or np.ravel(steps).tolist() != [1]
+    ):
         return None
     return node.input[0]

@@ -4,6 +4,7 @@ One file per exporter; `ORDER` is the one order they run in. Later passes may re
 ones added (the Identity aliases of torch's legacy exporter can read its Constant weights; the
 dynamo exporter's names of fused nodes outrank tf2onnx's neighbour scopes).
 """
+
 from __future__ import annotations
 
 import onnx

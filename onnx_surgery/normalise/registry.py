@@ -6,6 +6,7 @@ records facts that layer finding reads (`graph.Findings`, kept as `GraphIndex.fo
 the analysis-side view of the graph (`GraphIndex.add_weight`). Each pass returns one line per
 thing it found.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -31,9 +32,11 @@ PASSES: dict[str, Normalisation] = {}
 
 def normalisation(name: str) -> Callable[[Pass], Pass]:
     """Register a pass under `name` (its place in the order is `normalise.ORDER`)."""
+
     def register(fn: Pass) -> Pass:
         if name in PASSES:
             raise ValueError(f"normalisation {name!r} is registered twice")
         PASSES[name] = Normalisation(name, fn)
         return fn
+
     return register

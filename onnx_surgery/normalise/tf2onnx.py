@@ -1,4 +1,5 @@
 """tf2onnx (Keras): fused nodes named without a scope, and Tensordot's MatMul-Reshape-Add."""
+
 from __future__ import annotations
 
 from ..graph import GraphIndex

@@ -3,6 +3,7 @@
 The dynamo exporter writes each node's module scopes in its metadata, and it names a fused
 recurrent node after the call it came from ('node_lstm__2').
 """
+
 from __future__ import annotations
 
 import ast
@@ -43,7 +44,7 @@ def module_scopes(gi: GraphIndex, found: Findings) -> list[str]:
     lines = []
     for k, node in enumerate(gi.graph.node):
         texts = [p.value for p in node.metadata_props if p.key == TORCH_SCOPES]
-        text = texts[-1] if texts else None   # (the last entry wins, as in ids.props)
+        text = texts[-1] if texts else None  # (the last entry wins, as in ids.props)
         scope = scope_of(text) if text is not None else None
         if scope:
             found.scoped_ids[k] = scope

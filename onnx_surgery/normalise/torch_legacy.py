@@ -6,6 +6,7 @@ float Constant nodes, and it stores equal tensors once and reads the copies thro
 written model keeps its nodes as they are. Its initializers keep the parameters' names, which are
 often the only trace of the module (the dynamo exporter keeps them too, beside its module scopes).
 """
+
 from __future__ import annotations
 
 from ..graph import FLOAT_TYPES, GraphIndex

@@ -5,6 +5,7 @@ elementwise (unary and broadcasting ops), shape_ops (transpose, concat, split, s
 expand, pad), reshape (reshape, flatten, squeeze), reductions (reductions, norms, softmax, global
 pools), attention (MatMul of computed operands, Attention, Hugging Face patterns). The walk over
 the graph that runs them is `onnx_surgery.propagate`."""
+
 from __future__ import annotations
 
 from . import attention, elementwise, reductions, reshape, shape_ops  # noqa: F401  (they register their rules)

@@ -1,5 +1,6 @@
 """Attention: MatMul of two computed operands (Q K^T, weights times V), the ONNX Attention op, and
 the patterns of Hugging Face exports that the shape rules ask about (rotate_half, repeat_kv)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -20,7 +21,9 @@ def _matmul_activations(p: Walk, k, node, ins):
     found = [t.rank if t else p.rank(n) for t, n in zip(ins, node.input)]
     ranks = [r for r in found if r is not None]
     if len(ranks) < len(found) or any(r < 2 for r in ranks):
-        raise SurgeryError(f"{where}: a MatMul of rank {found} with unit-carrying operands; only rank 2 or more is followed")
+        raise SurgeryError(
+            f"{where}: a MatMul of rank {found} with unit-carrying operands; only rank 2 or more is followed"
+        )
     r = max(ranks)
     # per operand: (its units, their grid, the digits it keeps, those it contracts, its rank), None: no units
     sides: list[tuple[TU, list[tuple], list[tuple], list[tuple], int] | None] = []
@@ -38,8 +41,10 @@ def _matmul_activations(p: Walk, k, node, ins):
     if len(cons) == 2:
         (ta, _, _, ca, _), (tb, _, _, cb, _) = cons
         if [g[1:3] for g in ca] != [g[1:3] for g in cb]:
-            raise SurgeryError(f"{where}: the contracted axis carries {[g[1] for g in ca]} units in one operand and "
-                               f"{[g[1] for g in cb]} in the other")
+            raise SurgeryError(
+                f"{where}: the contracted axis carries {[g[1] for g in ca]} units in one operand and "
+                f"{[g[1] for g in cb]} in the other"
+            )
         hd = int(np.prod([g[1] for g in ca]))
         for tu in (ta, tb):
             for b in {heads.base(u) for u in p.table.resolve(tu.ids)}:
@@ -48,9 +53,11 @@ def _matmul_activations(p: Walk, k, node, ins):
         j = sides.index(cons[0])
         src = weight_source(p, node.input[1 - j])
         if src is not None:
-            raise SurgeryError(f"{where} multiplies units by a weight computed at run time from initializer {src!r} "
-                               "(a packed projection cut by Slice/Split); export with converters.torch.export, which "
-                               "gives each block its own initializer")
+            raise SurgeryError(
+                f"{where} multiplies units by a weight computed at run time from initializer {src!r} "
+                "(a packed projection cut by Slice/Split); export with converters.torch.export, which "
+                "gives each block its own initializer"
+            )
         p.mixers.append((f"MatMul {p.gi.node_label(k)} sums over units with a computed operand", cons[0][0].ids))
     # one attention head has no head axis: name its units as head 0 of a split (as a model with more heads does)
     for j, s in enumerate(sides):
@@ -70,14 +77,16 @@ def _matmul_activations(p: Walk, k, node, ins):
             same = next((i for i, d in enumerate(out_digits) if d[0] == g[0]), None)
             if same is not None:
                 if out_digits[same][1:3] != g[1:3]:
-                    raise SurgeryError(f"{where}: its operands carry {out_digits[same][1]} and {g[1]} heads on axis {g[0]}")
+                    raise SurgeryError(
+                        f"{where}: its operands carry {out_digits[same][1]} and {g[1]} heads on axis {g[0]}"
+                    )
                 owners[same].add(j)
                 continue
             out_digits.append(g)
             owners.append({j})
     if not out_digits:
         return [None]
-    for j, s in enumerate(sides):   # all kept digits are one operand's own, and it contracted none: its cells
+    for j, s in enumerate(sides):  # all kept digits are one operand's own, and it contracted none: its cells
         if s is not None and not s[3] and all(j in o for o in owners) and len(s[2]) == len(s[1]):
             return [heads.make_tu(s[2], s[0].ids, r)]
     n = int(np.prod([d[1] for d in out_digits]))
@@ -102,8 +111,10 @@ def _attention(p: Walk, k, node, ins):
     if v.rank == 3 and not v.grid:
         nq, nkv = int(attr(node, "q_num_heads", 0)), int(attr(node, "kv_num_heads", 0))
         if not nq or nq != nkv or len(v.ids) % nkv:
-            raise SurgeryError(f"{where}: 3-D attention with {nq} query heads and {nkv} key/value heads over "
-                               f"{len(v.ids)} value units; onnx-surgery follows equal head counts only")
+            raise SurgeryError(
+                f"{where}: 3-D attention with {nq} query heads and {nkv} key/value heads over "
+                f"{len(v.ids)} value units; onnx-surgery follows equal head counts only"
+            )
         for tu in (q, kk, v):
             if tu is not None:
                 p.rename(heads.split_names(p.table.resolve(tu.ids), heads.grid_of(tu), 0, [nkv, len(tu.ids) // nkv]))
@@ -112,7 +123,7 @@ def _attention(p: Walk, k, node, ins):
         outs.append(kk)
     if len(node.output) > 2:
         outs.append(v)
-    return (outs + [None] * len(node.output))[:len(node.output)]
+    return (outs + [None] * len(node.output))[: len(node.output)]
 
 
 def weight_source(p: Walk, name: str) -> str | None:
@@ -147,7 +158,13 @@ def halves_of(p: Walk, node) -> str | None:
         sl = gi.node(gi.producer[t])
         starts, ends = int_list(p, sl, 1, "starts"), int_list(p, sl, 2, "ends")
         axes, steps = int_list(p, sl, 3, "axes"), int_list(p, sl, 4, "steps")
-        if starts is None or ends is None or len(starts) != 1 or (steps and steps != [1]) or (src not in (None, sl.input[0])):
+        if (
+            starts is None
+            or ends is None
+            or len(starts) != 1
+            or (steps and steps != [1])
+            or (src not in (None, sl.input[0]))
+        ):
             return None
         src = sl.input[0]
         pieces.append((axes[0] if axes else 0, starts[0], ends[0]))
@@ -194,7 +211,7 @@ def repeat_kv(p: Walk, node) -> TU | None:
         return None
     sizes = [d[1] for d in tu.grid]
     cells = np.arange(len(tu.ids)).reshape(sizes)
-    cells = np.repeat(np.expand_dims(cells, g + 1), rep, axis=g + 1)   # head h, copy r -> head h*rep + r
+    cells = np.repeat(np.expand_dims(cells, g + 1), rep, axis=g + 1)  # head h, copy r -> head h*rep + r
     reps = np.broadcast_to(np.arange(rep).reshape([1] * (g + 1) + [rep] + [1] * (len(sizes) - g - 1)), cells.shape)
     ids = [p.table.add(f"{tu.ids[c]}~rep{r}") for c, r in zip(cells.ravel(), reps.ravel())]
     grid = list(tu.grid)

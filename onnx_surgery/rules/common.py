@@ -1,4 +1,5 @@
 """Small helpers the rule families share."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -25,9 +26,13 @@ def int_list(p: Walk, node: Any, input_index: int, attr_name: str) -> list[int] 
     """Integers given as a constant input (newer opsets) or as an attribute (older ones)."""
     if len(node.input) > input_index and node.input[input_index]:
         v = p.gi.const(node.input[input_index])
-        if v is not None and not np.issubdtype(np.asarray(v).dtype, np.integer):   # (the checker leaves input types alone)
-            raise SurgeryError(f"{p.gi.where}: {node.op_type} {node.name!r}: its input {node.input[input_index]!r} "
-                               f"({attr_name}) holds {np.asarray(v).dtype} values; {node.op_type} takes integers there")
+        if v is not None and not np.issubdtype(
+            np.asarray(v).dtype, np.integer
+        ):  # (the checker leaves input types alone)
+            raise SurgeryError(
+                f"{p.gi.where}: {node.op_type} {node.name!r}: its input {node.input[input_index]!r} "
+                f"({attr_name}) holds {np.asarray(v).dtype} values; {node.op_type} takes integers there"
+            )
         return None if v is None else [int(x) for x in np.asarray(v).ravel()]
     v = attr(node, attr_name)
     return None if v is None else [int(x) for x in v]

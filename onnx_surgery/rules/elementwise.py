@@ -1,6 +1,7 @@
 """Ops that work value by value: the unary ones (activations, casts, no-ops; pools and resizes,
 which keep the channel axis) pass their input's units; the n-ary ones (broadcasting) pair the
 units of their operands."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -36,8 +37,29 @@ def constant_operand_axes(gi: GraphIndex, k: int, node: Any, ins: list) -> tuple
 @rule("Abs", grid=True, passes_axis=True, nonnegative=True)
 @rule("Softplus", grid=True, activation=True, nonnegative=True)
 @rule("Exp", grid=True, nonnegative=True)
-@rule("Celu", "Softsign", "HardSigmoid", "HardSwish", "Mish", "ThresholdedRelu", "CastLike", "Log", "Sqrt", "Reciprocal",
-      "Erf", "Floor", "Ceil", "Round", "Sign", "Sin", "Cos", "Swish", "IsNaN", "IsInf", grid=True)
+@rule(
+    "Celu",
+    "Softsign",
+    "HardSigmoid",
+    "HardSwish",
+    "Mish",
+    "ThresholdedRelu",
+    "CastLike",
+    "Log",
+    "Sqrt",
+    "Reciprocal",
+    "Erf",
+    "Floor",
+    "Ceil",
+    "Round",
+    "Sign",
+    "Sin",
+    "Cos",
+    "Swish",
+    "IsNaN",
+    "IsInf",
+    grid=True,
+)
 @rule("MaxPool", "AveragePool", grid=True, keeps_sign=True)
 @rule("LpPool", "Resize", "Upsample", "LRN", grid=True)
 def _unary(p: Walk, k, node, ins):
@@ -48,8 +70,25 @@ def _unary(p: Walk, k, node, ins):
 @rule("Add", grid=True, arithmetic=True, sums=True, axes=constant_operand_axes)
 @rule("Sub", "Mul", "Div", grid=True, arithmetic=True, axes=constant_operand_axes)
 @rule("Sum", grid=True, sums=True)
-@rule("Pow", "Max", "Min", "Mean", "PRelu", "Where", "Equal", "Less", "Greater", "LessOrEqual", "GreaterOrEqual",
-      "And", "Or", "Xor", "BitShift", "Mod", grid=True)
+@rule(
+    "Pow",
+    "Max",
+    "Min",
+    "Mean",
+    "PRelu",
+    "Where",
+    "Equal",
+    "Less",
+    "Greater",
+    "LessOrEqual",
+    "GreaterOrEqual",
+    "And",
+    "Or",
+    "Xor",
+    "BitShift",
+    "Mod",
+    grid=True,
+)
 def _elementwise(p: Walk, k, node, ins):
     where = f"{p.gi.where}: {p.gi.node_label(k)}"
     out_rank = p.rank(node.output[0])
@@ -57,7 +96,7 @@ def _elementwise(p: Walk, k, node, ins):
     if out_rank is None:
         ranks = [p.rank(i) for i in node.input if i]
         out_rank = max([r for r in ranks if r is not None] + [t.rank for t in carried])
-    if any(t.grid for t in carried):   # heads: every operand that carries them carries the same layout
+    if any(t.grid for t in carried):  # heads: every operand that carries them carries the same layout
         grids = [[(g[0] + out_rank - t.rank,) + tuple(g[1:]) for g in heads.grid_of(t)] for t in carried]
         for t, g in zip(carried[1:], grids[1:]):
             if [x[:3] for x in g] != [x[:3] for x in grids[0]]:
@@ -78,6 +117,8 @@ def _elementwise(p: Walk, k, node, ins):
             if shape:
                 a = axis - (out_rank - len(shape))
                 if 0 <= a < len(shape) and shape[a] not in (1, None) and shape[a] == len(ids):
-                    p.notes.append(f"{node.op_type} {p.gi.node_label(k)}: constant {name!r} has one value per unit; "
-                                   "it is not a layer and keeps the new model's values")
+                    p.notes.append(
+                        f"{node.op_type} {p.gi.node_label(k)}: constant {name!r} has one value per unit; "
+                        "it is not a layer and keeps the new model's values"
+                    )
     return [TU(axis, ids, out_rank)] + [None] * (len(node.output) - 1)

@@ -1,5 +1,6 @@
 """Ops over an axis: reductions, norms, softmax, global pools. Over the unit axis they mix the
 units (recorded in `mixers`, for clone's exactness check); over other axes the units pass."""
+
 from __future__ import annotations
 
 from .. import attributes, heads
@@ -18,7 +19,7 @@ declare("ConstantOfShape", "EyeLike", from_shape=True)
 def _softmax(p: Walk, k, node, ins):
     tu = ins[0]
     axis = attributes.axis(attr(node, "axis", -1), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}")
-    if axis in [g[0] for g in heads.grid_of(tu)]:   # over keys in attention: no units there
+    if axis in [g[0] for g in heads.grid_of(tu)]:  # over keys in attention: no units there
         p.mixers.append((f"{node.op_type} {p.gi.node_label(k)} over the unit axis", tu.ids))
     return [tu]
 
@@ -34,7 +35,9 @@ def _layernorm_no_weights(p: Walk, k, node, ins):
 
 
 @rule("ReduceMean", "ReduceMax", "ReduceMin", grid=True, even_mixer=True)
-@rule("ReduceSum", "ReduceProd", "ReduceL1", "ReduceL2", "ReduceLogSum", "ReduceLogSumExp", "ReduceSumSquare", grid=True)
+@rule(
+    "ReduceSum", "ReduceProd", "ReduceL1", "ReduceL2", "ReduceLogSum", "ReduceLogSumExp", "ReduceSumSquare", grid=True
+)
 def _reduce(p: Walk, k, node, ins):
     tu = ins[0]
     axes = int_list(p, node, 1, "axes")

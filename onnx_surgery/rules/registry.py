@@ -4,6 +4,7 @@ properties). Analysis, clone, pairing and planning ask `props` and `ops_with` in
 op lists of their own.
 
 Import `onnx_surgery.rules`, not this module: the rule families register themselves on import."""
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -17,10 +18,11 @@ from ..units import TU, UnitTable
 
 class Walk(Protocol):
     """What a rule sees of the propagation running it (propagate.Propagation)."""
+
     gi: GraphIndex
     table: UnitTable
     units: dict[str, TU | None]
-    mixers: list[tuple[str, list[str]]]   # (where, ids) of ops that mix all units of an axis
+    mixers: list[tuple[str, list[str]]]  # (where, ids) of ops that mix all units of an axis
     notes: list[str]
     head_dims: dict[str, int]
     shapes: RuntimeShapes
@@ -44,19 +46,20 @@ AxisRule = Callable[[GraphIndex, int, Any, list], "tuple[int, list] | None"]
 class OpProps:
     """What an op is, as the phases after propagation need to know it. Each property is declared on
     the ops that have it where their rule is registered; an op declares only what some phase asks."""
-    grid: bool = False          # its rule also follows units spread over several axes (attention heads)
-    passes_axis: bool = False   # unary, position by position: input 0's axes are the output's
-    shape_only: bool = False    # moves values without changing them (a reshape through to a residual Add)
-    permutes: bool = False      # reorders axes (a shape-only op that is not position by position)
-    arithmetic: bool = False    # + - * /: with a constant of no higher rank it keeps the axes of x (x / 255)
-    sums: bool = False          # adds its operands: with two computed ones, a residual `x + f(x)`
-    even_mixer: bool = False    # over the unit axis, unchanged when every unit has the same number of copies
-    activation: bool = False    # may be a layer's own activation (the no-op ones included)
-    no_op: bool = False         # computes its input unchanged at inference
-    nonnegative: bool = False   # its output is never negative
-    keeps_sign: bool = False    # a non-negative input gives a non-negative output
-    reads_shape: bool = False   # reads only its input's shape, none of its values
-    from_shape: bool = False    # builds a new tensor from a shape (its input's, or a shape tensor)
+
+    grid: bool = False  # its rule also follows units spread over several axes (attention heads)
+    passes_axis: bool = False  # unary, position by position: input 0's axes are the output's
+    shape_only: bool = False  # moves values without changing them (a reshape through to a residual Add)
+    permutes: bool = False  # reorders axes (a shape-only op that is not position by position)
+    arithmetic: bool = False  # + - * /: with a constant of no higher rank it keeps the axes of x (x / 255)
+    sums: bool = False  # adds its operands: with two computed ones, a residual `x + f(x)`
+    even_mixer: bool = False  # over the unit axis, unchanged when every unit has the same number of copies
+    activation: bool = False  # may be a layer's own activation (the no-op ones included)
+    no_op: bool = False  # computes its input unchanged at inference
+    nonnegative: bool = False  # its output is never negative
+    keeps_sign: bool = False  # a non-negative input gives a non-negative output
+    reads_shape: bool = False  # reads only its input's shape, none of its values
+    from_shape: bool = False  # builds a new tensor from a shape (its input's, or a shape tensor)
 
 
 PROPERTIES = tuple(f.name for f in fields(OpProps))
@@ -79,6 +82,7 @@ def declare(*op_types: str, **properties: bool) -> None:
 def rule(*op_types: str, axes: AxisRule | None = None, **properties: bool) -> Callable[[Rule], Rule]:
     """Register `fn` as the unit rule of `op_types`, with their axis rule and properties. One rule
     per op: a second registration of an op is a mistake, not an override."""
+
     def register(fn: Rule) -> Rule:
         for op in op_types:
             if op in RULES:
@@ -88,6 +92,7 @@ def rule(*op_types: str, axes: AxisRule | None = None, **properties: bool) -> Ca
                 AXIS_RULES[op] = axes
         declare(*op_types, **properties)
         return fn
+
     return register
 
 
@@ -100,8 +105,11 @@ def ops_with(*properties: str, without: tuple[str, ...] = ()) -> frozenset[str]:
     for name in properties + without:
         if name not in PROPERTIES:
             raise ValueError(f"unknown op property {name!r}; known: {list(PROPERTIES)}")
-    return frozenset(op for op, p in PROPS.items()
-                     if all(getattr(p, n) for n in properties) and not any(getattr(p, n) for n in without))
+    return frozenset(
+        op
+        for op, p in PROPS.items()
+        if all(getattr(p, n) for n in properties) and not any(getattr(p, n) for n in without)
+    )
 
 
 def covered_ops() -> list[str]:

@@ -1,5 +1,6 @@
 """Reshape, Flatten, Squeeze, Unsqueeze: where the unit axis goes when axes are merged, cut, added
 or removed; a unit axis merged with others gives each feature an id with its position."""
+
 from __future__ import annotations
 
 import math
@@ -42,8 +43,10 @@ def flat_ids(ids: list[str], dims: list[int], feat: int) -> list[str]:
         return list(ids)
     if any(d < 0 for d in dims):
         raise SurgeryError(f"flattening {list(dims)}: a negative dimension")
-    if math.prod(dims) > MAX_UNITS:   # math.prod: `dims` are all known here
-        raise SurgeryError(f"flattening {list(dims)} makes {math.prod(dims)} features, more than onnx-surgery handles ({MAX_UNITS})")
+    if math.prod(dims) > MAX_UNITS:  # math.prod: `dims` are all known here
+        raise SurgeryError(
+            f"flattening {list(dims)} makes {math.prod(dims)} features, more than onnx-surgery handles ({MAX_UNITS})"
+        )
     grid = np.indices(dims).reshape(len(dims), -1)
     size = "x".join(str(dims[i]) for i in others)
     out = []
@@ -61,46 +64,58 @@ def _reshape(p: Walk, k, node, ins):
     in_shape = p.gi.shape(node.input[0])
     out_shape = p.gi.shape(node.output[0])
     # (a symbolic batch in front is fine: the static rule below knows it)
-    static = in_shape is not None and out_shape is not None and all(isinstance(d, int) for d in in_shape[1:] + out_shape[1:])
-    if tu.grid or not static:   # heads, or dims shape inference left open: line them up on concrete shapes
+    static = (
+        in_shape is not None and out_shape is not None and all(isinstance(d, int) for d in in_shape[1:] + out_shape[1:])
+    )
+    if tu.grid or not static:  # heads, or dims shape inference left open: line them up on concrete shapes
         moved = _reshape_concrete(p, node, tu, where, required=bool(tu.grid))
         if moved is not None:
             return [moved]
     if in_shape is not None and len(in_shape) != tu.rank:
-        raise SurgeryError(f"{where}: its input is declared with shape {in_shape} but carries units on axis {tu.axis} of "
-                           f"rank {tu.rank}; the model's shapes contradict each other")
+        raise SurgeryError(
+            f"{where}: its input is declared with shape {in_shape} but carries units on axis {tu.axis} of "
+            f"rank {tu.rank}; the model's shapes contradict each other"
+        )
     if in_shape is None or out_shape is None:
         out_shape = _fallback_out_shape(p, node, tu, in_shape)
         if in_shape is None:
             in_shape = [None] * tu.rank
             in_shape[tu.axis] = len(tu.ids)
     if out_shape is None:
-        why = f" ({p.shapes.error})" if p.shapes.error else ""   # the shape probe's failure, when it ran
-        raise SurgeryError(f"{where}: cannot tell the shapes around this reshape of unit-carrying data{why}; run onnx shape "
-                           "inference or give static shapes")
-    in_shape = [d if isinstance(d, int) else None for d in in_shape]   # symbolic dims are unknown sizes
+        why = f" ({p.shapes.error})" if p.shapes.error else ""  # the shape probe's failure, when it ran
+        raise SurgeryError(
+            f"{where}: cannot tell the shapes around this reshape of unit-carrying data{why}; run onnx shape "
+            "inference or give static shapes"
+        )
+    in_shape = [d if isinstance(d, int) else None for d in in_shape]  # symbolic dims are unknown sizes
     out_shape = [d if isinstance(d, int) else None for d in out_shape]
     if node.op_type == "Reshape":
         given = p.gi.const(node.input[1])
-        if given is not None:   # the constant target fills dims shape inference left symbolic
+        if given is not None:  # the constant target fills dims shape inference left symbolic
             target = [int(x) for x in np.asarray(given).ravel()]
             if len(target) == len(out_shape):
-                out_shape = [t if t > 0 else (in_shape[i] if t == 0 and i < len(in_shape) else d)
-                             for i, (t, d) in enumerate(zip(target, out_shape))]
+                out_shape = [
+                    t if t > 0 else (in_shape[i] if t == 0 and i < len(in_shape) else d)
+                    for i, (t, d) in enumerate(zip(target, out_shape))
+                ]
     in_shape[tu.axis] = len(tu.ids)
     try:
         moved = reshape_units(tu, in_shape, out_shape)
     except SurgeryError as exc:
         raise SurgeryError(f"{where}: {exc}") from None
-    if moved is None and static:   # the unit axis cut in two (heads): follow it on concrete shapes
+    if moved is None and static:  # the unit axis cut in two (heads): follow it on concrete shapes
         moved = _reshape_concrete(p, node, tu, where, required=False)
     if moved is None:
         if not out_shape or not isinstance(out_shape[-1], int):
-            raise SurgeryError(f"{where}: reshape from {in_shape} to {list(out_shape)} mixes the unit axis (axis {tu.axis}) "
-                               "with other axes in a way onnx-surgery cannot follow")
+            raise SurgeryError(
+                f"{where}: reshape from {in_shape} to {list(out_shape)} mixes the unit axis (axis {tu.axis}) "
+                "with other axes in a way onnx-surgery cannot follow"
+            )
         # units that cannot be followed: ids of this model alone, so whatever reads them is initialised, not copied
-        p.notes.append(f"{where}: reshape from {in_shape} to {list(out_shape)} mixes the unit axis with other axes; "
-                       "the features after it have no partner and are initialised, not copied")
+        p.notes.append(
+            f"{where}: reshape from {in_shape} to {list(out_shape)} mixes the unit axis with other axes; "
+            "the features after it have no partner and are initialised, not copied"
+        )
         return [TU(len(out_shape) - 1, p.new_ids(f"?{p.gi.where}:{node.name or k}", out_shape[-1]), len(out_shape))]
     return [moved]
 
@@ -123,12 +138,14 @@ def _reshape_concrete(p: Walk, node, tu: TU, where: str, required: bool) -> TU |
             raise SurgeryError(f"{where}: its input has shape {in_s} but carries units of rank {tu.rank}")
         if not tu.grid:
             if in_s[tu.axis] != len(tu.ids):
-                raise SurgeryError(f"{where}: its input has {in_s[tu.axis]} positions on axis {tu.axis}, which carries "
-                                   f"{len(tu.ids)} units")
+                raise SurgeryError(
+                    f"{where}: its input has {in_s[tu.axis]} positions on axis {tu.axis}, which carries "
+                    f"{len(tu.ids)} units"
+                )
             moved = reshape_units(tu, in_s, out_s)
             plain.append(None if moved is None else ("plain", moved.axis, tuple(moved.ids), moved.rank))
     if plain and None not in plain and plain[0] == plain[1]:
-        results = [r for r in plain if r is not None]   # all of them
+        results = [r for r in plain if r is not None]  # all of them
     else:
         # a plain axis merged with the batch reads as batch-dependent ids: it is a head axis merged into
         # the batch (tf2onnx's attention einsums: [B, heads, T, T] -> [B*heads, T, T]), a grid digit
@@ -144,8 +161,10 @@ def _reshape_concrete(p: Walk, node, tu: TU, where: str, required: bool) -> TU |
     if first[:3] != second[:3]:
         if not required:
             return None
-        raise SurgeryError(f"{where}: where its units go depends on the batch size ({list(a[0])} -> {list(b[0])}); "
-                           "onnx-surgery cannot follow it")
+        raise SurgeryError(
+            f"{where}: where its units go depends on the batch size ({list(a[0])} -> {list(b[0])}); "
+            "onnx-surgery cannot follow it"
+        )
     if first[0] == "plain":
         return TU(first[1], list(first[2]), first[3])
     ids = p.table.resolve(tu.ids)
@@ -172,12 +191,16 @@ def _fallback_out_shape(p: Walk, node, tu: TU, in_shape):
         shape[tu.axis] = len(tu.ids)
         if op == "Squeeze":
             if not shape or any(not -len(shape) <= a < len(shape) for a in axes):
-                raise SurgeryError(f"{p.gi.where}: Squeeze {node.name!r}: axes {axes} outside the rank {len(shape)} of its input")
+                raise SurgeryError(
+                    f"{p.gi.where}: Squeeze {node.name!r}: axes {axes} outside the rank {len(shape)} of its input"
+                )
             dropped = {a % len(shape) for a in axes}
             return [d for i, d in enumerate(shape) if i not in dropped]
         out_rank = len(shape) + len(axes)
         if any(not -out_rank <= a < out_rank for a in axes) or len({a % out_rank for a in axes}) != len(axes):
-            raise SurgeryError(f"{p.gi.where}: Unsqueeze {node.name!r}: axes {axes} are repeated or outside the output rank {out_rank}")
+            raise SurgeryError(
+                f"{p.gi.where}: Unsqueeze {node.name!r}: axes {axes} are repeated or outside the output rank {out_rank}"
+            )
         axes = sorted(a % out_rank for a in axes)
         it = iter(shape)
         return [1 if i in axes else next(it) for i in range(out_rank)]
@@ -186,8 +209,10 @@ def _fallback_out_shape(p: Walk, node, tu: TU, in_shape):
         if given is not None:
             target = [int(x) for x in np.asarray(given).ravel()]
             if any(d < -1 or (d == 0 and i >= len(in_shape)) for i, d in enumerate(target)):
-                raise SurgeryError(f"{p.gi.where}: Reshape {node.name!r}: target shape {target} is not valid for an input "
-                                   f"of rank {len(in_shape)}")
+                raise SurgeryError(
+                    f"{p.gi.where}: Reshape {node.name!r}: target shape {target} is not valid for an input "
+                    f"of rank {len(in_shape)}"
+                )
             out = [in_shape[i] if d == 0 else (None if d == -1 else d) for i, d in enumerate(target)]
             return out
         if len(in_shape) > 2 and all(isinstance(d, int) for d in in_shape[1:]):
@@ -218,19 +243,22 @@ def reshape_units(tu: TU, in_shape: list, out_shape: list) -> TU | None:
     moves = size1_moves(in_shape, out_shape)
     if moves is not None and a in moves:
         return TU(moves[a], tu.ids, len(out_shape))
-    after = prod(in_shape[a + 1:])
+    after = prod(in_shape[a + 1 :])
     before = prod(in_shape[:a])
     # 1. the axis survives as one axis of the same size
     # (the leading batch axis never becomes the unit axis of a tensor whose units were elsewhere)
-    candidates = [b for b in range(len(out_shape)) if out_shape[b] in (n, None) and after is not None
-                  and prod(out_shape[b + 1:]) == after and (b > 0 or a == 0)]
+    candidates = [
+        b
+        for b in range(len(out_shape))
+        if out_shape[b] in (n, None) and after is not None and prod(out_shape[b + 1 :]) == after and (b > 0 or a == 0)
+    ]
     exact = [b for b in candidates if out_shape[b] == n]
     for b in exact + candidates:
         if before is None or prod(out_shape[:b]) in (None, before):
             return TU(b, tu.ids, len(out_shape))
     # 2. the axis merges with neighbours into one axis
     for b in range(len(out_shape)):
-        tail = prod(out_shape[b + 1:])
+        tail = prod(out_shape[b + 1 :])
         if tail is None:
             continue
         for i1 in range(a + 1, len(in_shape) + 1):

@@ -1,4 +1,5 @@
 """Ops that move, cut, join or repeat data: the unit axis moves with them, or units are picked."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -32,8 +33,11 @@ def _pad(p: Walk, k, node, ins):
         raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} pads by a computed amount over unit-carrying data")
     pads = np.asarray(pads).ravel()
     n = len(pads) // 2
-    axes = [attributes.axis(int(a), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}", "axes") for a in given] \
-        if given is not None else list(range(n))
+    axes = (
+        [attributes.axis(int(a), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}", "axes") for a in given]
+        if given is not None
+        else list(range(n))
+    )
     for i, a in enumerate(axes):
         if a == tu.axis and (pads[i] != 0 or pads[i + n] != 0):
             raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} pads the unit axis; pad only spatial axes")
@@ -89,14 +93,16 @@ def _split(p: Walk, k, node, ins):
         sizes = [min(step, n - i * step) for i in range(parts)]
     if tu.grid:
         where = f"{p.gi.where}: {p.gi.node_label(k)}"
-        return [heads.pick(tu, axis, list(range(st, st + sz)), True, where)
-                for st, sz in zip(np.cumsum([0] + sizes[:-1]), sizes)]
-    if len(sizes) > 1 and len(set(sizes)) == 1:   # a packed projection cut in equal blocks (q, k, v)
+        return [
+            heads.pick(tu, axis, list(range(st, st + sz)), True, where)
+            for st, sz in zip(np.cumsum([0] + sizes[:-1]), sizes)
+        ]
+    if len(sizes) > 1 and len(set(sizes)) == 1:  # a packed projection cut in equal blocks (q, k, v)
         rows = heads.split_names(p.table.resolve(tu.ids), [(axis, n, 1, True)], 0, [len(sizes), sizes[0]])
         p.rename(rows)
     out, start = [], 0
     for s in sizes:
-        out.append(TU(axis, tu.ids[start:start + s], tu.rank))
+        out.append(TU(axis, tu.ids[start : start + s], tu.rank))
         start += s
     return out
 
@@ -112,8 +118,10 @@ def _slice(p: Walk, k, node, ins):
     steps = int_list(p, node, 4, "steps")
     if starts is None or ends is None or (len(node.input) > 3 and node.input[3] and axes is None):
         raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} slices unit-carrying data by computed bounds")
-    axes = [attributes.axis(a, tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}", "axes")
-            for a in (axes if axes is not None else range(len(starts)))]
+    axes = [
+        attributes.axis(a, tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}", "axes")
+        for a in (axes if axes is not None else range(len(starts)))
+    ]
     steps = steps or [1] * len(starts)
     if 0 in steps:
         raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)}: a slice step of 0")
@@ -121,8 +129,9 @@ def _slice(p: Walk, k, node, ins):
         for a, s, e, st in zip(axes, starts, ends, steps):
             on = [g for g in tu.grid if g[0] == a]
             if on and tu is not None:
-                tu = heads.pick(tu, a, list(range(*slice(s, e, st).indices(on[0][1]))), True,
-                                f"{p.gi.where}: {p.gi.node_label(k)}")
+                tu = heads.pick(
+                    tu, a, list(range(*slice(s, e, st).indices(on[0][1]))), True, f"{p.gi.where}: {p.gi.node_label(k)}"
+                )
         return [tu]
     ids = tu.ids
     for a, s, e, st in zip(axes, starts, ends, steps):
@@ -184,6 +193,8 @@ def _concat_or_rotate_half(p: Walk, k, node, ins):
     if source is not None:
         return [p.units[source]]
     if any(t is not None and t.grid for t in ins):
-        raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} (Concat) reads attention heads (units spread over several "
-                           "axes) and onnx-surgery has no rule for this op on them")
+        raise SurgeryError(
+            f"{p.gi.where}: {p.gi.node_label(k)} (Concat) reads attention heads (units spread over several "
+            "axes) and onnx-surgery has no rule for this op on them"
+        )
     return concat(p, k, node, ins)
