@@ -134,6 +134,8 @@ def _input_port(
             f"{where}: input {vi.name!r} has no static size on its unit axis {axis}; "
             f"declare its units with onnx_surgery.units.{vi.name}"
         )
+    if rank is None:  # declared units on an input of unknown rank: every op rule needs the rank
+        raise SurgeryError(f"{where}: input {vi.name!r} has declared units but no static rank; give it a shape")
     return port, TU(axis, [table.add(port.uid(u), fixed=True) for u in port.units], rank)
 
 

@@ -18,7 +18,8 @@ from . import ids as idmod
 from .analyse import ModelView, analyse, pair_ports
 from .apply import apply_plan
 from .errors import NotPreservedError, SurgeryError
-from .io import MAP_MIN_BYTES, LazyTensor, MappedData, ModelSource, load, save, tensor_header
+from .io import LazyTensor, MappedData, ModelSource, load, save, tensor_header
+from .io.limits import MAP_MIN_BYTES
 from .plan_value import Plan
 from .planner import make_plan, parse_new_units
 from .progress import Progress

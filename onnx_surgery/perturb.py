@@ -146,9 +146,10 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
         )
         plan = result.plan = plan.amended(reasons=(why,))
     else:
-        changed = _small(result, plan, float(d["tolerance"]), srcs, values, own, samples, seed, rng, info)
-        if changed is None:
+        small = _small(result, plan, float(d["tolerance"]), srcs, values, own, samples, seed, rng, info)
+        if small is None:
             return info
+        changed = small
     _store(result, changed)
     result.perturbation = info
     result.notes.append(describe(info))

@@ -22,7 +22,7 @@ class TU:
 
 
 class UnitTable:
-    def __init__(self):
+    def __init__(self) -> None:
         self.parent: dict[str, str] = {}
         self.order: dict[str, int] = {}
         self.fixed: set[str] = set()
