@@ -138,7 +138,7 @@ class Applier:
             self._old_array(lp, slot, new.dtype)  # counts its NaN/Inf
         return (
             UnchangedTensor(self.old_gi, self.old_gi.inits[slot.old_tensor]),
-            tuple(m.tobytes() for m in maps) + _share_key(tp),
+            tuple(m.tobytes() for m in maps if m is not None) + _share_key(tp),  # none is None: checked above
             slot.old_tensor,
         )
 
@@ -169,6 +169,7 @@ class Applier:
                 if bad:
                     self.nan_counts[slot.old_tensor] = bad
         else:  # the old model has no such tensor (a zero bias an exporter dropped): it is zero
+            assert lp.old is not None and lp.old.out_ids is not None  # a slot with an old side has an old layer
             shape = [len(lp.old.out_ids) * (slot.gates if r == "out" else 1) if r == "out" else 1 for r in slot.roles]
             old = np.zeros(shape, dtype=dtype)
             return old
@@ -224,6 +225,7 @@ class Applier:
 
     def _init_new(self, lp: LayerPlan, slot: SlotPlan, new: np.ndarray):
         layer = lp.new
+        assert layer is not None  # only layers of the new model are initialised
         out = np.array(new, copy=True)
         if lp.zero:  # the last projection of a new residual block: it adds nothing
             out[...] = 0
@@ -244,6 +246,7 @@ class Applier:
     def _create(self, lp: LayerPlan, slot: SlotPlan) -> None:
         """Add a tensor the new model lacks (a bias tf2onnx dropped because it was zero)."""
         layer = lp.new
+        assert layer is not None and layer.out_ids is not None  # a created slot belongs to a paired layer
         old = self.old_gi.array(slot.old_tensor)
         old = old.reshape(core_axes(slot.old_roles, old.shape)[1])
         maps = self.tensor(lp, slot).maps  # the out units' map, when the old tensor has that axis
@@ -371,7 +374,7 @@ def _share_and_perturb(out: np.ndarray, roles: tuple[str, ...], tp: TensorPlan, 
     block = np.take(out, pos, axis=axis)
     rng = np.random.default_rng([zlib.crc32(tp.name.encode()), lo])
     scale = float(block.std()) or 1.0
-    index = [slice(None)] * out.ndim
+    index: list[slice | np.ndarray] = [slice(None)] * out.ndim
     index[axis] = pos
     out[tuple(index)] = block + (noise * scale * rng.standard_normal(block.shape)).astype(out.dtype)
 
