@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -216,7 +217,7 @@ def _streams(new: ModelView, plans: list[LayerDraft]) -> list[str]:
     for ids, members in groups.items():
         if len(members) < 2:
             continue
-        fresh = max((lp.units.get("out").initialised if lp.units.get("out") else 0) for lp in members)
+        fresh = max((u.initialised if (u := lp.units.get("out")) else 0) for lp in members)
         names = ", ".join(lp.id for lp in members)
         line = f"residual stream: layers {names} write the same {len(ids)} units"
         if fresh:
@@ -235,7 +236,7 @@ def _plan_ports(old: ModelView, new: ModelView, port_map: dict[str, str], reason
         for name, port in new_ports.items():
             old_port = old_ports.get(port.canonical)
             if old_port is None:
-                out.append(PortPlan(kind, name, None, "new", added=list(port.units or [])))
+                out.append(PortPlan(kind, name, None, "new", added=tuple(port.units or [])))
                 if kind == "output":
                     pass  # a new head: nothing old to compare
                 continue
@@ -248,8 +249,8 @@ def _plan_ports(old: ModelView, new: ModelView, port_map: dict[str, str], reason
                 old_port.name,
                 "paired",
                 shared=len(new_set & old_set),
-                added=[u for u in new_u if u not in old_set],
-                removed=[u for u in old_u if u not in new_set],
+                added=tuple(u for u in new_u if u not in old_set),
+                removed=tuple(u for u in old_u if u not in new_set),
             )
             if pp.removed:
                 reasons.append(
@@ -260,7 +261,7 @@ def _plan_ports(old: ModelView, new: ModelView, port_map: dict[str, str], reason
             out.append(pp)
         for name, port in old_ports.items():
             if name not in paired_old:
-                out.append(PortPlan(kind, name, name, "removed", removed=list(port.units or [])))
+                out.append(PortPlan(kind, name, name, "removed", removed=tuple(port.units or [])))
                 reasons.append(f"old {kind} {name!r} has no partner in the new model")
     return out
 
@@ -268,7 +269,7 @@ def _plan_ports(old: ModelView, new: ModelView, port_map: dict[str, str], reason
 READS_SHAPE = ops_with("reads_shape")
 
 
-def _behind_zero(view: ModelView, layer: Layer, zero: set[str]) -> list[str]:
+def _behind_zero(view: ModelView, layer: Layer, zero: AbstractSet[str]) -> list[str]:
     """The zero-initialised layers every path from this layer to a graph output goes through
     ([] when some path avoids them): a new block's inner layers behind its zeroed last projections."""
     gi = view.gi
@@ -293,8 +294,9 @@ def _behind_zero(view: ModelView, layer: Layer, zero: set[str]) -> list[str]:
     return sorted(through)
 
 
-def _plan_new_layer(new: ModelView, lp: LayerDraft, reasons: list[str], zero: set[str] = frozenset()) -> None:
+def _plan_new_layer(new: ModelView, lp: LayerDraft, reasons: list[str], zero: AbstractSet[str] = frozenset()) -> None:
     layer = lp.new
+    assert layer is not None  # a new layer's draft has its layer
     n_in = len(layer.in_ids or [])
     lp.units = {"in": Units(0, n_in, 0), "out": Units(0, len(layer.out_ids or []), 0)}
     lp.slots = [SlotPlan(s.name, s.tensor, "", s.roles, (), s.gates) for s in layer.slots.values() if s.tensor]
@@ -330,6 +332,7 @@ def _plan_new_layer(new: ModelView, lp: LayerDraft, reasons: list[str], zero: se
 
 def _plan_pair(lp: LayerDraft, mode: str, copy_id, old: ModelView, new: ModelView, reasons: list[str]) -> None:
     layer, src = lp.new, lp.old
+    assert layer is not None and src is not None  # a pair has both sides
     if layer.kind != src.kind:
         lp.copy = False
         lp.status = "new"
@@ -350,8 +353,10 @@ def _plan_pair(lp: LayerDraft, mode: str, copy_id, old: ModelView, new: ModelVie
         lp.in_map = overlap_map(spec.index_rows(layer), spec.index_rows(src))
         lp.units["vocab"] = count_units(lp.in_map, spec.index_rows(src))
     else:
+        assert layer.in_ids is not None and src.in_ids is not None  # propagation gives them to what reads units
         lp.in_map = id_map(layer.in_ids, src.in_ids)
         lp.units["in"] = count_units(lp.in_map, len(src.in_ids))
+    assert layer.out_ids is not None and src.out_ids is not None  # propagation gives every layer its out ids
     lp.out_map = id_map(layer.out_ids, src.out_ids)
     lp.units["out"] = count_units(lp.out_map, len(src.out_ids))
     table = new.table
@@ -370,6 +375,7 @@ def _plan_pair(lp: LayerDraft, mode: str, copy_id, old: ModelView, new: ModelVie
         if u.dropped:
             reasons.append(f"layer {layer.id!r} drops {u.dropped} {key} unit(s) of the old model")
     if lp.units.get("in") and lp.units["in"].dropped and lp.units["in"].initialised:
+        assert layer.in_ids is not None and src.in_ids is not None  # "in" is counted only for what reads units
         old_s = _suffixes([u for u, m in zip(src.in_ids, _used(lp.in_map, len(src.in_ids))) if not m])
         new_s = _suffixes([u for u, m in zip(layer.in_ids, lp.in_map) if m < 0])
         if old_s and new_s and old_s != new_s:
