@@ -222,11 +222,11 @@ def _score(o: _Info, n: _Info) -> float | None:
     return s
 
 
-def _align(olds: list[_Info], news: list[_Info], fixed: dict[int, int]):
+def _align(olds: list[_Info], news: list[_Info], fixed: dict[int, int]) -> tuple[float, list[tuple[int, int]]]:
     """Needleman-Wunsch with free gaps: (best score, [(old, new) index pairs in the group])."""
     m, n = len(olds), len(news)
     fixed_new = set(fixed.values())
-    sc = [[None] * n for _ in range(m)]
+    sc: list[list[float | None]] = [[None] * n for _ in range(m)]
     for i, o in enumerate(olds):
         for j, nw in enumerate(news):
             if o.idx in fixed or nw.idx in fixed_new or o.explicit or nw.explicit:
@@ -246,7 +246,8 @@ def _align(olds: list[_Info], news: list[_Info], fixed: dict[int, int]):
             if s is not None and prev[j - 1] + s > best:
                 best = prev[j - 1] + s
             row[j] = best
-    pairs, i, j = [], m, n
+    pairs: list[tuple[int, int]] = []
+    i, j = m, n
     while i > 0 and j > 0:
         s = sc[i - 1][j - 1]
         if s is not None and F[i][j] == F[i - 1][j - 1] + s:
@@ -464,7 +465,7 @@ def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
         if p.how != "structure":
             continue
         o, n = old_by[p.old], new_by[p.new]
-        here = _score(o, n)
+        here = _pair_score(o, n)
         for n2 in new_infos:
             if n2 is n or n2.sig != n.sig:
                 continue
@@ -502,7 +503,17 @@ def _gain(o, n, o2, n2) -> float:
     s1, s2 = _score(o, n2), _score(o2, n)
     if s1 is None or s2 is None:
         return float("-inf")
-    return s1 + s2 - _score(o, n) - _score(o2, n2)
+    s0, s3 = _score(o, n), _score(o2, n2)
+    if s0 is None or s3 is None:  # a pair made by name may have no score
+        return float("-inf")
+    return s1 + s2 - s0 - s3
+
+
+def _pair_score(o: _Info, n: _Info) -> float:
+    """The score of a structural pair: never None, as _align and _repair pair only where _score is not."""
+    s = _score(o, n)
+    assert s is not None
+    return s
 
 
 def _swap_once(res: Pairing, old_infos, new_infos, old_by, new_by) -> bool:
@@ -519,7 +530,7 @@ def _swap_once(res: Pairing, old_infos, new_infos, old_by, new_by) -> bool:
             if q is not None and q.how in ("manual", "id"):
                 continue
             o2 = old_by[q.old] if q is not None else None
-            better = (_score(o, n2) or float("-inf")) > _score(o, n) if o2 is None else _gain(o, n, o2, n2) > 0
+            better = (_score(o, n2) or float("-inf")) > _pair_score(o, n) if o2 is None else _gain(o, n, o2, n2) > 0
             if better:
                 del res.pairs[n.layer.id]
                 res.pairs.pop(n2.layer.id, None)
@@ -530,7 +541,7 @@ def _swap_once(res: Pairing, old_infos, new_infos, old_by, new_by) -> bool:
         for o2 in old_infos:
             if o2 is o or o2.sig != o.sig or not _parallel(o, o2) or o2.layer.id in taken or o2.explicit:
                 continue
-            if (_score(o2, n) or float("-inf")) > _score(o, n):
+            if (_score(o2, n) or float("-inf")) > _pair_score(o, n):
                 del res.pairs[n.layer.id]
                 _repair(res, o2, n, old_by, new_by)
                 return True
