@@ -338,7 +338,10 @@ def _reaches(view: ModelView, src: str, dst: str) -> bool:
 
 def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
     rng = np.random.default_rng(seed)
-    feeds_new, feeds_old, sizes_new, sizes_old = {}, {}, {}, {}
+    feeds_new: dict[str, np.ndarray] = {}
+    feeds_old: dict[str, np.ndarray] = {}
+    sizes_new: dict[str, int] = {}  # a dim name's size, the same across the inputs of one model
+    sizes_old: dict[str, int] = {}
     old_by_name = old.inputs
     for name, port in new.inputs.items():
         old_port = old_by_name.get(port.canonical)
@@ -369,15 +372,17 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
                 f"{new.where}: input {name!r} has rank {len(shape)}, but rank {len(old_shape)} in {old.where}; "
                 "the models cannot be compared on the same samples (use --no-verify)"
             )
+        # a unit axis comes with unit ids (analyse), and make_plan refused ports whose axes disagree
+        assert port.units is not None and old_port.units is not None and old_port.axis is not None
         pos_new = {u: i for i, u in enumerate(port.units)}
         shared_old = [i for i, u in enumerate(old_port.units) if u in pos_new]
         shared_new = [pos_new[old_port.units[i]] for i in shared_old]
         new_value = np.zeros_like(value)
-        index = [slice(None)] * value.ndim
+        index: list[slice | list[int]] = [slice(None)] * value.ndim
         index[port.axis] = shared_new
         new_value[tuple(index)] = value[tuple(index)]
         old_value = np.zeros(old_shape, dtype=_np_type(old_port.elem_type))
-        oindex = [slice(None)] * old_value.ndim
+        oindex: list[slice | list[int]] = [slice(None)] * old_value.ndim
         oindex[old_port.axis] = shared_old
         # the unit axis may sit elsewhere in the old model (Keras NHWC against torch NCHW)
         block = np.moveaxis(value[tuple(index)], port.axis, old_port.axis)
@@ -399,6 +404,7 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
 
 
 def _select(value: np.ndarray, port: Port, units: list[str]) -> np.ndarray:
+    assert port.units is not None  # _compare selects only on ports with unit ids
     pos = {u: i for i, u in enumerate(port.units)}
     return np.take(value, [pos[u] for u in units], axis=port.axis)
 
