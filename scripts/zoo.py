@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import re
 import resource
 import subprocess
@@ -33,9 +31,7 @@ sys.path[:0] = [str(HERE), str(ROOT)]
 
 from zoo_cases import Case, Model, timm_models, torchvision_models  # noqa: E402
 from zoo_hf import hf_models  # noqa: E402
-
-ZOOS = ("torchvision", "timm", "hf")
-NOT_RUN = "not run this session"
+from zoo_report import NOT_RUN, ZOOS, clean, markdown  # noqa: E402
 
 
 def catalogue(zoos: list[str], smoke: bool) -> list[Model]:
@@ -55,7 +51,7 @@ def one_line(exc: BaseException) -> str:
     while root.__cause__ is not None:
         root = root.__cause__
     text = first(exc) if root is exc else f"{first(exc)[:150]} <- {first(root)}"
-    return text[:300]
+    return clean(text)[:300]
 
 
 # --------------------------------------------------------------------------- child: one model
@@ -221,53 +217,6 @@ def run_model(model: Model, smoke: bool, timeout: float, deadline: float | None,
     return {**entry, "status": status, "seconds": round(time.perf_counter() - start, 1), **data}
 
 
-def machine() -> str:
-    load = " ".join(f"{x:.1f}" for x in os.getloadavg())
-    return f"{platform.node() or 'host'}: {os.cpu_count()} cores, {platform.python_version()}, load average {load}"
-
-
-def markdown(results: list[dict[str, Any]], command: str, started: str, minutes: float) -> str:
-    ran = [r for r in results if r["status"] != NOT_RUN]
-    lines = ["# The zoo sweep", "",
-             "Real architectures built from their libraries' constructors with random weights, exported with "
-             "`converters.torch.export`, through `onnx_surgery.surgery`, and compared by the sweep's own "
-             "onnxruntime run of old against result on the shared units (new inputs zero, outputs sliced to "
-             "the old). An exporter failure is the exporter's row, never the tool's.", "",
-             f"Regenerate: `{command}`", "",
-             f"Run {started} on {machine()} (shared with other work; `nice -n 19`); "
-             f"{len(ran)} models in {minutes:.1f} min ({len(ran) / max(minutes, 1e-9):.2f} models/min).", ""]
-    for zoo in ZOOS:
-        rows = [r for r in results if r["zoo"] == zoo]
-        if not rows:
-            continue
-        lines += [f"## {zoo}", "", counts(rows), "",
-                  "| model | surgery | export | verdict | own max abs diff | outcome | s | peak MB |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for r in rows:
-            label = r["model"] + (f" ({r['note']})" if r.get("note") else "")
-            if not r.get("rows"):
-                lines.append(f"| {label} | - | - | - | - | {r['status']} | {r.get('seconds', '')} | |")
-            for c in r.get("rows", []):
-                own = c.get("own", {})
-                diff = f"{own['max_abs_diff']:.3g}" if "max_abs_diff" in own else own.get("error", "-")
-                cells = [label, c["surgery"], c.get("export", "-"), c.get("verdict", "-"), diff,
-                         c.get("outcome", "-"), str(c.get("seconds", "")), str(r.get("peak_rss_mb", ""))]
-                lines.append("| " + " | ".join(x.replace("|", "\\|") for x in cells) + " |")
-            if r["rows"] and r["status"] != "ran":
-                lines.append(f"| {label} | (rest) | | | | {r['status']} | | |")
-        lines.append("")
-    return "\n".join(lines)
-
-
-def counts(rows: list[dict[str, Any]]) -> str:
-    tally: dict[str, int] = {}
-    for r in rows:
-        for c in r.get("rows") or [{"outcome": r["status"]}]:
-            key = c.get("outcome", "-").split(" (")[0]
-            tally[key] = tally.get(key, 0) + 1
-    return "Surgeries: " + ", ".join(f"{k} {v}" for k, v in sorted(tally.items()))
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--zoo", action="append", choices=ZOOS, help="one zoo (repeatable); default all, in this order")
@@ -278,10 +227,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="the torch exporter tried first (the other is tried when it fails); legacy is faster")
     ap.add_argument("--until", type=float, help="a UNIX time after which models are marked not run")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks", help="folder for zoo.json and ZOO.md")
+    ap.add_argument("--render", action="store_true", help="only rewrite ZOO.md from zoo.json")
     ap.add_argument("--child", nargs=3, metavar=("ZOO", "MODEL", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
         child(args.child[0], args.child[1], args.smoke, Path(args.child[2]), args.exporter)
+        return 0
+    if args.render:
+        render(args.out)
         return 0
     zoos = args.zoo or list(ZOOS)
     models = catalogue(zoos, args.smoke)
@@ -289,8 +242,10 @@ def main(argv: list[str] | None = None) -> int:
         wanted = set(args.only.split(","))
         models = [m for m in models if m.name in wanted]
     started, t0 = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), time.time()
-    command = "python scripts/zoo.py " + " ".join(a for a in (argv if argv is not None else sys.argv[1:])
-                                                  if not a.startswith("--until"))
+    given = list(argv if argv is not None else sys.argv[1:])
+    if "--until" in given:   # a deadline is this session's, not part of the command
+        del given[given.index("--until"):given.index("--until") + 2]
+    command = " ".join(["python scripts/zoo.py", *given])
     results: list[dict[str, Any]] = []
     args.out.mkdir(parents=True, exist_ok=True)
     for m in models:
@@ -298,14 +253,21 @@ def main(argv: list[str] | None = None) -> int:
         r = results[-1]
         print(f"{m.zoo} {m.name}: {r['status']} " + "; ".join(
             f"{c['surgery']}: {c.get('outcome')}" for c in r.get("rows", [])), flush=True)
-        minutes = (time.time() - t0) / 60
-        (args.out / "zoo.json").write_text(json.dumps({"command": command, "started": started, "results": results,
-                                                       "remaining": [x.name for x in models[len(results):]]},
-                                                      indent=1))
         pending = [{"zoo": x.zoo, "model": x.name, "note": x.note, "status": NOT_RUN, "rows": []}
                    for x in models[len(results):]]
-        (args.out / "ZOO.md").write_text(markdown(results + pending, command, started, minutes))
+        (args.out / "zoo.json").write_text(json.dumps({"command": command, "started": started,
+                                                       "minutes": round((time.time() - t0) / 60, 2),
+                                                       "results": results + pending}, indent=1))
+        render(args.out)
     return 0
+
+
+def render(out: Path) -> None:
+    data = json.loads((out / "zoo.json").read_text())
+    results = data["results"]
+    ran = [r for r in results if r["status"] != NOT_RUN]
+    minutes = data.get("minutes", sum(r.get("seconds", 0) for r in ran) / 60)
+    (out / "ZOO.md").write_text(markdown(results, data["command"], data["started"], minutes))
 
 
 if __name__ == "__main__":
