@@ -31,7 +31,7 @@ sys.path[:0] = [str(HERE), str(ROOT)]
 
 from zoo_cases import Case, Model, timm_models, torchvision_models  # noqa: E402
 from zoo_hf import hf_models  # noqa: E402
-from zoo_report import NOT_RUN, ZOOS, clean, markdown  # noqa: E402
+from zoo_report import NOT_RUN, ZOOS, clean, load_now, markdown  # noqa: E402
 
 
 def catalogue(zoos: list[str], smoke: bool) -> list[Model]:
@@ -257,6 +257,7 @@ def main(argv: list[str] | None = None) -> int:
                    for x in models[len(results):]]
         (args.out / "zoo.json").write_text(json.dumps({"command": command, "started": started,
                                                        "minutes": round((time.time() - t0) / 60, 2),
+                                                       "load": load_now(),   # sampled after each model
                                                        "results": results + pending}, indent=1))
         render(args.out)
     return 0
@@ -267,7 +268,7 @@ def render(out: Path) -> None:
     results = data["results"]
     ran = [r for r in results if r["status"] != NOT_RUN]
     minutes = data.get("minutes", sum(r.get("seconds", 0) for r in ran) / 60)
-    (out / "ZOO.md").write_text(markdown(results, data["command"], data["started"], minutes))
+    (out / "ZOO.md").write_text(markdown(results, data["command"], data["started"], minutes, data.get("load")))
 
 
 if __name__ == "__main__":

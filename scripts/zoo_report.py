@@ -19,8 +19,12 @@ def clean(text: str) -> str:
     return TMP.sub("", text)
 
 
-def machine() -> str:
-    load = " ".join(f"{x:.1f}" for x in os.getloadavg())
+def load_now() -> str:
+    return " ".join(f"{x:.1f}" for x in os.getloadavg())
+
+
+def machine(load: str | None = None) -> str:
+    load = load or load_now()
     return f"{platform.node() or 'host'}: {os.cpu_count()} cores, Python {platform.python_version()}, " \
            f"load average (1, 5, 15 min) {load}"
 
@@ -97,7 +101,8 @@ def table(rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def markdown(results: list[dict[str, Any]], command: str, started: str, minutes: float) -> str:
+def markdown(results: list[dict[str, Any]], command: str, started: str, minutes: float,
+             load: str | None = None) -> str:
     ran = [r for r in results if r["status"] != NOT_RUN]
     lines = ["# The zoo sweep", "",
              "Real architectures built from their libraries' constructors with random weights (nothing "
@@ -109,7 +114,7 @@ def markdown(results: list[dict[str, Any]], command: str, started: str, minutes:
              "(both exports, surgery with verification, own comparison); peak MB is the model's child process.",
              "", f"Regenerate: `{command}` (`--zoo`, `--only`, `--smoke`, `--timeout`; `--render` rewrites this "
              "file from benchmarks/zoo.json)", "",
-             f"Run {started} on {machine()}, shared with other work, under `nice -n 19`: "
+             f"Run {started} on {machine(load)}, shared with other work, under `nice -n 19`: "
              f"{len(ran)} models in {minutes:.1f} min ({len(ran) / max(minutes, 1e-9):.2f} models/min). "
              f"Rows marked `{NOT_RUN}` are the ones the session's time did not reach.", ""]
     for zoo in ZOOS:
