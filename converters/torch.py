@@ -63,10 +63,12 @@ import torch
 from . import ConversionError
 from . import _common as C
 from .quiet import quiet_torch_exporter
+from .torchvision_shim import prepare as prepare_torchvision
 
 __all__ = ["export", "load_weights", "ConversionError"]
 
 quiet_torch_exporter()  # torch's "torchvision is not installed" notice, on every export
+prepare_torchvision()  # a CUDA torchvision beside the CPU torch would break transformers' imports
 
 _RNN_TYPES = (torch.nn.LSTM, torch.nn.GRU, torch.nn.RNN)
 _LOCK = threading.Lock()

@@ -34,6 +34,8 @@ class Logits(torch.nn.Module):
 
 
 def gpt2(n_embd: int, n_head: int, seed: int) -> Logits:
+    from converters.torchvision_shim import prepare
+    prepare()  # transformers imports torchvision, a CUDA build beside the CPU torch
     from transformers import GPT2Config, GPT2LMHeadModel
     torch.manual_seed(seed)
     cfg = GPT2Config(n_embd=n_embd, n_layer=2, n_head=n_head, vocab_size=VOCAB, n_positions=64, n_inner=4 * n_embd)

@@ -7,6 +7,10 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 import pytest  # noqa: E402
 
+from converters.torchvision_shim import prepare  # noqa: E402
+
+prepare()  # tests import transformers and timm directly: torchvision (a CUDA build) must import first
+
 
 @pytest.fixture(scope="module")
 def one_torch_thread():
