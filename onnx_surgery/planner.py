@@ -217,7 +217,11 @@ def _streams(new: ModelView, plans: list[LayerDraft]) -> list[str]:
     for ids, members in groups.items():
         if len(members) < 2:
             continue
-        fresh = max((u.initialised if (u := lp.units.get("out")) else 0) for lp in members)
+        # units new to the stream: those a transferred writer initialised (a new block's writers
+        # initialise all of theirs, though the stream may be as wide as before)
+        fresh = max(
+            ((u.initialised if (u := lp.units.get("out")) else 0) for lp in members if lp.old is not None), default=0
+        )
         names = ", ".join(lp.id for lp in members)
         line = f"residual stream: layers {names} write the same {len(ids)} units"
         if fresh:

@@ -127,6 +127,8 @@ def test_block_added_to_pre_norm_stack_starts_at_zero(dynamo):
     assert by_id["enc.layers.1.self_attn.out_proj"].zero and by_id["enc.layers.1.linear2"].zero
     assert not by_id["enc.layers.1.linear1"].zero
     assert compare_shared(o, res.model, old_units=list("0123"), new_units=list("0123"), shape_rest=(T, NF)) <= 1e-5
+    stream = [n for n in res.plan.notes if n.startswith("residual stream")]
+    assert stream and all("are new" not in n for n in stream), stream   # the stream is 8 wide in both models
     ct.load_weights(new, res.model)
     assert float(new.enc.layers[1].linear2.weight.abs().max()) == 0.0
     assert float(new.enc.layers[1].self_attn.out_proj.weight.abs().max()) == 0.0
