@@ -31,6 +31,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tests" / "hostile"))  # the corpus builders the fuzz cases reuse
 sys.path.insert(0, str(ROOT))
 
 import test_fuzz as fz  # noqa: E402
