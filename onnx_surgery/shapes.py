@@ -11,6 +11,7 @@ can abort on inputs no check here rules out) ends the child, and the command say
 from __future__ import annotations
 
 import ast
+import faulthandler
 import json
 import operator
 import os
@@ -152,6 +153,7 @@ def run_forked(model: bytes) -> tuple[int, bytes]:
     if pid == 0:  # the child: answer, and leave without running the parent's exit handlers
         code = 1
         try:
+            faulthandler.disable()  # a native abort is the parent's one-line error, not a dump of this stack
             os.close(r)
             data = json.dumps(shape_probe.run(model, list(SAMPLES))).encode()
             while data:
