@@ -3,6 +3,9 @@ import os
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+# The suite runs as two pytest-xdist workers on two cores: one thread per worker (and per child
+# process, which inherits this) instead of two threads each fighting for the same two cores.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 import pytest  # noqa: E402
@@ -21,3 +24,34 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+# The slowest files start first, so that the two workers end together instead of one of them
+# finishing a long test alone at the end (xdist hands tests out in collection order). Each of
+# these files says in its docstring why it is slow.
+SLOW_FIRST = (
+    "test_zoo_smoke.py",          # four real-size zoo models exported and operated on
+    "test_experiments_smoke.py",  # every experiment trains agents on a tiny budget
+    "test_readme.py",             # every README block in a fresh process (SB3 training, HF exports)
+    "test_benchmarks_smoke.py",   # the scale benchmark's every measurement on tiny pairs
+    "test_hf.py",                 # dynamo exports of three Hugging Face families
+    "test_fuzz.py",
+    "test_properties.py",
+    "test_migration.py",
+    "test_sb3_surgery.py",
+)
+
+
+# Files whose module-scoped fixture is expensive (a sweep, a training run, a structure scan): all
+# their tests go to one worker (`--dist loadgroup` in pyproject), so the fixture runs once, not
+# once per worker.
+ONE_WORKER = ("test_zoo_smoke.py", "test_experiments_smoke.py", "test_structure.py", "test_crash.py",
+              "test_continue.py")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: k for k, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
+    for item in items:
+        if item.path.name in ONE_WORKER:
+            item.add_marker(pytest.mark.xdist_group(item.path.stem))
