@@ -1,8 +1,11 @@
 """Framework converters for onnx-surgery: export with ids, load weights back.
 
-``converters.torch``  PyTorch modules (both torch exporters)
-``converters.keras``  Keras 3 models on TensorFlow (through tf2onnx)
-``converters.sb3``    Stable-Baselines3 / sb3-contrib algorithms
+Imported as ``onnx_surgery.converters`` (the code is the repository's top-level ``converters/``
+folder, which the build installs under that name):
+
+``onnx_surgery.converters.torch``  PyTorch modules (both torch exporters)
+``onnx_surgery.converters.keras``  Keras 3 models on TensorFlow (through tf2onnx)
+``onnx_surgery.converters.sb3``    Stable-Baselines3 / sb3-contrib algorithms
 
 Each submodule has ``export(...)``, which writes an ONNX file annotated with the
 onnx-surgery contract (``onnx_surgery.layer_id`` on every trainable node, unit
@@ -12,9 +15,10 @@ transformed), and ``load_weights(...)``, which puts the initializers of an ONNX
 file (typically a surgery result) back into a framework model, undoing every
 transform, all or nothing.
 
-Importing ``converters`` imports neither torch nor tensorflow; the submodules
-are imported on first attribute access (``converters.torch.export``) or
-explicitly (``from converters import torch as ct``).
+Importing ``onnx_surgery.converters`` imports neither torch nor tensorflow (and
+``import onnx_surgery`` does not import it); the submodules are imported on first
+attribute access (``onnx_surgery.converters.torch.export``) or explicitly
+(``from onnx_surgery.converters import torch as ct``).
 """
 
 from __future__ import annotations
@@ -23,6 +27,14 @@ import importlib
 from typing import Any
 
 from onnx_surgery.errors import SurgeryError
+
+if __name__ != "onnx_surgery.converters":
+    # the folder's own name, importable from a checkout's root: the name 0.1 installed, which
+    # collides with an unrelated package on the registry; one name, so one ConversionError
+    raise ImportError(
+        f"the converters are imported as onnx_surgery.converters, not {__name__}: "
+        "`from onnx_surgery.converters import torch as ct`"
+    )
 
 __all__ = ["ConversionError", "torch", "keras", "sb3"]
 

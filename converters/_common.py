@@ -122,7 +122,7 @@ def read_param_map(model: onnx.ModelProto, framework: str, reference: Any = None
         if raw is None:
             raise ConversionError(
                 f"the ONNX model has no '{PARAM_MAP_KEY}' metadata; export the model with "
-                f"converters.{framework}.export, or pass param_map= (the exported new model)"
+                f"onnx_surgery.converters.{framework}.export, or pass param_map= (the exported new model)"
             )
         try:
             doc = json.loads(raw)
@@ -133,7 +133,7 @@ def read_param_map(model: onnx.ModelProto, framework: str, reference: Any = None
     got = doc.get("framework", framework)
     if got != framework:
         raise ConversionError(
-            f"the parameter map was written by the {got} converter, not {framework}; use converters.{got}.load_weights"
+            f"the parameter map was written by the {got} converter, not {framework}; use onnx_surgery.converters.{got}.load_weights"
         )
     params = doc.get("params")
     if not isinstance(params, list):

@@ -28,7 +28,7 @@ POLICIES = (
 )
 HELP = (
     f"supported: {', '.join(SUPPORTED)} with {', '.join(POLICIES)}; for anything else "
-    f"export the policy's modules with converters.torch"
+    f"export the policy's modules with onnx_surgery.converters.torch"
 )
 
 

@@ -49,7 +49,7 @@ CONTINUE_VARIANTS = {
 
 def continue_config(variant: str) -> dict | None:
     if variant == "recipe":
-        from converters.sb3_continue import RECIPE, RECIPE_SURGERY
+        from onnx_surgery.converters.sb3_continue import RECIPE, RECIPE_SURGERY
 
         return dict(RECIPE_SURGERY, carry=dict(RECIPE))
     return CONTINUE_VARIANTS.get(variant)

@@ -23,7 +23,7 @@ RULE = ("the candidate (the cand_* and the plain transfer and keep, which carry 
 
 
 def study_intro() -> list[str]:
-    from converters.sb3_continue import RECIPE, RECIPE_SURGERY
+    from onnx_surgery.converters.sb3_continue import RECIPE, RECIPE_SURGERY
 
     carried = ", ".join(k for k, v in RECIPE.items() if v) or "nothing"
     not_carried = ", ".join(k for k, v in RECIPE.items() if not v) or "nothing"

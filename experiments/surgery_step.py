@@ -15,7 +15,7 @@ def available() -> tuple[bool, str]:
         onnx_surgery.surgery  # noqa: B018
     except Exception as e:  # pragma: no cover - depends on the core's progress
         return False, f"onnx_surgery.surgery: {e!r}"
-    for mod in ("converters.torch", "converters.sb3"):
+    for mod in ("onnx_surgery.converters.torch", "onnx_surgery.converters.sb3"):
         try:
             __import__(mod)
         except Exception as e:  # pragma: no cover
@@ -54,14 +54,14 @@ DYNAMO = False
 
 
 def export_torch(module, example, path, in_units: list[str], out_units: list[str]) -> None:
-    from converters import torch as ct
+    from onnx_surgery.converters import torch as ct
 
     ct.export(module, (example,), str(path), units={"x": in_units, "y": out_units},
               input_names=["x"], output_names=["y"], dynamo=DYNAMO)
 
 
 def load_torch(module, path) -> None:
-    from converters import torch as ct
+    from onnx_surgery.converters import torch as ct
 
     ct.load_weights(module, str(path))
 
@@ -90,7 +90,7 @@ def export_sb3(algo, path, obs_units: list[str], action_units: list[str],
     network's last Linear to ``q_out`` in the old and the new model, so that
     an inserted hidden layer is the new one, not the output)."""
     import onnx_surgery
-    from converters import sb3
+    from onnx_surgery.converters import sb3
 
     model = sb3.export(algo, None, obs_units=obs_units, action_units=action_units, dynamo=DYNAMO)
     if layers:
@@ -99,7 +99,7 @@ def export_sb3(algo, path, obs_units: list[str], action_units: list[str],
 
 
 def load_sb3(algo, path) -> None:
-    from converters import sb3
+    from onnx_surgery.converters import sb3
 
     sb3.load_weights(algo, str(path))
 
@@ -117,7 +117,7 @@ def continue_from(old_path, new_path, cfg: dict, new_algo, old_algo, new_units: 
     """Surgery with ``cfg``'s init and lever, then ``load_weights(new_algo, result,
     continue_from=old_algo, **cfg["carry"])``.  Returns (surgery summary, what was carried)."""
     import onnx_surgery
-    from converters import sb3
+    from onnx_surgery.converters import sb3
 
     res = onnx_surgery.surgery(str(old_path), str(new_path), init=cfg["init"], new_units=new_units,
                                perturb=cfg.get("perturb"))

@@ -24,7 +24,7 @@ from torch import nn
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
-from converters import torch as ct  # noqa: E402
+from onnx_surgery.converters import torch as ct  # noqa: E402
 from make_models import CARTPOLE, cartpole_states, fit  # noqa: E402
 
 warnings.filterwarnings("ignore")

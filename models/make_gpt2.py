@@ -19,7 +19,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 warnings.filterwarnings("ignore")
 
-from converters import torch as ct  # noqa: E402
+from onnx_surgery.converters import torch as ct  # noqa: E402
 
 VOCAB, SEQ = 64, 16
 
@@ -34,7 +34,7 @@ class Logits(torch.nn.Module):
 
 
 def gpt2(n_embd: int, n_head: int, seed: int) -> Logits:
-    from converters.torchvision_shim import prepare
+    from onnx_surgery.converters.torchvision_shim import prepare
     prepare()  # transformers imports torchvision, a CUDA build beside the CPU torch
     from transformers import GPT2Config, GPT2LMHeadModel
     torch.manual_seed(seed)

@@ -117,7 +117,7 @@ class LayerFinder:
         if uses:
             raise SurgeryError(
                 f"{gi.where}: {gi.node_label(k)} holds weights inside its body ({uses[0]!r}); layers inside Loop, Scan and If "
-                "are not supported (tf2onnx turns Keras GRU into a Loop: use converters.keras.export, or LSTM)"
+                "are not supported (tf2onnx turns Keras GRU into a Loop: use onnx_surgery.converters.keras.export, or LSTM)"
             )
 
     def _refuse_weights_in_custom_op(self, k, node) -> None:

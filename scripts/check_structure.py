@@ -18,7 +18,9 @@ It reports, for onnx_surgery/, converters/, experiments/, benchmarks/, scripts/ 
 
 Imports are read with ``ast`` (nothing is imported); only imports that resolve to a file of the
 tree count.  A directory without ``__init__.py`` holds scripts: they import their siblings by
-bare name (their directory is on ``sys.path``), as do the test helpers under tests/.
+bare name (their directory is on ``sys.path``), as do the test helpers under tests/.  Modules are
+named by their folder (``converters.sb3``); an import of a package the build maps onto another
+folder (``onnx_surgery.converters.sb3``, PACKAGE_DIRS) counts as one of that folder's modules.
 """
 from __future__ import annotations
 
@@ -32,6 +34,10 @@ CORE = "onnx_surgery"
 SCANNED = ("onnx_surgery", "converters", "experiments", "benchmarks", "scripts", "tests")
 # directories on sys.path when the files under a prefix run (tests: pytest's `pythonpath`)
 EXTRA_PATHS = {"tests": ("tests", "tests/hostile")}
+# pyproject.toml's package-dir: import name -> the folder that holds its code. The checkout's
+# stand-in for a mapping (onnx_surgery/converters/__init__.py) is not installed and not scanned.
+PACKAGE_DIRS = {"onnx_surgery.converters": "converters"}
+STAND_INS = tuple(f"{name.replace('.', '/')}/__init__.py" for name in PACKAGE_DIRS)
 
 # the core's layer order, bottom first: a module may import its own layer and those below.
 # A name is a module or subpackage directly under onnx_surgery/ (a subpackage's files share
@@ -119,7 +125,7 @@ def read_modules(root: Path) -> dict[str, Module]:
     for top in SCANNED:
         for file in sorted((root / top).rglob("*.py")) if (root / top).is_dir() else ():
             rel = file.relative_to(root)
-            if any(part.startswith(".") or part == "__pycache__" for part in rel.parts):
+            if any(part.startswith(".") or part == "__pycache__" for part in rel.parts) or rel.as_posix() in STAND_INS:
                 continue
             name, package = module_name(rel, root)
             try:
@@ -152,6 +158,9 @@ class Resolver:
         return None
 
     def absolute(self, mod: Module, dotted: str) -> str | None:
+        for name, folder in PACKAGE_DIRS.items():
+            if dotted == name or dotted.startswith(name + "."):
+                dotted = folder + dotted[len(name):]
         if dotted in self.modules:
             return dotted
         # a script's directory is on sys.path; a package module's is not (no implicit relative imports)

@@ -24,7 +24,7 @@ warnings.filterwarnings("ignore")
 
 import onnx_surgery  # noqa: E402
 import test_sb3_surgery as T  # noqa: E402
-from converters import sb3 as cs  # noqa: E402
+from onnx_surgery.converters import sb3 as cs  # noqa: E402
 
 
 def max_diff(a: dict, b: dict) -> float:

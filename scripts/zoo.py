@@ -62,7 +62,7 @@ ORDER = EXPORTERS["dynamo"]
 
 def export(module: Any, case: Case, new: bool, path: Path) -> str:
     """Export with the first exporter of ORDER, then the other; returns which worked."""
-    from converters import torch as ct
+    from onnx_surgery.converters import torch as ct
     first: BaseException | None = None
     for dynamo in ORDER:
         try:

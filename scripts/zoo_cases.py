@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from converters.torchvision_shim import import_torchvision
+from onnx_surgery.converters.torchvision_shim import import_torchvision
 
 Builder = Callable[[], torch.nn.Module]
 

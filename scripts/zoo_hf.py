@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from zoo_cases import Case, Model, images, seeded, token_ids
 
-from converters.torchvision_shim import import_torchvision
+from onnx_surgery.converters.torchvision_shim import import_torchvision
 
 LAYERS = 2     # per stack, in the full sweep
 

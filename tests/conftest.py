@@ -7,7 +7,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 import pytest  # noqa: E402
 
-from converters.torchvision_shim import prepare  # noqa: E402
+from onnx_surgery.converters.torchvision_shim import prepare  # noqa: E402
 
 prepare()  # tests import transformers and timm directly: torchvision (a CUDA build) must import first
 

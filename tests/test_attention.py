@@ -105,7 +105,7 @@ def test_one_head_to_two():
 
 # -- through converters.torch (unique values at export, module names as layer ids) -------------
 
-from converters import torch as ct  # noqa: E402
+from onnx_surgery.converters import torch as ct  # noqa: E402
 
 
 def _ct_pair(old, new, args_old, args_new, dynamo, **kw):

@@ -22,8 +22,8 @@ import onnx_surgery  # noqa: E402
 from onnx_surgery.errors import SurgeryError  # noqa: E402
 from stable_baselines3 import DQN  # noqa: E402
 
-from converters import ConversionError  # noqa: E402
-from converters import sb3 as cs  # noqa: E402
+from onnx_surgery.converters import ConversionError  # noqa: E402
+from onnx_surgery.converters import sb3 as cs  # noqa: E402
 
 warnings.filterwarnings("ignore")
 OLD_IN, NEW_IN = ["v", "a"], ["x", "v", "a", "w"]
@@ -298,14 +298,14 @@ def test_continue_path_end_to_end_smoke(tmp_path):
     by = {r["variant"]: r for r in results}
     assert set(by) == {"old", "recipe", "cand_keep_opt", "scratch", "keep"} and \
         all(r["status"] == "ok" for r in by.values()), {v: r.get("error") for v, r in by.items()}
-    from converters.sb3_continue import RECIPE
+    from onnx_surgery.converters.sb3_continue import RECIPE
 
     # the recipe carries what RECIPE says; the candidate carries every part but the counters
     assert set(by["recipe"]["carried"]) == {k for k, v in RECIPE.items() if v}
     full = by["cand_keep_opt"]["carried"]
     assert full["replay_buffer"]["transitions"] > 0 and full["exploration"]["start"] < 1.0
     assert full["optimizer"]["carried"] and not full["optimizer"]["fresh"]
-    from converters.sb3_continue import RECIPE_SURGERY
+    from onnx_surgery.converters.sb3_continue import RECIPE_SURGERY
 
     assert by["recipe"]["surgery"]["init"] == RECIPE_SURGERY["init"]
     want_mode = RECIPE_SURGERY["perturb"].split(":")[0] if RECIPE_SURGERY["perturb"] else None

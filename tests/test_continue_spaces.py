@@ -16,8 +16,8 @@ from gymnasium import spaces
 import onnx_surgery
 from stable_baselines3 import DQN, PPO, SAC, TD3
 
-from converters import ConversionError
-from converters import sb3 as cs
+from onnx_surgery.converters import ConversionError
+from onnx_surgery.converters import sb3 as cs
 from toy_env import Toy
 
 warnings.filterwarnings("ignore")

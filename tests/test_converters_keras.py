@@ -19,8 +19,8 @@ from helpers import layer_ids, perturb  # noqa: E402
 
 import keras  # noqa: E402
 
-from converters import ConversionError  # noqa: E402
-from converters import keras as ck  # noqa: E402
+from onnx_surgery.converters import ConversionError  # noqa: E402
+from onnx_surgery.converters import keras as ck  # noqa: E402
 
 warnings.filterwarnings("ignore")
 TOL = dict(rtol=1e-5, atol=1e-5)
@@ -248,7 +248,7 @@ def test_load_into_other_architecture_is_refused():
 
     with pytest.raises(ConversionError, match="torch"):
         import torch  # noqa: F401  (a torch-written map is refused by the Keras loader)
-        from converters import torch as ct
+        from onnx_surgery.converters import torch as ct
         ck.load_weights(build("dense", 0), ct.export(torch.nn.Linear(4, 3), (torch.randn(2, 4),)))
     with pytest.raises(ConversionError, match="keras.Model"):
         ck.export("not a model")

@@ -20,8 +20,8 @@ from helpers import perturb  # noqa: E402
 from sb3_contrib import RecurrentPPO  # noqa: E402
 from stable_baselines3 import A2C, DQN, PPO, SAC  # noqa: E402
 
-from converters import ConversionError  # noqa: E402
-from converters import sb3 as cs  # noqa: E402
+from onnx_surgery.converters import ConversionError  # noqa: E402
+from onnx_surgery.converters import sb3 as cs  # noqa: E402
 
 warnings.filterwarnings("ignore")
 TOL = dict(rtol=1e-5, atol=1e-5)

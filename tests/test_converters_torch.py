@@ -20,8 +20,8 @@ from torch import nn
 
 from helpers import layer_ids, perturb  # noqa: E402
 
-from converters import ConversionError  # noqa: E402
-from converters import torch as ct  # noqa: E402
+from onnx_surgery.converters import ConversionError  # noqa: E402
+from onnx_surgery.converters import torch as ct  # noqa: E402
 
 warnings.filterwarnings("ignore")
 TOL = dict(rtol=1e-5, atol=1e-5)
@@ -356,7 +356,7 @@ def test_export_leaves_the_module_untouched():
 
 
 def test_importing_converters_imports_no_framework():
-    code = ("import sys; import converters; "
+    code = ("import sys; import onnx_surgery.converters as converters; "
             "assert converters.ConversionError; "
             "bad = [m for m in ('torch', 'tensorflow', 'keras') if m in sys.modules]; "
             "assert not bad, bad")

@@ -13,7 +13,7 @@ import transformers as T
 
 from helpers import perturb, run  # noqa: E402
 
-from converters import torch as ct  # noqa: E402
+from onnx_surgery.converters import torch as ct  # noqa: E402
 
 warnings.filterwarnings("ignore")
 SEQ = 8

@@ -13,7 +13,7 @@ import keras  # noqa: E402
 
 from helpers import layer_ids, perturb, run  # noqa: E402
 
-from converters import keras as ck  # noqa: E402
+from onnx_surgery.converters import keras as ck  # noqa: E402
 
 warnings.filterwarnings("ignore")
 TOKENS = 6

@@ -15,8 +15,8 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 import onnx_surgery  # noqa: E402
-from converters import ConversionError  # noqa: E402
-from converters import torch as ct  # noqa: E402
+from onnx_surgery.converters import ConversionError  # noqa: E402
+from onnx_surgery.converters import torch as ct  # noqa: E402
 
 
 def _sources(result, tmp_path):
@@ -57,7 +57,7 @@ def test_torch_load_weights_takes_every_form(torch_surgery, form, tmp_path):
 def test_keras_load_weights_takes_every_form(form, tmp_path):
     import keras
 
-    from converters import keras as ck
+    from onnx_surgery.converters import keras as ck
 
     def dense(hidden: int) -> keras.Model:
         keras.utils.set_random_seed(hidden)
@@ -76,7 +76,7 @@ def sb3_surgery():
     import gymnasium as gym
     from stable_baselines3 import DQN
 
-    from converters import sb3 as cs
+    from onnx_surgery.converters import sb3 as cs
 
     def dqn(hidden: int):
         return DQN("MlpPolicy", gym.make("CartPole-v1"), policy_kwargs=dict(net_arch=[hidden]), buffer_size=100,
@@ -88,7 +88,7 @@ def sb3_surgery():
 
 @pytest.mark.parametrize("form", FORMS)
 def test_sb3_load_weights_takes_every_form(sb3_surgery, form, tmp_path):
-    from converters import sb3 as cs
+    from onnx_surgery.converters import sb3 as cs
     dqn, old, res = sb3_surgery
     new = dqn(16)
     cs.load_weights(new, _sources(res, tmp_path)[form])
@@ -98,7 +98,7 @@ def test_sb3_load_weights_takes_every_form(sb3_surgery, form, tmp_path):
 
 
 def test_sb3_continue_from_needs_the_result_for_its_plan(sb3_surgery, tmp_path):
-    from converters import sb3 as cs
+    from onnx_surgery.converters import sb3 as cs
     dqn, old, res = sb3_surgery
     for form in ("path", "ModelProto"):
         with pytest.raises(ConversionError, match="needs the surgery's Result"):
@@ -145,7 +145,7 @@ def test_torch_load_weights_keywords(kw, needle, torch_surgery):
 
 
 def test_sb3_keywords(sb3_surgery):
-    from converters import sb3 as cs
+    from onnx_surgery.converters import sb3 as cs
     dqn, old, res = sb3_surgery
     for kw, needle in [(dict(reset_optimizer="no"), "reset_optimizer='no'"), (dict(strict=1), "strict=1")]:
         with pytest.raises(ConversionError, match=needle):
@@ -161,7 +161,7 @@ def test_sb3_keywords(sb3_surgery):
 def test_keras_export_keywords():
     import keras
 
-    from converters import keras as ck
+    from onnx_surgery.converters import keras as ck
     inp = keras.Input((3,), name="obs")
     model = keras.Model(inp, keras.layers.Dense(2, name="q")(inp))
     for kw, needle in [(dict(opset=2), "opset=2"), (dict(fuse_gru="yes"), "fuse_gru='yes'"),

@@ -17,9 +17,9 @@ import keras  # noqa: E402
 from stable_baselines3 import DQN  # noqa: E402
 
 import onnx_surgery  # noqa: E402
-from converters import keras as ck  # noqa: E402
-from converters import sb3 as cs  # noqa: E402
-from converters import torch as ct  # noqa: E402
+from onnx_surgery.converters import keras as ck  # noqa: E402
+from onnx_surgery.converters import sb3 as cs  # noqa: E402
+from onnx_surgery.converters import torch as ct  # noqa: E402
 
 warnings.filterwarnings("ignore")
 TOL = dict(rtol=1e-5, atol=1e-5)

@@ -45,7 +45,7 @@ def _dqn(arch, seed):
 def test_sb3_dqn_layer_insertion_raw_q_net(dynamo, route):
     """net_arch [8] -> [8, 8] renames the output layer q_net.2 to q_net.4 and gives q_net.2 to
     the inserted hidden layer: structure pairs old q_net.2 with new q_net.4."""
-    from converters import torch as ct
+    from onnx_surgery.converters import torch as ct
     old, new = _dqn([8], 0), _dqn([8, 8], 1)
     x = torch.zeros(2, 4)
     if route == "torch.onnx":
@@ -71,7 +71,7 @@ def test_sb3_dqn_layer_insertion_raw_q_net(dynamo, route):
 
 def test_sb3_dqn_layer_insertion_converter_export(tmp_path):
     """The SB3 converter's export (its own layer names) pairs and preserves too."""
-    from converters import sb3 as cs
+    from onnx_surgery.converters import sb3 as cs
     old, new = _dqn([8], 0), _dqn([8, 8], 1)
     o, n = cs.export(old), cs.export(new)
     r = S.surgery(o, n)

@@ -9,7 +9,7 @@ import sys
 import textwrap
 from pathlib import Path
 
-from converters.quiet import (
+from onnx_surgery.converters.quiet import (
     TORCH_REGISTRATION_LOGGER,
     DropTorchvisionNotice,
     quiet_torch_exporter,
@@ -43,7 +43,7 @@ def test_native_stderr_is_filtered_around_a_block(tmp_path):
     # A child process: the block writes to file descriptor 2 as TensorFlow's C++ runtime does.
     code = textwrap.dedent(f"""
         import os, sys
-        from converters.quiet import tf_info_silenced
+        from onnx_surgery.converters.quiet import tf_info_silenced
         with tf_info_silenced():
             os.write(2, {TF_LINES!r})
             os.write(2, b"a real error\\n")

@@ -23,8 +23,8 @@ from stable_baselines3 import A2C, DDPG, DQN, PPO, SAC, TD3  # noqa: E402
 from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack, VecNormalize  # noqa: E402
 
 import onnx_surgery  # noqa: E402
-from converters import ConversionError  # noqa: E402
-from converters import sb3 as cs  # noqa: E402
+from onnx_surgery.converters import ConversionError  # noqa: E402
+from onnx_surgery.converters import sb3 as cs  # noqa: E402
 from toy_env import Toy  # noqa: E402
 
 warnings.filterwarnings("ignore")

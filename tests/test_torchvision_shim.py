@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from converters.torchvision_shim import import_torchvision
+from onnx_surgery.converters.torchvision_shim import import_torchvision
 
 
 def test_import_torchvision_builds_and_runs_a_classifier() -> None:

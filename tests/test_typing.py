@@ -12,7 +12,7 @@ import pytest
 
 import onnx_surgery
 
-CONVERTERS = ("converters.torch", "converters.keras", "converters.sb3")
+CONVERTERS = ("onnx_surgery.converters.torch", "onnx_surgery.converters.keras", "onnx_surgery.converters.sb3")
 
 
 def _missing(fn: Any) -> list[str]:

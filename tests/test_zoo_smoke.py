@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from converters.torchvision_shim import import_torchvision
+from onnx_surgery.converters.torchvision_shim import import_torchvision
 
 ROOT = Path(__file__).resolve().parents[1]
 

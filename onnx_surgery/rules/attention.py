@@ -55,7 +55,7 @@ def _matmul_activations(p: Walk, k, node, ins):
         if src is not None:
             raise SurgeryError(
                 f"{where} multiplies units by a weight computed at run time from initializer {src!r} "
-                "(a packed projection cut by Slice/Split); export with converters.torch.export, which "
+                "(a packed projection cut by Slice/Split); export with onnx_surgery.converters.torch.export, which "
                 "gives each block its own initializer"
             )
         p.mixers.append((f"MatMul {p.gi.node_label(k)} sums over units with a computed operand", cons[0][0].ids))
