@@ -9,13 +9,13 @@ import sys
 import textwrap
 from pathlib import Path
 
+from experiments.report import STAMP_PREFIX, write_unless_only_stamp_changed
 from onnx_surgery.converters.quiet import (
     TORCH_REGISTRATION_LOGGER,
     DropTorchvisionNotice,
     quiet_torch_exporter,
     without_tf_info,
 )
-from experiments.report import STAMP_PREFIX, write_unless_only_stamp_changed
 
 TF_LINES = (b"WARNING: All log messages before absl::InitializeLog() is called are written to STDERR\n"
             b"I0000 00:00:1797517596.255041   11920 cpu_feature_guard.cc:227] This TensorFlow binary is optimized\n"

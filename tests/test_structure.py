@@ -106,6 +106,21 @@ def test_private_names_across_modules_are_caught(tmp_path: Path, capsys: pytest.
     assert rc == 1 and expected in out, out
 
 
+def test_the_installed_name_of_a_mapped_folder_counts_as_the_folder(tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    # onnx_surgery.converters.x is converters/x.py (pyproject's package-dir); the checkout's
+    # stand-in for the mapping is not a core module
+    extra = {"onnx_surgery/converters/__init__.py": "import importlib.util\n",
+             "tests/test_x.py": "from onnx_surgery.converters import _common\n",
+             "converters/a.py": "import onnx_surgery.converters.b\n",
+             "converters/b.py": "def f():\n    from onnx_surgery.converters import a\n"}
+    rc, out = findings(write_tree(tmp_path, {**CLEAN, **extra}), capsys)
+    assert rc == 1, out
+    assert "imports the private module converters._common" in out
+    assert "circle: {converters.a, converters.b}" in out
+    assert "onnx_surgery.converters" not in out
+
+
 def test_sizes_in_the_core_are_caught(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     body = "".join(f"    x{i} = {i}\n" for i in range(85))
     big_class = "class Big:\n" + "".join(f"    a{i} = {i}\n" for i in range(260))
