@@ -4,14 +4,15 @@ the top-level `converters/` folder) and nothing else at the top; installed into 
 outside the checkout, the command and a converter run from a folder outside it. Also the import
 names in the checkout: `onnx_surgery.converters` is the folder, the old `converters` is refused.
 
-The venv sees the shared environment's site-packages (torch is not reinstalled) but gets its own
-copy of onnx-surgery, and the test asserts that the copy, not the checkout, is what ran."""
+The venv reads the running environment's site-packages (torch is not reinstalled) but gets its
+own copy of onnx-surgery, and the test asserts that the copy, not the checkout, is what ran."""
 from __future__ import annotations
 
 import email
 import json
 import os
 import shutil
+import site
 import subprocess
 import sys
 import tarfile
@@ -126,9 +127,14 @@ print(json.dumps({"core": onnx_surgery.__file__, "converter": ot.__file__, "load
 
 def test_the_wheel_runs_from_a_fresh_venv_outside_the_checkout(dist: dict[str, Path], tmp_path: Path) -> None:
     venv = tmp_path / "venv"
-    # the shared site-packages for torch and the core's dependencies; pip is the shared one too
-    run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)], cwd=tmp_path)
+    run([sys.executable, "-m", "venv", "--without-pip", str(venv)], cwd=tmp_path)
     python = venv / "bin" / "python"
+    # torch, the core's dependencies and pip come from this interpreter's site-packages, listed in a
+    # .pth after the venv's own (not --system-site-packages: from a venv that is the base
+    # interpreter's, without torch); the .pth files in them, such as an editable install's
+    # import hook, are not run
+    purelib = run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], cwd=tmp_path)
+    (Path(purelib.stdout.strip()) / "shared_env.pth").write_text("\n".join(site.getsitepackages()) + "\n")
     # --ignore-installed: the shared environment's own onnx-surgery (an editable checkout) stays
     # where it is and this copy goes into the venv; --no-index: nothing downloads
     run([str(python), "-m", "pip", "install", "-q", "--no-deps", "--no-index", "--ignore-installed",
