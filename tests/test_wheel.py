@@ -53,8 +53,8 @@ def dist(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     egg-info into the tree it builds; the checkout stays untouched)."""
     tree = tmp_path_factory.mktemp("tree")
     for rel in checkout_files():
-        if rel.startswith(("experiments/results/", "models/")):
-            continue   # large, and nothing the build reads
+        if rel.startswith("experiments/results/"):
+            continue   # 11 MB of data the build does not read (the experiments' code is copied)
         (tree / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(ROOT / rel, tree / rel)
     out = tmp_path_factory.mktemp("dist")
