@@ -232,6 +232,7 @@ def surgery(
     perturb: str | dict[str, Any] | None = None,
     pairing: str = "auto",
     pairs: dict[str, str] | None = None,
+    max_memory: int | str | None = None,
 ) -> Result:
     """Carry the old model's weights into the new model.
 
@@ -249,12 +250,14 @@ def surgery(
     inputs and units get random values moving the outputs by at most TOL) or "shrink:L:S" (shrink and perturb).
 
     pairing: ids, names or auto (default: explicit ids, then names, then the structure of both graphs
-    where names leave layers unpaired or contradict it); pairs: old layer id -> new layer id by hand."""
+    where names leave layers unpaired or contradict it); pairs: old layer id -> new layer id by hand.
+    max_memory: bytes (or "2G") verification may use, one sub-graph at a time (verify_blocks)."""
     from . import perturb as _perturb
 
     samples, seed, atol, rtol = options.verification(samples=samples, seed_value=seed, atol=atol, rtol=rtol)
     options.flag(verify, "verify=")
     options.flag(strict, "strict=")
+    max_memory = options.byte_size(max_memory, "max_memory=")
     if progress is not None:
         options.flag(progress, "progress=")
     options.surgery(init=init, noise=noise, pairing=pairing, rename=rename, pairs=pairs, max_bytes_value=max_bytes)
@@ -285,7 +288,9 @@ def surgery(
         _perturb.apply(result, perturb, samples=samples, seed=seed)
         timings["perturb"] = time.perf_counter() - start
     if verify:
-        _verify_result(result, out, data, samples=samples, seed=seed, atol=atol, rtol=rtol, strict=strict)
+        _verify_result(
+            result, out, data, samples=samples, seed=seed, atol=atol, rtol=rtol, strict=strict, max_memory=max_memory
+        )
     return result
 
 
@@ -299,6 +304,7 @@ def _verify_result(
     atol: float,
     rtol: float,
     strict: bool,
+    max_memory: int | None = None,
 ) -> None:
     """surgery()'s check of its result (`out` with the values in `data`) on onnxruntime, against the
     result's plan (a lever that moves the function says so in a new plan); with strict, a surgery
@@ -317,6 +323,7 @@ def _verify_result(
         expected=p.expected_preserved,
         data=data,
         progress=Progress(result.progress),
+        max_memory=max_memory,
     )
     result.timings["verify"] = time.perf_counter() - start
     v = result.verification
@@ -342,12 +349,14 @@ def verify_models(
     atol: float = 1e-5,
     rtol: float = 1e-5,
     rename: dict[str, str] | None = None,
+    max_memory: int | str | None = None,
 ) -> Verification:
-    """Compare two models on shared unit ids, as surgery() does after applying a plan."""
+    """Compare two models on shared unit ids, as surgery() does after applying a plan (max_memory: see surgery)."""
     samples, seed, atol, rtol = options.verification(samples=samples, seed_value=seed, atol=atol, rtol=rtol)
+    max_memory = options.byte_size(max_memory, "max_memory=")
     rename = options.one_to_one(rename, "rename=", "new port", "old port")
     old_v, new_v = analyse_pair(old, new, rename=rename, pairing=None)
-    v = _verify(old_v, new_v, new_v.model, samples=samples, seed=seed, atol=atol, rtol=rtol)
+    v = _verify(old_v, new_v, new_v.model, samples=samples, seed=seed, atol=atol, rtol=rtol, max_memory=max_memory)
     v.of_surgery = False
     return v
 

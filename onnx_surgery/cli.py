@@ -56,6 +56,14 @@ def _verify_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=0, help="seed of the random samples (default 0)")
     g.add_argument("--atol", type=float, default=1e-5, help="absolute tolerance (default 1e-5)")
     g.add_argument("--rtol", type=float, default=1e-5, help="relative tolerance (default 1e-5)")
+    g.add_argument(
+        "--max-memory",
+        default=None,
+        metavar="BYTES",
+        help="memory for the weights and activations of a verification (e.g. 2G, 512M): a model that does not "
+        "fit runs as a chain of its own sub-graphs, one loaded at a time, and one that cannot be cut to fit is "
+        "refused (default: the memory available; a model that does not fit it runs whole when it cannot be cut)",
+    )
 
 
 def _rename_arg(p: argparse.ArgumentParser) -> None:
@@ -200,6 +208,7 @@ def verify_parser() -> argparse.ArgumentParser:
 
 
 def _verification(args: argparse.Namespace) -> tuple:
+    options.byte_size(args.max_memory, "--max-memory")
     return options.verification(samples=args.samples, seed_value=args.seed, atol=args.atol, rtol=args.rtol, cli=True)
 
 
@@ -284,6 +293,7 @@ def run_main(args) -> int:
             perturb=args.perturb,
             pairing=args.pairing,
             pairs=pairs,
+            max_memory=options.byte_size(args.max_memory, "--max-memory"),
         )
     except NotPreservedError as exc:
         if not args.quiet and exc.result is not None:
@@ -355,7 +365,14 @@ def run_verify(args) -> int:
     _verification(args)
     rename = options.items(args.rename, "--rename", "NEW", "OLD")
     v = verify_models(
-        args.old, args.new, samples=args.samples, seed=args.seed, atol=args.atol, rtol=args.rtol, rename=rename
+        args.old,
+        args.new,
+        samples=args.samples,
+        seed=args.seed,
+        atol=args.atol,
+        rtol=args.rtol,
+        rename=rename,
+        max_memory=options.byte_size(args.max_memory, "--max-memory"),
     )
     print(json.dumps(v.as_dict(), indent=2) if args.json else verification_text(v))
     return 0 if v.preserved else 1

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import re
 from collections.abc import Iterable, Mapping
 
 from .errors import SurgeryError
@@ -134,6 +135,23 @@ def items(
 def max_bytes(value: object, name: str, *, error: type[SurgeryError] = OptionError) -> int | None:
     """A byte limit: None (the default, 80% of memory) or a positive integer."""
     return None if value is None else integer(value, name, minimum=1, error=error)
+
+
+BYTE_UNITS = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
+_SIZE = re.compile(r"\s*(\d+(?:\.\d+)?)\s*([KMGT]?)(?:i?B)?\s*", re.IGNORECASE)
+
+
+def byte_size(value: object, name: str, *, error: type[SurgeryError] = OptionError) -> int | None:
+    """A memory size: None (the default), a positive integer of bytes, or a string of bytes with an
+    optional unit in powers of 1024: 512M, 2G, 1.5GiB, 800000."""
+    if value is None:
+        return None
+    if isinstance(value, str):
+        m = _SIZE.fullmatch(value)
+        if not m:
+            raise _fail(name, value, "write a number of bytes with an optional K, M, G or T (e.g. 512M, 2G)", error)
+        value = int(float(m[1]) * BYTE_UNITS[m[2].upper()])
+    return integer(value, name, minimum=1, error=error)
 
 
 def verification(*, samples: object, seed_value: object, atol: object, rtol: object, cli: bool = False) -> tuple:

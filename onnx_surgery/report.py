@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from .cuts import gib
 from .plan_text import plan_table, short_ids, table
 
 __all__ = ["plan_table", "verification_text", "result_text", "inspect_text"]
@@ -15,6 +16,8 @@ def verification_text(v) -> str:
     if v.skipped:
         return f"verification: nothing was checked: {v.skipped}\nverdict: NOT VERIFIED"
     lines = [f"verification ({v.samples} samples, seed {v.seed}; a: the new model's output, b: the old one's):"]
+    if v.memory:
+        lines.append(_memory_text(v.memory))
     for o in v.outputs:
         lines.append(
             f"  {o.name}: {o.compared} shared units, max abs diff {o.max_abs_diff:.3g}, "
@@ -23,6 +26,25 @@ def verification_text(v) -> str:
         )
     lines.append("verdict: " + _verdict(v))
     return "\n".join(lines)
+
+
+def _memory_text(m: dict) -> str:
+    """How the two models ran in the memory allowed (verify_blocks.Budget.as_dict)."""
+    parts, rss = [], 0
+    for which in ("old", "new"):
+        r = m.get(which)
+        if r is None:
+            continue
+        rss = max(rss, r.get("rss_peak") or 0)
+        if r["blocks"] == 1:
+            parts.append(f"{which} model whole ({gib(r['weight_bytes'])} of weights)")
+        else:
+            parts.append(
+                f"{which} model as a chain of {r['blocks']} blocks (largest {r['largest_block']}, "
+                f"about {gib(r['largest_block_bytes'])})"
+            )
+    limit = gib(m["max_memory"]) + (", the memory available" if m.get("default") else "")
+    return f"  memory ({limit}): {'; '.join(parts)}" + (f"; peak RSS {gib(rss)}" if rss else "")
 
 
 def _verdict(v) -> str:

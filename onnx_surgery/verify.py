@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import onnx
 
+from . import verify_blocks
 from .analyse import ModelView, Port
 from .errors import NotPreservedError, SurgeryError
 from .io import LazyTensor
@@ -47,6 +48,7 @@ class Verification:
     skipped: str | None = None  # what was not checked, when nothing was: then never preserved
     timings: dict = field(default_factory=dict)  # seconds: session, run (both models), weights, compare
     of_surgery: bool = True  # False: two models compared as they are (the verify command), no surgery
+    memory: dict | None = None  # how the models ran in the memory allowed (verify_blocks.Budget); None: whole
 
     @property
     def max_abs_diff(self) -> float:
@@ -80,6 +82,7 @@ class Verification:
             "skipped": self.skipped,
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
             "outputs": [o.as_dict() for o in self.outputs],
+            **({"memory": self.memory} if self.memory is not None else {}),
         }
 
 
@@ -443,39 +446,33 @@ def verify(
     expected: bool = False,
     data: dict | None = None,
     progress=None,
+    max_memory: int | None = None,
 ) -> Verification:
     """`data`: values of initializers that new_model holds only the headers of (see surgery.Result);
     memory-mapped models are run from their mapped arrays. samples None: auto_samples(new).
 
     The two models run one after the other, the old one's session and pages freed before the new
-    one's weights are computed, so that the peak memory is about the larger model's weights."""
+    one's weights are computed, so that the peak memory is about the larger model's weights. A model
+    whose weights exceed `max_memory` bytes (None: the memory available) runs as a chain of blocks
+    (verify_blocks), with the same outputs."""
     clock = _Clock()
     samples = auto_samples(new) if samples is None else samples
     result = Verification(samples, seed, atol, rtol, expected_preserved=expected, timings=clock.times)
     feeds_old, feeds_new = make_feeds(old, new, samples, seed)
-    names_new = [o.name for o in new_model.graph.output]
     if data is None and new_model is new.model:
         data = _mapped_values(new)
     where = old.where
     clock.lap("feeds")
+    memory = verify_blocks.budget(max_memory)
     try:
-        _prefetch_all(old)
-        sess = session(old.model, _mapped_values(old))
-        clock.lap("session")
-        out_old = dict(zip([o.name for o in old.model.graph.output], sess.run(None, feeds_old)))
-        clock.lap("run")
-        del sess
-        _release_all(old)
-        values = _whole(data, progress) if data else None
-        clock.lap("weights")
+        chain_old = memory.plan("old", old.model, _mapped_values(old))
         where = f"{new.where} (with the transferred weights)"
-        _prefetch_all(new)
-        sess = session(new_model, values)
-        clock.lap("session")
-        out_new = dict(zip(names_new, sess.run(None, feeds_new)))
-        clock.lap("run")
-        del sess, values
-        _release_all(new)
+        chain_new = memory.plan("new", new_model, data)
+        where = old.where
+        out_old = _run(chain_old, old.model, _mapped_values(old), feeds_old, memory, clock, [old], None)
+        where = f"{new.where} (with the transferred weights)"
+        out_new = _run(chain_new, new_model, data, feeds_new, memory, clock, [old, new], progress, compute=True)
+        result.memory = memory.as_dict()
     except NotPreservedError:
         raise
     except SurgeryError as exc:
@@ -498,6 +495,43 @@ def verify(
         )
     clock.lap("compare")
     return result
+
+
+def _run(
+    run: verify_blocks.ChainRun,
+    model: onnx.ModelProto,
+    values: dict | None,
+    feeds: dict,
+    memory: verify_blocks.Budget,
+    clock: _Clock,
+    views: list[ModelView],
+    progress: object,
+    compute: bool = False,
+) -> dict:
+    """A model's outputs by name: whole in one session (compute: its lazy weights computed and kept
+    first, for saving), or block by block (verify_blocks.run_chain), the pages a block read then dropped."""
+    if run.blocks is not None:
+
+        def release() -> None:
+            for view in views:  # a new model's weights may be views of the old model's mapped file
+                _release_all(view)
+
+        return verify_blocks.run_chain(
+            run, model, values, feeds, make_session=session, release=release, lap=clock.lap,
+            spill_at=memory.limit // verify_blocks.SPILL_SHARE, progress=progress,
+        )  # fmt: skip
+    if compute:
+        values = _whole(values, progress) if values else None
+        clock.lap("weights")
+    _prefetch_all(views[-1])
+    sess = session(model, values)
+    clock.lap("session")
+    out = dict(zip([o.name for o in model.graph.output], sess.run(None, feeds)))
+    clock.lap("run")
+    run.rss = verify_blocks.resident_bytes()
+    del sess, values
+    _release_all(views[-1])
+    return out
 
 
 def _compare(

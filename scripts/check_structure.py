@@ -53,6 +53,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("clone",),
     ("planner",),
     ("apply", "unchanged", "remap"),
+    ("cuts", "verify_blocks"),
     ("verify",),
     ("perturb",),
     ("report", "picture"),

@@ -1,0 +1,281 @@
+"""Verification in bounded memory: a model run as a chain of its own sub-graphs.
+
+When a model's weights (plus a margin for activations, cuts.MARGIN_SHARE) do not fit the memory
+allowed, it runs block by block (cuts.plan_chain): each block is a sub-model of the nodes between
+two cuts with only the initializers they read, its session is built, run on the samples and
+dropped before the next one, and the activations that cross a cut are handed on (in memory, or in
+a temporary .npy file once those held exceed a share of the budget). The same kernels run on the
+same values, so the outputs are the whole model's to the last bit on onnxruntime's CPU provider.
+
+The memory allowed: `max_memory` bytes, else what the machine has available (/proc/meminfo
+MemAvailable). Beyond an explicit budget a model that cannot be cut to fit is refused (exit 2);
+under the default one it runs whole, as it always did."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import onnx
+
+from . import cuts
+from .errors import SurgeryError
+from .io import LazyTensor, copy_except, limits, machine_memory_bytes, tensor_nbytes
+from .io.tensors import np_dtype
+
+SPILL_SHARE = 8  # activations held between blocks beyond 1/8 of the budget go to disk
+
+
+def available_memory() -> int:
+    """Bytes the machine can give without swapping (MemAvailable), else half its memory."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return machine_memory_bytes() // 2
+
+
+def resident_bytes() -> int | None:
+    """This process's resident memory now (/proc/self/statm), None where there is none."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
+@dataclass
+class ChainRun:
+    """How one model ran: whole (one session, blocks None) or as a chain of blocks."""
+
+    weight_bytes: int
+    margin: int = 0  # bytes kept for activations (cuts.MARGIN_SHARE of the budget)
+    graph: cuts.Graph | None = None
+    blocks: list[cuts.Block] | None = None
+    handed_on: int = 0  # the most bytes of activations held between two blocks
+    spilled: int = 0  # bytes of activations written to temporary files
+    rss: int | None = None  # the most resident memory measured after a session ran
+
+    def as_dict(self) -> dict:
+        if self.blocks is None or self.graph is None:
+            return {"blocks": 1, "weight_bytes": self.weight_bytes, "rss_peak": self.rss}
+        largest = max(self.blocks, key=lambda b: b.weight_bytes)
+        return {
+            "blocks": len(self.blocks),
+            "weight_bytes": self.weight_bytes,
+            "largest_block": self.graph.describe(largest),
+            "largest_block_bytes": largest.weight_bytes + self.margin,  # estimated: its weights and the margin
+            "handed_on_bytes": self.handed_on,
+            "spilled_bytes": self.spilled,
+            "rss_peak": self.rss,
+        }
+
+
+@dataclass
+class Budget:
+    """The memory a verification may use and how each model runs in it."""
+
+    limit: int
+    explicit: bool  # given by the caller (reported, and refused beyond), not the machine's default
+    runs: dict[str, ChainRun] = field(default_factory=dict)
+
+    @property
+    def chained(self) -> bool:
+        return any(r.blocks is not None for r in self.runs.values())
+
+    def as_dict(self) -> dict | None:
+        """What the report says; None when nothing was asked and everything ran whole (as before)."""
+        if not self.explicit and not self.chained:
+            return None
+        return {
+            "max_memory": self.limit,
+            "default": not self.explicit,
+            **{k: r.as_dict() for k, r in self.runs.items()},
+        }
+
+    def plan(self, which: str, model: onnx.ModelProto, values: dict | None) -> ChainRun:
+        """Whole when the model's weights fit, else the chain of blocks (cuts.plan_chain)."""
+        sizes = {k: int(v.nbytes) for k, v in (values or {}).items()}
+        total = sum(sizes.get(t.name, tensor_nbytes(t)) for t in model.graph.initializer)
+        run = ChainRun(total, self.limit - cuts.capacity(self.limit))
+        self.runs[which] = run
+        if run.weight_bytes <= cuts.capacity(self.limit):
+            return run
+        graph = cuts.Graph(model, sizes)
+        try:
+            blocks = cuts.plan_chain(graph, self.limit)
+        except cuts.NoCutError:
+            if self.explicit:
+                raise
+            return run  # the machine's own estimate: run whole, as before
+        if len(blocks) > 1:
+            run.graph, run.blocks = graph, blocks
+        return run
+
+
+def budget(max_memory: int | None) -> Budget:
+    return Budget(available_memory(), False) if max_memory is None else Budget(max_memory, True)
+
+
+class Handoff:
+    """The activations between blocks, by name: in memory, or in .npy files once the bytes held
+    in memory would exceed `limit` (read back memory-mapped)."""
+
+    def __init__(self, limit: int):
+        self.limit, self.held, self.spilled, self.most, self.files = limit, 0, 0, 0, 0
+        self.values: dict[str, np.ndarray] = {}
+        self.paths: dict[str, str] = {}  # the files of the spilled ones
+        self.tmp: tempfile.TemporaryDirectory | None = None
+
+    def put(self, name: str, value: object, spill: bool = True) -> None:
+        if not isinstance(value, np.ndarray):
+            raise SurgeryError(
+                f"verification in bounded memory: {name!r} crosses a cut but is not a tensor "
+                f"({type(value).__name__}); run it whole (a larger --max-memory)"
+            )
+        arr: np.ndarray = value
+        if spill and arr.dtype != object and self.held + arr.nbytes > self.limit:
+            if self.tmp is None:
+                self.tmp = tempfile.TemporaryDirectory(prefix="onnx-surgery-chain-")
+            path = os.path.join(self.tmp.name, f"{self.files}.npy")
+            np.save(path, arr)
+            self.files += 1
+            self.spilled += arr.nbytes
+            arr = np.load(path, mmap_mode="r")
+            self.paths[name] = path
+        else:
+            self.held += arr.nbytes
+        self.values[name] = arr
+        self.most = max(self.most, self.held)
+
+    def get(self, name: str) -> np.ndarray:
+        return self.values[name]
+
+    def keep_only(self, last: dict[str, int], stop: int) -> None:
+        """Forget the activations no node at or after `stop` reads (last: cuts.Graph.last)."""
+        for name in [n for n in self.values if last.get(n, -1) < stop]:
+            v = self.values.pop(name)
+            if name in self.paths:
+                os.unlink(self.paths.pop(name))  # its pages stay readable while mapped
+            else:
+                self.held -= v.nbytes
+
+    def close(self) -> None:
+        self.values.clear()
+        if self.tmp is not None:
+            self.tmp.cleanup()
+
+
+def block_model(model: onnx.ModelProto, graph: cuts.Graph, b: cuts.Block, feeds: dict) -> onnx.ModelProto:
+    """The sub-model of one block: its nodes (and the Constant nodes it reads), the initializers
+    they read (headers stay headers), its inputs typed like the arrays fed, its outputs untyped."""
+    out = onnx.ModelProto()
+    copy_except(model, out, {"graph"})
+    g = out.graph
+    copy_except(model.graph, g, {"node", "initializer", "sparse_initializer", "input", "output", "value_info"})
+    g.node.extend(graph.nodes[k] for k in b.consts)
+    g.node.extend(graph.nodes[b.start : b.stop])
+    wanted = set(b.weights)
+    g.initializer.extend(t for t in model.graph.initializer if t.name in wanted)
+    g.sparse_initializer.extend(t for t in model.graph.sparse_initializer if t.values.name in wanted)
+    for name in b.inputs:
+        arr = feeds[name]
+        elem = onnx.TensorProto.STRING if arr.dtype == object else onnx.helper.np_dtype_to_tensor_dtype(arr.dtype)
+        g.input.append(onnx.helper.make_tensor_value_info(name, elem, list(arr.shape)))
+    for name in b.outputs:
+        g.output.add().name = name
+    return out
+
+
+def whole_value(value: object, header: onnx.TensorProto) -> np.ndarray:
+    """A weight whole for one block: a mapped view as it is; a computed tensor (a remap) assembled
+    from its chunks, which release the pages they read as they go, and not kept (saving computes
+    it again), so that only this block's weights are in memory."""
+    if not isinstance(value, LazyTensor):
+        return np.asarray(value)
+    if value.file_range() is not None:
+        return value.array()
+    out = np.empty(tuple(int(d) for d in header.dims), dtype=np_dtype(header.data_type))
+    flat, at = out.reshape(-1), 0
+    for chunk in value.iter_chunks(limits.CHUNK_BYTES):
+        flat[at : at + chunk.size] = chunk
+        at += chunk.size
+    return out
+
+
+def run_chain(
+    run: ChainRun,
+    model: onnx.ModelProto,
+    values: dict | None,
+    feeds: dict,
+    *,
+    make_session: Callable,
+    release: Callable[[], None],
+    lap: Callable[[str], None],
+    spill_at: int,
+    progress: Any = None,
+) -> dict:
+    """The model's outputs by name, run block by block. make_session(model, values) is verify.session;
+    release() drops the mapped pages a block read; lap(step) times the steps as verify does."""
+    graph, blocks = run.graph, run.blocks
+    assert graph is not None and blocks is not None
+    values = values or {}
+    headers = {t.name: t for t in model.graph.initializer}
+    hand = Handoff(spill_at)
+    lazy = [x for b in blocks for x in b.weights if isinstance(values.get(x), LazyTensor)]
+    if progress is not None and lazy:
+        progress.start("verifying", sum(int(values[x].nbytes) for x in lazy), len(lazy))
+    try:
+        for name, value in feeds.items():
+            hand.put(name, value, spill=False)  # the samples themselves: in memory already
+        for b in blocks:
+            weights = {x: whole_value(values[x], headers[x]) for x in b.weights if x in values}
+            _advance(progress, b.weights, values)
+            lap("weights")
+            sess = make_session(block_model(model, graph, b, hand.values), weights or None)
+            lap("session")
+            outs = sess.run(b.outputs, {x: hand.get(x) for x in b.inputs}) if b.outputs else []
+            lap("run")
+            rss = resident_bytes()
+            run.rss = None if rss is None else max(run.rss or 0, rss)
+            for name, value in zip(b.outputs, outs):
+                hand.put(name, value)
+            del sess, weights, outs
+            release()
+            hand.keep_only(graph.last, b.stop)
+        out = {o: _output(hand, o, model, values) for o in graph.outputs}
+        run.handed_on, run.spilled = hand.most, hand.spilled
+        return out
+    finally:
+        hand.close()
+        if progress is not None and lazy:
+            progress.finish()
+
+
+def _advance(progress: Any, names: list[str], values: dict) -> None:
+    if progress is None:
+        return
+    for x in names:
+        if isinstance(values.get(x), LazyTensor):
+            progress.advance(int(values[x].nbytes))
+            progress.tensor_done(x)
+
+
+def _output(hand: Handoff, name: str, model: onnx.ModelProto, values: dict) -> np.ndarray:
+    """A graph output: as a block made it (read back into memory if it was spilled), or an initializer."""
+    if name in hand.values:
+        v = hand.get(name)
+        return np.array(v) if isinstance(v, np.memmap) else v
+    if name in values:
+        return np.array(values[name])
+    for t in model.graph.initializer:
+        if t.name == name:
+            return onnx.numpy_helper.to_array(t)
+    raise SurgeryError(f"verification in bounded memory: no block makes the output {name!r}")
