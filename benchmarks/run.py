@@ -649,6 +649,10 @@ def main(argv=None) -> int:
         scaling=scaling_table(points) if points else "(not run)",
         loaders=loaders_table(loads) if loads else "(not run)", discussion=DISCUSSION,
         gpt2=_gpt2_text(gpt2))
+    import chain_verify
+    if out_md.exists():   # the bounded-memory section comes from chain_verify.py: keep it
+        kept = chain_verify.kept_section(out_md.read_text())
+        text = chain_verify.merge(text, kept) if kept else text
     out_md.write_text(text)
     (out_md.parent / (out_md.stem + ".json")).write_text(json.dumps(
         {"pairs": results, "scaling": points, "loaders": loads, "gpt2": gpt2}, indent=1, default=str))

@@ -512,12 +512,17 @@ def _run(
     first, for saving), or block by block (verify_blocks.run_chain), the pages a block read then dropped."""
     if run.blocks is not None:
 
+        def prefetch(names: list[str]) -> None:
+            for view in views:
+                for name in names:
+                    view.gi.prefetch(name)
+
         def release() -> None:
             for view in views:  # a new model's weights may be views of the old model's mapped file
                 _release_all(view)
 
         return verify_blocks.run_chain(
-            run, model, values, feeds, make_session=session, release=release, lap=clock.lap,
+            run, model, values, feeds, make_session=session, prefetch=prefetch, release=release, lap=clock.lap,
             spill_at=memory.limit // verify_blocks.SPILL_SHARE, progress=progress,
         )  # fmt: skip
     if compute:

@@ -31,15 +31,31 @@ SPILL_SHARE = 8  # activations held between blocks beyond 1/8 of the budget go t
 
 
 def available_memory() -> int:
-    """Bytes the machine can give without swapping (MemAvailable), else half its memory."""
+    """Bytes this process can get without swapping: the machine's MemAvailable (else half its memory),
+    and no more than its data limit leaves (RLIMIT_DATA, as `prlimit --data` sets it)."""
+    avail = _meminfo("/proc/meminfo", "MemAvailable:")
+    avail = machine_memory_bytes() // 2 if avail is None else avail
     try:
-        with open("/proc/meminfo") as fh:
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_DATA)[0]
+        if soft != resource.RLIM_INFINITY:
+            avail = min(avail, soft - (_meminfo("/proc/self/status", "VmData:") or 0))
+    except (ImportError, ValueError, OSError):  # pragma: no cover - non-POSIX
+        pass
+    return max(1, avail)
+
+
+def _meminfo(path: str, key: str) -> int | None:
+    """A `key: N kB` line of a /proc file, in bytes."""
+    try:
+        with open(path) as fh:
             for line in fh:
-                if line.startswith("MemAvailable:"):
+                if line.startswith(key):
                     return int(line.split()[1]) * 1024
     except (OSError, ValueError, IndexError):
         pass
-    return machine_memory_bytes() // 2
+    return None
 
 
 def resident_bytes() -> int | None:
@@ -217,13 +233,15 @@ def run_chain(
     feeds: dict,
     *,
     make_session: Callable,
+    prefetch: Callable[[list[str]], None],
     release: Callable[[], None],
     lap: Callable[[str], None],
     spill_at: int,
     progress: Any = None,
 ) -> dict:
     """The model's outputs by name, run block by block. make_session(model, values) is verify.session;
-    release() drops the mapped pages a block read; lap(step) times the steps as verify does."""
+    prefetch(names) reads a block's mapped weights ahead, release() drops the pages a block read;
+    lap(step) times the steps as verify does."""
     graph, blocks = run.graph, run.blocks
     assert graph is not None and blocks is not None
     values = values or {}
@@ -236,6 +254,7 @@ def run_chain(
         for name, value in feeds.items():
             hand.put(name, value, spill=False)  # the samples themselves: in memory already
         for b in blocks:
+            prefetch(b.weights)
             weights = {x: whole_value(values[x], headers[x]) for x in b.weights if x in values}
             _advance(progress, b.weights, values)
             lap("weights")

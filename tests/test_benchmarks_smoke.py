@@ -32,3 +32,24 @@ def test_benchmark_smoke(tmp_path):
     assert {"session", "run", "compare"} <= set(data["pairs"][0]["verify"]["steps"])
     assert len(data["scaling"]) >= 3
     assert (tmp_path / "scaling.png").stat().st_size > 1000
+
+
+def test_chain_verify_smoke(tmp_path):
+    """benchmarks/chain_verify.py --smoke: the external-data pair (256 wide) whole, chained, through the
+    verify command and under a data limit; the same figures every way, and a section run.py keeps."""
+    out = tmp_path / "RESULTS.md"
+    out.write_text("# earlier report\n")
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "chain_verify.py"), "--smoke", "--work",
+                           str(tmp_path), "--out", str(out)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    data = json.loads((tmp_path / "chain_verify.json").read_text())
+    whole, chained = data["whole"], data["chained"]
+    assert whole["rc"] == chained["rc"] == data["verify"]["rc"] == data["limited"]["rc"] == 0
+    assert whole["verification"]["memory"] is None
+    assert chained["verification"]["memory"]["new"]["blocks"] >= 2
+    assert chained["outputs"] == whole["outputs"] == data["verify"]["outputs"] and chained["verification"]["preserved"]
+    text = out.read_text()
+    assert text.startswith("# earlier report") and "## Verification in bounded memory" in text
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import chain_verify
+    assert chain_verify.kept_section(text) in chain_verify.merge("# rewritten\n", chain_verify.kept_section(text))
