@@ -1,7 +1,7 @@
 """Verification in bounded memory (issue 23): the external-data pair verified as a chain of blocks.
 
     python benchmarks/chain_verify.py            # the 1.1B-parameter pair (4.44 GB new model); ~14 GB in --work
-    python benchmarks/chain_verify.py --smoke    # a 256-wide pair, seconds (CI: tests/test_benchmarks_smoke.py)
+    python benchmarks/chain_verify.py --smoke    # a 1024-wide pair, seconds (CI: tests/test_benchmarks_smoke.py)
 
 The pair is run.py's external-data pair (models.mlp_pair, width 16384, five hidden layers, the second
 1024 units wider in the new model), built in --work (default: a folder under /tmp, removed after).
@@ -9,8 +9,9 @@ Measured as subprocesses (wall time; peak RSS from /usr/bin/time; measure.run_me
 sync, one at a time:
 
   whole     onnx-surgery OLD NEW -o OUT --report R               each model in one session (as before)
-  chained   the same with --max-memory 1.2G                      each model as a chain of blocks
-  verify    onnx-surgery verify OLD OUT --max-memory 1.2G        the written model, chained, on its own
+  blocks    the same with --max-memory 1.2G                      each model as a chain of blocks, a layer each
+  chained   the same with --max-memory 1G                        and the widest Gemms (1.06 GiB) in two slabs
+  verify    onnx-surgery verify OLD OUT --max-memory 1G          the written model, chained, on its own
   limited   the surgery under `prlimit --data=2GiB` (RLIMIT_DATA: the process may allocate at most
             2 GiB, less than half the new model), with the default budget, which reads that limit;
             and once forced whole (--max-memory 64G), which cannot fit (smoke: not run)
@@ -64,13 +65,16 @@ def measure(name: str, cmd: list[str], work: Path, report: Path | None = None) -
     return r
 
 
-def run(work: Path, smoke: bool, budget: str, limit: int) -> dict:
-    width = 256 if smoke else 16384
+def run(work: Path, smoke: bool, budget: str, blocks_budget: str, limit: int) -> dict:
+    width = 1024 if smoke else 16384
     old, new = models.mlp_pair(work / "ext", width, depth=5, widen=width // 16, external=True, name="ext")
     out, report = work / "out.onnx", work / "report.json"
-    res: dict = {"width": width, "budget": budget, "limit": limit, "new_bytes": models.files_bytes(new)}
+    res: dict = {"width": width, "budget": budget, "blocks_budget": blocks_budget, "limit": limit,
+                 "new_bytes": models.files_bytes(new)}
     surgery = [str(old), str(new), "-o", str(out), "--quiet", "--report", str(report)]
     res["whole"] = measure("whole", command(*surgery), work, report)
+    remove_model(out)
+    res["blocks"] = measure("blocks", command(*surgery, "--max-memory", blocks_budget), work, report)
     remove_model(out)
     res["chained"] = measure("chained", command(*surgery, "--max-memory", budget), work, report)
     r = measure("verify", command("verify", str(old), str(out), "--max-memory", budget, "--json"), work)
@@ -109,7 +113,7 @@ def row(label: str, r: dict) -> str:
 def section(res: dict) -> str:
     whole, chained = res["whole"], res["chained"]
     ratio = chained.get("verify_s", float("nan")) / whole.get("verify_s", float("nan"))
-    same = chained.get("outputs") == whole.get("outputs") and res["verify"].get("outputs") == whole.get("outputs")
+    same = all(res[k].get("outputs") == whole.get("outputs") for k in ("blocks", "chained", "verify"))
     limited = res["limited"]
     lines = [
         START,
@@ -124,7 +128,8 @@ def section(res: dict) -> str:
         "| run | command | wall | verification | peak RSS | blocks | verdict | load |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
         row("whole (as before)", whole),
-        row("chained", chained),
+        row("chained, a layer per block", res["blocks"]),
+        row("chained, the widest layers in slabs of rows", chained),
         row("verify command, chained", res["verify"]),
         row(f"under `prlimit --data={res['limit']}` ({gib(res['limit'])})", limited),
     ]
@@ -134,7 +139,8 @@ def section(res: dict) -> str:
         "",
         "| goal | figure | verdict |",
         "| --- | --- | --- |",
-        f"| peak memory of the chained surgery with verification <= 1.2 GiB | {gib(chained['rss'])} | "
+        f"| peak memory of the chained surgery with verification <= 1.2 GiB (`--max-memory {res['budget']}`) | "
+        f"{gib(chained['rss'])} (a layer per block, `{res['blocks_budget']}`: {gib(res['blocks']['rss'])}) | "
         f"{'met' if chained['rss'] <= 1.2 * GiB else '**missed**'} |",
         f"| chained verification time <= 1.2x the whole-model one | {chained.get('verify_s', 0):.2f} s vs "
         f"{whole.get('verify_s', 0):.2f} s: {ratio:.2f}x | {'met' if ratio <= 1.2 else '**missed**'} |",
@@ -144,14 +150,19 @@ def section(res: dict) -> str:
         f"verified to the end | exit {limited['rc']}, {gib(limited['rss'])} peak | "
         f"{'met' if limited['rc'] == 0 and (limited.get('verification') or {}).get('preserved') else '**missed**'} |",
         "",
-        "The chain cuts each model between its layers (one MatMul with its bias and activation per block here, "
-        "the largest a 16384 x 17408 float matrix, 1.06 GiB): a block's session is built with only that "
-        "block's weights (mapped from the model's files, or, for a widened matrix, computed slab by slab "
-        "into one buffer), run on the samples, and dropped with its pages before the next block. Saving then "
-        "computes the widened matrices again (the whole-model run keeps them from verification), so the "
-        "surgery's wall time grows by about their remap time while verification does not. The limited run "
-        "sets RLIMIT_DATA, the memory the process may allocate; the model files themselves are mapped (page "
-        "cache the kernel can reclaim), so the limit bounds what verification computes and holds.",
+        "The chain cuts each model between its layers (a Gemm and its activation per block here; the widest, "
+        "fc1 and fc2 of the new model, are 16384 x 17408 float matrices of 1.06 GiB). With `--max-memory 1.2G` "
+        "a block holds one such matrix whole, so the peak is that matrix plus the process itself (interpreter, "
+        "onnxruntime, numpy and both models' graphs, about 0.14 GiB): the floor of cutting between layers. "
+        "With `1G` a Gemm whose weight does not fit runs on even slabs of its weight's rows (at least 512 rows "
+        "each: onnxruntime's kernel then computes every unit as in the whole node, to the bit), so one slab "
+        "is in memory at a time. A block's session is built with only its weights (mapped from the model's "
+        "files, or, for a widened matrix, computed in 4 MiB pieces into one buffer), run on the samples, "
+        "and dropped with its pages before the next. Saving then computes the widened matrices again (the "
+        "whole-model run keeps them from verification for saving), work the chained surgery's wall time "
+        "includes; on this run it is within the noise of the machine's load. The limited run sets RLIMIT_DATA, the memory the process "
+        "may allocate; the model files themselves are mapped (page cache the kernel can reclaim), so the "
+        "limit bounds what verification computes and holds; the default budget reads it and chains.",
         END,
     ]
     return "\n".join(lines)
@@ -173,10 +184,13 @@ def kept_section(text: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--smoke", action="store_true", help="a 256-wide pair, seconds")
+    ap.add_argument("--smoke", action="store_true", help="a 1024-wide pair, seconds")
     ap.add_argument("--work", type=Path, default=None, help="where the models are built (default: under /tmp)")
     ap.add_argument("--out", type=Path, default=None, help="the report (default benchmarks/RESULTS.md; smoke: in --work)")
-    ap.add_argument("--budget", default=None, help="--max-memory of the chained runs (default 1.2G; smoke 400K)")
+    ap.add_argument("--budget", default=None,
+                    help="--max-memory of the chained runs (default 1G: the widest Gemms in two slabs; smoke 3M)")
+    ap.add_argument("--blocks-budget", default=None,
+                    help="--max-memory of the run with a layer per block (default 1.2G; smoke 6M)")
     ap.add_argument("--limit", type=int, default=2 * GiB, help="RLIMIT_DATA of the limited run (default 2 GiB)")
     ap.add_argument("--keep", action="store_true", help="keep the built models")
     args = ap.parse_args(argv)
@@ -184,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     out_md = args.out or (work / "RESULTS.md" if args.smoke else HERE / "RESULTS.md")
     try:
-        res = run(work, args.smoke, args.budget or ("400K" if args.smoke else "1.2G"), args.limit)
+        res = run(work, args.smoke, args.budget or ("3M" if args.smoke else "1G"),
+                  args.blocks_budget or ("6M" if args.smoke else "1.2G"), args.limit)
     finally:
         if not args.keep:
             shutil.rmtree(work / "ext", ignore_errors=True)

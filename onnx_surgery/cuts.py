@@ -12,12 +12,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
 import onnx
 
 from .errors import SurgeryError
 from .io import tensor_nbytes
 
 MAX_LIVE = 8  # activations that may cross a cut: more, and the position is not one
+SLAB_MIN_ROWS = 512  # a Gemm run in slabs of its weight rows: no slab narrower (see slab_rows)
 MARGIN_SHARE = 16  # 1/16 of the memory allowed is kept for activations and onnxruntime's own buffers
 
 
@@ -49,6 +51,7 @@ class Block:
     consts: list[int] = field(default_factory=list)  # Constant nodes outside [start, stop) the block reads
     inputs: list[str] = field(default_factory=list)  # activations it reads from earlier blocks or the feeds
     outputs: list[str] = field(default_factory=list)  # activations it makes that are read later
+    rows: int = 0  # a Gemm too large for one session: run on slabs of this many weight rows (sliced_gemm)
 
 
 def subgraph_reads(node: onnx.NodeProto) -> set[str]:
@@ -102,6 +105,7 @@ class Graph:
     def __init__(self, model: onnx.ModelProto, sizes: dict[str, int]):
         g = model.graph
         self.inits = {t.name: sizes.get(t.name, tensor_nbytes(t)) for t in g.initializer}
+        self.dims = {t.name: [int(d) for d in t.dims] for t in g.initializer}
         self.inits.update({t.values.name: tensor_nbytes(t.values) for t in g.sparse_initializer})
         feeds = [i.name for i in g.input if i.name not in self.inits]
         order = topological(list(g.node), set(self.inits) | set(feeds))
@@ -162,10 +166,44 @@ class Graph:
         b.outputs = [x for x, k in self.made.items() if start <= k < stop and self.last.get(x, -1) >= stop]
         return b
 
+    def held_bytes(self, b: Block) -> int:
+        """The weight bytes in memory while the block runs (a sliced Gemm: one slab of its rows)."""
+        w = sliced_gemm(self, b.start) if b.rows else None
+        if w is None:
+            return b.weight_bytes
+        return b.weight_bytes - self.inits[w] + b.rows * (self.inits[w] // self.dims[w][0])
+
     def describe(self, b: Block) -> str:
         first, last = node_label(self.nodes, b.start), node_label(self.nodes, b.stop - 1)
         span = first if b.stop - b.start == 1 else f"{first} .. {last}, {b.stop - b.start} nodes"
         return f"nodes {b.start}-{b.stop - 1} ({span})"
+
+
+def sliced_gemm(graph: Graph, k: int) -> str | None:
+    """The weight of a node whose output units can run in slabs: a Gemm with transB=1 (torch's layout:
+    a slab of B's rows is a slab of output units, each computed as in the whole node) reading B and
+    C (none, one value, or one per unit) from initializers and A from an activation."""
+    n = graph.nodes[k]
+    if n.op_type != "Gemm" or len(n.input) < 2 or not graph.is_activation(n.input[0]):
+        return None
+    trans_b = next((a.i for a in n.attribute if a.name == "transB"), 0)
+    w = n.input[1]
+    if trans_b != 1 or w not in graph.inits or len(graph.dims[w]) != 2 or graph.dims[w][0] < 2:
+        return None
+    c = n.input[2] if len(n.input) > 2 else ""
+    if c and (c not in graph.inits or int(np.prod(graph.dims[c])) not in (1, graph.dims[w][0])):
+        return None
+    return w
+
+
+def slab_rows(n: int, fit: int) -> int:
+    """Rows per slab of an n-row weight when `fit` rows fit at a time: the slabs made even, and 0 when they
+    would be narrower than SLAB_MIN_ROWS (onnxruntime's kernels step through a narrow output with other
+    strides, which rounds differently; from SLAB_MIN_ROWS on a slab's units are the whole node's to the bit)."""
+    if fit < 1:
+        return 0
+    rows = -(-n // -(-n // fit))
+    return rows if rows >= SLAB_MIN_ROWS else 0
 
 
 def gib(n: int, up: bool = False) -> str:
@@ -194,6 +232,17 @@ def plan_chain(graph: Graph, budget: int) -> list[Block]:
             more = graph.weights(start, p)
         held |= more
         held_bytes += sum(graph.inits[x] for x in more)
+        w = sliced_gemm(graph, start) if held_bytes > cap and p == start + 1 else None
+        if w is not None:  # one Gemm: in slabs of its rows, as many as fit beside its other weights
+            rows = slab_rows(
+                graph.dims[w][0], (cap - held_bytes + graph.inits[w]) // (graph.inits[w] // graph.dims[w][0])
+            )
+            if rows:
+                blocks.append(graph.block(start, p))
+                blocks[-1].rows = int(rows)
+                start = prev = p
+                held, held_bytes = set(), 0
+                continue
         if held_bytes > cap:  # the stretch between two neighbouring cuts alone does not fit
             b = graph.block(start, p)
             need = gib(needed(b.weight_bytes), up=True)
@@ -203,5 +252,6 @@ def plan_chain(graph: Graph, budget: int) -> list[Block]:
                 f"and has no cut inside it; allow at least {need} (--max-memory, max_memory=) or use --no-verify"
             )
         prev = p
-    blocks.append(graph.block(start, end))
+    if start < end or not blocks:
+        blocks.append(graph.block(start, end))
     return blocks

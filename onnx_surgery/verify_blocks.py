@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -24,10 +24,12 @@ import onnx
 
 from . import cuts
 from .errors import SurgeryError
-from .io import LazyTensor, copy_except, limits, machine_memory_bytes, tensor_nbytes
+from .graph import tensor_array
+from .io import LazyTensor, copy_except, machine_memory_bytes, tensor_nbytes
 from .io.tensors import np_dtype
 
 SPILL_SHARE = 8  # activations held between blocks beyond 1/8 of the budget go to disk
+PIECE_BYTES = 1 << 22  # a computed weight is assembled from pieces this large (a remap's temporaries scale with it)
 
 
 def available_memory() -> int:
@@ -82,12 +84,14 @@ class ChainRun:
     def as_dict(self) -> dict:
         if self.blocks is None or self.graph is None:
             return {"blocks": 1, "weight_bytes": self.weight_bytes, "rss_peak": self.rss}
-        largest = max(self.blocks, key=lambda b: b.weight_bytes)
+        graph = self.graph
+        largest = max(self.blocks, key=graph.held_bytes)
         return {
             "blocks": len(self.blocks),
+            "sliced": sum(1 for b in self.blocks if b.rows),  # Gemms run in slabs of their weight rows
             "weight_bytes": self.weight_bytes,
-            "largest_block": self.graph.describe(largest),
-            "largest_block_bytes": largest.weight_bytes + self.margin,  # estimated: its weights and the margin
+            "largest_block": graph.describe(largest) + (f" in slabs of {largest.rows} rows" if largest.rows else ""),
+            "largest_block_bytes": graph.held_bytes(largest) + self.margin,  # estimated: weights held and the margin
             "handed_on_bytes": self.handed_on,
             "spilled_bytes": self.spilled,
             "rss_peak": self.rss,
@@ -220,7 +224,7 @@ def whole_value(value: object, header: onnx.TensorProto) -> np.ndarray:
         return value.array()
     out = np.empty(tuple(int(d) for d in header.dims), dtype=np_dtype(header.data_type))
     flat, at = out.reshape(-1), 0
-    for chunk in value.iter_chunks(limits.CHUNK_BYTES):
+    for chunk in value.iter_chunks(PIECE_BYTES):
         flat[at : at + chunk.size] = chunk
         at += chunk.size
     return out
@@ -255,18 +259,22 @@ def run_chain(
             hand.put(name, value, spill=False)  # the samples themselves: in memory already
         for b in blocks:
             prefetch(b.weights)
-            weights = {x: whole_value(values[x], headers[x]) for x in b.weights if x in values}
+            weights = {x: whole_value(values[x], headers[x]) for x in b.weights if x in values and not b.rows}
             _advance(progress, b.weights, values)
             lap("weights")
-            sess = make_session(block_model(model, graph, b, hand.values), weights or None)
-            lap("session")
-            outs = sess.run(b.outputs, {x: hand.get(x) for x in b.inputs}) if b.outputs else []
-            lap("run")
-            rss = resident_bytes()
-            run.rss = None if rss is None else max(run.rss or 0, rss)
+            if b.rows:
+                outs = sliced_run(graph, b, model, values, hand, make_session, release, lap)
+                run.rss = _most(run.rss, resident_bytes())
+            else:
+                sess = make_session(block_model(model, graph, b, hand.values), weights or None)
+                lap("session")
+                outs = sess.run(b.outputs, {x: hand.get(x) for x in b.inputs}) if b.outputs else []
+                lap("run")
+                run.rss = _most(run.rss, resident_bytes())
+                del sess
             for name, value in zip(b.outputs, outs):
                 hand.put(name, value)
-            del sess, weights, outs
+            del weights, outs
             release()
             hand.keep_only(graph.last, b.stop)
         out = {o: _output(hand, o, model, values) for o in graph.outputs}
@@ -276,6 +284,70 @@ def run_chain(
         hand.close()
         if progress is not None and lazy:
             progress.finish()
+
+
+def _most(a: int | None, b: int | None) -> int | None:
+    return a if b is None else max(a or 0, b)
+
+
+def row_slabs(value: object, header: onnx.TensorProto, rows: int) -> Iterator[tuple[int, np.ndarray]]:
+    """(first row, rows x K array) of a 2-D weight, `rows` at a time: views of a mapped array, or a computed
+    tensor's chunks gathered into one reused buffer (use each slab before asking for the next)."""
+    n, k = (int(d) for d in header.dims)
+    if not isinstance(value, LazyTensor) or value.file_range() is not None:
+        arr = value.array() if isinstance(value, LazyTensor) else np.asarray(value)
+        for lo in range(0, n, rows):
+            yield lo, arr[lo : lo + rows]
+        return
+    buf = np.empty(min(rows, n) * k, dtype=np_dtype(header.data_type))
+    fill = lo = 0
+    for chunk in value.iter_chunks(min(buf.nbytes, PIECE_BYTES)):
+        at = 0
+        while at < chunk.size:
+            take = min(chunk.size - at, buf.size - fill)
+            buf[fill : fill + take] = chunk[at : at + take]
+            fill, at = fill + take, at + take
+            if fill == buf.size:
+                yield lo, buf.reshape(-1, k)
+                lo, fill = lo + buf.size // k, 0
+    if fill:
+        yield lo, buf[:fill].reshape(-1, k)
+
+
+def sliced_run(
+    graph: cuts.Graph,
+    b: cuts.Block,
+    model: onnx.ModelProto,
+    values: dict,
+    hand: Handoff,
+    make_session: Callable,
+    release: Callable[[], None],
+    lap: Callable[[str], None],
+) -> list[np.ndarray]:
+    """A Gemm too large for one session (cuts.sliced_gemm), run on slabs of its weight's rows: each slab's
+    output units are computed by the same kernel over the same values as in the whole node, and the
+    slabs' outputs are joined along the unit axis."""
+    node = graph.nodes[b.start]
+    headers = {t.name: t for t in model.graph.initializer}
+    a, w, c_name = node.input[0], node.input[1], (node.input[2] if len(node.input) > 2 else "")
+    c = None
+    if c_name:
+        c = whole_value(values[c_name], headers[c_name]) if c_name in values else tensor_array(headers[c_name])
+    pieces = []
+    source = values[w] if w in values else tensor_array(headers[w])
+    for lo, slab in row_slabs(source, headers[w], b.rows):
+        lap("weights")
+        feeds = {a: hand.get(a), w: slab}
+        if c is not None:
+            feeds[c_name] = c if c.size == 1 else c.reshape(-1)[lo : lo + len(slab)]
+        part = cuts.Block(b.start, b.stop, inputs=list(feeds), outputs=[node.output[0]])
+        sess = make_session(block_model(model, graph, part, feeds), None)  # the slab is an input, not a weight
+        lap("session")
+        pieces.append(sess.run(part.outputs, feeds)[0])
+        lap("run")
+        del sess
+        release()
+    return [np.concatenate(pieces, axis=-1)] if b.outputs else []
 
 
 def _advance(progress: Any, names: list[str], values: dict) -> None:

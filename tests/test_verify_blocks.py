@@ -198,3 +198,21 @@ def test_report_and_text_say_how_it_ran(tmp_path, capsys):
         r = mem[which]
         assert r["weight_bytes"] > 0 and (r["blocks"] == 1 or r["largest_block_bytes"] <= b)
         assert r["rss_peak"] is None or r["rss_peak"] > 0
+
+
+def test_gemm_too_large_for_the_budget_runs_in_slabs_of_rows(tmp_path):
+    """A Gemm whose weight alone exceeds the budget runs on slabs of its rows (>= cuts.SLAB_MIN_ROWS
+    each, so onnxruntime computes every unit as in the whole node): the same floats, bounded memory."""
+    from helpers import dense_model
+
+    old, new = tmp_path / "old.onnx", tmp_path / "new.onnx"
+    onnx.save(dense_model([16, 2048, 4], seed=0), old)
+    onnx.save(dense_model([16, 2304, 4], seed=1), new)
+    whole = osg.surgery(str(old), str(new), init="keep", samples=8, progress=False).verification
+    b = cuts.needed(100_000)  # fc0's weight is 128 KiB (old) and 144 KiB (new): two slabs each
+    chained = osg.surgery(str(old), str(new), init="keep", samples=8, progress=False, max_memory=b).verification
+    for which in ("old", "new"):
+        mem = chained.memory[which]
+        assert mem["sliced"] == 1 and "in slabs of" in mem["largest_block"] and mem["largest_block_bytes"] <= b
+    assert figures(chained) == figures(whole) and whole.max_abs_diff > 0
+    assert cuts.slab_rows(2304, 1500) == 1152 and cuts.slab_rows(2304, 500) == 0  # even slabs, never too narrow
