@@ -35,20 +35,20 @@ PIECE_BYTES = 1 << 22  # a computed weight is assembled from pieces this large (
 def available_memory() -> int:
     """Bytes this process can get without swapping: the machine's MemAvailable (else half its memory),
     and no more than its data limit leaves (RLIMIT_DATA, as `prlimit --data` sets it)."""
-    avail = _meminfo("/proc/meminfo", "MemAvailable:")
+    avail = proc_bytes("/proc/meminfo", "MemAvailable:")
     avail = machine_memory_bytes() // 2 if avail is None else avail
     try:
         import resource
 
         soft = resource.getrlimit(resource.RLIMIT_DATA)[0]
         if soft != resource.RLIM_INFINITY:
-            avail = min(avail, soft - (_meminfo("/proc/self/status", "VmData:") or 0))
+            avail = min(avail, soft - (proc_bytes("/proc/self/status", "VmData:") or 0))
     except (ImportError, ValueError, OSError):  # pragma: no cover - non-POSIX
         pass
     return max(1, avail)
 
 
-def _meminfo(path: str, key: str) -> int | None:
+def proc_bytes(path: str, key: str) -> int | None:
     """A `key: N kB` line of a /proc file, in bytes."""
     try:
         with open(path) as fh:

@@ -182,7 +182,7 @@ def test_graph_without_a_fitting_cut_is_refused(tmp_path, capsys):
     assert "\n" not in err and "no cut inside it" in err
     whole = osg.verify_models(str(path), str(path), samples=8)
     chained = osg.verify_models(str(path), str(path), samples=8, max_memory=cuts.needed(5 * one))
-    assert chained.memory["old"]["blocks"] == 3 and figures(chained) == figures(whole) and chained.preserved
+    assert chained.memory["old"]["blocks"] == 2 and figures(chained) == figures(whole) and chained.preserved
 
 
 def test_report_and_text_say_how_it_ran(tmp_path, capsys):
@@ -216,3 +216,51 @@ def test_gemm_too_large_for_the_budget_runs_in_slabs_of_rows(tmp_path):
         assert mem["sliced"] == 1 and "in slabs of" in mem["largest_block"] and mem["largest_block_bytes"] <= b
     assert figures(chained) == figures(whole) and whole.max_abs_diff > 0
     assert cuts.slab_rows(2304, 1500) == 1152 and cuts.slab_rows(2304, 500) == 0  # even slabs, never too narrow
+
+
+def test_default_budget_stays_within_the_data_limit():
+    """Under `prlimit --data` (RLIMIT_DATA) the default budget is what the limit leaves, so a process
+    allowed less than a model's weights chains by itself."""
+    import subprocess
+
+    code = (
+        "import resource; from onnx_surgery.verify_blocks import available_memory, proc_bytes\n"
+        "used = proc_bytes('/proc/self/status', 'VmData:')\n"
+        "resource.setrlimit(resource.RLIMIT_DATA, (used + 64 * 2**20, resource.RLIM_INFINITY))\n"
+        "print(available_memory())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert 0 < int(out) <= 64 * 2**20
+
+
+def test_subgraph_reads_of_outer_tensors_are_carried(tmp_path):
+    """An If whose branches read an activation of the enclosing graph: the block that holds it gets it as
+    an input (cuts.subgraph_reads), and the chain computes what the whole model does."""
+    rng = np.random.default_rng(0)
+    w = {f"w{i}": numpy_helper.from_array(rng.standard_normal((32, 32)).astype(np.float32), f"w{i}") for i in (0, 2)}
+    cond = numpy_helper.from_array(np.array(True), "cond")
+    y_info = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+    then_g = helper.make_graph([helper.make_node("Relu", ["h"], ["y"])], "then", [], [y_info])
+    else_g = helper.make_graph([helper.make_node("Neg", ["h"], ["y"])], "else", [], [y_info])
+    nodes = [
+        helper.make_node("MatMul", ["x", "w0"], ["h"], name="first"),
+        helper.make_node("If", ["cond"], ["y"], name="branch", then_branch=then_g, else_branch=else_g),
+        helper.make_node("MatMul", ["y", "w2"], ["out"], name="last"),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "with_if",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["batch", 32])],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, ["batch", 32])],
+        [*w.values(), cond],
+    )
+    path = tmp_path / "if.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
+    g = cuts.Graph(onnx.load(path), {})
+    b = 4369  # weights of at most 4096 bytes, one 32 x 32 matrix, per block: the If alone in the middle
+    assert cuts.capacity(b) == 4096
+    blocks = cuts.plan_chain(g, b)
+    assert [b.weights for b in blocks] == [["w0"], ["cond"], ["w2"]] and blocks[1].inputs == ["h"]
+    whole = osg.verify_models(str(path), str(path), samples=8)
+    chained = osg.verify_models(str(path), str(path), samples=8, max_memory=b)
+    assert chained.memory["old"]["blocks"] == 3 and figures(chained) == figures(whole) and chained.preserved
