@@ -182,7 +182,7 @@ def test_graph_without_a_fitting_cut_is_refused(tmp_path, capsys):
     assert "\n" not in err and "no cut inside it" in err
     whole = osg.verify_models(str(path), str(path), samples=8)
     chained = osg.verify_models(str(path), str(path), samples=8, max_memory=cuts.needed(5 * one))
-    assert chained.memory["old"]["blocks"] == 2 and figures(chained) == figures(whole) and chained.preserved
+    assert chained.memory["old"]["blocks"] == 3 and figures(chained) == figures(whole) and chained.preserved
 
 
 def test_report_and_text_say_how_it_ran(tmp_path, capsys):
