@@ -3,6 +3,7 @@
 ``converters.torch``  PyTorch modules (both torch exporters)
 ``converters.keras``  Keras 3 models on TensorFlow (through tf2onnx)
 ``converters.sb3``    Stable-Baselines3 / sb3-contrib algorithms
+``converters.jax``    Flax NNX modules (through jax2onnx)
 
 Each submodule has ``export(...)``, which writes an ONNX file annotated with the
 onnx-surgery contract (``onnx_surgery.layer_id`` on every trainable node, unit
@@ -12,7 +13,7 @@ transformed), and ``load_weights(...)``, which puts the initializers of an ONNX
 file (typically a surgery result) back into a framework model, undoing every
 transform, all or nothing.
 
-Importing ``converters`` imports neither torch nor tensorflow; the submodules
+Importing ``converters`` imports neither torch nor tensorflow nor jax; the submodules
 are imported on first attribute access (``converters.torch.export``) or
 explicitly (``from converters import torch as ct``).
 """
@@ -24,9 +25,9 @@ from typing import Any
 
 from onnx_surgery.errors import SurgeryError
 
-__all__ = ["ConversionError", "torch", "keras", "sb3"]
+__all__ = ["ConversionError", "torch", "keras", "sb3", "jax"]
 
-_SUBMODULES = ("torch", "keras", "sb3")
+_SUBMODULES = ("torch", "keras", "sb3", "jax")
 
 
 class ConversionError(SurgeryError, ValueError):

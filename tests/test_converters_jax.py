@@ -1,0 +1,304 @@
+"""converters.jax: Flax NNX -> annotated ONNX (jax2onnx) -> load_weights, surgeries, torch <-> Flax."""
+from __future__ import annotations
+
+import json
+import os
+import warnings
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import onnx  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+from flax import nnx  # noqa: E402
+from torch import nn  # noqa: E402
+
+import onnx_surgery  # noqa: E402
+from converters import ConversionError  # noqa: E402
+from converters import jax as cj  # noqa: E402
+from converters import torch as ct  # noqa: E402
+from helpers import compare_shared, layer_ids, run  # noqa: E402
+
+warnings.filterwarnings("ignore")
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def scramble(module: nnx.Module, seed: int) -> nnx.Module:
+    """Trained-looking values in every variable (Flax starts biases at 0 and LayerNorm at 1, 0)."""
+    rng = np.random.default_rng(seed)
+    state = nnx.state(module, nnx.Param)
+    nnx.update(module, jax.tree.map(lambda v: jnp.asarray(rng.uniform(-0.5, 0.5, v.shape), v.dtype), state))
+    return module
+
+
+def params(module: nnx.Module) -> dict[str, np.ndarray]:
+    return {".".join(map(str, p)): np.asarray(v.get_value()) for p, v in nnx.to_flat_state(nnx.state(module, nnx.Param))}
+
+
+def outputs(out) -> list[np.ndarray]:
+    return [np.asarray(o) for o in jax.tree.leaves(out)]
+
+
+# --------------------------------------------------------------------------
+# one module per layer kind
+# --------------------------------------------------------------------------
+
+
+class MLP(nnx.Module):
+    def __init__(self, n_in: int, hidden: int, rngs: nnx.Rngs, n_out: int = 3):
+        self.fc1 = nnx.Linear(n_in, hidden, rngs=rngs)
+        self.fc2 = nnx.Linear(hidden, hidden, rngs=rngs)
+        self.q = nnx.Linear(hidden, n_out, rngs=rngs)
+
+    def __call__(self, obs):
+        return self.q(jnp.tanh(self.fc2(jax.nn.relu(self.fc1(obs)))))
+
+
+class CNN(nnx.Module):
+    def __init__(self, rngs: nnx.Rngs, filters: int = 4):
+        self.conv1 = nnx.Conv(2, filters, (3, 3), padding="VALID", rngs=rngs)
+        self.conv2 = nnx.Conv(filters, 3, (3, 3), rngs=rngs)
+        self.out = nnx.Linear(3, 2, rngs=rngs)
+
+    def __call__(self, img):  # NHWC
+        x = self.conv2(jax.nn.relu(self.conv1(img)))
+        return self.out(x.mean(axis=(1, 2)))
+
+
+class Normed(nnx.Module):
+    def __init__(self, rngs: nnx.Rngs):
+        self.fc = nnx.Linear(4, 6, rngs=rngs)
+        self.norm = nnx.LayerNorm(6, rngs=rngs)
+        self.head = nnx.Linear(6, 2, rngs=rngs)
+
+    def __call__(self, obs):
+        return self.head(self.norm(self.fc(obs)))
+
+
+class Bag(nnx.Module):
+    def __init__(self, rngs: nnx.Rngs):
+        self.embed = nnx.Embed(10, 4, rngs=rngs)
+        self.head = nnx.Linear(4, 3, rngs=rngs)
+
+    def __call__(self, ids):
+        return self.head(self.embed(ids).mean(axis=1))
+
+
+class Attention(nnx.Module):
+    def __init__(self, rngs: nnx.Rngs):
+        self.attn = nnx.MultiHeadAttention(num_heads=2, in_features=8, qkv_features=8, decode=False, rngs=rngs)
+        self.head = nnx.Linear(8, 2, rngs=rngs)
+
+    def __call__(self, x):
+        return self.head(self.attn(x).mean(axis=1))
+
+
+class Step(nnx.Module):
+    """One step of an LSTM cell: (h, c, x) -> (h', c')."""
+
+    def __init__(self, rngs: nnx.Rngs, optimized: bool = False):
+        cls = nnx.OptimizedLSTMCell if optimized else nnx.LSTMCell
+        self.cell = cls(3, 4, rngs=rngs)
+
+    def __call__(self, h, c, x):
+        (c2, h2), _ = self.cell((c, h), x)
+        return h2, c2
+
+
+def _f32(*shape: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).standard_normal(shape).astype(np.float32)
+
+
+CASES = {
+    "linear": (lambda r: MLP(3, 5, r), lambda: (_f32(2, 3),), {"fc1", "fc2", "q"}),
+    "conv": (lambda r: CNN(r), lambda: (_f32(2, 6, 6, 2),), {"conv1", "conv2", "out"}),
+    "layernorm": (lambda r: Normed(r), lambda: (_f32(2, 4),), {"fc", "norm", "head"}),
+    "embed": (
+        lambda r: Bag(r),
+        lambda: (np.random.default_rng(0).integers(0, 10, (2, 5)).astype(np.int32),),
+        {"embed", "head"},
+    ),
+    "attention": (
+        lambda r: Attention(r),
+        lambda: (_f32(2, 5, 8),),
+        {"attn.query", "attn.key", "attn.value", "attn.out", "head"},
+    ),
+    "lstmcell": (
+        lambda r: Step(r),
+        lambda: (_f32(2, 4), _f32(2, 4, seed=1), _f32(2, 3, seed=2)),
+        {f"cell.{g}" for g in ("ii", "if_", "ig", "io", "hi", "hf", "hg", "ho")},
+    ),
+    "optimizedlstmcell": (
+        lambda r: Step(r, optimized=True),
+        lambda: (_f32(2, 4), _f32(2, 4, seed=1), _f32(2, 3, seed=2)),
+        {"cell.dense_i", "cell.dense_h"},
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_round_trip(name, tmp_path):
+    build, inputs, ids = CASES[name]
+    old = scramble(build(nnx.Rngs(0)), seed=1)
+    args = inputs()
+    model = cj.export(old, args, tmp_path / "m.onnx")
+    assert set(layer_ids(model)) == ids
+    # onnxruntime on the file reproduces the module
+    feeds = dict(zip([v.name for v in model.graph.input], args))
+    for got, want in zip(run(model, feeds).values(), outputs(old(*args))):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    fresh = build(nnx.Rngs(7))  # other random weights
+    loaded = cj.load_weights(fresh, tmp_path / "m.onnx")
+    assert sorted(loaded) == sorted(params(old))
+    for a, b in zip(outputs(fresh(*args)), outputs(old(*args))):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    for key, value in params(old).items():
+        np.testing.assert_array_equal(params(fresh)[key], value)
+
+
+def test_param_map_layouts():
+    model = cj.export(scramble(CNN(nnx.Rngs(0)), 1), _f32(2, 6, 6, 2))
+    doc = json.loads(next(p.value for p in model.metadata_props if p.key == "onnx_surgery.param_map"))
+    by = {e["param"]: e for e in doc["params"]}
+    assert doc["framework"] == "jax" and doc["exporter"] == "jax2onnx"
+    assert by["conv1.kernel"]["transform"] == "permute" and by["conv1.kernel"]["perm"] == [3, 2, 0, 1]
+    assert by["out.kernel"]["transform"] == "identity"  # [in, out], read by Gemm with transB=0
+    attn = json.loads(
+        next(p.value for p in cj.export(scramble(Attention(nnx.Rngs(0)), 1), _f32(2, 5, 8)).metadata_props
+             if p.key == "onnx_surgery.param_map"))
+    kinds = {e["param"]: e["transform"] for e in attn["params"]}
+    assert kinds["attn.query.kernel"] == kinds["attn.out.kernel"] == kinds["attn.query.bias"] == "reshape"
+
+
+def test_export_leaves_the_module_untouched_and_names_units(tmp_path):
+    m = scramble(MLP(2, 4, nnx.Rngs(0)), 1)
+    before = params(m)
+    model = cj.export(m, _f32(3, 2), input_names=["obs"], output_names=["q"], units={"obs": ["x", "theta"]})
+    for key, value in before.items():
+        np.testing.assert_array_equal(params(m)[key], value)
+    assert [v.name for v in model.graph.input] == ["obs"] and [v.name for v in model.graph.output] == ["q"]
+    assert model.graph.input[0].type.tensor_type.shape.dim[0].dim_param  # dynamic batch
+    assert json.loads(next(p.value for p in model.metadata_props if p.key == "onnx_surgery.units.obs")) == ["x", "theta"]
+
+
+def test_conv_with_nchw_input():
+    m = scramble(CNN(nnx.Rngs(0)), 1)
+    x = _f32(2, 6, 6, 2)
+    model = cj.export(m, x, input_names=["img"], inputs_as_nchw=["img"])
+    assert [d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim][1:] == [2, 6, 6]
+    got = run(model, {"img": x.transpose(0, 3, 1, 2)})
+    np.testing.assert_allclose(next(iter(got.values())), np.asarray(m(x)), rtol=1e-5, atol=1e-5)
+
+
+# --------------------------------------------------------------------------
+# surgery
+# --------------------------------------------------------------------------
+
+OLD_UNITS = ["x", "theta"]
+NEW_UNITS = ["x", "x_dot", "theta", "theta_dot"]
+
+
+def test_flax_surgery_more_inputs_and_a_wider_hidden_layer(tmp_path):
+    old = scramble(MLP(2, 8, nnx.Rngs(0)), 1)
+    cj.export(old, _f32(2, 2), tmp_path / "old.onnx", units={"obs": OLD_UNITS})
+    new = MLP(4, 16, nnx.Rngs(1))
+    cj.export(new, _f32(2, 4), tmp_path / "new.onnx", units={"obs": NEW_UNITS})
+    result = onnx_surgery.surgery(tmp_path / "old.onnx", tmp_path / "new.onnx")
+    assert result.verification is not None and result.verification.preserved, str(result)
+    # our own onnxruntime comparison: same values on shared inputs, zero on the new ones
+    old_model = onnx.load(tmp_path / "old.onnx")
+    assert compare_shared(old_model, result.model, old_units=OLD_UNITS, new_units=NEW_UNITS, out_old="output_0") <= 1e-5
+    cj.load_weights(new, result)
+    x = _f32(9, 2, seed=3)
+    x_new = np.zeros((9, 4), np.float32)
+    x_new[:, [0, 2]] = x
+    np.testing.assert_allclose(np.asarray(new(x_new)), np.asarray(old(x)), rtol=1e-5, atol=1e-5)
+
+
+class TorchMLP(nn.Module):
+    def __init__(self, n_in: int, hidden: int, n_out: int = 3):
+        super().__init__()
+        self.fc1 = nn.Linear(n_in, hidden)
+        self.fc2 = nn.Linear(hidden, hidden)
+        self.q = nn.Linear(hidden, n_out)
+
+    def forward(self, obs):
+        return self.q(torch.tanh(self.fc2(torch.relu(self.fc1(obs)))))
+
+
+def torch_forward(module: nn.Module, x: np.ndarray) -> np.ndarray:
+    with torch.no_grad():
+        return module(torch.as_tensor(x)).numpy()
+
+
+def test_torch_mlp_into_flax(tmp_path):
+    torch.manual_seed(0)
+    old = TorchMLP(2, 8).eval()
+    ct.export(old, (torch.randn(2, 2),), tmp_path / "old.onnx", output_names=["q"], units={"obs": OLD_UNITS})
+    new = MLP(4, 12, nnx.Rngs(1))  # two observations more, 4 hidden units more
+    cj.export(new, _f32(2, 4), tmp_path / "new.onnx", output_names=["q"], units={"obs": NEW_UNITS})
+    result = onnx_surgery.surgery(tmp_path / "old.onnx", tmp_path / "new.onnx")
+    assert result.verification is not None and result.verification.preserved, str(result)
+    cj.load_weights(new, result)
+    x = _f32(9, 2, seed=3)
+    x_new = np.zeros((9, 4), np.float32)
+    x_new[:, [0, 2]] = x
+    np.testing.assert_allclose(np.asarray(new(x_new)), torch_forward(old, x), rtol=1e-5, atol=1e-5)
+    # torch weight [out, in] arrives as the Flax kernel [in, out]
+    np.testing.assert_allclose(np.asarray(new.fc1.kernel.get_value())[[0, 2], :8], old.fc1.weight.detach().numpy().T)
+
+
+def test_flax_mlp_into_torch(tmp_path):
+    old = scramble(MLP(2, 8, nnx.Rngs(0)), 1)
+    cj.export(old, _f32(2, 2), tmp_path / "old.onnx", output_names=["q"], units={"obs": OLD_UNITS})
+    torch.manual_seed(0)
+    new = TorchMLP(4, 10).eval()
+    ct.export(new, (torch.randn(2, 4),), tmp_path / "new.onnx", output_names=["q"], units={"obs": NEW_UNITS})
+    result = onnx_surgery.surgery(tmp_path / "old.onnx", tmp_path / "new.onnx")
+    assert result.verification is not None and result.verification.preserved, str(result)
+    ct.load_weights(new, result)
+    x = _f32(9, 2, seed=3)
+    x_new = np.zeros((9, 4), np.float32)
+    x_new[:, [0, 2]] = x
+    np.testing.assert_allclose(torch_forward(new, x_new), np.asarray(old(x)), rtol=1e-5, atol=1e-5)
+
+
+# --------------------------------------------------------------------------
+# bad input
+# --------------------------------------------------------------------------
+
+
+def test_bad_input_is_a_one_line_conversion_error(tmp_path):
+    m = MLP(2, 4, nnx.Rngs(0))
+    model = cj.export(m, _f32(2, 2))
+    cases = [
+        lambda: cj.export(nn.Linear(2, 3), _f32(2, 2)),  # not an NNX module
+        lambda: cj.export(m, [[0.0, 1.0]]),  # not an array
+        lambda: cj.export(m, _f32(2, 3)),  # does not run on it
+        lambda: cj.export(m, _f32(2, 2), input_names=["a", "b"]),
+        lambda: cj.export(m, _f32(2, 2), dynamic_batch="yes"),
+        lambda: cj.export(nnx.RNN(nnx.LSTMCell(2, 3, rngs=nnx.Rngs(0))), _f32(2, 5, 2)),  # a scan over time
+        lambda: cj.load_weights(m, tmp_path / "missing.onnx"),
+        lambda: cj.load_weights(m, 42),
+        lambda: cj.load_weights("not a module", model),
+        lambda: cj.load_weights(m, ct.export(nn.Linear(2, 3), (torch.randn(2, 2),))),  # another framework
+    ]
+    for case in cases:
+        with pytest.raises(ConversionError) as info:
+            case()
+        assert "\n" not in str(info.value), str(info.value)
+
+
+def test_load_into_another_architecture_is_all_or_nothing():
+    model = cj.export(scramble(MLP(2, 8, nnx.Rngs(0)), 1), _f32(2, 2))
+    other = MLP(2, 6, nnx.Rngs(1))
+    before = params(other)
+    with pytest.raises(ConversionError, match="does not fit"):
+        cj.load_weights(other, model)
+    for key, value in before.items():
+        np.testing.assert_array_equal(params(other)[key], value)
+    with pytest.raises(ConversionError, match="does not exist"):
+        cj.load_weights(Normed(nnx.Rngs(0)), model)
