@@ -26,8 +26,11 @@ warnings.filterwarnings("ignore")
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def scramble(module: nnx.Module, seed: int) -> nnx.Module:
-    """Trained-looking values in every variable (Flax starts biases at 0 and LayerNorm at 1, 0)."""
+def make(build, seed: int):
+    """``build(rngs)`` with trained-looking values in every parameter (Flax starts biases at 0 and
+    LayerNorm at 1, 0), drawn from ``seed``. Built abstractly and filled from numpy: Flax's own
+    initialisers compile one XLA program per shape, seconds per module on a loaded CPU."""
+    module = nnx.eval_shape(lambda: build(nnx.Rngs(0)))
     rng = np.random.default_rng(seed)
     state = nnx.state(module, nnx.Param)
     nnx.update(module, jax.tree.map(lambda v: jnp.asarray(rng.uniform(-0.5, 0.5, v.shape), v.dtype), state))
@@ -142,7 +145,7 @@ CASES = {
 @pytest.mark.parametrize("name", list(CASES))
 def test_round_trip(name, tmp_path):
     build, inputs, ids = CASES[name]
-    old = scramble(build(nnx.Rngs(0)), seed=1)
+    old = make(build, 1)
     args = inputs()
     model = cj.export(old, args, tmp_path / "m.onnx")
     assert set(layer_ids(model)) == ids
@@ -150,7 +153,7 @@ def test_round_trip(name, tmp_path):
     feeds = dict(zip([v.name for v in model.graph.input], args))
     for got, want in zip(run(model, feeds).values(), outputs(old(*args))):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
-    fresh = build(nnx.Rngs(7))  # other random weights
+    fresh = make(build, 7)  # other random weights
     loaded = cj.load_weights(fresh, tmp_path / "m.onnx")
     assert sorted(loaded) == sorted(params(old))
     for a, b in zip(outputs(fresh(*args)), outputs(old(*args))):
@@ -160,21 +163,21 @@ def test_round_trip(name, tmp_path):
 
 
 def test_param_map_layouts():
-    model = cj.export(scramble(CNN(nnx.Rngs(0)), 1), _f32(2, 6, 6, 2))
+    model = cj.export(make(lambda r: CNN(r), 1), _f32(2, 6, 6, 2))
     doc = json.loads(next(p.value for p in model.metadata_props if p.key == "onnx_surgery.param_map"))
     by = {e["param"]: e for e in doc["params"]}
     assert doc["framework"] == "jax" and doc["exporter"] == "jax2onnx"
     assert by["conv1.kernel"]["transform"] == "permute" and by["conv1.kernel"]["perm"] == [3, 2, 0, 1]
     assert by["out.kernel"]["transform"] == "identity"  # [in, out], read by Gemm with transB=0
     attn = json.loads(
-        next(p.value for p in cj.export(scramble(Attention(nnx.Rngs(0)), 1), _f32(2, 5, 8)).metadata_props
+        next(p.value for p in cj.export(make(lambda r: Attention(r), 1), _f32(2, 5, 8)).metadata_props
              if p.key == "onnx_surgery.param_map"))
     kinds = {e["param"]: e["transform"] for e in attn["params"]}
     assert kinds["attn.query.kernel"] == kinds["attn.out.kernel"] == kinds["attn.query.bias"] == "reshape"
 
 
 def test_export_leaves_the_module_untouched_and_names_units(tmp_path):
-    m = scramble(MLP(2, 4, nnx.Rngs(0)), 1)
+    m = make(lambda r: MLP(2, 4, r), 1)
     before = params(m)
     model = cj.export(m, _f32(3, 2), input_names=["obs"], output_names=["q"], units={"obs": ["x", "theta"]})
     for key, value in before.items():
@@ -185,7 +188,7 @@ def test_export_leaves_the_module_untouched_and_names_units(tmp_path):
 
 
 def test_conv_with_nchw_input():
-    m = scramble(CNN(nnx.Rngs(0)), 1)
+    m = make(lambda r: CNN(r), 1)
     x = _f32(2, 6, 6, 2)
     model = cj.export(m, x, input_names=["img"], inputs_as_nchw=["img"])
     assert [d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim][1:] == [2, 6, 6]
@@ -202,9 +205,9 @@ NEW_UNITS = ["x", "x_dot", "theta", "theta_dot"]
 
 
 def test_flax_surgery_more_inputs_and_a_wider_hidden_layer(tmp_path):
-    old = scramble(MLP(2, 8, nnx.Rngs(0)), 1)
+    old = make(lambda r: MLP(2, 8, r), 1)
     cj.export(old, _f32(2, 2), tmp_path / "old.onnx", units={"obs": OLD_UNITS})
-    new = MLP(4, 16, nnx.Rngs(1))
+    new = make(lambda r: MLP(4, 16, r), 2)
     cj.export(new, _f32(2, 4), tmp_path / "new.onnx", units={"obs": NEW_UNITS})
     result = onnx_surgery.surgery(tmp_path / "old.onnx", tmp_path / "new.onnx")
     assert result.verification is not None and result.verification.preserved, str(result)
@@ -216,6 +219,61 @@ def test_flax_surgery_more_inputs_and_a_wider_hidden_layer(tmp_path):
     x_new = np.zeros((9, 4), np.float32)
     x_new[:, [0, 2]] = x
     np.testing.assert_allclose(np.asarray(new(x_new)), np.asarray(old(x)), rtol=1e-5, atol=1e-5)
+
+
+def _surgery(tmp_path, old, old_args, new, new_args, **kw):
+    cj.export(old, old_args, tmp_path / "old.onnx", **kw)
+    cj.export(new, new_args, tmp_path / "new.onnx", **kw)
+    result = onnx_surgery.surgery(tmp_path / "old.onnx", tmp_path / "new.onnx")
+    assert result.verification is not None and result.verification.preserved, str(result)
+    cj.load_weights(new, result)
+    return result
+
+
+def test_flax_cnn_surgery_more_filters(tmp_path):
+    old, new = make(lambda r: CNN(r), 1), make(lambda r: CNN(r, filters=6), 2)
+    _surgery(tmp_path, old, _f32(2, 6, 6, 2), new, _f32(2, 6, 6, 2), input_names=["img"])
+    x = _f32(3, 6, 6, 2, seed=5)
+    np.testing.assert_allclose(np.asarray(new(x)), np.asarray(old(x)), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("optimized", [
+    False,
+    # the fused [in, 4H] Gemm is Split into the gates, and the elementwise gate products unify the
+    # four blocks' unit ids with each other and with c: the core sees 16 outputs with 4 ids
+    pytest.param(True, marks=pytest.mark.xfail(strict=True, reason="core: gate blocks of one Split unified")),
+], ids=["lstmcell", "optimizedlstmcell"])
+def test_lstm_cell_step_surgery_more_inputs(optimized, tmp_path):
+    class Cell(nnx.Module):
+        def __init__(self, rngs: nnx.Rngs, n_in: int):
+            self.cell = (nnx.OptimizedLSTMCell if optimized else nnx.LSTMCell)(n_in, 4, rngs=rngs)
+
+        def __call__(self, h, c, x):
+            (c2, h2), _ = self.cell((c, h), x)
+            return h2, c2
+
+    old, new = make(lambda r: Cell(r, 3), 1), make(lambda r: Cell(r, 5), 2)
+    h, c = _f32(2, 4), _f32(2, 4, seed=1)
+    _surgery(tmp_path, old, (h, c, _f32(2, 3)), new, (h, c, _f32(2, 5)))
+    x = _f32(2, 3, seed=2)
+    for a, b in zip(outputs(new(h, c, np.concatenate([x, np.zeros((2, 2), np.float32)], 1))), outputs(old(h, c, x))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_attention_surgery_wider_head(tmp_path):
+    class Att(nnx.Module):
+        def __init__(self, rngs: nnx.Rngs, n_out: int):
+            self.attn = nnx.MultiHeadAttention(num_heads=2, in_features=8, qkv_features=8, decode=False, rngs=rngs)
+            self.head = nnx.Linear(8, n_out, rngs=rngs)
+
+        def __call__(self, x):
+            return self.head(self.attn(x).mean(axis=1))
+
+    old, new = make(lambda r: Att(r, 2), 1), make(lambda r: Att(r, 3), 2)
+    _surgery(tmp_path, old, _f32(2, 5, 8), new, _f32(2, 5, 8))
+    x = _f32(3, 5, 8, seed=4)
+    np.testing.assert_allclose(np.asarray(new(x))[:, :2], np.asarray(old(x)), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(new.attn.query.kernel.get_value()), old.attn.query.kernel.get_value())
 
 
 class TorchMLP(nn.Module):
@@ -237,8 +295,8 @@ def torch_forward(module: nn.Module, x: np.ndarray) -> np.ndarray:
 def test_torch_mlp_into_flax(tmp_path):
     torch.manual_seed(0)
     old = TorchMLP(2, 8).eval()
-    ct.export(old, (torch.randn(2, 2),), tmp_path / "old.onnx", output_names=["q"], units={"obs": OLD_UNITS})
-    new = MLP(4, 12, nnx.Rngs(1))  # two observations more, 4 hidden units more
+    ct.export(old, (torch.randn(2, 2),), tmp_path / "old.onnx", dynamo=False, output_names=["q"], units={"obs": OLD_UNITS})
+    new = make(lambda r: MLP(4, 12, r), 2)  # two observations more, 4 hidden units more
     cj.export(new, _f32(2, 4), tmp_path / "new.onnx", output_names=["q"], units={"obs": NEW_UNITS})
     result = onnx_surgery.surgery(tmp_path / "old.onnx", tmp_path / "new.onnx")
     assert result.verification is not None and result.verification.preserved, str(result)
@@ -252,11 +310,11 @@ def test_torch_mlp_into_flax(tmp_path):
 
 
 def test_flax_mlp_into_torch(tmp_path):
-    old = scramble(MLP(2, 8, nnx.Rngs(0)), 1)
+    old = make(lambda r: MLP(2, 8, r), 1)
     cj.export(old, _f32(2, 2), tmp_path / "old.onnx", output_names=["q"], units={"obs": OLD_UNITS})
     torch.manual_seed(0)
     new = TorchMLP(4, 10).eval()
-    ct.export(new, (torch.randn(2, 4),), tmp_path / "new.onnx", output_names=["q"], units={"obs": NEW_UNITS})
+    ct.export(new, (torch.randn(2, 4),), tmp_path / "new.onnx", dynamo=False, output_names=["q"], units={"obs": NEW_UNITS})
     result = onnx_surgery.surgery(tmp_path / "old.onnx", tmp_path / "new.onnx")
     assert result.verification is not None and result.verification.preserved, str(result)
     ct.load_weights(new, result)
@@ -266,13 +324,42 @@ def test_flax_mlp_into_torch(tmp_path):
     np.testing.assert_allclose(torch_forward(new, x_new), np.asarray(old(x)), rtol=1e-5, atol=1e-5)
 
 
+class TorchCNN(nn.Module):
+    def __init__(self, filters: int = 4):
+        super().__init__()
+        self.conv1 = nn.Conv2d(2, filters, 3)
+        self.conv2 = nn.Conv2d(filters, 3, 3, padding=1)
+        self.out = nn.Linear(3, 2)
+
+    def forward(self, img):
+        x = self.conv2(torch.relu(self.conv1(img)))
+        return self.out(x.mean(dim=(2, 3)))
+
+
+def test_torch_cnn_into_flax_with_more_filters(tmp_path):
+    torch.manual_seed(0)
+    old = TorchCNN(filters=4).eval()
+    ct.export(old, (torch.randn(2, 2, 7, 7),), tmp_path / "old.onnx", dynamo=False, output_names=["output_0"])
+    new = make(lambda r: CNN(r, filters=6), 2)
+    # the ONNX input is made channels-first like torch's (jax2onnx adds the Transpose)
+    cj.export(new, _f32(2, 7, 7, 2), tmp_path / "new.onnx", input_names=["img"], inputs_as_nchw=["img"])
+    result = onnx_surgery.surgery(tmp_path / "old.onnx", tmp_path / "new.onnx")
+    assert result.verification is not None and result.verification.preserved, str(result)
+    cj.load_weights(new, result)
+    x = _f32(3, 7, 7, 2, seed=5)  # NHWC for Flax
+    np.testing.assert_allclose(np.asarray(new(x)), torch_forward(old, x.transpose(0, 3, 1, 2)), rtol=1e-5, atol=1e-5)
+    # OIHW -> HWIO
+    np.testing.assert_allclose(np.asarray(new.conv1.kernel.get_value())[..., :4],
+                               old.conv1.weight.detach().numpy().transpose(2, 3, 1, 0))
+
+
 # --------------------------------------------------------------------------
 # bad input
 # --------------------------------------------------------------------------
 
 
 def test_bad_input_is_a_one_line_conversion_error(tmp_path):
-    m = MLP(2, 4, nnx.Rngs(0))
+    m = make(lambda r: MLP(2, 4, r), 0)
     model = cj.export(m, _f32(2, 2))
     cases = [
         lambda: cj.export(nn.Linear(2, 3), _f32(2, 2)),  # not an NNX module
@@ -293,12 +380,12 @@ def test_bad_input_is_a_one_line_conversion_error(tmp_path):
 
 
 def test_load_into_another_architecture_is_all_or_nothing():
-    model = cj.export(scramble(MLP(2, 8, nnx.Rngs(0)), 1), _f32(2, 2))
-    other = MLP(2, 6, nnx.Rngs(1))
+    model = cj.export(make(lambda r: MLP(2, 8, r), 1), _f32(2, 2))
+    other = make(lambda r: MLP(2, 6, r), 1)
     before = params(other)
     with pytest.raises(ConversionError, match="does not fit"):
         cj.load_weights(other, model)
     for key, value in before.items():
         np.testing.assert_array_equal(params(other)[key], value)
     with pytest.raises(ConversionError, match="does not exist"):
-        cj.load_weights(Normed(nnx.Rngs(0)), model)
+        cj.load_weights(make(lambda r: Normed(r), 0), model)
