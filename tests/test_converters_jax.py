@@ -1,4 +1,5 @@
 """converters.jax: Flax NNX -> annotated ONNX (jax2onnx) -> load_weights, surgeries, torch <-> Flax."""
+
 from __future__ import annotations
 
 import json
@@ -14,13 +15,13 @@ import onnx  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 from flax import nnx  # noqa: E402
+from helpers import compare_shared, layer_ids, run  # noqa: E402
 from torch import nn  # noqa: E402
 
 import onnx_surgery  # noqa: E402
 from converters import ConversionError  # noqa: E402
 from converters import jax as cj  # noqa: E402
 from converters import torch as ct  # noqa: E402
-from helpers import compare_shared, layer_ids, run  # noqa: E402
 
 warnings.filterwarnings("ignore")
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -38,7 +39,9 @@ def make(build, seed: int):
 
 
 def params(module: nnx.Module) -> dict[str, np.ndarray]:
-    return {".".join(map(str, p)): np.asarray(v.get_value()) for p, v in nnx.to_flat_state(nnx.state(module, nnx.Param))}
+    return {
+        ".".join(map(str, p)): np.asarray(v.get_value()) for p, v in nnx.to_flat_state(nnx.state(module, nnx.Param))
+    }
 
 
 def outputs(out) -> list[np.ndarray]:
@@ -170,8 +173,12 @@ def test_param_map_layouts():
     assert by["conv1.kernel"]["transform"] == "permute" and by["conv1.kernel"]["perm"] == [3, 2, 0, 1]
     assert by["out.kernel"]["transform"] == "identity"  # [in, out], read by Gemm with transB=0
     attn = json.loads(
-        next(p.value for p in cj.export(make(lambda r: Attention(r), 1), _f32(2, 5, 8)).metadata_props
-             if p.key == "onnx_surgery.param_map"))
+        next(
+            p.value
+            for p in cj.export(make(lambda r: Attention(r), 1), _f32(2, 5, 8)).metadata_props
+            if p.key == "onnx_surgery.param_map"
+        )
+    )
     kinds = {e["param"]: e["transform"] for e in attn["params"]}
     assert kinds["attn.query.kernel"] == kinds["attn.out.kernel"] == kinds["attn.query.bias"] == "reshape"
 
@@ -184,7 +191,10 @@ def test_export_leaves_the_module_untouched_and_names_units(tmp_path):
         np.testing.assert_array_equal(params(m)[key], value)
     assert [v.name for v in model.graph.input] == ["obs"] and [v.name for v in model.graph.output] == ["q"]
     assert model.graph.input[0].type.tensor_type.shape.dim[0].dim_param  # dynamic batch
-    assert json.loads(next(p.value for p in model.metadata_props if p.key == "onnx_surgery.units.obs")) == ["x", "theta"]
+    assert json.loads(next(p.value for p in model.metadata_props if p.key == "onnx_surgery.units.obs")) == [
+        "x",
+        "theta",
+    ]
 
 
 def test_conv_with_nchw_input():
@@ -237,12 +247,16 @@ def test_flax_cnn_surgery_more_filters(tmp_path):
     np.testing.assert_allclose(np.asarray(new(x)), np.asarray(old(x)), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("optimized", [
-    False,
-    # the fused [in, 4H] Gemm is Split into the gates, and the elementwise gate products unify the
-    # four blocks' unit ids with each other and with c: the core sees 16 outputs with 4 ids
-    pytest.param(True, marks=pytest.mark.xfail(strict=True, reason="core: gate blocks of one Split unified")),
-], ids=["lstmcell", "optimizedlstmcell"])
+@pytest.mark.parametrize(
+    "optimized",
+    [
+        False,
+        # the fused [in, 4H] Gemm is Split into the gates, and the elementwise gate products unify the
+        # four blocks' unit ids with each other and with c: the core sees 16 outputs with 4 ids
+        pytest.param(True, marks=pytest.mark.xfail(strict=True, reason="core: gate blocks of one Split unified")),
+    ],
+    ids=["lstmcell", "optimizedlstmcell"],
+)
 def test_lstm_cell_step_surgery_more_inputs(optimized, tmp_path):
     class Cell(nnx.Module):
         def __init__(self, rngs: nnx.Rngs, n_in: int):
@@ -295,7 +309,9 @@ def torch_forward(module: nn.Module, x: np.ndarray) -> np.ndarray:
 def test_torch_mlp_into_flax(tmp_path):
     torch.manual_seed(0)
     old = TorchMLP(2, 8).eval()
-    ct.export(old, (torch.randn(2, 2),), tmp_path / "old.onnx", dynamo=False, output_names=["q"], units={"obs": OLD_UNITS})
+    ct.export(
+        old, (torch.randn(2, 2),), tmp_path / "old.onnx", dynamo=False, output_names=["q"], units={"obs": OLD_UNITS}
+    )
     new = make(lambda r: MLP(4, 12, r), 2)  # two observations more, 4 hidden units more
     cj.export(new, _f32(2, 4), tmp_path / "new.onnx", output_names=["q"], units={"obs": NEW_UNITS})
     result = onnx_surgery.surgery(tmp_path / "old.onnx", tmp_path / "new.onnx")
@@ -314,7 +330,9 @@ def test_flax_mlp_into_torch(tmp_path):
     cj.export(old, _f32(2, 2), tmp_path / "old.onnx", output_names=["q"], units={"obs": OLD_UNITS})
     torch.manual_seed(0)
     new = TorchMLP(4, 10).eval()
-    ct.export(new, (torch.randn(2, 4),), tmp_path / "new.onnx", dynamo=False, output_names=["q"], units={"obs": NEW_UNITS})
+    ct.export(
+        new, (torch.randn(2, 4),), tmp_path / "new.onnx", dynamo=False, output_names=["q"], units={"obs": NEW_UNITS}
+    )
     result = onnx_surgery.surgery(tmp_path / "old.onnx", tmp_path / "new.onnx")
     assert result.verification is not None and result.verification.preserved, str(result)
     ct.load_weights(new, result)
@@ -349,8 +367,9 @@ def test_torch_cnn_into_flax_with_more_filters(tmp_path):
     x = _f32(3, 7, 7, 2, seed=5)  # NHWC for Flax
     np.testing.assert_allclose(np.asarray(new(x)), torch_forward(old, x.transpose(0, 3, 1, 2)), rtol=1e-5, atol=1e-5)
     # OIHW -> HWIO
-    np.testing.assert_allclose(np.asarray(new.conv1.kernel.get_value())[..., :4],
-                               old.conv1.weight.detach().numpy().transpose(2, 3, 1, 0))
+    np.testing.assert_allclose(
+        np.asarray(new.conv1.kernel.get_value())[..., :4], old.conv1.weight.detach().numpy().transpose(2, 3, 1, 0)
+    )
 
 
 # --------------------------------------------------------------------------

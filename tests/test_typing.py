@@ -12,7 +12,7 @@ import pytest
 
 import onnx_surgery
 
-CONVERTERS = ("converters.torch", "converters.keras", "converters.sb3")
+CONVERTERS = ("converters.torch", "converters.keras", "converters.sb3", "converters.jax")
 
 
 def _missing(fn: Any) -> list[str]:
