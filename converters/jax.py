@@ -57,7 +57,7 @@ import numpy as np
 import onnx
 from flax import nnx
 
-from . import ConversionError
+from . import ConversionError, flax_lstm
 from . import _common as C
 
 __all__ = ["export", "load_weights", "ConversionError", "SUPPORTED"]
@@ -238,7 +238,11 @@ def _candidates(value: np.ndarray) -> list[tuple[dict, np.ndarray]]:
 
 
 def _match(
-    module: nnx.Module, randoms: Mapping[str, np.ndarray], kinds: Mapping[str, str], index: C.InitializerIndex
+    module: nnx.Module,
+    randoms: Mapping[str, np.ndarray],
+    kinds: Mapping[str, str],
+    index: C.InitializerIndex,
+    fused: Mapping[str, Mapping[str, Any]],
 ) -> list[dict]:
     root = type(module).__name__.lower()
     entries = []
@@ -251,7 +255,12 @@ def _match(
             "layer": owner or root,
             "shape": list(value.shape),
         }
-        for fields, expected in _candidates(value):
+        candidates = _candidates(value)
+        if name in fused:  # a tensor of an LSTM cell step rewritten into one LSTM node: the cell is the layer
+            fields = dict(fused[name])
+            entry["layer"] = fields.pop("layer")
+            candidates.insert(0, (fields, flax_lstm.onnx_block(fields, value)))
+        for fields, expected in candidates:
             hits = index.find(expected)
             if hits:
                 entry.update(fields, initializer=hits[0], copies=hits[1:])
@@ -292,6 +301,7 @@ def export(
     dynamic_batch: bool | Mapping[str, int | None] = True,
     inputs_as_nchw: Sequence[str] | None = None,
     opset: int = 18,
+    fuse_lstm: bool = True,
     check: bool = True,
 ) -> onnx.ModelProto:
     """Export a Flax NNX ``module`` to an annotated ONNX model (and save it to ``path`` if given).
@@ -301,7 +311,9 @@ def export(
     the names of ``__call__``'s parameters, ``output_names`` to ``output_0``, ``output_1``, ...
     ``dynamic_batch``: True (axis 0 of every input), False, or ``{input: axis}``.
     ``inputs_as_nchw``: input names whose ONNX input is channels-first although the module reads
-    NHWC (a torch CNN's layout; jax2onnx adds the Transpose).  ``check`` runs onnxruntime on the
+    NHWC (a torch CNN's layout; jax2onnx adds the Transpose).  ``fuse_lstm``: each traced step of an
+    ``nnx.OptimizedLSTMCell`` becomes one ONNX LSTM node (``converters/flax_lstm.py``), the
+    recurrent layer the core changes gate by gate.  ``check`` runs onnxruntime on the
     example inputs and requires the module's outputs.
 
     Example::
@@ -315,6 +327,7 @@ def export(
     input_names, output_names = C.check_names(input_names, "input_names="), C.check_names(output_names, "output_names=")
     C.check_names(inputs_as_nchw, "inputs_as_nchw=")
     C.check_opset(opset, "opset=")
+    C.check_flag(fuse_lstm, "fuse_lstm=")
     C.check_flag(check, "check=")
     if not isinstance(dynamic_batch, (bool, Mapping)):
         raise ConversionError(f"dynamic_batch={dynamic_batch!r}: True, False or {{input: axis}}")
@@ -343,10 +356,19 @@ def export(
     kw: dict[str, Any] = {"opset": opset, "normalization_mode": "prefer_native"}  # LayerNorm as one node
     if nchw:
         kw["inputs_as_nchw"] = [names.index(n) for n in nchw]
+    root = type(module).__name__.lower()
+    cells = {
+        ".".join(map(str, path)): ".".join(map(str, path)) or root
+        for path, sub in nnx.iter_modules(module)
+        if isinstance(sub, nnx.OptimizedLSTMCell)
+    }
     with _LOCK, _randomized(module) as randoms:
         model = _run_jax2onnx(module, specs, names, outs, **kw)
         index = C.InitializerIndex(model)
-        entries = _match(module, randoms, kinds, index)
+        fused = flax_lstm.fuse_steps(model, cells, randoms, index) if fuse_lstm and cells else {}
+        if fused:
+            index = C.InitializerIndex(model)
+        entries = _match(module, randoms, kinds, index, fused)
     C.write_values(model, entries, originals, index)
     missing = [e["param"] for e in entries if e.get("initializer") is None]
     if missing:

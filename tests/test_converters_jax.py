@@ -44,6 +44,10 @@ def params(module: nnx.Module) -> dict[str, np.ndarray]:
     }
 
 
+def param_map(model: onnx.ModelProto) -> dict:
+    return json.loads(next(p.value for p in model.metadata_props if p.key == "onnx_surgery.param_map"))
+
+
 def outputs(out) -> list[np.ndarray]:
     return [np.asarray(o) for o in jax.tree.leaves(out)]
 
@@ -140,7 +144,7 @@ CASES = {
     "optimizedlstmcell": (
         lambda r: Step(r, optimized=True),
         lambda: (_f32(2, 4), _f32(2, 4, seed=1), _f32(2, 3, seed=2)),
-        {"cell.dense_i", "cell.dense_h"},
+        {"cell"},  # one ONNX LSTM node
     ),
 }
 
@@ -247,16 +251,7 @@ def test_flax_cnn_surgery_more_filters(tmp_path):
     np.testing.assert_allclose(np.asarray(new(x)), np.asarray(old(x)), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize(
-    "optimized",
-    [
-        False,
-        # the fused [in, 4H] Gemm is Split into the gates, and the elementwise gate products unify the
-        # four blocks' unit ids with each other and with c: the core sees 16 outputs with 4 ids
-        pytest.param(True, marks=pytest.mark.xfail(strict=True, reason="core: gate blocks of one Split unified")),
-    ],
-    ids=["lstmcell", "optimizedlstmcell"],
-)
+@pytest.mark.parametrize("optimized", [False, True], ids=["lstmcell", "optimizedlstmcell"])
 def test_lstm_cell_step_surgery_more_inputs(optimized, tmp_path):
     class Cell(nnx.Module):
         def __init__(self, rngs: nnx.Rngs, n_in: int):
@@ -272,6 +267,34 @@ def test_lstm_cell_step_surgery_more_inputs(optimized, tmp_path):
     x = _f32(2, 3, seed=2)
     for a, b in zip(outputs(new(h, c, np.concatenate([x, np.zeros((2, 2), np.float32)], 1))), outputs(old(h, c, x))):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_optimized_lstm_cell_step_is_one_lstm_node_and_widens(tmp_path):
+    class Cell(nnx.Module):
+        def __init__(self, rngs: nnx.Rngs, hidden: int):
+            self.cell = nnx.OptimizedLSTMCell(3, hidden, rngs=rngs)
+
+        def __call__(self, h, c, x):
+            (c2, h2), _ = self.cell((c, h), x)
+            return h2, c2
+
+    old, new = make(lambda r: Cell(r, 4), 1), make(lambda r: Cell(r, 6), 2)
+    x = _f32(2, 3, seed=2)
+    model = cj.export(old, (_f32(2, 4), _f32(2, 4, seed=1), x))
+    assert layer_ids(model) == {"cell": ["LSTM"]}
+    by = {e["param"]: e for e in param_map(model)["params"]}
+    assert [by[f"cell.{k}"]["slot"] for k in ("dense_i.kernel", "dense_h.kernel", "dense_h.bias")] == [
+        "W",
+        "R",
+        "B_sum",
+    ]
+    assert by["cell.dense_i.kernel"]["gate_perm"] == [0, 3, 1, 2]  # Flax i, f, g, o -> ONNX i, o, f, c
+    h, c = _f32(2, 4), _f32(2, 4, seed=1)
+    _surgery(tmp_path, old, (h, c, x), new, (_f32(2, 6), _f32(2, 6, seed=1), x))  # two hidden units more
+    pad = np.zeros((2, 2), np.float32)
+    got = outputs(new(np.concatenate([h, pad], 1), np.concatenate([c, pad], 1), x))
+    for a, b in zip(got, outputs(old(h, c, x))):
+        np.testing.assert_allclose(a[:, :4], b, rtol=1e-5, atol=1e-5)
 
 
 def test_attention_surgery_wider_head(tmp_path):
