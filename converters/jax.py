@@ -15,9 +15,13 @@ annotations:
 
   - ``identity``: Linear kernel [in, out] read by Gemm (transB=0) as is, biases,
     LayerNorm scale / bias (a LayerNormalization node), Embed ``embedding``
-    table (Gather), LSTMCell gate kernels (``ii`` ... ``ho``, one Gemm each) and
-    OptimizedLSTMCell's fused ``dense_i`` / ``dense_h`` kernels [in, 4H] (gate
-    blocks in Flax's order i, f, g, o, split after the Gemm).
+    table (Gather), LSTMCell gate kernels (``ii`` ... ``ho``, one Gemm each: a
+    layer per gate and projection, ``cell.ii``).
+  - ``rnn``: one step of an OptimizedLSTMCell, ``cell((c, h), x)``, is rewritten
+    into one ONNX LSTM node (``converters/flax_lstm.py``; layer id ``cell``):
+    ``dense_i.kernel`` [I, 4H] -> W, ``dense_h.kernel`` [H, 4H] -> R (layout
+    ``in_out``, gate blocks Flax i, f, g, o -> ONNX i, o, f, c), ``dense_h.bias``
+    -> B (``B_sum``).
   - ``permute``: Conv kernel [*K, I, O] (HWIO) -> ONNX [O, I, *K]; Conv reads
     NHWC, so jax2onnx puts a Transpose on each side (``inputs_as_nchw=`` makes
     an image input channels-first, as a torch CNN's).

@@ -269,27 +269,25 @@ def test_lstm_cell_step_surgery_more_inputs(optimized, tmp_path):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
-def test_optimized_lstm_cell_step_is_one_lstm_node_and_widens(tmp_path):
+@pytest.mark.parametrize("optimized", [False, True], ids=["lstmcell", "optimizedlstmcell"])
+def test_lstm_cell_step_surgery_more_hidden_units(optimized, tmp_path):
     class Cell(nnx.Module):
         def __init__(self, rngs: nnx.Rngs, hidden: int):
-            self.cell = nnx.OptimizedLSTMCell(3, hidden, rngs=rngs)
+            self.cell = (nnx.OptimizedLSTMCell if optimized else nnx.LSTMCell)(3, hidden, rngs=rngs)
 
         def __call__(self, h, c, x):
             (c2, h2), _ = self.cell((c, h), x)
             return h2, c2
 
     old, new = make(lambda r: Cell(r, 4), 1), make(lambda r: Cell(r, 6), 2)
-    x = _f32(2, 3, seed=2)
-    model = cj.export(old, (_f32(2, 4), _f32(2, 4, seed=1), x))
-    assert layer_ids(model) == {"cell": ["LSTM"]}
-    by = {e["param"]: e for e in param_map(model)["params"]}
-    assert [by[f"cell.{k}"]["slot"] for k in ("dense_i.kernel", "dense_h.kernel", "dense_h.bias")] == [
-        "W",
-        "R",
-        "B_sum",
-    ]
-    assert by["cell.dense_i.kernel"]["gate_perm"] == [0, 3, 1, 2]  # Flax i, f, g, o -> ONNX i, o, f, c
-    h, c = _f32(2, 4), _f32(2, 4, seed=1)
+    h, c, x = _f32(2, 4), _f32(2, 4, seed=1), _f32(2, 3, seed=2)
+    if optimized:  # one ONNX LSTM node; LSTMCell keeps a Gemm per gate and projection
+        model = cj.export(old, (h, c, x))
+        assert layer_ids(model) == {"cell": ["LSTM"]}
+        by = {e["param"]: e for e in param_map(model)["params"]}
+        slots = [by[f"cell.{k}"]["slot"] for k in ("dense_i.kernel", "dense_h.kernel", "dense_h.bias")]
+        assert slots == ["W", "R", "B_sum"]
+        assert by["cell.dense_i.kernel"]["gate_perm"] == [0, 3, 1, 2]  # Flax i, f, g, o -> ONNX i, o, f, c
     _surgery(tmp_path, old, (h, c, x), new, (_f32(2, 6), _f32(2, 6, seed=1), x))  # two hidden units more
     pad = np.zeros((2, 2), np.float32)
     got = outputs(new(np.concatenate([h, pad], 1), np.concatenate([c, pad], 1), x))
