@@ -130,6 +130,28 @@ def _randomized(module: nnx.Module, seed: int = 20240613) -> Iterator[dict[str, 
         _assign(module, originals)
 
 
+# the flags nnx.Module.eval() sets (Dropout, BatchNorm, MultiHeadAttention)
+_MODE_FLAGS = ("deterministic", "use_running_average")
+
+
+@contextlib.contextmanager
+def _eval_mode(module: nnx.Module) -> Iterator[None]:
+    """Inference mode while exporting (no dropout, BatchNorm on its running statistics, which
+    a training-mode forward would also update); each submodule's flags restored on exit."""
+    saved = [
+        (sub, flag, getattr(sub, flag))
+        for _, sub in nnx.iter_modules(module)
+        for flag in _MODE_FLAGS
+        if hasattr(sub, flag)
+    ]
+    module.eval()
+    try:
+        yield
+    finally:
+        for sub, flag, value in saved:
+            setattr(sub, flag, value)
+
+
 # --------------------------------------------------------------------------
 # jax2onnx
 # --------------------------------------------------------------------------
@@ -343,6 +365,23 @@ def export(
     unknown = [n for n in nchw if n not in names]
     if unknown:
         raise ConversionError(f"inputs_as_nchw names {unknown}, which are not inputs {names}")
+    with _eval_mode(module):
+        return _export(module, args, path, names, output_names, units, nchw, dynamic_batch, opset, fuse_lstm, check)
+
+
+def _export(
+    module: nnx.Module,
+    args: list[np.ndarray],
+    path: Any,
+    names: list[str],
+    output_names: list[str] | None,
+    units: Mapping[str, Sequence[Any]] | None,
+    nchw: list[str],
+    dynamic_batch: bool | Mapping[str, int | None],
+    opset: int,
+    fuse_lstm: bool,
+    check: bool,
+) -> onnx.ModelProto:
     try:
         reference = [_np(o) for o in jax.tree.leaves(module(*[jnp.asarray(a) for a in args]))]
     except Exception as exc:

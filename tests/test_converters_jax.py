@@ -35,13 +35,14 @@ def make(build, seed: int):
     rng = np.random.default_rng(seed)
     state = nnx.state(module, nnx.Param)
     nnx.update(module, jax.tree.map(lambda v: jnp.asarray(rng.uniform(-0.5, 0.5, v.shape), v.dtype), state))
+    stats = nnx.state(module, nnx.BatchStat)  # running mean and variance: positive
+    nnx.update(module, jax.tree.map(lambda v: jnp.asarray(rng.uniform(0.5, 1.5, v.shape), v.dtype), stats))
     return module
 
 
 def params(module: nnx.Module) -> dict[str, np.ndarray]:
-    return {
-        ".".join(map(str, p)): np.asarray(v.get_value()) for p, v in nnx.to_flat_state(nnx.state(module, nnx.Param))
-    }
+    state = nnx.state(module, (nnx.Param, nnx.BatchStat))
+    return {".".join(map(str, p)): np.asarray(v.get_value()) for p, v in nnx.to_flat_state(state)}
 
 
 def param_map(model: onnx.ModelProto) -> dict:
@@ -118,6 +119,19 @@ class Step(nnx.Module):
         return h2, c2
 
 
+class Normalised(nnx.Module):
+    """BatchNorm and Dropout: exported in inference mode whatever mode the module is in."""
+
+    def __init__(self, rngs: nnx.Rngs):
+        self.fc = nnx.Linear(3, 4, rngs=rngs)
+        self.bn = nnx.BatchNorm(4, rngs=rngs)
+        self.drop = nnx.Dropout(0.5, rngs=rngs)
+        self.out = nnx.Linear(4, 2, rngs=rngs)
+
+    def __call__(self, x):
+        return self.out(self.drop(self.bn(self.fc(x))))
+
+
 def _f32(*shape: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).standard_normal(shape).astype(np.float32)
 
@@ -136,6 +150,7 @@ CASES = {
         lambda: (_f32(2, 5, 8),),
         {"attn.query", "attn.key", "attn.value", "attn.out", "head"},
     ),
+    "batchnorm": (lambda r: Normalised(r), lambda: (_f32(2, 3),), {"fc", "bn", "out"}),
     "lstmcell": (
         lambda r: Step(r),
         lambda: (_f32(2, 4), _f32(2, 4, seed=1), _f32(2, 3, seed=2)),
@@ -155,6 +170,7 @@ def test_round_trip(name, tmp_path):
     old = make(build, 1)
     args = inputs()
     model = cj.export(old, args, tmp_path / "m.onnx")
+    old.eval()  # (a no-op but for BatchNorm and Dropout, which export in inference mode)
     assert set(layer_ids(model)) == ids
     # onnxruntime on the file reproduces the module
     feeds = dict(zip([v.name for v in model.graph.input], args))
@@ -162,6 +178,7 @@ def test_round_trip(name, tmp_path):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     fresh = make(build, 7)  # other random weights
     loaded = cj.load_weights(fresh, tmp_path / "m.onnx")
+    fresh.eval()
     assert sorted(loaded) == sorted(params(old))
     for a, b in zip(outputs(fresh(*args)), outputs(old(*args))):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
@@ -199,6 +216,17 @@ def test_export_leaves_the_module_untouched_and_names_units(tmp_path):
         "x",
         "theta",
     ]
+
+
+def test_export_runs_in_inference_mode_and_restores_the_training_flags():
+    m = make(lambda r: Normalised(r), 1)
+    assert not m.bn.use_running_average and not m.drop.deterministic  # training mode
+    before = params(m)
+    model = cj.export(m, _f32(4, 3))  # checked against the inference-mode forward
+    assert not m.bn.use_running_average and not m.drop.deterministic
+    for key, value in before.items():  # a training forward would have moved the running statistics
+        np.testing.assert_array_equal(params(m)[key], value)
+    assert {e["param"]: e["kind"] for e in param_map(model)["params"]}["bn.mean"] == "buffer"
 
 
 def test_conv_with_nchw_input():
