@@ -68,7 +68,10 @@ __all__ = ["export", "load_weights", "ConversionError", "SUPPORTED"]
 
 # what the converter maps (tests cover each); anything else jax2onnx traces to Gemm / Conv /
 # LayerNormalization / Gather over these variables may map too
-SUPPORTED = "nnx.Linear, nnx.Conv, nnx.LayerNorm, nnx.Embed, nnx.MultiHeadAttention, nnx.LSTMCell / nnx.OptimizedLSTMCell (one step)"
+SUPPORTED = (
+    "nnx.Linear, nnx.Conv, nnx.LayerNorm, nnx.BatchNorm, nnx.Embed, nnx.MultiHeadAttention, "
+    "nnx.LSTMCell / nnx.OptimizedLSTMCell (one step)"
+)
 _LOOP_OPS = {"Loop", "Scan"}
 _LOCK = threading.Lock()
 
@@ -81,6 +84,16 @@ _LOCK = threading.Lock()
 def _check_module(module: Any) -> None:
     if not isinstance(module, nnx.Module):
         raise ConversionError(f"expected a flax.nnx.Module, got {type(module).__name__}")
+
+
+def _check_no_scan(module: nnx.Module) -> None:
+    """nnx.RNN scans its cell over time: an ONNX Loop at best, whose layers the core cannot change."""
+    scans = [".".join(map(str, p)) or "the module" for p, sub in nnx.iter_modules(module) if isinstance(sub, nnx.RNN)]
+    if scans:
+        raise ConversionError(
+            f"{scans[0]} is an nnx.RNN (a scan over time, an ONNX Loop whose layers onnx-surgery cannot change); "
+            f"export the cell's step, cell((c, h), x), instead (supported: {SUPPORTED})"
+        )
 
 
 def _variables(module: nnx.Module) -> dict[str, tuple[tuple, nnx.Variable]]:
@@ -349,6 +362,7 @@ def export(
                               input_names=["obs"], output_names=["q"])
     """
     _check_module(module)
+    _check_no_scan(module)
     C.check_units(units)
     input_names, output_names = C.check_names(input_names, "input_names="), C.check_names(output_names, "output_names=")
     C.check_names(inputs_as_nchw, "inputs_as_nchw=")

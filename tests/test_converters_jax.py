@@ -435,7 +435,7 @@ def test_bad_input_is_a_one_line_conversion_error(tmp_path):
         lambda: cj.export(m, _f32(2, 3)),  # does not run on it
         lambda: cj.export(m, _f32(2, 2), input_names=["a", "b"]),
         lambda: cj.export(m, _f32(2, 2), dynamic_batch="yes"),
-        lambda: cj.export(nnx.RNN(nnx.LSTMCell(2, 3, rngs=nnx.Rngs(0))), _f32(2, 5, 2)),  # a scan over time
+        lambda: cj.export(make(lambda r: nnx.RNN(nnx.LSTMCell(2, 3, rngs=r)), 0), _f32(2, 5, 2)),  # a scan over time
         lambda: cj.load_weights(m, tmp_path / "missing.onnx"),
         lambda: cj.load_weights(m, 42),
         lambda: cj.load_weights("not a module", model),
@@ -445,6 +445,8 @@ def test_bad_input_is_a_one_line_conversion_error(tmp_path):
         with pytest.raises(ConversionError) as info:
             case()
         assert "\n" not in str(info.value), str(info.value)
+    with pytest.raises(ConversionError, match="export the cell's step"):
+        cases[5]()
 
 
 def test_load_into_another_architecture_is_all_or_nothing():
