@@ -325,7 +325,11 @@ def _as_args(example_inputs: Any) -> list[np.ndarray]:
     for i, a in enumerate(items):
         if not hasattr(a, "shape") or not hasattr(a, "dtype"):
             raise ConversionError(f"example input {i} is a {type(a).__name__}, not an array")
-        args.append(np.asarray(a))
+        arr = np.asarray(a)
+        if not jax.config.jax_enable_x64 and arr.dtype.itemsize == 8 and arr.dtype.kind in "fiu":
+            # JAX computes in 32 bits unless x64 is on: the graph's inputs say what the module reads
+            arr = arr.astype(arr.dtype.kind + "4")
+        args.append(arr)
     return args
 
 

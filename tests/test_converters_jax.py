@@ -212,6 +212,9 @@ def test_export_leaves_the_module_untouched_and_names_units(tmp_path):
         np.testing.assert_array_equal(params(m)[key], value)
     assert [v.name for v in model.graph.input] == ["obs"] and [v.name for v in model.graph.output] == ["q"]
     assert model.graph.input[0].type.tensor_type.shape.dim[0].dim_param  # dynamic batch
+    # float64 example data (numpy's default) makes a float32 graph, as JAX computes without x64
+    wide = cj.export(m, np.zeros((3, 2)))
+    assert wide.graph.input[0].type.tensor_type.elem_type == onnx.TensorProto.FLOAT
     assert json.loads(next(p.value for p in model.metadata_props if p.key == "onnx_surgery.units.obs")) == [
         "x",
         "theta",
