@@ -119,6 +119,35 @@ class Step(nnx.Module):
         return h2, c2
 
 
+class Block(nnx.Module):
+    def __init__(self, rngs: nnx.Rngs):
+        self.linear = nnx.Linear(4, 4, rngs=rngs)
+
+    def __call__(self, x):
+        return jax.nn.gelu(self.linear(x))
+
+
+class Encoder(nnx.Module):
+    def __init__(self, rngs: nnx.Rngs):
+        self.layers = nnx.List([Block(rngs), Block(rngs)])
+
+    def __call__(self, x):
+        for layer in self.layers:
+            x = layer(x)
+        return x
+
+
+class Nested(nnx.Module):
+    """Layer ids are attribute paths, list indices included."""
+
+    def __init__(self, rngs: nnx.Rngs):
+        self.encoder = Encoder(rngs)
+        self.head = nnx.Linear(4, 2, rngs=rngs)
+
+    def __call__(self, x):
+        return self.head(self.encoder(x))
+
+
 class Normalised(nnx.Module):
     """BatchNorm and Dropout: exported in inference mode whatever mode the module is in."""
 
@@ -149,6 +178,11 @@ CASES = {
         lambda r: Attention(r),
         lambda: (_f32(2, 5, 8),),
         {"attn.query", "attn.key", "attn.value", "attn.out", "head"},
+    ),
+    "nested": (
+        lambda r: Nested(r),
+        lambda: (_f32(2, 4),),
+        {"encoder.layers.0.linear", "encoder.layers.1.linear", "head"},
     ),
     "batchnorm": (lambda r: Normalised(r), lambda: (_f32(2, 3),), {"fc", "bn", "out"}),
     "lstmcell": (
