@@ -376,6 +376,32 @@ def test_attention_surgery_wider_head(tmp_path):
     np.testing.assert_array_equal(np.asarray(new.attn.query.kernel.get_value()), old.attn.query.kernel.get_value())
 
 
+@pytest.mark.parametrize(
+    "old_shape, new_shape",
+    [((2, 8, 8), (3, 12, 8)), ((2, 8, 8), (2, 8, 10))],
+    ids=["one-more-head", "wider-input"],
+)
+def test_attention_surgery_more_heads_or_inputs(old_shape, new_shape, tmp_path):
+    """(heads, qkv_features, in_features): a head more (head_dim 4 kept), or two more input features."""
+
+    class Att(nnx.Module):
+        def __init__(self, rngs: nnx.Rngs, heads: int, feats: int, d_in: int):
+            self.attn = nnx.MultiHeadAttention(
+                num_heads=heads, in_features=d_in, qkv_features=feats, out_features=8, decode=False, rngs=rngs
+            )
+            self.head = nnx.Linear(8, 2, rngs=rngs)
+
+        def __call__(self, x):
+            return self.head(self.attn(x).mean(axis=1))
+
+    old, new = make(lambda r: Att(r, *old_shape), 1), make(lambda r: Att(r, *new_shape), 2)
+    d_old, d_new = old_shape[2], new_shape[2]
+    _surgery(tmp_path, old, _f32(2, 5, d_old), new, _f32(2, 5, d_new))
+    x = _f32(3, 5, d_old, seed=4)
+    x_new = np.concatenate([x, np.zeros((3, 5, d_new - d_old), np.float32)], axis=2)
+    np.testing.assert_allclose(np.asarray(new(x_new)), np.asarray(old(x)), rtol=1e-5, atol=1e-5)
+
+
 class TorchMLP(nn.Module):
     def __init__(self, n_in: int, hidden: int, n_out: int = 3):
         super().__init__()
