@@ -14,8 +14,8 @@ annotations:
   state path joined with dots, ``fc1.kernel``) the initializer and the transform:
 
   - ``identity``: Linear kernel [in, out] read by Gemm (transB=0) as is, biases,
-    LayerNorm scale / bias (a LayerNormalization node), Embed ``embedding``
-    table (Gather), LSTMCell gate kernels (``ii`` ... ``ho``, one Gemm each: a
+    LayerNorm scale / bias (a LayerNormalization node), BatchNorm scale, bias,
+    mean and var (a BatchNormalization node), Embed ``embedding`` table (Gather), LSTMCell gate kernels (``ii`` ... ``ho``, one Gemm each: a
     layer per gate and projection, ``cell.ii``).
   - ``rnn``: one step of an OptimizedLSTMCell, ``cell((c, h), x)``, is rewritten
     into one ONNX LSTM node (``converters/flax_lstm.py``; layer id ``cell``):
@@ -29,6 +29,9 @@ annotations:
     [in, heads, head_dim] -> the Gemm's [in, heads*head_dim], out kernel
     [heads, head_dim, out] -> [heads*head_dim, out], biases [heads, head_dim] ->
     [heads*head_dim].
+
+The module is exported in inference mode (``module.eval()``: no dropout, BatchNorm on its
+running statistics), its submodules' flags restored afterwards.
 
 How the initializers are found: as in the torch and Keras converters, every
 variable is given unique random values while jax2onnx traces (it bakes values in
