@@ -15,8 +15,9 @@ annotations:
 
   - ``identity``: Linear kernel [in, out] read by Gemm (transB=0) as is, biases,
     LayerNorm scale / bias (a LayerNormalization node), BatchNorm scale, bias,
-    mean and var (a BatchNormalization node), Embed ``embedding`` table (Gather), LSTMCell gate kernels (``ii`` ... ``ho``, one Gemm each: a
-    layer per gate and projection, ``cell.ii``).
+    mean and var (a BatchNormalization node), Embed ``embedding`` table (Gather),
+    LSTMCell gate kernels (``ii`` ... ``ho``, one Gemm each: a layer per gate
+    and projection, ``cell.ii``).
   - ``rnn``: one step of an OptimizedLSTMCell, ``cell((c, h), x)``, is rewritten
     into one ONNX LSTM node (``converters/flax_lstm.py``; layer id ``cell``):
     ``dense_i.kernel`` [I, 4H] -> W, ``dense_h.kernel`` [H, 4H] -> R (layout
