@@ -6,6 +6,7 @@ folder, which the build installs under that name):
 ``onnx_surgery.converters.torch``  PyTorch modules (both torch exporters)
 ``onnx_surgery.converters.keras``  Keras 3 models on TensorFlow (through tf2onnx)
 ``onnx_surgery.converters.sb3``    Stable-Baselines3 / sb3-contrib algorithms
+``onnx_surgery.converters.jax``    Flax NNX modules (through jax2onnx)
 
 Each submodule has ``export(...)``, which writes an ONNX file annotated with the
 onnx-surgery contract (``onnx_surgery.layer_id`` on every trainable node, unit
@@ -15,7 +16,7 @@ transformed), and ``load_weights(...)``, which puts the initializers of an ONNX
 file (typically a surgery result) back into a framework model, undoing every
 transform, all or nothing.
 
-Importing ``onnx_surgery.converters`` imports neither torch nor tensorflow (and
+Importing ``onnx_surgery.converters`` imports neither torch nor tensorflow nor jax (and
 ``import onnx_surgery`` does not import it); the submodules are imported on first
 attribute access (``onnx_surgery.converters.torch.export``) or explicitly
 (``from onnx_surgery.converters import torch as ct``).
@@ -36,9 +37,9 @@ if __name__ != "onnx_surgery.converters":
         "`from onnx_surgery.converters import torch as ct`"
     )
 
-__all__ = ["ConversionError", "torch", "keras", "sb3"]
+__all__ = ["ConversionError", "torch", "keras", "sb3", "jax"]
 
-_SUBMODULES = ("torch", "keras", "sb3")
+_SUBMODULES = ("torch", "keras", "sb3", "jax")
 
 
 class ConversionError(SurgeryError, ValueError):

@@ -39,6 +39,7 @@ SLOW_FIRST = (
     "test_properties.py",
     "test_migration.py",
     "test_sb3_surgery.py",
+    "test_converters_jax.py",   # jax2onnx traces and onnxruntime checks of Flax modules
 )
 
 

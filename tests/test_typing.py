@@ -12,7 +12,8 @@ import pytest
 
 import onnx_surgery
 
-CONVERTERS = ("onnx_surgery.converters.torch", "onnx_surgery.converters.keras", "onnx_surgery.converters.sb3")
+CONVERTERS = ("onnx_surgery.converters.torch", "onnx_surgery.converters.keras", "onnx_surgery.converters.sb3",
+              "onnx_surgery.converters.jax")
 
 
 def _missing(fn: Any) -> list[str]:
