@@ -14,7 +14,7 @@ It reports, for onnx_surgery/, converters/, experiments/, benchmarks/, scripts/ 
             of an imported module (``mod._x``); a package's private submodule imported by the
             package's own modules is not one;
 - size:     in the core, every file over 600 lines, class over 250, function over 80, and the
-            core's total above its budget.
+            core's total code lines (no blank, comment-only or docstring line) above its budget.
 
 Imports are read with ``ast`` (nothing is imported); only imports that resolve to a file of the
 tree count.  A directory without ``__init__.py`` holds scripts: they import their siblings by
@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import argparse
 import ast
+import io
 import sys
+import tokenize
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -60,8 +62,11 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("cli", "__main__", "__init__"),
 )
 MAX_FILE, MAX_CLASS, MAX_FUNCTION = 600, 250, 80
-# the core's size when issue 20 was filed ("the core no larger than today")
-CORE_LINE_BUDGET = 7105
+# the core's size before the redesign of issue 20 ("the core no larger than today"), in code lines
+# (code_lines below: no blank, comment-only or docstring line), so that formatting and comments
+# neither cost nor win anything: onnx_surgery/ at commit 1970e3a^, formatted with this repository's
+# ruff config (pyproject.toml), counts 6,678.
+CORE_LINE_BUDGET = 6678
 
 
 @dataclass
@@ -349,13 +354,36 @@ def module_aliases(mod: Module, resolver: Resolver) -> dict[str, str]:
 
 # -- sizes -------------------------------------------------------------------------------------
 
+# tokens that are not code: a line holding only these (and docstring lines) is not counted
+NOT_CODE = {tokenize.COMMENT, tokenize.NL, tokenize.NEWLINE, tokenize.INDENT, tokenize.DEDENT,
+            tokenize.ENCODING, tokenize.ENDMARKER}
+
+
+def code_lines(text: str, tree: ast.Module) -> int:
+    """The lines of a file that hold code: not blank, not only a comment, not part of a docstring
+    (a string statement opening a module, class or function); a multi-line token counts every line."""
+    lines: set[int] = set()
+    for token in tokenize.generate_tokens(io.StringIO(text).readline):
+        if token.type not in NOT_CODE:
+            lines.update(range(token.start[0], token.end[0] + 1))
+    for node in ast.walk(tree):
+        if not isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) or not node.body:
+            continue
+        first = node.body[0]
+        if (isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant)
+                and isinstance(first.value.value, str)):
+            lines.difference_update(range(first.lineno, (first.end_lineno or first.lineno) + 1))
+    return len(lines)
+
+
 def check_sizes(root: Path, modules: dict[str, Module], findings: Findings) -> None:
     total = 0
     for mod in sorted(modules.values(), key=lambda m: m.path):
         if mod.name.split(".")[0] != CORE:
             continue
-        lines = len((root / mod.path).read_text(encoding="utf-8").splitlines())
-        total += lines
+        text = (root / mod.path).read_text(encoding="utf-8")
+        lines = len(text.splitlines())
+        total += code_lines(text, mod.tree)
         if lines > MAX_FILE:
             findings.sizes.append(f"{mod.path}: {lines} lines (at most {MAX_FILE})")
         for node in ast.walk(mod.tree):
@@ -368,7 +396,7 @@ def check_sizes(root: Path, modules: dict[str, Module], findings: Findings) -> N
                                       f"(at most {MAX_FUNCTION})")
     findings.core_lines = total
     if total > CORE_LINE_BUDGET:
-        findings.sizes.append(f"{CORE}/: {total} lines in all (at most {CORE_LINE_BUDGET})")
+        findings.sizes.append(f"{CORE}/: {total} code lines in all (at most {CORE_LINE_BUDGET})")
 
 
 # -- the command -------------------------------------------------------------------------------
@@ -395,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
         for line in lines:
             print(f"{kind}: {line}")
     counts = ", ".join(f"{len(lines)} {kind}" for kind, lines in findings.kinds().items())
-    print(f"{CORE}/ has {findings.core_lines} lines (budget {CORE_LINE_BUDGET}); found {counts}")
+    print(f"{CORE}/ has {findings.core_lines} code lines (budget {CORE_LINE_BUDGET}); found {counts}")
     return 1 if any(findings.kinds().values()) else 0
 
 
