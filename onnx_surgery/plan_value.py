@@ -10,14 +10,14 @@ takes again: a plan read back applies to the same bytes."""
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .plan_text import plan_table
-from .tensorplan import TensorPlan, int_array, int_list, maybe_frozen
+from .tensorplan import TensorPlan, from_value, int_array, maybe_frozen, to_value
 
 if TYPE_CHECKING:
     from .analyse import ModelView
@@ -33,7 +33,7 @@ class Units:
     dropped: int
 
     def as_dict(self) -> dict:
-        return {"copied": self.copied, "initialised": self.initialised, "dropped": self.dropped}
+        return to_value(self)
 
 
 @dataclass(frozen=True)
@@ -91,70 +91,25 @@ class LayerPlan:
 
     def to_value(self) -> dict:
         """Everything in it, as JSON values (layers by id)."""
-        return {
-            "id": self.id,
-            "kind": self.kind,
-            "status": self.status,
-            "new": self.new.id if self.new is not None else None,
-            "old": self.old.id if self.old is not None else None,
-            "units": {k: v.as_dict() for k, v in self.units.items()},
-            "slots": [
-                {
-                    "name": s.name,
-                    "new_tensor": s.new_tensor,
-                    "old_tensor": s.old_tensor,
-                    "roles": list(s.roles),
-                    "old_roles": list(s.old_roles),
-                    "gates": s.gates,
-                    "create": s.create,
-                }
-                for s in self.slots
-            ],
-            "notes": list(self.notes),
-            "in_map": int_list(self.in_map),
-            "out_map": int_list(self.out_map),
-            "new_outputs": list(self.new_outputs),
-            "exact_identity": self.exact_identity,
-            "zero": self.zero,
-            "copy": self.copy,
-            "share": {k: int_list(v) for k, v in self.share.items()},
-            "cloned": int_list(self.cloned),
-            "paired_by": self.paired_by,
-            "pairing_why": self.pairing_why,
-        }
+        d = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            d[f.name] = (None if v is None else v.id) if f.name in ("new", "old") else to_value(v)
+        return d
 
     @classmethod
     def from_value(cls, d: dict, old: ModelView, new: ModelView) -> LayerPlan:
-        return cls(
-            d["id"],
-            d["kind"],
-            d["status"],
-            new.layer_by_id[d["new"]] if d["new"] is not None else None,
-            old.layer_by_id[d["old"]] if d["old"] is not None else None,
-            MappingProxyType({k: Units(**u) for k, u in d["units"].items()}),
-            tuple(
-                SlotPlan(
-                    s["name"],
-                    s["new_tensor"],
-                    s["old_tensor"],
-                    tuple(s["roles"]),
-                    tuple(s["old_roles"]),
-                    s["gates"],
-                    s["create"],
-                )
-                for s in d["slots"]
-            ),
-            tuple(d["notes"]),
-            int_array(d["in_map"]),
-            int_array(d["out_map"]),
-            tuple(d["new_outputs"]),
-            d["exact_identity"],
-            d["zero"],
-            d["copy"],
-            MappingProxyType({k: int_array(v) for k, v in d["share"].items()}),
-            int_array(d["cloned"]),
-            d["paired_by"],
-            d["pairing_why"],
+        return from_value(
+            cls,
+            d,
+            new=lambda i: None if i is None else new.layer_by_id[i],
+            old=lambda i: None if i is None else old.layer_by_id[i],
+            units=lambda us: MappingProxyType({k: Units(**u) for k, u in us.items()}),
+            slots=lambda ss: tuple(from_value(SlotPlan, s) for s in ss),
+            in_map=int_array,
+            out_map=int_array,
+            share=lambda sh: MappingProxyType({k: int_array(v) for k, v in sh.items()}),
+            cloned=int_array,
         )
 
 
@@ -164,11 +119,8 @@ def freeze_layer(**fields: Any) -> LayerPlan:
     f["units"] = MappingProxyType(dict(f["units"]))
     f["slots"] = tuple(f["slots"])
     f["notes"] = tuple(f["notes"])
-    f["in_map"], f["out_map"], f["cloned"] = (
-        maybe_frozen(f["in_map"]),
-        maybe_frozen(f["out_map"]),
-        maybe_frozen(f["cloned"]),
-    )
+    for key in ("in_map", "out_map", "cloned"):
+        f[key] = maybe_frozen(f[key])
     f["new_outputs"] = tuple(int(j) for j in f["new_outputs"])
     f["share"] = MappingProxyType({k: maybe_frozen(v) for k, v in f["share"].items()})
     return LayerPlan(**f)
@@ -233,15 +185,8 @@ class Plan:
         """The whole value (every map), for from_json: the report's keys and more."""
         d = {
             "version": JSON_VERSION,
-            "init": self.init,
-            "new_units": self.new_units,
-            "noise": self.noise,
-            "pairing": self.pairing,
+            **self.to_dict(),
             "layers": [lp.to_value() for lp in self.layers],
-            "ports": [p.as_dict() for p in self.ports],
-            "expected_preserved": self.expected_preserved,
-            "not_preserved_because": list(self.reasons),
-            "notes": list(self.notes),
             "tensors": [t.to_dict() for t in self.tensors],
         }
         return json.dumps(d, indent=2)
@@ -254,13 +199,7 @@ class Plan:
             raise ValueError(f"plan JSON version {d.get('version')!r}: this onnx-surgery reads version {JSON_VERSION}")
         ports = tuple(
             PortPlan(
-                p["kind"],
-                p["name"],
-                p["old_name"],
-                p["status"],
-                p["shared_units"],
-                tuple(p["new_units"]),
-                tuple(p["removed_units"]),
+                p["kind"], p["name"], p["old_name"], p["status"], p["shared_units"], p["new_units"], p["removed_units"]
             )
             for p in d["ports"]
         )

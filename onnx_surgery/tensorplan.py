@@ -6,14 +6,15 @@ optimiser-state remap and perturb only read them."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, fields, is_dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 
 # slots whose uncovered input columns (and kernel taps) `preserve` zeroes, so new inputs have no influence
 WEIGHT_SLOTS = ("weight", "recurrence", "table")
+T = TypeVar("T")
 
 
 def centred_map(new: int, old: int) -> np.ndarray:
@@ -126,63 +127,46 @@ class TensorPlan:
         return len(self.maps) == len(n) and all(m is not None and len(m) == k for m, k in zip(self.maps, n))
 
     def to_dict(self) -> dict:
-        return {
-            "name": self.name,
-            "layer": self.layer,
-            "slot": self.slot,
-            "source": self.source,
-            "roles": list(self.roles),
-            "old_roles": list(self.old_roles),
-            "gates": self.gates,
-            "shape": int_list(self.shape),
-            "old_shape": int_list(self.old_shape),
-            "maps": None if self.maps is None else [int_list(m) for m in self.maps],
-            "init": self.init,
-            "why": self.why,
-            "fills": [
-                {"axis": f.axis, "value": f.value, "positions": int_list(f.positions), "why": f.why} for f in self.fills
-            ],
-            "share": [{"axis": s.axis, "divisors": int_list(s.divisors), "divide": s.divide} for s in self.share],
-            "noisy": int_list(self.noisy),
-            "create": self.create,
-        }
+        return to_value(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> TensorPlan:
-        return cls(
-            d["name"],
-            d["layer"],
-            d["slot"],
-            d["source"],
-            tuple(d["roles"]),
-            tuple(d["old_roles"]),
-            d["gates"],
-            int_tuple(d["shape"]),
-            int_tuple(d["old_shape"]),
-            None if d["maps"] is None else tuple(int_array(m) for m in d["maps"]),
-            d["init"],
-            d["why"],
-            tuple(Fill(f["axis"], f["value"], int_array(f["positions"]), f["why"]) for f in d["fills"]),
-            tuple(Share(s["axis"], int_array_of(s["divisors"]), s["divide"]) for s in d["share"]),
-            int_array(d["noisy"]),
-            d["create"],
+        return from_value(
+            cls,
+            d,
+            maps=lambda ms: None if ms is None else tuple(int_array(m) for m in ms),
+            fills=lambda fs: tuple(from_value(Fill, f, positions=int_array) for f in fs),
+            share=lambda ss: tuple(from_value(Share, s, divisors=int_array) for s in ss),
+            noisy=int_array,
         )
 
 
-def int_list(a: Sequence[int] | np.ndarray | None) -> list[int] | None:
-    return None if a is None else [int(x) for x in a]
+def to_value(obj: Any) -> Any:
+    """A plan's part as JSON values: a dataclass as a dict of its fields in their order, an index
+    map (or any sequence) as a list, a mapping as a dict."""
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_value(getattr(obj, f.name)) for f in fields(obj)}
+    if isinstance(obj, np.ndarray):
+        return [int(x) for x in obj]
+    if isinstance(obj, (tuple, list)):
+        return [to_value(x) for x in obj]
+    if isinstance(obj, Mapping):
+        return {k: to_value(v) for k, v in obj.items()}
+    return int(obj) if isinstance(obj, np.integer) else obj
 
 
-def int_tuple(a: Sequence[int] | None) -> tuple[int, ...] | None:
-    return None if a is None else tuple(int(x) for x in a)
+def from_value(cls: type[T], d: Mapping[str, Any], **decode: Callable[[Any], Any]) -> T:
+    """The dataclass `cls` from to_value's dict: each field through its decoder in `decode`, else a
+    list as a tuple (the plan's sequences are tuples) and any other value as it is."""
+    values = {}
+    for f in fields(cls):  # type: ignore[arg-type]  # cls is a dataclass by contract
+        v = d[f.name]
+        values[f.name] = decode[f.name](v) if f.name in decode else tuple(v) if isinstance(v, list) else v
+    return cls(**values)
 
 
 def int_array(a: Sequence[int] | None) -> np.ndarray | None:
     return None if a is None else frozen(np.asarray(a, dtype=np.int64).reshape(-1))
-
-
-def int_array_of(a: Sequence[int]) -> np.ndarray:
-    return frozen(np.asarray(a, dtype=np.int64).reshape(-1))
 
 
 def plan_tensor(
