@@ -58,13 +58,14 @@ def _verify_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rtol", type=float, default=1e-5, help="relative tolerance (default 1e-5)")
 
 
+def _repeated(p: argparse.ArgumentParser, flag: str, metavar: str, help: str) -> None:
+    """An option given once per item, collected in a list."""
+    p.add_argument(flag, action="append", default=[], metavar=metavar, help=help)
+
+
 def _rename_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--rename",
-        action="append",
-        default=[],
-        metavar="NEW=OLD",
-        help="pair the new model's input or output NEW with the old model's OLD (repeatable)",
+    _repeated(
+        p, "--rename", "NEW=OLD", "pair the new model's input or output NEW with the old model's OLD (repeatable)"
     )
 
 
@@ -134,12 +135,8 @@ def main_parser() -> argparse.ArgumentParser:
         "auto (default: ids, then names, then the structure of both graphs where names leave "
         "layers unpaired or contradict it)",
     )
-    p.add_argument(
-        "--pair",
-        action="append",
-        default=[],
-        metavar="OLD=NEW",
-        help="pair the old model's layer OLD with the new model's layer NEW by hand (repeatable)",
+    _repeated(
+        p, "--pair", "OLD=NEW", "pair the old model's layer OLD with the new model's layer NEW by hand (repeatable)"
     )
     _verify_args(p)
     _common(p)
@@ -166,21 +163,11 @@ def annotate_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("model", metavar="MODEL")
     p.add_argument("-o", "--output", metavar="OUT", required=True)
-    p.add_argument(
-        "--units",
-        action="append",
-        default=[],
-        metavar="TENSOR=id,id,...",
-        help="unit ids of a graph input or output, in order (repeatable)",
+    _repeated(p, "--units", "TENSOR=id,id,...", "unit ids of a graph input or output, in order (repeatable)")
+    _repeated(
+        p, "--layer", "NODE_OR_WEIGHT=ID", "the layer id of a node, given by node name or weight name (repeatable)"
     )
-    p.add_argument(
-        "--layer",
-        action="append",
-        default=[],
-        metavar="NODE_OR_WEIGHT=ID",
-        help="the layer id of a node, given by node name or weight name (repeatable)",
-    )
-    p.add_argument("--axis", action="append", default=[], metavar="TENSOR=AXIS", help="the unit axis of a graph input")
+    _repeated(p, "--axis", "TENSOR=AXIS", "the unit axis of a graph input")
     _common(p)
     return p
 
@@ -240,18 +227,11 @@ def run_main(args) -> int:
     from .report import plan_table, result_text
 
     rename, pairs = _checked_main(args)
+    # the options of the plan, the same for a dry run and a surgery
+    planned = {k: getattr(args, k) for k in ("init", "new_units", "max_bytes", "noise", "pairing")}
+    planned.update(rename=rename, pairs=pairs)
     if args.dry_run:
-        p = make_plan(
-            args.old,
-            args.new,
-            init=args.init,
-            new_units=args.new_units,
-            rename=rename,
-            max_bytes=args.max_bytes,
-            noise=args.noise,
-            pairing=args.pairing,
-            pairs=pairs,
-        )
+        p = make_plan(args.old, args.new, **planned)
         if args.picture:
             _picture(p, args.picture, [args.old, args.new])
         if not args.quiet:
@@ -265,25 +245,16 @@ def run_main(args) -> int:
     check_output_path(out, [args.old, args.new])
     if args.report:
         check_output_path(Path(args.report), [args.old, args.new, out])
+    verifying = {k: getattr(args, k) for k in ("samples", "seed", "atol", "rtol", "perturb")}
     try:
         result = surgery(
             args.old,
             args.new,
-            init=args.init,
-            new_units=args.new_units,
+            **planned,
+            **verifying,
             verify=not args.no_verify,
-            samples=args.samples,
-            seed=args.seed,
-            atol=args.atol,
-            rtol=args.rtol,
-            rename=rename,
             strict=not args.force,
-            max_bytes=args.max_bytes,
             progress=False if args.quiet else None,
-            noise=args.noise,
-            perturb=args.perturb,
-            pairing=args.pairing,
-            pairs=pairs,
         )
     except NotPreservedError as exc:
         if not args.quiet and exc.result is not None:
@@ -381,13 +352,13 @@ def main(argv: list[str] | None = None) -> int:
     else:
         parser, run = main_parser(), run_main
     args = parser.parse_args(argv)
-    if not getattr(args, "debug", False):
+    if not args.debug:
         # library warnings (numpy casts, onnx) would add lines to the one-line error; --debug shows them
         warnings.simplefilter("ignore")
     try:
         return run(args)
     except SurgeryError as exc:
-        if getattr(args, "debug", False):
+        if args.debug:
             traceback.print_exc()
         print(f"onnx-surgery: error: {one_line(exc)}", file=sys.stderr)
         return exc.exit_code
@@ -395,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
         print("onnx-surgery: interrupted; nothing written", file=sys.stderr)
         return 130
     except Exception as exc:  # a bug: say so in one line, keep the traceback behind --debug
-        if getattr(args, "debug", False):
+        if args.debug:
             traceback.print_exc()
         print(
             f"onnx-surgery: internal error: {type(exc).__name__}: {one_line(exc)} (run with --debug for a traceback and "
