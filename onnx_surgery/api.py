@@ -262,18 +262,8 @@ def surgery(
     if lever is not None and lever["mode"] == "small":  # the stated tolerance is what "preserved" means then
         atol = max(atol, lever["tolerance"])
     timings: dict = {}
-    p = plan(
-        old,
-        new,
-        init=init,
-        new_units=new_units,
-        rename=rename,
-        max_bytes=max_bytes,
-        timings=timings,
-        noise=noise,
-        pairing=pairing,
-        pairs=pairs,
-    )
+    planned: dict[str, Any] = dict(init=init, new_units=new_units, rename=rename, max_bytes=max_bytes, noise=noise)
+    p = plan(old, new, timings=timings, pairing=pairing, pairs=pairs, **planned)
     start = time.perf_counter()
     out, data = _output_model(p.new)
     applied = apply_plan(p, out, data)
@@ -285,46 +275,27 @@ def surgery(
         _perturb.apply(result, perturb, samples=samples, seed=seed)
         timings["perturb"] = time.perf_counter() - start
     if verify:
-        _verify_result(result, out, data, samples=samples, seed=seed, atol=atol, rtol=rtol, strict=strict)
+        _verify_result(result, out, data, strict, samples=samples, seed=seed, atol=atol, rtol=rtol)
     return result
 
 
-def _verify_result(
-    result: Result,
-    out: onnx.ModelProto,
-    data: dict | None,
-    *,
-    samples: int | None,
-    seed: int,
-    atol: float,
-    rtol: float,
-    strict: bool,
-) -> None:
+def _verify_result(result: Result, out: onnx.ModelProto, data: dict | None, strict: bool, **checks: Any) -> None:
     """surgery()'s check of its result (`out` with the values in `data`) on onnxruntime, against the
-    result's plan (a lever that moves the function says so in a new plan); with strict, a surgery
-    expected to preserve the old function that does not, or that could not be verified, raises
-    NotPreservedError."""
+    result's plan (a lever that moves the function says so in a new plan), with `checks` (samples,
+    seed, atol, rtol); with strict, a surgery expected to preserve the old function that does not,
+    or that could not be verified, raises NotPreservedError."""
     p = result.plan
     start = time.perf_counter()
-    result.verification = _verify(
-        p.old,
-        p.new,
-        out,
-        samples=samples,
-        seed=seed,
-        atol=atol,
-        rtol=rtol,
-        expected=p.expected_preserved,
-        data=data,
-        progress=Progress(result.progress),
+    v = _verify(
+        p.old, p.new, out, expected=p.expected_preserved, data=data, progress=Progress(result.progress), **checks
     )
+    result.verification = v
     result.timings["verify"] = time.perf_counter() - start
-    v = result.verification
     if strict and p.expected_preserved and not v.preserved:
         why = (
             f"could not be verified ({v.skipped})"
             if v.skipped
-            else f"differs by {v.max_abs_diff:.3g} (atol {atol:g}, rtol {rtol:g})"
+            else f"differs by {v.max_abs_diff:.3g} (atol {checks['atol']:g}, rtol {checks['rtol']:g})"
         )
         raise NotPreservedError(
             f"the surgery was expected to preserve the old function but {why}; nothing written "
