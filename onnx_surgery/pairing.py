@@ -132,15 +132,8 @@ def structure(gi: GraphIndex, layers: list[Layer], canonical: dict[str, str], sh
         meta = idmod.props(node)
         explicit = contract.LAYER_ID in meta and meta.get(contract.LAYER_ID_FROM) != contract.FROM_NAME
         w = layer.slots.get("weight") or layer.slots.get("table") or layer.slots.get("scale")
-        infos.append(
-            _Info(
-                layer,
-                i,
-                explicit,
-                (w.tensor if w and w.tensor else node.name) or layer.id,
-                can_identity=exact_identity_possible(gi, layer),
-            )
-        )
+        label = (w.tensor if w and w.tensor else node.name) or layer.id
+        infos.append(_Info(layer, i, explicit, label, can_identity=exact_identity_possible(gi, layer)))
 
     def walk(start: list[str], own: int | None):
         """Layers and graph outputs reached from `start` without passing through another layer."""
@@ -170,10 +163,8 @@ def structure(gi: GraphIndex, layers: list[Layer], canonical: dict[str, str], sh
 
     for name in gi.input_names:
         c = shared_name(name)
-        found, _ = walk([name], None)
-        for i in found:
-            if c is not None:
-                infos[i].reads |= {c}
+        for i in walk([name], None)[0] if c is not None else ():
+            infos[i].reads |= {c}
     for i, layer in enumerate(layers):
         start = [o for k in layer.nodes for o in gi.node(k).output if o]
         found, ports = walk(start, i)
@@ -187,16 +178,16 @@ def structure(gi: GraphIndex, layers: list[Layer], canonical: dict[str, str], sh
             info.anc |= infos[p].anc | {p}
             ins |= infos[p].ins
         info.ins = frozenset(ins)
-    succs: dict[int, set[int]] = {i: set() for i in range(len(infos))}
-    for info in infos:
+    for info in reversed(infos):  # every successor has added its outs to this layer's by now
+        info.outs |= info.writes
         for p in info.preds:
-            succs[p].add(info.idx)
-    for info in reversed(infos):
-        outs = set(info.writes)
-        for s in succs[info.idx]:
-            outs |= infos[s].outs
-        info.outs = frozenset(outs)
+            infos[p].outs |= info.outs
     return infos
+
+
+def _recurrent_alt(layer_id: str) -> str:
+    """The other name of a recurrent layer: `X.l0` for `X`, `X` for `X.l0` (see _same_name)."""
+    return layer_id[:-3] if layer_id.endswith(".l0") else layer_id + ".l0"
 
 
 def _same_name(a: str, b: str) -> bool:
@@ -291,63 +282,43 @@ class _Matching:
         self.taken_old[o.layer.id] = n.layer.id
 
     def by_hand(self, manual: dict[str, str]) -> None:
-        old_by, new_by = self.old_by, self.new_by
         for old_id, new_id in manual.items():
-            if old_id not in old_by:
-                raise SurgeryError(
-                    f"--pair {old_id}={new_id}: the old model has no layer {old_id!r} (its layers: {', '.join(old_by)})"
-                )
-            if new_id not in new_by:
-                raise SurgeryError(
-                    f"--pair {old_id}={new_id}: the new model has no layer {new_id!r} (its layers: {', '.join(new_by)})"
-                )
+            for side, lid, by in (("old", old_id, self.old_by), ("new", new_id, self.new_by)):
+                if lid not in by:
+                    raise SurgeryError(
+                        f"--pair {old_id}={new_id}: the {side} model has no layer {lid!r} (its layers: {', '.join(by)})"
+                    )
             if old_id in self.taken_old or new_id in self.res.pairs:
                 raise SurgeryError(
                     f"--pair {old_id}={new_id}: {old_id if old_id in self.taken_old else new_id!r} "
                     "is already paired by another --pair"
                 )
-            self.add(old_by[old_id], new_by[new_id], "manual", f"--pair {old_id}={new_id}")
+            self.add(self.old_by[old_id], self.new_by[new_id], "manual", f"--pair {old_id}={new_id}")
 
     def by_ids(self) -> None:
         """A user's id is law both ways: it pairs with the same id only, and never by name or structure."""
         for n in self.new_infos:
             o = self.old_by.get(n.layer.id)
             if o is None:  # the recurrent `X` <-> `X.l0` rule, for ids as for names
-                alt = n.layer.id[:-3] if n.layer.id.endswith(".l0") else n.layer.id + ".l0"
+                alt = _recurrent_alt(n.layer.id)
                 o = self.old_by.get(alt) if alt not in self.new_by else None
-            if (
-                n.layer.id in self.res.pairs
-                or o is None
-                or o.layer.id in self.taken_old
-                or not (o.explicit or n.explicit)
-            ):
+            if n.layer.id in self.res.pairs or o is None or o.layer.id in self.taken_old:
                 continue
-            self.add(
-                o,
-                n,
-                "id",
-                f"onnx_surgery.layer_id {n.layer.id!r}"
-                + (
-                    " in both models"
-                    if o.explicit and n.explicit
-                    else f" in the {'old' if o.explicit else 'new'} model, the same name in the other"
-                ),
-            )
+            if o.explicit or n.explicit:
+                both = o.explicit and n.explicit
+                where = (
+                    "both models" if both else f"the {'old' if o.explicit else 'new'} model, the same name in the other"
+                )
+                self.add(o, n, "id", f"onnx_surgery.layer_id {n.layer.id!r} in {where}")
 
     def by_names(self) -> None:
         for n in self.new_infos:
-            if n.layer.id in self.res.pairs:
+            o = None if n.layer.id in self.res.pairs else _name_partner(n, self.old_infos, self.taken_old, self.new_by)
+            if o is None:
                 continue
-            o = _name_partner(n, self.old_infos, self.taken_old, self.new_by)
-            if o is not None:
-                self.add(
-                    o,
-                    n,
-                    "name",
-                    f"same name {o.layer.id!r}"
-                    if o.layer.id == n.layer.id
-                    else f"recurrent {o.layer.id!r} continues as {n.layer.id!r}",
-                )
+            same = o.layer.id == n.layer.id
+            why = f"same name {o.layer.id!r}" if same else f"recurrent {o.layer.id!r} continues as {n.layer.id!r}"
+            self.add(o, n, "name", why)
 
     def by_structure(self) -> None:
         """Align each group of layers with the same ports; names and fixed pairs count in the score."""
@@ -401,7 +372,12 @@ class _Matching:
             self.add(o, n, "name", why)
 
     def finish(self) -> Pairing:
-        _finish(self.res, self.old_infos, self.new_infos, self.taken_old)
+        why = {"ids": "no old layer carries the same onnx_surgery.layer_id", "names": "no old layer has this name"}
+        for n in self.new_infos:
+            if n.layer.id not in self.res.pairs:
+                self.res.unpaired[n.layer.id] = why.get(
+                    self.res.mode, "no unpaired old layer of its kind fits its place in the graph"
+                )
         return self.res
 
 
@@ -412,17 +388,14 @@ def _ports(ps) -> str:
 def _name_partner(n: _Info, old_infos, taken_old, new_by) -> _Info | None:
     if n.explicit:
         return None
-    for o in old_infos:
-        if o.layer.id in taken_old or o.explicit or not _compatible_name(o, n, new_by):
-            continue
-        return o
-    return None
+    free = (o for o in old_infos if o.layer.id not in taken_old and not o.explicit)
+    return next((o for o in free if _compatible_name(o, n, new_by)), None)
 
 
 def _compatible_name(o: _Info, n: _Info, new_by) -> bool:
     if o.layer.id == n.layer.id:
         return True
-    alt = n.layer.id[:-3] if n.layer.id.endswith(".l0") else n.layer.id + ".l0"
+    alt = _recurrent_alt(n.layer.id)
     return o.layer.id == alt and alt not in new_by
 
 
@@ -479,32 +452,30 @@ def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
                 continue
             o2 = old_by[q.old] if q is not None else None
             if o2 is None and s1 >= here or o2 is not None and _gain(o, n, o2, n2) >= 0:
-                raise SurgeryError(
-                    f"ambiguous pairing: old layer {o.layer.id!r} ({o.shape()}) fits new layers {n.layer.id!r} and "
-                    f"{n2.layer.id!r} equally (parallel, same kind, sizes and ports; nothing tells them apart); settle it "
-                    f"with --pair {o.layer.id}={n.layer.id} or --pair {o.layer.id}={n2.layer.id}, or give both models "
-                    f"the same ids with onnx-surgery annotate NEW --layer {n.label}={o.layer.id}"
-                )
+                raise _ambiguous(f"old layer {o.layer.id!r} ({o.shape()}) fits new layers", o, n, o, n2, n.label)
         for o2 in old_infos:
             if o2 is o or o2.sig != o.sig or not _parallel(o, o2) or o2.layer.id in partner_of_old:
                 continue
             s2 = _score(o2, n)
             if s2 is not None and s2 >= here:
-                raise SurgeryError(
-                    f"ambiguous pairing: new layer {n.layer.id!r} ({n.shape()}) fits old layers {o.layer.id!r} and "
-                    f"{o2.layer.id!r} equally (parallel, same kind, sizes and ports; nothing tells them apart); settle it "
-                    f"with --pair {o.layer.id}={n.layer.id} or --pair {o2.layer.id}={n.layer.id}, or give both models "
-                    f"the same ids with onnx-surgery annotate NEW --layer {n.label}={o.layer.id}"
-                )
+                raise _ambiguous(f"new layer {n.layer.id!r} ({n.shape()}) fits old layers", o, n, o2, n, n.label)
+
+
+def _ambiguous(fits: str, o: _Info, n: _Info, o2: _Info, n2: _Info, label: str) -> SurgeryError:
+    """Two pairs fit one layer equally: o-n and o2-n2 (one side the same layer)."""
+    a, b = (n, n2) if o is o2 else (o, o2)
+    return SurgeryError(
+        f"ambiguous pairing: {fits} {a.layer.id!r} and {b.layer.id!r} equally (parallel, same kind, sizes and "
+        f"ports; nothing tells them apart); settle it with --pair {o.layer.id}={n.layer.id} or --pair "
+        f"{o2.layer.id}={n2.layer.id}, or give both models the same ids with onnx-surgery annotate NEW "
+        f"--layer {label}={o.layer.id}"
+    )
 
 
 def _gain(o, n, o2, n2) -> float:
     """How much better o-n2 and o2-n score than o-n and o2-n2 (None scores: no swap)."""
-    s1, s2 = _score(o, n2), _score(o2, n)
-    if s1 is None or s2 is None:
-        return float("-inf")
-    s0, s3 = _score(o, n), _score(o2, n2)
-    if s0 is None or s3 is None:  # a pair made by name may have no score
+    s1, s2, s0, s3 = _score(o, n2), _score(o2, n), _score(o, n), _score(o2, n2)
+    if s1 is None or s2 is None or s0 is None or s3 is None:  # a pair made by name may have no score
         return float("-inf")
     return s1 + s2 - s0 - s3
 
@@ -559,15 +530,6 @@ def _repair(res: Pairing, o: _Info, n: _Info, old_by, new_by) -> None:
 
 def _parallel(a: _Info, b: _Info) -> bool:
     return a.idx != b.idx and a.idx not in b.anc and b.idx not in a.anc
-
-
-def _finish(res: Pairing, old_infos, new_infos, taken_old) -> None:
-    for n in new_infos:
-        if n.layer.id not in res.pairs:
-            res.unpaired[n.layer.id] = {
-                "ids": "no old layer carries the same onnx_surgery.layer_id",
-                "names": "no old layer has this name",
-            }.get(res.mode, "no unpaired old layer of its kind fits its place in the graph")
 
 
 def pair_graphs(
