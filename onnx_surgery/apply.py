@@ -136,11 +136,7 @@ class Applier:
             return None
         if np.issubdtype(old.dtype, np.floating):
             self._old_array(lp, slot, new.dtype)  # counts its NaN/Inf
-        return (
-            UnchangedTensor(self.old_gi, self.old_gi.inits[slot.old_tensor]),
-            tuple(m.tobytes() for m in maps if m is not None) + _share_key(tp),  # none is None: checked above
-            slot.old_tensor,
-        )
+        return UnchangedTensor(self.old_gi, self.old_gi.inits[slot.old_tensor]), _maps_key(maps, tp), slot.old_tensor
 
     def _count_rows(self, name: str, old: np.ndarray, ax: int, m: np.ndarray) -> None:
         """NaN/Inf in the old rows (along `ax`) a slab copies, each old row counted once."""
@@ -168,11 +164,10 @@ class Applier:
                 bad = _nonfinite(old, (lambda: self.old_gi.release(slot.old_tensor)) if release else None)
                 if bad:
                     self.nan_counts[slot.old_tensor] = bad
-        else:  # the old model has no such tensor (a zero bias an exporter dropped): it is zero
-            assert lp.old is not None and lp.old.out_ids is not None  # a slot with an old side has an old layer
-            shape = [len(lp.old.out_ids) * (slot.gates if r == "out" else 1) if r == "out" else 1 for r in slot.roles]
-            old = np.zeros(shape, dtype=dtype)
-            return old
+        else:  # the old model has no such tensor (a zero bias an exporter dropped): it is zero, shaped as planned
+            shape = self.tensor(lp, slot).old_shape
+            assert shape is not None  # planned for every copied slot (tensorplan.plan_tensor)
+            return np.zeros(shape, dtype=dtype)
         if old.dtype != dtype:
             self.notes.append(f"{slot.old_tensor}: {old.dtype} in the old model, cast to {dtype}")
             old = old.astype(dtype)
@@ -206,7 +201,7 @@ class Applier:
         key = None
         lo = 0
         if rows is not None:
-            key = tuple(m.tobytes() for m in maps) + _share_key(tp)
+            key = _maps_key(maps, tp)
             ax = _slab_axis(out.shape)
             lo = rows[0]
             maps[ax] = maps[ax][rows[0] : rows[1]]
@@ -218,7 +213,7 @@ class Applier:
             if count and slot.old_tensor and np.issubdtype(old.dtype, np.floating):
                 self._count_rows(slot.old_tensor, old, ax, maps[ax])
             return out, key, slot.old_tensor
-        return out.reshape(new.shape), tuple(m.tobytes() for m in maps) + _share_key(tp), slot.old_tensor
+        return out.reshape(new.shape), _maps_key(maps, tp), slot.old_tensor  # a mean fill's maps included
 
     def tensor(self, lp: LayerPlan, slot: SlotPlan) -> TensorPlan:
         return self.plan.tensor(lp.id, slot.name)
@@ -272,10 +267,8 @@ class Applier:
 
 def _write_values(t: onnx.TensorProto, name: str, arr: np.ndarray) -> None:
     """Put `arr` into the tensor proto of `name` (an initializer, or a Constant node's value) as raw bytes."""
-    t.ClearField("float_data")
-    t.ClearField("double_data")
-    t.ClearField("int32_data")
-    t.ClearField("int64_data")
+    for typed in ("float_data", "double_data", "int32_data", "int64_data"):
+        t.ClearField(typed)
     if t.data_type == onnx.TensorProto.BFLOAT16:
         t.CopyFrom(numpy_helper.from_array(arr, name) if arr.dtype != np.uint16 else t)
     t.raw_data = np.ascontiguousarray(arr).tobytes()
@@ -337,15 +330,17 @@ def _wire_input(
         out = node.output[0]
         mid = _unique_name(inits, out + "_nobias")
         node.output[0] = mid
-        return helper.make_node("Add", [mid, name], [out], name=_unique_node(graph, f"{node.name or layer_id}_bias"))
+        node_name = _unique_name({n.name for n in graph.node}, f"{node.name or layer_id}_bias")
+        return helper.make_node("Add", [mid, name], [out], name=node_name)
     while len(node.input) <= pos:
         node.input.append("")
     node.input[pos] = name
     return None
 
 
-def _share_key(tp: TensorPlan) -> tuple:
-    return tuple(s.divisors.tobytes() for s in tp.share)
+def _maps_key(maps: list, tp: TensorPlan) -> tuple:
+    """What a remap does, as bytes: two uses of a tied tensor agree when their keys are equal."""
+    return tuple(m.tobytes() for m in maps) + tuple(s.divisors.tobytes() for s in tp.share)
 
 
 def _share_and_perturb(out: np.ndarray, roles: tuple[str, ...], tp: TensorPlan, noise: float, rows) -> None:
@@ -391,11 +386,6 @@ def _unique_name(existing, base: str) -> str:
         n += 1
         name = f"{base}_{n}"
     return name
-
-
-def _unique_node(graph, base: str) -> str:
-    names = {n.name for n in graph.node}
-    return _unique_name(names, base)
 
 
 @dataclass(frozen=True)
