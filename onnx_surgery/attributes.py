@@ -10,30 +10,16 @@ becomes known only during propagation, `axis` checks an axis against it by the s
 
 from __future__ import annotations
 
+from typing import Any
+
 import onnx
 
 from .errors import SurgeryError
 
 _A = onnx.AttributeProto
 TYPE_NAMES = {v: k for k, v in _A.AttributeType.items()}
-# the field that holds the value of each attribute type
-_FIELD = {
-    _A.FLOAT: "f",
-    _A.INT: "i",
-    _A.STRING: "s",
-    _A.TENSOR: "t",
-    _A.GRAPH: "g",
-    _A.SPARSE_TENSOR: "sparse_tensor",
-    _A.TYPE_PROTO: "tp",
-    _A.FLOATS: "floats",
-    _A.INTS: "ints",
-    _A.STRINGS: "strings",
-    _A.TENSORS: "tensors",
-    _A.GRAPHS: "graphs",
-    _A.SPARSE_TENSORS: "sparse_tensors",
-    _A.TYPE_PROTOS: "type_protos",
-}
-_SCALAR_FIELDS = {
+# the field of an AttributeProto that holds a value of each type
+_VALUE_FIELDS = {
     "f": _A.FLOAT,
     "i": _A.INT,
     "s": _A.STRING,
@@ -41,8 +27,6 @@ _SCALAR_FIELDS = {
     "g": _A.GRAPH,
     "sparse_tensor": _A.SPARSE_TENSOR,
     "tp": _A.TYPE_PROTO,
-}
-_LIST_FIELDS = {
     "floats": _A.FLOATS,
     "ints": _A.INTS,
     "strings": _A.STRINGS,
@@ -76,6 +60,7 @@ FLAGS = {
     "keepdims": REDUCE,
     "noop_with_empty_axes": REDUCE,
 }
+POSITIVE = {"group": CONV, "hidden_size": RECURRENT}  # at least 1
 STRINGS = {
     "auto_pad": (CONV + POOL, {b"NOTSET", b"SAME_UPPER", b"SAME_LOWER", b"VALID"}),
     "direction": (RECURRENT, {b"forward", b"reverse", b"bidirectional"}),
@@ -89,9 +74,6 @@ CHECKED_OPS = set(CONV + POOL + RECURRENT + REDUCE + AXIS_OPS + ("Gemm", "Transp
 
 def type_name(t: int) -> str:
     return TYPE_NAMES.get(t, str(t))
-
-
-_VALUE_FIELDS = {**_SCALAR_FIELDS, **_LIST_FIELDS}
 
 
 def _held(a: _A) -> list[int]:
@@ -184,11 +166,12 @@ def _check_type(a: _A, want: int | None, label: str, opset: int) -> None:
         )
 
 
-def _get(node, name: str):
+def attr(node: onnx.NodeProto, name: str, default: Any = None) -> Any:
+    """The attribute's value, of the type its schema gives (check_attributes checked it at load)."""
     for a in node.attribute:
         if a.name == name:
             return onnx.helper.get_attribute_value(a)
-    return None
+    return default
 
 
 def _check_values(node, label: str, ranks: dict[str, int]) -> None:
@@ -199,13 +182,17 @@ def _check_values(node, label: str, ranks: dict[str, int]) -> None:
         raise SurgeryError(f"{label}: attribute {name!r} = {value!r} must be {want}")
 
     for name, ops in FLAGS.items():
-        v = _get(node, name) if op in ops else None
+        v = attr(node, name) if op in ops else None
         if v is not None and v not in (0, 1):
             bad(name, v, "0 or 1")
     for name, (ops, allowed) in STRINGS.items():
-        v = _get(node, name) if op in ops else None
+        v = attr(node, name) if op in ops else None
         if v is not None and v not in allowed:
             bad(name, v[:40], "one of " + ", ".join(s.decode() for s in sorted(allowed)))
+    for name, ops in POSITIVE.items():
+        v = attr(node, name) if op in ops else None
+        if v is not None and v < 1:
+            bad(name, v, "at least 1")
     if op in CONV + POOL:
         w_rank = ranks.get(node.input[1]) if op in CONV and len(node.input) > 1 else None
         spatial = (
@@ -213,10 +200,6 @@ def _check_values(node, label: str, ranks: dict[str, int]) -> None:
             if w_rank is not None and w_rank >= 3
             else (data_rank - 2 if data_rank and data_rank >= 3 else None)
         )
-        if op in CONV:
-            g = _get(node, "group")
-            if g is not None and g < 1:
-                bad("group", g, "at least 1")
         for name, lo, per in (
             ("kernel_shape", 1, 1),
             ("strides", 1, 1),
@@ -224,30 +207,26 @@ def _check_values(node, label: str, ranks: dict[str, int]) -> None:
             ("pads", 0, 2),
             ("output_padding", 0, 1),
         ):
-            v = _get(node, name)
+            v = attr(node, name)
             if v is None:
                 continue
             if any(x < lo for x in v):
                 bad(name, list(v), f"a list of values of at least {lo}")
             if spatial is not None and len(v) != per * spatial:
                 bad(name, list(v), f"a list of {per * spatial} values ({spatial} spatial axes)")
-    if op in RECURRENT:
-        h = _get(node, "hidden_size")
-        if h is not None and h < 1:
-            bad("hidden_size", h, "at least 1")
     if op == "Transpose":
-        perm = _get(node, "perm")
+        perm = attr(node, "perm")
         if perm is not None:
             if sorted(perm) != list(range(len(perm))):
                 bad("perm", list(perm), f"a permutation of 0..{len(perm) - 1}")
             if data_rank is not None and len(perm) != data_rank:
                 bad("perm", list(perm), f"a permutation of the {data_rank} axes of its input")
     if op in AXIS_OPS:
-        v = _get(node, "axis")
+        v = attr(node, "axis")
         if v is not None and data_rank is not None:
             axis(v, data_rank, label, end=op == "Flatten")
     if op in REDUCE + ("Squeeze", "Unsqueeze", "Slice"):
-        v = _get(node, "axes")
+        v = attr(node, "axes")
         if v is not None:
             rank = data_rank + len(v) if op == "Unsqueeze" and data_rank is not None else data_rank
             if rank is not None:

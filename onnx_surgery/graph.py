@@ -10,15 +10,11 @@ import numpy as np
 import onnx
 from onnx import numpy_helper
 
+from .attributes import attr as attr  # read by the layer kinds and rules from here
 from .errors import SurgeryError
 
-_SMALL = 4096
-FLOAT_TYPES = (
-    onnx.TensorProto.FLOAT,
-    onnx.TensorProto.DOUBLE,
-    onnx.TensorProto.FLOAT16,
-    onnx.TensorProto.BFLOAT16,
-)  # initializers up to this many bytes keep their data for shape inference
+_SMALL = 4096  # initializers up to this many bytes keep their data for shape inference
+FLOAT_TYPES = (onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE, onnx.TensorProto.FLOAT16, onnx.TensorProto.BFLOAT16)
 
 
 def tensor_array(tensor: onnx.TensorProto) -> np.ndarray:
@@ -58,10 +54,9 @@ def _skeleton(model: onnx.ModelProto) -> onnx.ModelProto:
 def _dims(type_proto) -> list | None:
     if not type_proto.HasField("tensor_type") or not type_proto.tensor_type.HasField("shape"):
         return None
-    out = []
-    for d in type_proto.tensor_type.shape.dim:
-        out.append(int(d.dim_value) if d.HasField("dim_value") else (d.dim_param or None))
-    return out
+    return [
+        int(d.dim_value) if d.HasField("dim_value") else (d.dim_param or None) for d in type_proto.tensor_type.shape.dim
+    ]
 
 
 @dataclass
@@ -110,9 +105,9 @@ class GraphIndex:
                 if inp:
                     self.consumers[inp].append(k)
             if node.op_type == "Constant" and node.domain in ("", "ai.onnx"):
-                for attr in node.attribute:
-                    if attr.name == "value" and attr.type == onnx.AttributeProto.TENSOR:
-                        self.constants[node.output[0]] = attr.t
+                for at in node.attribute:
+                    if at.name == "value" and at.type == onnx.AttributeProto.TENSOR:
+                        self.constants[node.output[0]] = at.t
         # trainable tensors: the initializers and what the exporter normalisations add (normalise/)
         self.weights: dict[str, onnx.TensorProto] = dict(self.inits)
         self.weight_alias: dict[str, str] = {}  # another name of a weight -> the weight it reads
@@ -197,43 +192,35 @@ class GraphIndex:
     def is_const(self, name: str) -> bool:
         return bool(name) and name in self.constants
 
-    def init_array(self, name: str) -> np.ndarray:
-        return self.array(name)
+    def _mapped(self, name: str) -> str | None:
+        """The memory-mapped initializer a weight (or an alias of one) reads, or None."""
+        src = self.weight_alias.get(name, name)
+        return src if self.data is not None and src in self.data else None
 
     def array(self, name: str) -> np.ndarray:
         """Values of a weight (initializer, Constant or alias), memory-mapped where the model was loaded so."""
-        src = getattr(self, "weight_alias", {}).get(name, name)
-        if self.data is not None and src in self.inits and src in self.data:
+        src = self._mapped(name)
+        if src is not None and src in self.inits:
             return self.data[src]
-        return tensor_array(getattr(self, "weights", self.inits)[name])
+        return tensor_array(self.weights[name])
 
     def prefetch(self, name: str) -> None:
         """Start reading a memory-mapped weight ahead of its use."""
-        src = getattr(self, "weight_alias", {}).get(name, name)
-        if self.data is not None and src in self.data:
+        src = self._mapped(name)
+        if src is not None:
             self.data.prefetch(src)
 
     def file_range(self, name: str):
         """(file, offset, length) of a memory-mapped weight's bytes, or None."""
-        src = getattr(self, "weight_alias", {}).get(name, name)
-        if self.data is not None and src in self.data:
-            return self.data.file_range(src)
-        return None
+        src = self._mapped(name)
+        return None if src is None else self.data.file_range(src)
 
     def release(self, name: str) -> None:
         """Drop the pages of a memory-mapped weight from the process (they are read again if needed)."""
-        src = getattr(self, "weight_alias", {}).get(name, name)
-        if self.data is not None and src in self.data:
+        src = self._mapped(name)
+        if src is not None:
             self.data.release(src)
 
     def node_label(self, k: int) -> str:
         n = self.graph.node[k]
         return f"{n.op_type} node {n.name!r}" if n.name else f"{n.op_type} node #{k}"
-
-
-def attr(node: onnx.NodeProto, name: str, default=None):
-    """The attribute's value, of the type its schema gives (attributes.check_attributes checked it at load)."""
-    for a in node.attribute:
-        if a.name == name:
-            return onnx.helper.get_attribute_value(a)
-    return default
