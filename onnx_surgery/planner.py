@@ -70,7 +70,6 @@ def make_plan(
     *,
     init: str = "preserve",
     new_units: str = "keep",
-    port_map: dict[str, str] | None = None,
     noise: float = 0.0,
 ) -> Plan:
     mode, copy_id = _check_options(old, new, init, new_units, noise)
@@ -79,7 +78,7 @@ def make_plan(
     if init == "keep":
         reasons.append("--init keep leaves every weight without a partner as the new model initialised it")
 
-    ports = _plan_ports(old, new, port_map or {}, reasons)
+    ports = _plan_ports(old, new, reasons)
     pairing = _pairing(old, new)
     plans = _plan_layers(old, new, pairing, mode, copy_id, reasons)
     sources = plan_clones(old, new, plans, reasons, noise) if init == "clone" else None
@@ -92,7 +91,6 @@ def make_plan(
                 f"attention over the units of {lid!r}: head_dim changed ({old_hd} -> {hd}); each head's dot "
                 "products and the 1/sqrt(head_dim) scale change, so only the overlap of each head is copied"
             )
-    expected = not reasons
     layers = tuple(lp.freeze() for lp in plans)
     tensors = tuple(
         plan_tensor(lp, slot, new.gi.weights, old.gi.weights, init=init, new_units=mode, noise=noise)
@@ -100,20 +98,8 @@ def make_plan(
         if lp.status != "removed"
         for slot in lp.slots
     )
-    return Plan(
-        init,
-        new_units,
-        layers,
-        tuple(ports),
-        expected,
-        tuple(dict.fromkeys(reasons)),
-        tuple(notes),
-        old,
-        new,
-        noise,
-        pairing=pairing.mode,
-        tensors=tensors,
-    )
+    once = tuple(dict.fromkeys(reasons))
+    return Plan(init, new_units, layers, ports, not reasons, once, tuple(notes), old, new, noise, pairing.mode, tensors)
 
 
 def _check_options(old: ModelView, new: ModelView, init: str, new_units: str, noise: float) -> tuple[str, str | None]:
@@ -125,14 +111,10 @@ def _check_options(old: ModelView, new: ModelView, init: str, new_units: str, no
     mode, copy_id = parse_new_units(new_units)
     if copy_id is not None and not any(p.units and copy_id in p.units for p in old.outputs.values()):
         raise SurgeryError(f"--new-units copy:{copy_id}: the old model has no output unit {copy_id!r}")
-    if not new.layers:
-        raise SurgeryError(
-            f"{new.where}: has no layer onnx-surgery can transfer (Gemm, MatMul, Conv, LSTM, GRU, norms, embeddings)"
-        )
-    if not old.layers:
-        raise SurgeryError(
-            f"{old.where}: has no layer onnx-surgery can transfer (Gemm, MatMul, Conv, LSTM, GRU, norms, embeddings)"
-        )
+    for view in (new, old):
+        if not view.layers:
+            kinds = "Gemm, MatMul, Conv, LSTM, GRU, norms, embeddings"
+            raise SurgeryError(f"{view.where}: has no layer onnx-surgery can transfer ({kinds})")
     return mode, copy_id
 
 
@@ -174,13 +156,8 @@ def _plan_layers(
 def _mixer_reasons(old: ModelView, new: ModelView, sources: dict[str, str] | None, reasons: list[str]) -> None:
     """Operations that mix every unit of an axis change old outputs as soon as a unit is added there
     (with --init clone, `sources` of the copies: unless every unit has the same number of copies)."""
-    old_ids = set()
-    for layer in old.layers:
-        old_ids.update(layer.out_ids or [])
-        old_ids.update(layer.in_ids or [])
-    for p in old.inputs.values():
-        if p.units:
-            old_ids.update(p.uid(u) for u in p.units)
+    old_ids = {u for layer in old.layers for u in (layer.out_ids or []) + (layer.in_ids or [])}
+    old_ids.update(p.uid(u) for p in old.inputs.values() for u in p.units or [])
     for where, raw in new.prop.mixers:
         ids = new.table.resolve(raw)
         if sources is not None:
@@ -197,14 +174,8 @@ def _pairing(old: ModelView, new: ModelView):
     """The new view's pairing (api.analyse_pair makes it); for views read without one, by name."""
     if new.pairing is not None:
         return new.pairing
-    return pair_graphs(
-        old.gi,
-        old.layers,
-        new.gi,
-        new.layers,
-        {p.name: p.canonical for p in list(new.inputs.values()) + list(new.outputs.values())},
-        mode="names",
-    )
+    ports = {p.name: p.canonical for p in list(new.inputs.values()) + list(new.outputs.values())}
+    return pair_graphs(old.gi, old.layers, new.gi, new.layers, ports, mode="names")
 
 
 def _streams(new: ModelView, plans: list[LayerDraft]) -> list[str]:
@@ -233,7 +204,7 @@ def _streams(new: ModelView, plans: list[LayerDraft]) -> list[str]:
     return notes
 
 
-def _plan_ports(old: ModelView, new: ModelView, port_map: dict[str, str], reasons: list[str]) -> list[PortPlan]:
+def _plan_ports(old: ModelView, new: ModelView, reasons: list[str]) -> tuple[PortPlan, ...]:
     out = []
     for kind, new_ports, old_ports in (("input", new.inputs, old.inputs), ("output", new.outputs, old.outputs)):
         paired_old = set()
@@ -241,21 +212,13 @@ def _plan_ports(old: ModelView, new: ModelView, port_map: dict[str, str], reason
             old_port = old_ports.get(port.canonical)
             if old_port is None:
                 out.append(PortPlan(kind, name, None, "new", added=tuple(port.units or [])))
-                if kind == "output":
-                    pass  # a new head: nothing old to compare
                 continue
             paired_old.add(old_port.name)
             new_u, old_u = port.units or [], old_port.units or []
             old_set, new_set = set(old_u), set(new_u)
-            pp = PortPlan(
-                kind,
-                name,
-                old_port.name,
-                "paired",
-                shared=len(new_set & old_set),
-                added=tuple(u for u in new_u if u not in old_set),
-                removed=tuple(u for u in old_u if u not in new_set),
-            )
+            added = tuple(u for u in new_u if u not in old_set)
+            removed = tuple(u for u in old_u if u not in new_set)
+            pp = PortPlan(kind, name, old_port.name, "paired", len(new_set & old_set), added, removed)
             if pp.removed:
                 reasons.append(
                     f"{kind} {name!r} lost unit(s) {', '.join(pp.removed[:5])}{'...' if len(pp.removed) > 5 else ''}"
@@ -267,7 +230,7 @@ def _plan_ports(old: ModelView, new: ModelView, port_map: dict[str, str], reason
             if name not in paired_old:
                 out.append(PortPlan(kind, name, name, "removed", removed=tuple(port.units or [])))
                 reasons.append(f"old {kind} {name!r} has no partner in the new model")
-    return out
+    return tuple(out)
 
 
 READS_SHAPE = ops_with("reads_shape")
@@ -306,12 +269,10 @@ def _plan_new_layer(new: ModelView, lp: LayerDraft, reasons: list[str], zero: Ab
     lp.slots = [SlotPlan(s.name, s.tensor, "", s.roles, (), s.gates) for s in layer.slots.values() if s.tensor]
     if layer.id in zero or layer.kind_spec.new_starts_at_zero:
         lp.zero = True
-        if layer.kind_spec.new_starts_at_zero:
-            lp.notes.append(layer.kind_spec.new_starts_at_zero)
-            return
-        lp.notes.append(
+        stream = (
             "new layer writing into a residual stream: starts at zero (weights and bias), so its block adds nothing"
         )
+        lp.notes.append(layer.kind_spec.new_starts_at_zero or stream)
         return
     behind = _behind_zero(new, layer, zero) if zero else []
     if behind and not layer.identity:
@@ -380,7 +341,8 @@ def _plan_pair(lp: LayerDraft, mode: str, copy_id, old: ModelView, new: ModelVie
             reasons.append(f"layer {layer.id!r} drops {u.dropped} {key} unit(s) of the old model")
     if lp.units.get("in") and lp.units["in"].dropped and lp.units["in"].initialised:
         assert layer.in_ids is not None and src.in_ids is not None  # "in" is counted only for what reads units
-        old_s = _suffixes([u for u, m in zip(src.in_ids, _used(lp.in_map, len(src.in_ids))) if not m])
+        used = set(lp.in_map[lp.in_map >= 0].tolist())
+        old_s = _suffixes([u for i, u in enumerate(src.in_ids) if i not in used])
         new_s = _suffixes([u for u, m in zip(layer.in_ids, lp.in_map) if m < 0])
         if old_s and new_s and old_s != new_s:
             lp.notes.append(
@@ -401,12 +363,6 @@ def _plan_pair(lp: LayerDraft, mode: str, copy_id, old: ModelView, new: ModelVie
             lp.notes.append(
                 f"the new model has no {name} (an exporter dropped it); one is added holding the old values"
             )
-
-
-def _used(m: np.ndarray, n: int) -> np.ndarray:
-    used = np.zeros(n, dtype=bool)
-    used[m[m >= 0]] = True
-    return used
 
 
 def _is_output_unit(view: ModelView, uid: str) -> bool:
