@@ -49,9 +49,6 @@ class ModelView:
     layer_by_id: dict[str, Layer] = field(default_factory=dict)
     pairing: object = None  # pairing.Pairing of the new model's layers with the old model's
 
-    def resolve(self, ids):
-        return None if ids is None else self.table.resolve(ids)
-
 
 def analyse(
     model: onnx.ModelProto,
@@ -91,9 +88,8 @@ def analyse(
     for layer in layers:
         layer.in_ids = table.resolve(layer.in_ids) if layer.in_ids is not None else None
         layer.out_ids = table.resolve(layer.out_ids) if layer.out_ids is not None else None
-    view = ModelView(model, gi, layers, inputs, outputs, table, prop, where, pairing=pairing)
-    view.layer_by_id = {layer.id: layer for layer in layers}
-    return view
+    by_id = {layer.id: layer for layer in layers}
+    return ModelView(model, gi, layers, inputs, outputs, table, prop, where, by_id, pairing)
 
 
 def _input_port(
@@ -162,15 +158,8 @@ def _output_port(
     tu = prop.units.get(vi.name)
     shape = gi.shape(vi.name)
     declared = idmod.declared_units(meta, vi.name, where)
-    port = Port(
-        vi.name,
-        canonical,
-        tu.axis if tu else None,
-        None,
-        tu.rank if tu else (len(shape) if shape else None),
-        shape,
-        vi.type.tensor_type.elem_type,
-    )
+    rank = tu.rank if tu else (len(shape) if shape else None)
+    port = Port(vi.name, canonical, tu.axis if tu else None, None, rank, shape, vi.type.tensor_type.elem_type)
     if tu is not None:
         if declared is not None and len(declared) != len(tu.ids):
             raise SurgeryError(

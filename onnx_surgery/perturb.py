@@ -70,11 +70,8 @@ def _store(result, values: dict) -> None:
 
     for t in result.model.graph.initializer:
         if t.name in values:
-            t.CopyFrom(
-                numpy_helper.from_array(
-                    np.ascontiguousarray(values[t.name]).astype(numpy_helper.to_array(t).dtype), t.name
-                )
-            )
+            value = np.ascontiguousarray(values[t.name]).astype(numpy_helper.to_array(t).dtype)
+            t.CopyFrom(numpy_helper.from_array(value, t.name))
 
 
 def _outputs(result, values: dict, feeds: dict) -> list[np.ndarray]:
@@ -134,10 +131,8 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
     info = dict(d)
     if d["mode"] == "shrink":
         lam, sig = float(d["shrink"]), float(d["noise"])
-        changed = {
-            n: (lam * values[n].astype(np.float64) + sig * own[n].astype(np.float64)).astype(values[n].dtype)
-            for n in floats
-        }
+        mixed = {n: lam * values[n].astype(np.float64) + sig * own[n].astype(np.float64) for n in floats}
+        changed = {n: mixed[n].astype(values[n].dtype) for n in floats}
         info.update(tensors=len(changed), preserves=False)
         # the plan is a value: the result gets a new one that says why it is not preserved any more
         why = (
@@ -156,19 +151,10 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
     if result.verification is not None:
         from .verify import verify as _verify
 
-        v = result.verification
+        checks = {k: getattr(result.verification, k) for k in ("samples", "seed", "atol", "rtol")}
         data = dict(result.data) if result.data is not None else None
-        result.verification = _verify(
-            plan.old,
-            plan.new,
-            result._model if data is not None else result.model,
-            samples=v.samples,
-            seed=v.seed,
-            atol=v.atol,
-            rtol=v.rtol,
-            expected=plan.expected_preserved,
-            data=data,
-        )
+        model = result._model if data is not None else result.model
+        result.verification = _verify(plan.old, plan.new, model, expected=plan.expected_preserved, data=data, **checks)
     return info
 
 
@@ -189,12 +175,8 @@ def _small(
     masks = {n: srcs[n].zeroed() for n in own}  # own: the new model's values of the float tensors
     masks = {n: m for n, m in masks.items() if m.any()}
     if not masks:
-        info.update(
-            scale=0.0,
-            max_abs_change=0.0,
-            positions=0,
-            note="the surgery zeroed nothing (no new inputs or units): nothing to perturb",
-        )
+        nothing = "the surgery zeroed nothing (no new inputs or units): nothing to perturb"
+        info.update(scale=0.0, max_abs_change=0.0, positions=0, note=nothing)
         result.perturbation = info
         result.notes.append("perturb small: nothing to perturb (no zeroed positions)")
         return None
