@@ -23,7 +23,7 @@ PASS = ops_with("shape_only", without=("permutes",))
 def clone_sources(old, new, plans) -> dict[str, str]:
     """new hidden unit id -> the old unit id it copies: the t-th new unit of a layer copies the
     t-th surviving old unit (cyclically), so a width grown n times is [x, x, ..., x]."""
-    old_ids = _old_ids(old)
+    old_ids = layer_unit_ids(old)
     table = new.table
     src: dict[str, str] = {}
     for lp in plans:
@@ -39,12 +39,9 @@ def clone_sources(old, new, plans) -> dict[str, str]:
     return src
 
 
-def _old_ids(view) -> set[str]:
-    ids: set[str] = set()
-    for layer in view.layers:
-        ids.update(layer.out_ids or [])
-        ids.update(layer.in_ids or [])
-    return ids
+def layer_unit_ids(view) -> set[str]:
+    """Every unit id a layer of the view reads or writes."""
+    return {u for layer in view.layers for u in (layer.out_ids or []) + (layer.in_ids or [])}
 
 
 def source_of(u: str, src: dict[str, str], table) -> str | None:
@@ -146,11 +143,7 @@ def _tied_projections(new, plans) -> dict:
     tables = {
         base(lp.new.slots["table"].tensor) for lp in plans if lp.new is not None and lp.new.kind_spec.reads_indices
     }
-    by_node = {}
-    for lp in plans:
-        if lp.new is not None:
-            for k in lp.new.nodes:
-                by_node[k] = lp
+    by_node = {k: lp for lp in plans if lp.new is not None for k in lp.new.nodes}
     out = {}
     for lp in plans:
         layer = lp.new

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from .analyse import ModelView, identity_is_exact, writes_residual
-from .clone import mixer_reason, plan_clones
+from .clone import layer_unit_ids, mixer_reason, plan_clones
 from .errors import SurgeryError
 from .kinds import Layer
 from .pairing import pair_graphs
@@ -156,7 +156,7 @@ def _plan_layers(
 def _mixer_reasons(old: ModelView, new: ModelView, sources: dict[str, str] | None, reasons: list[str]) -> None:
     """Operations that mix every unit of an axis change old outputs as soon as a unit is added there
     (with --init clone, `sources` of the copies: unless every unit has the same number of copies)."""
-    old_ids = {u for layer in old.layers for u in (layer.out_ids or []) + (layer.in_ids or [])}
+    old_ids = layer_unit_ids(old)
     old_ids.update(p.uid(u) for p in old.inputs.values() for u in p.units or [])
     for where, raw in new.prop.mixers:
         ids = new.table.resolve(raw)
