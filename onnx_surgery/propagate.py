@@ -40,10 +40,7 @@ class Propagation:
         self.gi = gi
         self.table = table
         self.units: dict[str, TU | None] = dict(inputs)
-        self.layer_of: dict[int, Layer] = {}
-        for layer in layers:
-            for k in layer.nodes:
-                self.layer_of[k] = layer
+        self.layer_of: dict[int, Layer] = {k: layer for layer in layers for k in layer.nodes}
         self.mixers: list[tuple[str, list[str]]] = []  # (where, ids) of ops that mix all units of an axis
         self.notes: list[str] = []
         self.head_dims: dict[str, int] = {}  # layer whose units an attention contracts -> head_dim
@@ -130,11 +127,8 @@ class Propagation:
                         "the units into the samples); its inputs have no partner and are initialised, "
                         "not copied"
                     )
-                    tu = TU(
-                        axis,
-                        self.new_ids(f"?{self.gi.where}:{layer.key}.in", layer.in_size),
-                        self.rank(layer.data_input, tu.rank),
-                    )
+                    fresh = self.new_ids(f"?{self.gi.where}:{layer.key}.in", layer.in_size)
+                    tu = TU(axis, fresh, self.rank(layer.data_input, tu.rank))
                 if tu.grid:
                     raise SurgeryError(
                         f"{where} reads units spread over several axes (attention heads not merged back)"
@@ -166,18 +160,11 @@ class Propagation:
         layer.out_ids = out
         if layer.kind_spec.mixer:
             self.mixers.append((f"{layer.kind_spec.mixer} of layer {layer.id!r}", out))
-        result: list[TU | None] = []
         by_name = dict(layer.out_tensors)
         if layer.kind_spec.units_before_bias(layer) and layer.in_axis is not None:
             # MatMul then Add: the MatMul's output carries the units too (a MatMul always has an input axis)
             by_name[node.output[0]] = self.rank(node.output[0], layer.in_axis + 1) - 1
-        for name in node.output:
-            if name in by_name:
-                rank = self.rank(name, by_name[name] + 1)
-                result.append(TU(by_name[name], out, rank))
-            else:
-                result.append(None)
-        return result
+        return [TU(by_name[n], out, self.rank(n, by_name[n] + 1)) if n in by_name else None for n in node.output]
 
 
 # -- axis mode ---------------------------------------------------------------------------------
