@@ -63,11 +63,8 @@ def check_output_path(out: str | os.PathLike, inputs: Iterable) -> None:
     out = Path(out)
     try:
         _check_output_path(out, inputs)
-    except (
-        OSError,
-        ValueError,
-        RuntimeError,
-    ) as exc:  # a name the system cannot take (NUL byte, too long, a symlink loop)
+    # a name the system cannot take (NUL byte, too long, a symlink loop)
+    except (OSError, ValueError, RuntimeError) as exc:
         raise SurgeryError(f"{out}: cannot write there: {getattr(exc, 'strerror', None) or exc}") from None
 
 

@@ -11,14 +11,7 @@ from onnx import external_data_helper as ext
 
 from ..attributes import check_attributes
 from ..errors import SurgeryError
-from .tensors import (
-    SUB_BYTE_BITS,
-    all_tensors,
-    elem_bits,
-    first_line,
-    tensor_nbytes,
-    tensor_numel,
-)
+from .tensors import SUB_BYTE_BITS, all_tensors, elem_bits, first_line, tensor_nbytes, tensor_numel
 
 if TYPE_CHECKING:
     from .mapped import MappedData
@@ -262,16 +255,12 @@ def _check_ports(model: onnx.ModelProto, where: str) -> None:
             elem = vi.type.tensor_type.elem_type
             if elem_bits(elem) is None:
                 raise SurgeryError(f"{where}: {kind} {vi.name[:80]!r} has unknown element type {elem}")
-    for kind, infos in (
-        ("input", model.graph.input),
-        ("output", model.graph.output),
-        ("value_info", model.graph.value_info),
-    ):
+    g = model.graph
+    for kind, infos in (("input", g.input), ("output", g.output), ("value_info", g.value_info)):
         for vi in infos:
-            if vi.type.HasField("tensor_type") and any(
-                d.HasField("dim_value") and d.dim_value < 0 for d in vi.type.tensor_type.shape.dim
-            ):
+            dims = vi.type.tensor_type.shape.dim
+            if vi.type.HasField("tensor_type") and any(d.HasField("dim_value") and d.dim_value < 0 for d in dims):
                 raise SurgeryError(
                     f"{where}: {kind} {vi.name[:80]!r} declares a negative dimension "
-                    f"{[d.dim_value if d.HasField('dim_value') else d.dim_param for d in vi.type.tensor_type.shape.dim]}"
+                    f"{[d.dim_value if d.HasField('dim_value') else d.dim_param for d in dims]}"
                 )

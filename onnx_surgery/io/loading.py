@@ -34,6 +34,13 @@ def load(
     if isinstance(source, onnx.ModelProto):
         model = source
         where = f"{what} model"
+        check_structure(model, where)
+        for tensor in all_tensors(model):
+            if ext.uses_external_data(tensor):
+                raise SurgeryError(
+                    f"{where}: tensor {tensor.name!r} keeps its data in an external file; "
+                    "pass the model's path, or load it with its external data first"
+                )
     else:
         path = Path(source)
         where = str(path)
@@ -58,14 +65,6 @@ def load(
         model = parsed if parsed is not None else _parse_whole(path)
         check_structure(model, where)
         load_external(model, path, max_bytes, mapped)
-    if isinstance(source, onnx.ModelProto):
-        check_structure(model, where)
-        for tensor in all_tensors(model):
-            if ext.uses_external_data(tensor):
-                raise SurgeryError(
-                    f"{where}: tensor {tensor.name!r} keeps its data in an external file; "
-                    "pass the model's path, or load it with its external data first"
-                )
     check_inline_sizes(model, where, max_bytes, mapped)
     return model
 

@@ -10,14 +10,7 @@ import onnx
 from onnx import external_data_helper as ext
 
 from . import limits
-from .atomic import (
-    check_output_path,
-    fsync_write,
-    new_data_name,
-    output_folder,
-    publish,
-    temp_file,
-)
+from .atomic import check_output_path, fsync_write, new_data_name, output_folder, publish, temp_file
 from .streaming import save_streaming
 from .tensors import all_tensors
 

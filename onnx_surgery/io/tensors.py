@@ -3,6 +3,7 @@ without its values, and every tensor of a model (onnx keeps that walk private)."
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 
 import numpy as np
@@ -14,36 +15,11 @@ from ..errors import SurgeryError
 
 _T = onnx.TensorProto
 # element sizes in bits of the types ONNX packs below a byte
-SUB_BYTE_BITS = {
-    getattr(_T, n): b
-    for n, b in (
-        ("INT4", 4),
-        ("UINT4", 4),
-        ("FLOAT4E2M1", 4),
-        ("INT2", 2),
-        ("UINT2", 2),
-        ("FLOAT6E2M3", 6),
-        ("FLOAT6E3M2", 6),
-    )
-    if hasattr(_T, n)
-}
+_SUB_BYTE = {"INT4": 4, "UINT4": 4, "FLOAT4E2M1": 4, "INT2": 2, "UINT2": 2, "FLOAT6E2M3": 6, "FLOAT6E3M2": 6}
+SUB_BYTE_BITS = {getattr(_T, n): b for n, b in _SUB_BYTE.items() if hasattr(_T, n)}
 # types whose raw bytes are a numpy array as they are: these are memory-mapped
 MAPPABLE = {
-    getattr(_T, n)
-    for n in (
-        "FLOAT",
-        "DOUBLE",
-        "FLOAT16",
-        "INT8",
-        "UINT8",
-        "INT16",
-        "UINT16",
-        "INT32",
-        "UINT32",
-        "INT64",
-        "UINT64",
-        "BOOL",
-    )
+    getattr(_T, n) for n in "FLOAT DOUBLE FLOAT16 BOOL INT8 UINT8 INT16 UINT16 INT32 UINT32 INT64 UINT64".split()
 }
 DATA_FIELDS = {
     "raw_data",
@@ -80,10 +56,7 @@ def np_dtype(data_type: int) -> np.dtype:
 
 
 def tensor_numel(tensor: onnx.TensorProto) -> int:
-    n = 1
-    for d in tensor.dims:
-        n *= int(d)
-    return n
+    return math.prod(int(d) for d in tensor.dims)
 
 
 def tensor_nbytes(tensor: onnx.TensorProto) -> int:
