@@ -28,12 +28,6 @@ class LayerFinder:
     def __init__(self, gi: GraphIndex):
         self.gi = gi
 
-    def _init_shape(self, name: str) -> list[int]:
-        return init_shape(self.gi, name)
-
-    def _is_weight(self, name: str) -> bool:
-        return is_weight(self.gi, name)
-
     def find(self) -> list[Layer]:
         gi = self.gi
         layers: list[Layer] = []
@@ -44,10 +38,8 @@ class LayerFinder:
                 self._refuse_weights_in_custom_op(k, node)
                 continue
             op = node.op_type
-            if (op in UNSUPPORTED and any(self._is_weight(i) for i in node.input)) or (
-                op == "DequantizeLinear"
-                and self._is_weight(node.input[0])
-                and len(self._init_shape(node.input[0])) >= 2
+            if (op in UNSUPPORTED and any(is_weight(gi, i) for i in node.input)) or (
+                op == "DequantizeLinear" and is_weight(gi, node.input[0]) and len(init_shape(gi, node.input[0])) >= 2
             ):
                 what = UNSUPPORTED.get(op, "quantized weight (QDQ)")
                 raise SurgeryError(
@@ -124,7 +116,7 @@ class LayerFinder:
         """A node of another domain (a model-local function, an onnxruntime contrib op) that holds weights."""
         gi = self.gi
         funcs = {(f.domain, f.name): f for f in gi.model.functions}
-        uses = [i for i in node.input if self._is_weight(i) and len(self._init_shape(i)) >= 2]
+        uses = [i for i in node.input if is_weight(gi, i) and len(init_shape(gi, i)) >= 2]
         fn = funcs.get((node.domain, node.op_type))
         if fn is not None:
             uses += _own_weights(fn)

@@ -26,21 +26,18 @@ def transpose_axes(gi: GraphIndex, k: int, node: Any, ins: list) -> tuple[int, l
 
 @rule("Pad")
 def _pad(p: Walk, k, node, ins):
+    where = f"{p.gi.where}: {p.gi.node_label(k)}"
     tu = ins[0]
     pads = p.gi.const(node.input[1]) if len(node.input) > 1 else attr(node, "pads")
     given = p.gi.const(node.input[3]) if len(node.input) > 3 and node.input[3] else None
     if pads is None:
-        raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} pads by a computed amount over unit-carrying data")
+        raise SurgeryError(f"{where} pads by a computed amount over unit-carrying data")
     pads = np.asarray(pads).ravel()
     n = len(pads) // 2
-    axes = (
-        [attributes.axis(int(a), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}", "axes") for a in given]
-        if given is not None
-        else list(range(n))
-    )
+    axes = [attributes.axis(int(a), tu.rank, where, "axes") for a in given] if given is not None else list(range(n))
     for i, a in enumerate(axes):
         if a == tu.axis and (pads[i] != 0 or pads[i + n] != 0):
-            raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} pads the unit axis; pad only spatial axes")
+            raise SurgeryError(f"{where} pads the unit axis; pad only spatial axes")
     return [tu]
 
 
@@ -79,8 +76,9 @@ def concat(p: Walk, k, node, ins):
 
 @rule("Split", grid=True)
 def _split(p: Walk, k, node, ins):
+    where = f"{p.gi.where}: {p.gi.node_label(k)}"
     tu = ins[0]
-    axis = attributes.axis(attr(node, "axis", 0), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}")
+    axis = attributes.axis(attr(node, "axis", 0), tu.rank, where)
     if tu.grid and axis not in [g[0] for g in tu.grid]:
         return [tu] * len(node.output)
     if axis != tu.axis:
@@ -92,7 +90,6 @@ def _split(p: Walk, k, node, ins):
         step = -(-n // parts)
         sizes = [min(step, n - i * step) for i in range(parts)]
     if tu.grid:
-        where = f"{p.gi.where}: {p.gi.node_label(k)}"
         return [
             heads.pick(tu, axis, list(range(st, st + sz)), True, where)
             for st, sz in zip(np.cumsum([0] + sizes[:-1]), sizes)
@@ -109,29 +106,25 @@ def _split(p: Walk, k, node, ins):
 
 @rule("Slice", grid=True)
 def _slice(p: Walk, k, node, ins):
+    where = f"{p.gi.where}: {p.gi.node_label(k)}"
     tu = ins[0]
     if tu is None:
-        raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} slices by unit-carrying bounds")
+        raise SurgeryError(f"{where} slices by unit-carrying bounds")
     starts = int_list(p, node, 1, "starts")
     ends = int_list(p, node, 2, "ends")
     axes = int_list(p, node, 3, "axes")
     steps = int_list(p, node, 4, "steps")
     if starts is None or ends is None or (len(node.input) > 3 and node.input[3] and axes is None):
-        raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} slices unit-carrying data by computed bounds")
-    axes = [
-        attributes.axis(a, tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}", "axes")
-        for a in (axes if axes is not None else range(len(starts)))
-    ]
+        raise SurgeryError(f"{where} slices unit-carrying data by computed bounds")
+    axes = [attributes.axis(a, tu.rank, where, "axes") for a in (axes if axes is not None else range(len(starts)))]
     steps = steps or [1] * len(starts)
     if 0 in steps:
-        raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)}: a slice step of 0")
+        raise SurgeryError(f"{where}: a slice step of 0")
     if tu.grid:
         for a, s, e, st in zip(axes, starts, ends, steps):
             on = [g for g in tu.grid if g[0] == a]
             if on and tu is not None:
-                tu = heads.pick(
-                    tu, a, list(range(*slice(s, e, st).indices(on[0][1]))), True, f"{p.gi.where}: {p.gi.node_label(k)}"
-                )
+                tu = heads.pick(tu, a, list(range(*slice(s, e, st).indices(on[0][1]))), True, where)
         return [tu]
     ids = tu.ids
     for a, s, e, st in zip(axes, starts, ends, steps):
@@ -143,14 +136,14 @@ def _slice(p: Walk, k, node, ins):
 
 @rule("Gather", grid=True)
 def _gather(p: Walk, k, node, ins):
+    where = f"{p.gi.where}: {p.gi.node_label(k)}"
     tu = ins[0]
     if tu is None:
-        raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} uses unit-carrying values as indices")
-    axis = attributes.axis(attr(node, "axis", 0), tu.rank, f"{p.gi.where}: {p.gi.node_label(k)}")
+        raise SurgeryError(f"{where} uses unit-carrying values as indices")
+    axis = attributes.axis(attr(node, "axis", 0), tu.rank, where)
     idx = p.gi.const(node.input[1])
     idx_rank = len(p.gi.shape(node.input[1]) or ([] if idx is None else list(np.shape(idx))))
     if tu.grid:
-        where = f"{p.gi.where}: {p.gi.node_label(k)}"
         if axis in [g[0] for g in tu.grid]:
             if idx is None or np.ndim(idx) > 1:
                 raise SurgeryError(f"{where} picks heads by computed or multi-dimensional indices")
@@ -160,7 +153,7 @@ def _gather(p: Walk, k, node, ins):
         return [heads.move_axes(tu, shift, tu.rank - 1 + idx_rank)]
     if axis == tu.axis:
         if idx is None:
-            raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} picks units by computed indices")
+            raise SurgeryError(f"{where} picks units by computed indices")
         idx = np.asarray(idx)
         if idx.ndim != 1:
             return [None]  # a single unit picked out: no unit axis left
@@ -171,16 +164,17 @@ def _gather(p: Walk, k, node, ins):
 
 @rule("Expand", "Tile", grid=True)
 def _expand(p: Walk, k, node, ins):
+    where = f"{p.gi.where}: {p.gi.node_label(k)}"
     tu = ins[0]
     rank = p.rank(node.output[0], tu.rank)
     if tu.grid:
         if node.op_type == "Tile":
-            raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} repeats attention heads")
+            raise SurgeryError(f"{where} repeats attention heads")
         return [heads.move_axes(tu, {a: a + rank - tu.rank for a in range(tu.rank)}, rank)]
     if node.op_type == "Tile":
         reps = p.gi.const(node.input[1])
         if reps is None or int(np.asarray(reps).ravel()[tu.axis]) != 1:
-            raise SurgeryError(f"{p.gi.where}: {p.gi.node_label(k)} repeats along the unit axis")
+            raise SurgeryError(f"{where} repeats along the unit axis")
     return [TU(aligned(tu, rank), tu.ids, rank)]
 
 
