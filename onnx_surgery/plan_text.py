@@ -46,22 +46,18 @@ def plan_table(plan) -> str:
             if p.removed:
                 extra.append(f"{len(p.removed)} removed ({short_ids(p.removed)})")
             ren = f" (old {p.old_name!r})" if p.old_name != p.name else ""
-            port_lines.append(
-                f"  {p.kind} {p.name!r}{ren}: {p.shared} shared units" + (", " + ", ".join(extra) if extra else "")
-            )
+            port_lines.append(f"  {p.kind} {p.name!r}{ren}: {p.shared} shared units" + "".join(", " + e for e in extra))
         else:
             port_lines.append(f"  {p.kind} {p.name!r}: {p.status}")
     out.append("ports:\n" + "\n".join(port_lines))
     notes = [f"  {lp.id}: {n}" for lp in plan.layers for n in lp.notes] + [f"  {n}" for n in plan.notes]
     if notes:
         out.append("notes:\n" + "\n".join(notes))
+    because = "\n" + "\n".join(f"  - {r}" for r in plan.reasons)
     if plan.expected_preserved:
         out.append(f"init {plan.init}: expected to preserve the old function on shared units")
     else:
-        out.append(
-            f"init {plan.init}: not expected to preserve the old function, because\n"
-            + "\n".join(f"  - {r}" for r in plan.reasons)
-        )
+        out.append(f"init {plan.init}: not expected to preserve the old function, because{because}")
     return "\n\n".join(out)
 
 

@@ -27,17 +27,11 @@ def verification_text(v) -> str:
 
 def _verdict(v) -> str:
     if not v.of_surgery:
-        return (
-            "AGREE: the two models compute the same function on shared units"
-            if v.preserved
-            else "DIFFER: the two models' shared outputs differ"
-        )
+        agree = "AGREE: the two models compute the same function on shared units"
+        return agree if v.preserved else "DIFFER: the two models' shared outputs differ"
     if v.expected_preserved:
-        return (
-            "PRESERVED: the new model computes the old function on shared units"
-            if v.preserved
-            else "FAILED: expected to preserve, but the outputs differ"
-        )
+        kept = "PRESERVED: the new model computes the old function on shared units"
+        return kept if v.preserved else "FAILED: expected to preserve, but the outputs differ"
     if v.preserved:
         return (
             "UNCHANGED ON THESE SAMPLES: not expected to preserve the old function (see above), "
