@@ -68,13 +68,9 @@ class Result:
         else:
             # a new model that kept its weights in external data gets an output that does too
             external = any(t.data_location == onnx.TensorProto.EXTERNAL for t in self.plan.new.model.graph.initializer)
+            bar = Progress(self.progress)
             out = save(
-                self._model,
-                path,
-                inputs=list(self.inputs),
-                data=self.data,
-                progress=Progress(self.progress),
-                external=external or None,
+                self._model, path, inputs=list(self.inputs), data=self.data, progress=bar, external=external or None
             )
             for v in self.data.values():  # kept whole for verification: not needed any more
                 if isinstance(v, LazyTensor):
@@ -351,16 +347,17 @@ def view_dict(view: ModelView) -> dict:
     layers = []
     for layer in view.layers:
         node = view.gi.node(layer.node)
+        tensors = {
+            s.name: {"name": s.tensor or None, "shape": list(s.shape), "axes": list(s.roles)}
+            for s in layer.slots.values()
+        }
         layers.append(
             {
                 "id": layer.id,
                 "kind": layer.kind,
                 "node": node.name,
                 "op": node.op_type,
-                "tensors": {
-                    s.name: {"name": s.tensor or None, "shape": list(s.shape), "axes": list(s.roles)}
-                    for s in layer.slots.values()
-                },
+                "tensors": tensors,
                 "in_units": layer.in_ids,
                 "out_units": layer.out_ids,
             }
