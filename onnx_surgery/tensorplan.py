@@ -14,7 +14,6 @@ import numpy as np
 
 # slots whose uncovered input columns (and kernel taps) `preserve` zeroes, so new inputs have no influence
 WEIGHT_SLOTS = ("weight", "recurrence", "table")
-T = TypeVar("T")
 
 
 def centred_map(new: int, old: int) -> np.ndarray:
@@ -139,6 +138,9 @@ class TensorPlan:
             share=lambda ss: tuple(from_value(Share, s, divisors=int_array) for s in ss),
             noisy=int_array,
         )
+
+
+T = TypeVar("T")
 
 
 def to_value(obj: Any) -> Any:
