@@ -88,9 +88,7 @@ def positional(n: int, where: str = "model") -> list[str]:
 def scope_from_name(name: str) -> str | None:
     """'/fc1/Gemm' -> 'fc1'; '/head/head.0/MatMul' -> 'head.0'; 'sequential/dense_1/MatMul' -> 'dense_1'."""
     parts = [p for p in name.split("/") if p]
-    if len(parts) >= 2:
-        return parts[-2]
-    return None
+    return parts[-2] if len(parts) >= 2 else None
 
 
 def default_layer_id(
@@ -107,13 +105,5 @@ def default_layer_id(
     meta = props(node)
     if LAYER_ID in meta:
         return meta[LAYER_ID]
-    if exporter_scope:
-        return exporter_scope
-    if weight_module:
-        return weight_module
     scope = scope_from_name(node.name)
-    if scope:
-        return scope
-    if exporter_name:
-        return exporter_name
-    return node.name or (weight_name or node.op_type)
+    return exporter_scope or weight_module or scope or exporter_name or node.name or weight_name or node.op_type
