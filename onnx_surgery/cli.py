@@ -49,7 +49,6 @@ def _verify_args(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--samples",
         type=int,
-        default=None,
         help="random samples (batch rows) fed to both models (default: enough that every unit sees 64 input "
         "vectors, counting sequence steps and image positions; at least 4)",
     )
@@ -81,7 +80,7 @@ def main_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--init",
-        choices=["preserve", "keep", "clone"],
+        choices=options.INITS,
         default="preserve",
         help="preserve (default): new inputs and new units start with zero influence, new layers as identity; "
         "keep: only copy, everything else keeps the new model's initialisation (Canal and Taschin 2020); "
@@ -104,7 +103,6 @@ def main_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--perturb",
-        default=None,
         metavar="small:TOL|shrink:L:S",
         help="an init lever for the training that follows: small:TOL gives the zeroed columns of new inputs "
         "and units random values moving the outputs by at most TOL; shrink:L:S makes every weight "
@@ -121,15 +119,12 @@ def main_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="write the output even when a preserving surgery differs")
     p.add_argument("-q", "--quiet", action="store_true", help="print only errors (no plan, no progress bar)")
     p.add_argument(
-        "--max-bytes",
-        type=int,
-        default=None,
-        help="refuse models whose tensors need more bytes (default: 80%% of memory)",
+        "--max-bytes", type=int, help="refuse models whose tensors need more bytes (default: 80%% of memory)"
     )
     _rename_arg(p)
     p.add_argument(
         "--pairing",
-        choices=["ids", "names", "auto"],
+        choices=options.PAIRINGS,
         default="auto",
         help="how layers pair: ids (onnx_surgery.layer_id only), names (ids, then equal names), "
         "auto (default: ids, then names, then the structure of both graphs where names leave "
