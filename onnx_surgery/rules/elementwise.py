@@ -37,29 +37,9 @@ def constant_operand_axes(gi: GraphIndex, k: int, node: Any, ins: list) -> tuple
 @rule("Abs", grid=True, passes_axis=True, nonnegative=True)
 @rule("Softplus", grid=True, activation=True, nonnegative=True)
 @rule("Exp", grid=True, nonnegative=True)
-@rule(
-    "Celu",
-    "Softsign",
-    "HardSigmoid",
-    "HardSwish",
-    "Mish",
-    "ThresholdedRelu",
-    "CastLike",
-    "Log",
-    "Sqrt",
-    "Reciprocal",
-    "Erf",
-    "Floor",
-    "Ceil",
-    "Round",
-    "Sign",
-    "Sin",
-    "Cos",
-    "Swish",
-    "IsNaN",
-    "IsInf",
-    grid=True,
-)
+@rule("Celu", "Softsign", "HardSigmoid", "HardSwish", "Mish", "ThresholdedRelu", "Swish", grid=True)
+@rule("CastLike", "Log", "Sqrt", "Reciprocal", "Erf", "Floor", "Ceil", "Round", "Sign", "Sin", "Cos", grid=True)
+@rule("IsNaN", "IsInf", grid=True)
 @rule("MaxPool", "AveragePool", grid=True, keeps_sign=True)
 @rule("LpPool", "Resize", "Upsample", "LRN", grid=True)
 def _unary(p: Walk, k, node, ins):
@@ -70,25 +50,8 @@ def _unary(p: Walk, k, node, ins):
 @rule("Add", grid=True, arithmetic=True, sums=True, axes=constant_operand_axes)
 @rule("Sub", "Mul", "Div", grid=True, arithmetic=True, axes=constant_operand_axes)
 @rule("Sum", grid=True, sums=True)
-@rule(
-    "Pow",
-    "Max",
-    "Min",
-    "Mean",
-    "PRelu",
-    "Where",
-    "Equal",
-    "Less",
-    "Greater",
-    "LessOrEqual",
-    "GreaterOrEqual",
-    "And",
-    "Or",
-    "Xor",
-    "BitShift",
-    "Mod",
-    grid=True,
-)
+@rule("Pow", "Max", "Min", "Mean", "PRelu", "Where", "BitShift", "Mod", grid=True)
+@rule("Equal", "Less", "Greater", "LessOrEqual", "GreaterOrEqual", "And", "Or", "Xor", grid=True)
 def _elementwise(p: Walk, k, node, ins):
     where = f"{p.gi.where}: {p.gi.node_label(k)}"
     out_rank = p.rank(node.output[0])
