@@ -61,6 +61,14 @@ FLAGS = {
     "noop_with_empty_axes": REDUCE,
 }
 POSITIVE = {"group": CONV, "hidden_size": RECURRENT}  # at least 1
+# the lists of a Conv or a pool: name -> (least value, values per spatial axis)
+KERNEL_LISTS = {
+    "kernel_shape": (1, 1),
+    "strides": (1, 1),
+    "dilations": (1, 1),
+    "pads": (0, 2),
+    "output_padding": (0, 1),
+}
 STRINGS = {
     "auto_pad": (CONV + POOL, {b"NOTSET", b"SAME_UPPER", b"SAME_LOWER", b"VALID"}),
     "direction": (RECURRENT, {b"forward", b"reverse", b"bidirectional"}),
@@ -195,18 +203,9 @@ def _check_values(node, label: str, ranks: dict[str, int]) -> None:
             bad(name, v, "at least 1")
     if op in CONV + POOL:
         w_rank = ranks.get(node.input[1]) if op in CONV and len(node.input) > 1 else None
-        spatial = (
-            w_rank - 2
-            if w_rank is not None and w_rank >= 3
-            else (data_rank - 2 if data_rank and data_rank >= 3 else None)
-        )
-        for name, lo, per in (
-            ("kernel_shape", 1, 1),
-            ("strides", 1, 1),
-            ("dilations", 1, 1),
-            ("pads", 0, 2),
-            ("output_padding", 0, 1),
-        ):
+        ranked = [r for r in (w_rank, data_rank) if r is not None and r >= 3]  # the weight's rank first
+        spatial = ranked[0] - 2 if ranked else None
+        for name, (lo, per) in KERNEL_LISTS.items():
             v = attr(node, name)
             if v is None:
                 continue
