@@ -84,6 +84,12 @@ def analyse(
 
     prop = Propagation(gi, layers, seeds, table)
     prop.run()
+    if prop.unbound:  # found by shape, but the units were elsewhere: no layer (kinds/free.py)
+        unbound = {id(layer) for layer in prop.unbound}
+        layers = [layer for layer in layers if id(layer) not in unbound]
+        for layer in prop.unbound:
+            if pairing is not None:
+                pairing.pairs.pop(layer.id, None)
     outputs = {
         vi.name: _output_port(gi, vi, prop, meta, rename.get(vi.name, vi.name), table) for vi in model.graph.output
     }

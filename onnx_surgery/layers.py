@@ -81,7 +81,7 @@ class LayerFinder:
             lid = idmod.default_layer_id(
                 node,
                 tensor,
-                found.scoped_ids.get(layer.node),
+                layer.kind_spec.default_id(layer) or found.scoped_ids.get(layer.node),
                 found.param_modules.get(tensor or ""),
                 found.named_ids.get(layer.node),
             )

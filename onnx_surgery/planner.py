@@ -10,6 +10,7 @@ import numpy as np
 from .analyse import ModelView, identity_is_exact, writes_residual
 from .clone import mixer_reason, plan_clones
 from .errors import SurgeryError
+from .kept import kept_values
 from .kinds import Layer
 from .pairing import pair_graphs
 from .plan_value import LayerPlan, Plan, PortPlan, SlotPlan, Units, count_units, freeze_layer
@@ -78,6 +79,7 @@ def make_plan(
     notes: list[str] = list(dict.fromkeys(old.prop.notes + new.prop.notes))
     if init == "keep":
         reasons.append("--init keep leaves every weight without a partner as the new model initialised it")
+    reasons += kept_values(old, new)  # the new model's own values where no layer holds them
 
     ports = _plan_ports(old, new, port_map or {}, reasons)
     pairing = _pairing(old, new)

@@ -47,6 +47,7 @@ class Propagation:
         self.mixers: list[tuple[str, list[str]]] = []  # (where, ids) of ops that mix all units of an axis
         self.notes: list[str] = []
         self.head_dims: dict[str, int] = {}  # layer whose units an attention contracts -> head_dim
+        self.unbound: list[Layer] = []  # layers found by shape whose units were not where they expected
         self.shapes = RuntimeShapes(gi)
 
     def rename(self, names: dict[str, str] | None) -> None:
@@ -73,6 +74,9 @@ class Propagation:
     def step(self, k: int, node, ins: list) -> list:
         """The units of one node's outputs: its layer's, or its op rule's."""
         layer = self.layer_of.get(k)
+        if layer is not None and k == layer.node and not layer.kind_spec.bind(layer, self.units.get(layer.data_input)):
+            self.unbound.append(layer)
+            layer = None
         if layer is not None:
             outs = self._layer(k, node, layer, ins)
         elif not any(ins):

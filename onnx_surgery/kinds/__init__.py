@@ -22,6 +22,7 @@ from .base import (
 from .conv import Conv
 from .dense import Dense
 from .embedding import Embedding
+from .free import FreeParameter
 from .norm import INSTANCE_NORM, BatchNorm, LayerNorm
 from .recurrent import GRU, LSTM, RNN
 from .scale import Scale
@@ -39,5 +40,6 @@ register(LayerNorm())
 register(Embedding())
 register(Table())
 register(Scale())
+register(FreeParameter())  # a fallback: asked after every other kind
 
 __all__ = ["Layer", "LayerAttrs", "LayerKind", "Slot", "all_kinds", "kind_of", "kinds_for_op", "register", "unregister"]

@@ -25,6 +25,7 @@ import numpy as np
 import onnx
 
 from ..graph import GraphIndex
+from ..units import TU
 
 ROLES = ("in", "out", "self", "dir", "vocab", "none")  # and k0, k1, ... for kernel taps
 
@@ -106,6 +107,7 @@ class LayerKind:
     zero_in_residual: bool = False  # a new one writing into `x + f(x)` starts at zero
     new_starts_at_zero: str = ""  # non-empty: a new one always starts at zero, and why
     mixer: str = ""  # non-empty: it mixes its units (what to call it in a clone check)
+    fallback: bool = False  # asked after every other kind, even one registered later (kinds/free.py)
 
     def find(self, gi: GraphIndex, k: int, node: onnx.NodeProto) -> Layer | None:
         """The layer node `k` is the main node of, or None."""
@@ -153,6 +155,15 @@ class LayerKind:
         """A created slot's values (one per output unit and gate) in the layout the node reads."""
         return values
 
+    def default_id(self, layer: Layer) -> str | None:
+        """Its id where the node has none of its own; None: the usual defaults (ids.default_layer_id)."""
+        return None
+
+    def bind(self, layer: Layer, tu: TU | None) -> bool:
+        """Given the units propagation brings to its input: is it a layer? A kind found by shapes alone
+        says no where the units are not where it expects them, and the node's op rule runs instead."""
+        return True
+
 
 _REGISTRY: dict[str, LayerKind] = {}
 
@@ -178,7 +189,8 @@ def all_kinds() -> list[LayerKind]:
 
 
 def kinds_for_op(op: str) -> list[LayerKind]:
-    return [k for k in _REGISTRY.values() if op in k.ops]
+    kinds = [k for k in _REGISTRY.values() if op in k.ops]
+    return [k for k in kinds if not k.fallback] + [k for k in kinds if k.fallback]
 
 
 # -- helpers the kinds' `find` share -------------------------------------------

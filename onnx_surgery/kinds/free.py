@@ -1,0 +1,120 @@
+"""A free parameter: a trained tensor used outside any layer, one value per unit of the stream it meets.
+
+ViT's class token concatenated to the patch embeddings (`cat(cls.expand(B, -1, -1), x)`), a
+layer-scale gamma of shape [C, 1, 1] multiplying a conv stream, a per-unit parameter read through
+Reshape, Unsqueeze, Expand, Cast or Exp (`exp(log_std)`). Its one axis of more than one value holds
+the units of the other operand, so it is copied by those units like a norm's gain; every other axis
+has size 1. The finder sees only shapes; propagation `bind`s it to the units it meets, and where
+they are not on that axis it is no layer (the op's rule runs, and a per-unit constant it keeps is a
+plan reason).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import onnx
+
+from ..graph import FLOAT_TYPES, GraphIndex, attr
+from ..units import TU
+from .base import Layer, LayerAttrs, LayerKind, Slot, init_shape, is_weight
+
+# ops a parameter may pass through on its way to the op that meets the stream: each keeps its values
+# position by position (or only adds and drops size-1 axes, or broadcasts them)
+CARRIERS = ("Expand", "Unsqueeze", "Squeeze", "Reshape", "Flatten", "Cast", "Identity", "Exp", "Neg")
+MEETS = ("Concat", "Mul", "Add", "Sub", "Div")
+
+
+@dataclass(frozen=True)
+class FreeAttrs(LayerAttrs):
+    op: str = "Mul"  # the op where it meets the stream
+    axis: int = 0  # the parameter's own axis holding the units (its one axis of size > 1)
+
+
+def parameter_behind(gi: GraphIndex, name: str) -> tuple[str, int] | None:
+    """The float initializer that `name` carries through CARRIERS alone, with one axis of more than
+    one value, and the axis of `name` where those values are; None when `name` is computed from
+    anything else (a graph input, another layer) or the values move to more than one axis."""
+    chain: list[int] = []
+    while not is_weight(gi, name):
+        k = gi.producer.get(name)
+        if k is None or gi.node(k).op_type not in CARRIERS:
+            return None
+        chain.append(k)
+        name = gi.node(k).input[0]
+    shape = init_shape(gi, name)
+    axis = unit_axis(shape)
+    if axis is None or gi.inits.get(name) is None or gi.inits[name].data_type not in FLOAT_TYPES:
+        return None
+    n, rank = shape[axis], len(shape)
+    for k in reversed(chain):
+        node = gi.node(k)
+        out = gi.shape(node.output[0])
+        if out is None:
+            return None
+        if node.op_type == "Expand":
+            axis += len(out) - rank  # broadcasting aligns the trailing axes
+        elif node.op_type in ("Unsqueeze", "Squeeze", "Reshape", "Flatten"):
+            axis = unit_axis(out)  # only size-1 axes come and go: the one big axis is still the units
+        rank = len(out)
+        if axis is None or not 0 <= axis < rank or out[axis] != n:
+            return None
+    return name, axis
+
+
+def unit_axis(shape: list) -> int | None:
+    """The one axis of more than one value, or None (a scalar, or a table over two axes)."""
+    big = [a for a, n in enumerate(shape) if not isinstance(n, int) or n > 1]
+    return big[0] if len(big) == 1 and isinstance(shape[big[0]], int) else None
+
+
+class FreeParameter(LayerKind):
+    name = "free"
+    ops = MEETS
+    slots = {"param": ("out", "none")}
+    fallback = True  # what no other kind takes
+
+    def find(self, gi: GraphIndex, k: int, node: onnx.NodeProto) -> Layer | None:
+        if node.op_type != "Concat" and len(node.input) != 2:
+            return None
+        found = [(i, parameter_behind(gi, i)) for i in node.input if i]
+        params = [(i, p) for i, p in found if p is not None]
+        computed = [i for i, p in found if p is None and not gi.is_const(i)]
+        # one parameter against one computed operand (a Concat of two tokens is no single layer)
+        if len(params) != 1 or len(computed) != 1:
+            return None
+        operand, (w, axis) = params[0]
+        out, data = gi.shape(node.output[0]), gi.shape(computed[0])
+        op_shape = gi.shape(operand)
+        if not out or not data or op_shape is None or len(op_shape) > len(out) or len(data) != len(out):
+            return None
+        axis += len(out) - len(op_shape)  # where its values are in the output
+        if node.op_type == "Concat" and attr(node, "axis", 0) % len(out) == axis:
+            return None  # concatenated along the units: units of their own, not values per unit
+        shape = init_shape(gi, w)
+        own = unit_axis(shape)
+        assert own is not None  # parameter_behind found it
+        n = shape[own]
+        roles = tuple("out" if a == own else "none" for a in range(len(shape)))
+        return Layer(
+            "",
+            self.name,
+            k,
+            [k],
+            computed[0],
+            axis,
+            [(node.output[0], axis)],
+            {"param": Slot("param", w, roles, shape=tuple(shape))},
+            tied=True,
+            attrs=FreeAttrs(n, n, node.op_type, own),
+        )
+
+    def default_id(self, layer: Layer) -> str | None:
+        return layer.slots["param"].tensor  # its own name pairs it ('class_token', 'stages.0.layer_scale')
+
+    def bind(self, layer: Layer, tu: TU | None) -> bool:
+        """Are its values one per unit of the stream it meets? Else it is no layer: the op's rule runs."""
+        return tu is not None and not tu.grid and tu.axis == layer.in_axis and len(tu.ids) == layer.attrs.in_size
+
+    def why_not_identity(self, layer: Layer) -> str:
+        return f"a new free parameter ({layer.slots['param'].tensor!r}) keeps the new model's values"
