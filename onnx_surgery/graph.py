@@ -76,6 +76,8 @@ class Findings:
     named_ids: dict[int, str] = field(default_factory=dict)
     # MatMul output -> output of the Reshape between that MatMul and its bias Add (a Tensordot)
     tensordot: dict[str, str] = field(default_factory=dict)
+    # Transpose output -> the 2-D weight it transposes at run time for a MatMul (normalise/transposed.py)
+    transposed: dict[str, str] = field(default_factory=dict)
     # pass name -> what it found, one line each (passes that found nothing are absent)
     by_pass: dict[str, list[str]] = field(default_factory=dict)
 

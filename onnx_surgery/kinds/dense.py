@@ -89,16 +89,20 @@ class Dense(LayerKind):
 
     def _matmul(self, gi: GraphIndex, k: int, node: onnx.NodeProto) -> Layer | None:
         a, b = node.input[0], node.input[1]
+        trans_b = b in gi.found.transposed  # MatMul(x, Transpose(W)): W read as [out, in]
+        b = gi.found.transposed.get(b, b)
         if not is_weight(gi, b) or is_weight(gi, a):
             return None
         shape = init_shape(gi, b)
         if len(shape) != 2:
             return None
+        if trans_b:
+            shape = shape[::-1]
         in_rank = len(gi.shape(a) or [0, 0])
         j, bias = bias_add(gi, node.output[0], shape[1])
         nodes = [k] if j is None else [k, j]
         out = node.output[0] if j is None else gi.node(j).output[0]
-        slots = dense_slots(b, shape, False, bias or "", init_shape(gi, bias) if bias else [])
+        slots = dense_slots(b, shape[::-1] if trans_b else shape, trans_b, bias or "", init_shape(gi, bias) if bias else [])
         out_rank = len(gi.shape(out) or [0] * in_rank)  # a Tensordot's Reshape sits between MatMul and bias
         return Layer(
             "",

@@ -10,7 +10,7 @@ from __future__ import annotations
 import onnx
 
 from ..graph import Findings, GraphIndex
-from . import tf2onnx, torch_dynamo, torch_legacy  # noqa: F401  (they register their passes)
+from . import tf2onnx, torch_dynamo, torch_legacy, transposed  # noqa: F401  (they register their passes)
 from .registry import PASSES, Normalisation, normalisation
 
 ORDER = (
@@ -21,6 +21,7 @@ ORDER = (
     "torch-dynamo-recurrent-names",
     "tf2onnx-fused-names",
     "tf2onnx-tensordot",
+    "runtime-transposed-weights",
 )
 assert set(ORDER) == set(PASSES), "every registered normalisation has a place in ORDER"
 

@@ -53,10 +53,13 @@ def _matmul_activations(p: Walk, k, node, ins):
         j = sides.index(cons[0])
         src = weight_source(p, node.input[1 - j])
         if src is not None:
+            ops = weight_ops(p, node.input[1 - j])
             raise SurgeryError(
                 f"{where} multiplies units by a weight computed at run time from initializer {src!r} "
-                "(a packed projection cut by Slice/Split); export with converters.torch.export, which "
-                "gives each block its own initializer"
+                f"(through {', '.join(ops) or 'other ops'}); onnx-surgery follows a weight the MatMul reads "
+                "directly or through one Transpose. Give the weight its own initializer: fold the ops "
+                "into it (onnxruntime's or onnxscript's constant folding, any size), or for a packed "
+                "projection cut by Slice/Split, export each block as its own weight"
             )
         p.mixers.append((f"MatMul {p.gi.node_label(k)} sums over units with a computed operand", cons[0][0].ids))
     # one attention head has no head axis: name its units as head 0 of a split (as a model with more heads does)
@@ -142,6 +145,17 @@ def weight_source(p: Walk, name: str) -> str | None:
             return None
         todo.extend(p.gi.node(p.gi.producer[t]).input)
     return found
+
+
+def weight_ops(p: Walk, name: str) -> list[str]:
+    """The op types between a weight and `name` (at most 8, nearest first), for a message."""
+    ops: list[str] = []
+    t = name
+    while t in p.gi.producer and t not in p.gi.weights and len(ops) < 8:
+        node = p.gi.node(p.gi.producer[t])
+        ops.append(node.op_type)
+        t = next((i for i in node.input if i in p.gi.weights), node.input[0] if node.input else "")
+    return list(dict.fromkeys(ops))
 
 
 def halves_of(p: Walk, node) -> str | None:
