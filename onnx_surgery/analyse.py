@@ -245,7 +245,7 @@ def identity_is_exact(gi: GraphIndex, layer: Layer) -> bool:
         node = gi.node(gi.producer[t])
         if node.op_type in NONNEGATIVE:
             return True
-        if node.op_type not in KEEPS_SIGN:
+        if node.op_type not in KEEPS_SIGN or not node.input:
             return False
         t = node.input[0]
     return False

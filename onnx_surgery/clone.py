@@ -169,7 +169,7 @@ def _tied_projections(new, plans) -> dict:
                 if cand.new.kind_spec.gain_for_tied(cand.new):
                     norm = cand
                 break
-            if node.op_type not in PASS:
+            if node.op_type not in PASS or not node.input:
                 break
             t = node.input[0]
         out[lp.id] = norm

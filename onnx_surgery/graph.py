@@ -228,6 +228,15 @@ class GraphIndex:
         if self.data is not None and src in self.data:
             self.data.release(src)
 
+    def first_input(self, name: str) -> str | None:
+        """The first input of the node producing `name`; None for a graph input, an initializer, or a
+        node without inputs (a Constant): every walk back up the graph stops there."""
+        k = self.producer.get(name)
+        if k is None:
+            return None
+        node = self.graph.node[k]
+        return node.input[0] if node.input else None
+
     def node_label(self, k: int) -> str:
         n = self.graph.node[k]
         return f"{n.op_type} node {n.name!r}" if n.name else f"{n.op_type} node #{k}"

@@ -92,12 +92,13 @@ class LayerFinder:
                 )
             if lid in seen:
                 other = seen[lid]
-                if explicit[id(layer)] and explicit[id(other)]:
+                if explicit[id(layer)] and explicit[id(other)] and not tied_uses(layer, other):
                     raise SurgeryError(
                         f"{gi.where}: layer id {lid!r} is given to two layers "
                         f"({gi.node_label(other.node)} and {gi.node_label(layer.node)}); layer ids must be unique"
                     )
-                # a derived default that repeats (a module called twice) gets a suffix
+                # a derived default that repeats (a module called twice), or one table read by two layers
+                # (T5's encoder and decoder embeddings: a converter gives both its module's id), gets a suffix
                 n = 2
                 while f"{lid}#{n}" in seen:
                     n += 1
@@ -139,6 +140,12 @@ class LayerFinder:
                 f"{gi.where}: {gi.node_label(k)} of domain {node.domain!r} holds weights ({uses[0]!r}); "
                 "onnx-surgery transfers only standard ONNX layers (export without fused or custom ops)"
             )
+
+
+def tied_uses(a: Layer, b: Layer) -> bool:
+    """Are two layers of one kind two uses of the same weight (one tied parameter)?"""
+    tensors = [{s.tensor for s in layer.slots.values() if s.tensor} for layer in (a, b)]
+    return a.kind == b.kind and bool(tensors[0]) and tensors[0] == tensors[1]
 
 
 def _own_weights(g) -> list[str]:

@@ -330,9 +330,10 @@ def _reaches(view: ModelView, src: str, dst: str) -> bool:
     for _ in range(8):
         if t == src:
             return True
-        if t not in gi.producer:
+        up = gi.first_input(t)
+        if not up:
             return False
-        t = gi.node(gi.producer[t]).input[0]
+        t = up
     return False
 
 

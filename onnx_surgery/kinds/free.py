@@ -41,7 +41,10 @@ def parameter_behind(gi: GraphIndex, name: str) -> tuple[str, int] | None:
         if k is None or gi.node(k).op_type not in CARRIERS:
             return None
         chain.append(k)
-        name = gi.node(k).input[0]
+        up = gi.first_input(name)
+        if not up:
+            return None
+        name = up
     shape = init_shape(gi, name)
     axis = unit_axis(shape)
     if axis is None or gi.inits.get(name) is None or gi.inits[name].data_type not in FLOAT_TYPES:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import heads
+from ..contract import PARAM_MAP_KEY
 from ..errors import SurgeryError
 from ..graph import attr
 from ..units import TU
@@ -53,13 +54,16 @@ def _matmul_activations(p: Walk, k, node, ins):
         j = sides.index(cons[0])
         src = weight_source(p, node.input[1 - j])
         if src is not None:
-            ops = weight_ops(p, node.input[1 - j])
+            ops = ", ".join(weight_ops(p, node.input[1 - j])) or "other ops"
+            converted = any(m.key == PARAM_MAP_KEY for m in p.gi.model.metadata_props)
+            advice = (
+                "fold those ops into an initializer of its own (constant folding at any size)"
+                if converted  # converters.torch.export wrote it already: sending the user back there is no help
+                else "export with converters.torch.export, which gives each block its own initializer"
+            )
             raise SurgeryError(
                 f"{where} multiplies units by a weight computed at run time from initializer {src!r} "
-                f"(through {', '.join(ops) or 'other ops'}); onnx-surgery follows a weight the MatMul reads "
-                "directly or through one Transpose. Give the weight its own initializer: fold the ops "
-                "into it (onnxruntime's or onnxscript's constant folding, any size), or for a packed "
-                "projection cut by Slice/Split, export each block as its own weight"
+                f"(through {ops}; onnx-surgery follows a weight read directly or through one Transpose); {advice}"
             )
         p.mixers.append((f"MatMul {p.gi.node_label(k)} sums over units with a computed operand", cons[0][0].ids))
     # one attention head has no head axis: name its units as head 0 of a split (as a model with more heads does)
@@ -166,7 +170,7 @@ def halves_of(p: Walk, node) -> str | None:
     for name in node.input:
         t = name
         if t in gi.producer and gi.node(gi.producer[t]).op_type == "Neg":
-            t = gi.node(gi.producer[t]).input[0]
+            t = gi.first_input(t) or ""
         if t not in gi.producer or gi.node(gi.producer[t]).op_type != "Slice":
             return None
         sl = gi.node(gi.producer[t])
