@@ -25,10 +25,15 @@ import onnx
 from . import shape_probe
 from .errors import SurgeryError
 from .graph import GraphIndex
+from .io import limits
 
 SAMPLES = (3, 5)  # the size of every free dimension in the probe's two runs
 PROBE = Path(__file__).with_name("shape_probe.py")
-MAX_RUN_BYTES = 1 << 29  # running a model to learn its shapes: only small models
+# running a model to learn its shapes holds its weights about three times (the serialised copy,
+# onnxruntime's, the parent's): allowed while that fits in a quarter of the memory available now
+# (24 GiB free: models up to 1.5 GiB of weights, GPT-2 medium); a number here overrides it
+MAX_RUN_BYTES: int | None = None
+PROBE_MEMORY_SHARE = 4  # the weights times this must fit in the available memory
 _OPS = {
     ast.Add: operator.add,
     ast.Sub: operator.sub,
@@ -101,9 +106,13 @@ class RuntimeShapes:
     def _run(self) -> dict:
         gi = self.gi
         size = sum(int(np.prod(t.dims)) * 4 for t in gi.inits.values())
-        if size > MAX_RUN_BYTES:
+        limit = MAX_RUN_BYTES if MAX_RUN_BYTES is not None else limits.available_memory_bytes() // PROBE_MEMORY_SHARE
+        if size > limit:
             self.error = (
-                "the model is too large to run for its shapes; export it with static shapes (torch: dynamo=True)"
+                f"the model ({size / 2**30:.1f} GiB of weights) is too large to run for its shapes in the memory "
+                f"available ({PROBE_MEMORY_SHARE}x its weights are needed, {limit / 2**30:.1f} GiB allowed); "
+                "export it with a static sequence length (converters.torch.export without dynamic_axes) or set "
+                "onnx_surgery.shapes.MAX_RUN_BYTES"
             )
             return {}
         model = onnx.ModelProto()

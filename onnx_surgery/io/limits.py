@@ -22,6 +22,18 @@ TUNABLES = (
 )
 
 
+def available_memory_bytes() -> int:
+    """Memory a new allocation can have now without swapping (Linux MemAvailable), else half the machine's."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return machine_memory_bytes() // 2
+
+
 def machine_memory_bytes() -> int:
     try:
         return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
