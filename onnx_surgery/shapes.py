@@ -29,11 +29,13 @@ from .io import limits
 
 SAMPLES = (3, 5)  # the size of every free dimension in the probe's two runs
 PROBE = Path(__file__).with_name("shape_probe.py")
-# running a model to learn its shapes holds its weights about three times (the serialised copy,
-# onnxruntime's, the parent's): allowed while that fits in a quarter of the memory available now
-# (24 GiB free: models up to 1.5 GiB of weights, GPT-2 medium); a number here overrides it
+# running a model to learn its shapes holds the weights it is given about three times (the serialised
+# copy, onnxruntime's, the parent's): allowed while that fits in a quarter of the memory available
+# now; large float weights are not given (probe_model). A number here overrides the limit
 MAX_RUN_BYTES: int | None = None
 PROBE_MEMORY_SHARE = 4  # the weights times this must fit in the available memory
+STAND_IN_BYTES = 1 << 16  # float weights this large are zeros computed in the probe, not copied (probe_model)
+STAND_IN_TYPES = (onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE, onnx.TensorProto.FLOAT16)
 _OPS = {
     ast.Add: operator.add,
     ast.Sub: operator.sub,
@@ -105,7 +107,7 @@ class RuntimeShapes:
 
     def _run(self) -> dict:
         gi = self.gi
-        size = sum(int(np.prod(t.dims)) * 4 for t in gi.inits.values())
+        model, size = probe_model(gi)
         limit = MAX_RUN_BYTES if MAX_RUN_BYTES is not None else limits.available_memory_bytes() // PROBE_MEMORY_SHARE
         if size > limit:
             self.error = (
@@ -115,14 +117,6 @@ class RuntimeShapes:
                 "onnx_surgery.shapes.MAX_RUN_BYTES"
             )
             return {}
-        model = onnx.ModelProto()
-        model.CopyFrom(gi.model)
-        for t in model.graph.initializer:  # tensors memory-mapped from the model's file hold only headers here
-            if gi.data is not None and t.name in gi.data:
-                arr = np.ascontiguousarray(gi.array(t.name))
-                del t.external_data[:]
-                t.data_location = onnx.TensorProto.DEFAULT
-                t.raw_data = arr.tobytes()
         have = {o.name for o in model.graph.output}
         wanted = [n for k in gi.order for n in gi.node(k).output if n and n not in have]
         for name in wanted:
@@ -134,6 +128,41 @@ class RuntimeShapes:
             return {}
         got, self.error = probe(data)
         return got
+
+
+def probe_model(gi: GraphIndex) -> tuple[onnx.ModelProto, int]:
+    """The model the probe runs, and the bytes of weights it holds. Shapes do not depend on the values
+    of float weights, so each large one is a ConstantOfShape of zeros computed at run time (held only
+    while used) instead of a copy in the message, in onnxruntime and in this process."""
+    src = gi.model
+    model = onnx.ModelProto()
+    model.ir_version = src.ir_version
+    model.opset_import.extend(src.opset_import)
+    model.functions.extend(src.functions)
+    g = model.graph
+    g.name = src.graph.name
+    stand_ins, size = [], 0
+    for t in src.graph.initializer:
+        if t.data_type in STAND_IN_TYPES and int(np.prod(t.dims)) * 4 >= STAND_IN_BYTES:
+            dims = onnx.numpy_helper.from_array(np.array(t.dims, dtype=np.int64), f"{t.name}::probe_shape")
+            g.initializer.append(dims)
+            zero = onnx.helper.make_tensor("zero", t.data_type, [1], [0])
+            stand_ins.append(onnx.helper.make_node("ConstantOfShape", [dims.name], [t.name], value=zero))
+            continue
+        c = g.initializer.add()
+        c.CopyFrom(t)
+        if gi.data is not None and t.name in gi.data:  # memory-mapped from the model's file: headers only here
+            del c.external_data[:]
+            c.data_location = onnx.TensorProto.DEFAULT
+            c.raw_data = np.ascontiguousarray(gi.array(t.name)).tobytes()
+        size += c.ByteSize()
+    made = {n.output[0] for n in stand_ins}
+    g.input.extend(i for i in src.graph.input if i.name not in made)  # (an old IR lists initializers as inputs)
+    g.node.extend(stand_ins)
+    g.node.extend(src.graph.node)
+    g.output.extend(src.graph.output)
+    g.value_info.extend(src.graph.value_info)
+    return model, size
 
 
 def probe(model: bytes) -> tuple[dict, str | None]:
