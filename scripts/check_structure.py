@@ -37,7 +37,7 @@ EXTRA_PATHS = {"tests": ("tests", "tests/hostile")}
 # A name is a module or subpackage directly under onnx_surgery/ (a subpackage's files share
 # its layer).  Modules that are being moved by issue 20 sit where their new home does.
 # init holds pure initialisers (numpy only) that kinds/ start new layers with; clone plans copies
-# (the planner calls it, nothing after planning does); tensorplan/plan_value/plan_text are the plan
+# (the planner calls it, nothing after planning does), as is kept (the initializers no layer holds); tensorplan/plan_value/plan_text are the plan
 # value the planner emits; perturb re-runs verification on the result, so it sits above verify;
 # options (checks of option values, errors only) is used from the API down; shape_probe is the
 # child-process half of shapes.
@@ -50,7 +50,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("pairing",),
     ("tensorplan", "plan_text"),
     ("plan_value",),
-    ("clone",),
+    ("clone", "kept"),
     ("planner",),
     ("apply", "unchanged", "remap"),
     ("verify",),

@@ -10,11 +10,11 @@ import onnx
 import onnxruntime as ort
 import pytest
 import torch
+import transformers as T
 from onnx import TensorProto, helper
 
 import onnx_surgery
-from converters import torch as ct  # (before transformers: it prepares the torchvision shim)
-import transformers as T  # noqa: E402, I001
+from converters import torch as ct
 
 VOCAB = 64
 

@@ -54,17 +54,7 @@ def _matmul_activations(p: Walk, k, node, ins):
         j = sides.index(cons[0])
         src = weight_source(p, node.input[1 - j])
         if src is not None:
-            ops = ", ".join(weight_ops(p, node.input[1 - j])) or "other ops"
-            converted = any(m.key == PARAM_MAP_KEY for m in p.gi.model.metadata_props)
-            advice = (
-                "fold those ops into an initializer of its own (constant folding at any size)"
-                if converted  # converters.torch.export wrote it already: sending the user back there is no help
-                else "export with converters.torch.export, which gives each block its own initializer"
-            )
-            raise SurgeryError(
-                f"{where} multiplies units by a weight computed at run time from initializer {src!r} "
-                f"(through {ops}; onnx-surgery follows a weight read directly or through one Transpose); {advice}"
-            )
+            raise runtime_weight(p, where, node.input[1 - j], src)
         p.mixers.append((f"MatMul {p.gi.node_label(k)} sums over units with a computed operand", cons[0][0].ids))
     # one attention head has no head axis: name its units as head 0 of a split (as a model with more heads does)
     for j, s in enumerate(sides):
@@ -149,6 +139,21 @@ def weight_source(p: Walk, name: str) -> str | None:
             return None
         todo.extend(p.gi.node(p.gi.producer[t]).input)
     return found
+
+
+def runtime_weight(p: Walk, where: str, name: str, src: str) -> SurgeryError:
+    """The refusal of a MatMul whose weight `name` is computed at run time from initializer `src`."""
+    ops = ", ".join(weight_ops(p, name)) or "other ops"
+    converted = any(m.key == PARAM_MAP_KEY for m in p.gi.model.metadata_props)
+    advice = (
+        "fold those ops into an initializer of its own (constant folding at any size)"
+        if converted  # converters.torch.export wrote it already: sending the user back there is no help
+        else "export with converters.torch.export, which gives each block its own initializer"
+    )
+    return SurgeryError(
+        f"{where} multiplies units by a weight computed at run time from initializer {src!r} "
+        f"(through {ops}; onnx-surgery follows a weight read directly or through one Transpose); {advice}"
+    )
 
 
 def weight_ops(p: Walk, name: str) -> list[str]:
