@@ -228,6 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--until", type=float, help="a UNIX time after which models are marked not run")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks", help="folder for zoo.json and ZOO.md")
     ap.add_argument("--render", action="store_true", help="only rewrite ZOO.md from zoo.json")
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the rows of zoo.json for models not run now (a sweep run a subset at a time)")
     ap.add_argument("--child", nargs=3, metavar=("ZOO", "MODEL", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -248,6 +250,11 @@ def main(argv: list[str] | None = None) -> int:
     command = " ".join(["python scripts/zoo.py", *given])
     results: list[dict[str, Any]] = []
     args.out.mkdir(parents=True, exist_ok=True)
+    before = json.loads((args.out / "zoo.json").read_text()) if args.merge and (args.out / "zoo.json").exists() else {}
+    earlier = {(r["zoo"], r["model"]): r for r in before.get("results", [])}
+    if before:   # the sweep's own command still regenerates it all; this run is said beside it
+        command = f"{before['command']}`; rows rerun {started} with `{command}"
+        started = f"{before['started']} and {started}"
     for m in models:
         results.append(run_model(m, args.smoke, args.timeout, args.until, args.exporter))
         r = results[-1]
@@ -255,10 +262,15 @@ def main(argv: list[str] | None = None) -> int:
             f"{c['surgery']}: {c.get('outcome')}" for c in r.get("rows", [])), flush=True)
         pending = [{"zoo": x.zoo, "model": x.name, "note": x.note, "status": NOT_RUN, "rows": []}
                    for x in models[len(results):]]
+        now = results + pending
+        if earlier:   # this run's rows replace the earlier ones of the same models, in the earlier order
+            mine = {(r["zoo"], r["model"]): r for r in now}
+            now = [mine.pop(key, row) for key, row in earlier.items()] + list(mine.values())
         (args.out / "zoo.json").write_text(json.dumps({"command": command, "started": started,
-                                                       "minutes": round((time.time() - t0) / 60, 2),
+                                                       "minutes": round(before.get("minutes", 0)
+                                                                        + (time.time() - t0) / 60, 2),
                                                        "load": load_now(),   # sampled after each model
-                                                       "results": results + pending}, indent=1))
+                                                       "results": now}, indent=1))
         render(args.out)
     return 0
 
