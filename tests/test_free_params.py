@@ -1,9 +1,10 @@
 """Free parameters (issue 21 point 1): trained tensors used outside any layer, exported by the real
 torch exporter and checked by our own onnxruntime run of old against result.
 
-ViT's class token (concatenated to the patch embeddings through an Expand) and a layer-scale gamma
-[C, 1, 1] are copied by their units like any other tensor; a parameter no kind can map is a plan
-reason naming it, so the plan never expects preservation while it keeps a new value."""
+ViT's class token (concatenated to the patch embeddings through an Expand), DeiT's two tokens in one
+Concat and a layer-scale gamma [C, 1, 1] are copied by their units like any other tensor; a
+parameter no unit ids reach is a plan reason naming it, so the plan never expects preservation
+while it keeps a new value."""
 from __future__ import annotations
 
 import numpy as np
@@ -50,19 +51,32 @@ class LayerScale(torch.nn.Module):
 
 
 class TwoTokens(torch.nn.Module):
-    """DeiT's `cat(cls, dist, x)`: two parameters in one Concat, which no kind maps."""
+    """DeiT's `cat(cls, dist, x)`: two parameters in one Concat."""
 
-    def __init__(self, width: int) -> None:
+    def __init__(self, width: int, classes: int = 3) -> None:
         super().__init__()
         self.proj = torch.nn.Linear(4, width)
         self.cls = torch.nn.Parameter(torch.randn(1, 1, width))
         self.dist = torch.nn.Parameter(torch.randn(1, 1, width))
-        self.head = torch.nn.Linear(width, 3)
+        self.head = torch.nn.Linear(width, classes)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.proj(x)
         b = h.shape[0]
         return self.head(torch.cat([self.cls.expand(b, -1, -1), self.dist.expand(b, -1, -1), h], 1).mean(1))
+
+
+class PositionGate(torch.nn.Module):
+    """A parameter with one value per position, not per unit (`x * gate[T, 1]`): no unit ids reach it."""
+
+    def __init__(self, width: int) -> None:
+        super().__init__()
+        self.proj = torch.nn.Linear(4, width)
+        self.gate = torch.nn.Parameter(torch.randn(5, 1))
+        self.head = torch.nn.Linear(width, 3)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head((self.proj(x) * self.gate).mean(1))
 
 
 def surgery(tmp_path, old: torch.nn.Module, new: torch.nn.Module, x: torch.Tensor, init: str = "preserve"):
@@ -103,9 +117,17 @@ def test_layer_scale_gamma_follows_wider_channels(tmp_path):
     assert diff <= 1e-5
 
 
-def test_a_parameter_no_kind_maps_is_a_reason_naming_it(tmp_path):
-    result, diff = surgery(tmp_path, randomised(TwoTokens(8), 0), randomised(TwoTokens(8), 1), torch.randn(2, 5, 4))
+def test_class_and_distillation_tokens_in_one_concat(tmp_path):
+    result, diff = surgery(tmp_path, randomised(TwoTokens(8), 0), randomised(TwoTokens(8, 5), 1), torch.randn(2, 5, 4))
+    assert free_layers(result) == {"cls": "transferred"}  # one layer, the second token its slot param2
+    assert result.plan.expected_preserved and result.verification.preserved
+    assert diff <= 1e-5
+
+
+def test_a_parameter_no_unit_ids_reach_is_a_reason_naming_it(tmp_path):
+    x = torch.randn(2, 5, 4)
+    result, diff = surgery(tmp_path, randomised(PositionGate(8), 0), randomised(PositionGate(12), 1), x)
+    assert free_layers(result) == {}
     assert not result.plan.expected_preserved
-    named = [r for r in result.plan.reasons if "is in no layer" in r]
-    assert any("'cls'" in r for r in named) and any("'dist'" in r for r in named)
+    assert any("'gate'" in r and "is in no layer" in r for r in result.plan.reasons)
     assert diff > 1e-3 and not result.verification.preserved  # the kept values do change the function

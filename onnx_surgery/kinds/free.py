@@ -1,12 +1,12 @@
 """A free parameter: a trained tensor used outside any layer, one value per unit of the stream it meets.
 
-ViT's class token concatenated to the patch embeddings (`cat(cls.expand(B, -1, -1), x)`), a
-layer-scale gamma of shape [C, 1, 1] multiplying a conv stream, a per-unit parameter read through
-Reshape, Unsqueeze, Expand, Cast or Exp (`exp(log_std)`). Its one axis of more than one value holds
-the units of the other operand, so it is copied by those units like a norm's gain; every other axis
-has size 1. The finder sees only shapes; propagation `bind`s it to the units it meets, and where
-they are not on that axis it is no layer (the op's rule runs, and a per-unit constant it keeps is a
-plan reason).
+ViT's class token concatenated to the patch embeddings (`cat(cls.expand(B, -1, -1), x)`; DeiT's
+distillation token beside it is a second slot of the same layer), a layer-scale gamma of shape
+[C, 1, 1] multiplying a conv stream, a per-unit parameter read through Reshape, Unsqueeze, Expand,
+Cast or Exp (`exp(log_std)`). Its one axis of more than one value holds the units of the other
+operand, so it is copied by those units like a norm's gain; every other axis has size 1. The finder
+sees only shapes; propagation `bind`s it to the units it meets, and where they are not on that axis
+it is no layer: the op's rule runs, and the planner names the initializer it keeps (kept.py).
 """
 
 from __future__ import annotations
@@ -28,7 +28,6 @@ MEETS = ("Concat", "Mul", "Add", "Sub", "Div")
 @dataclass(frozen=True)
 class FreeAttrs(LayerAttrs):
     op: str = "Mul"  # the op where it meets the stream
-    axis: int = 0  # the parameter's own axis holding the units (its one axis of size > 1)
 
 
 def parameter_behind(gi: GraphIndex, name: str) -> tuple[str, int] | None:
@@ -71,10 +70,18 @@ def unit_axis(shape: list) -> int | None:
     return big[0] if len(big) == 1 and isinstance(shape[big[0]], int) else None
 
 
+def slot_name(j: int) -> str:
+    """The slot of the j-th parameter a node reads: param, param2, ... (DeiT's class and distillation tokens)."""
+    return "param" if j == 0 else f"param{j + 1}"
+
+
+MAX_PARAMS = 4  # parameters one node may meet the stream with (tokens concatenated in one Concat)
+
+
 class FreeParameter(LayerKind):
     name = "free"
     ops = MEETS
-    slots = {"param": ("out", "none")}
+    slots = {slot_name(j): ("out", "none") for j in range(MAX_PARAMS)}
     fallback = True  # what no other kind takes
 
     def find(self, gi: GraphIndex, k: int, node: onnx.NodeProto) -> Layer | None:
@@ -83,22 +90,29 @@ class FreeParameter(LayerKind):
         found = [(i, parameter_behind(gi, i)) for i in node.input if i]
         params = [(i, p) for i, p in found if p is not None]
         computed = [i for i, p in found if p is None and not gi.is_const(i)]
-        # one parameter against one computed operand (a Concat of two tokens is no single layer)
-        if len(params) != 1 or len(computed) != 1:
+        # parameters against one computed operand (several only in a Concat: tokens put before it)
+        if not 1 <= len(params) <= MAX_PARAMS or len(computed) != 1 or (len(params) > 1 and node.op_type != "Concat"):
             return None
-        operand, (w, axis) = params[0]
         out, data = gi.shape(node.output[0]), gi.shape(computed[0])
-        op_shape = gi.shape(operand)
-        if not out or not data or op_shape is None or len(op_shape) > len(out) or len(data) != len(out):
+        if not out or not data or len(data) != len(out):
             return None
-        axis += len(out) - len(op_shape)  # where its values are in the output
+        axes, slots = set(), {}
+        for j, (operand, (w, axis)) in enumerate(params):
+            op_shape = gi.shape(operand)
+            if op_shape is None or len(op_shape) > len(out):
+                return None
+            axes.add(axis + len(out) - len(op_shape))  # where its values are in the output
+            shape = init_shape(gi, w)
+            own = unit_axis(shape)
+            assert own is not None  # parameter_behind found it
+            roles = tuple("out" if a == own else "none" for a in range(len(shape)))
+            slots[slot_name(j)] = Slot(slot_name(j), w, roles, shape=tuple(shape))
+        n = slots["param"].shape[slots["param"].roles.index("out")]
+        if len(axes) != 1 or any(sl.shape[sl.roles.index("out")] != n for sl in slots.values()):
+            return None
+        axis = axes.pop()
         if node.op_type == "Concat" and attr(node, "axis", 0) % len(out) == axis:
             return None  # concatenated along the units: units of their own, not values per unit
-        shape = init_shape(gi, w)
-        own = unit_axis(shape)
-        assert own is not None  # parameter_behind found it
-        n = shape[own]
-        roles = tuple("out" if a == own else "none" for a in range(len(shape)))
         return Layer(
             "",
             self.name,
@@ -107,9 +121,9 @@ class FreeParameter(LayerKind):
             computed[0],
             axis,
             [(node.output[0], axis)],
-            {"param": Slot("param", w, roles, shape=tuple(shape))},
+            slots,
             tied=True,
-            attrs=FreeAttrs(n, n, node.op_type, own),
+            attrs=FreeAttrs(n, n, node.op_type),
         )
 
     def default_id(self, layer: Layer) -> str | None:
@@ -120,4 +134,5 @@ class FreeParameter(LayerKind):
         return tu is not None and not tu.grid and tu.axis == layer.in_axis and len(tu.ids) == layer.attrs.in_size
 
     def why_not_identity(self, layer: Layer) -> str:
-        return f"a new free parameter ({layer.slots['param'].tensor!r}) keeps the new model's values"
+        names = ", ".join(repr(sl.tensor) for sl in layer.slots.values())
+        return f"a new free parameter ({names}) keeps the new model's values"
