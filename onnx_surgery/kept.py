@@ -31,21 +31,22 @@ def free_initializers(view: ModelView) -> list[str]:
     return [t.name for t in view.model.graph.initializer if t.data_type in FLOAT_TYPES and t.name not in taken]
 
 
-def reaches(gi: GraphIndex, name: str, outputs: set[str]) -> bool:
-    """Do the values of `name` flow into one of `outputs` (not through an op that reads only shapes)?"""
-    todo, seen = [name], set()
+def reaching(gi: GraphIndex, outputs: set[str]) -> set[str]:
+    """Every tensor whose values flow into one of `outputs` (not through an op that reads only shapes):
+    one walk back from the outputs."""
+    todo, seen = list(outputs), set(outputs)
     while todo:
-        t = todo.pop()
-        if t in outputs:
-            return True
-        if t in seen:
+        k = gi.producer.get(todo.pop())
+        if k is None:
             continue
-        seen.add(t)
-        for k in gi.consumers.get(t, []):
-            node = gi.node(k)
-            if node.op_type not in READS_SHAPE:
-                todo.extend(o for o in node.output if o)
-    return False
+        node = gi.node(k)
+        if node.op_type in READS_SHAPE:
+            continue
+        for i in node.input:
+            if i and i not in seen:
+                seen.add(i)
+                todo.append(i)
+    return seen
 
 
 def _same(a: np.ndarray, b: np.ndarray) -> bool:
@@ -61,8 +62,9 @@ def kept_values(old: ModelView, new: ModelView) -> list[str]:
     for name in old_free:
         by_shape.setdefault(tuple(old.gi.inits[name].dims), []).append(name)
     reasons = []
+    reach = reaching(new.gi, shared)
     for name in free_initializers(new):
-        if not reaches(new.gi, name, shared):
+        if name not in reach:
             continue
         dims = tuple(new.gi.inits[name].dims)
         candidates = by_shape.get(dims, [])
