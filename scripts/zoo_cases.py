@@ -61,8 +61,19 @@ def token_ids(vocab: int, seq: int = 8, extra: tuple[str, ...] = ()) -> Callable
 def seeded(build: Callable[[], torch.nn.Module], seed: int = 0) -> Builder:
     def make() -> torch.nn.Module:
         torch.manual_seed(seed)
-        return build().eval()
+        return trained_looking(build()).eval()
     return make
+
+
+def trained_looking(module: torch.nn.Module) -> torch.nn.Module:
+    """Noise on every parameter a constructor starts constant (torchvision's ViT starts its class token
+    and its head at zero, norms at one): else the own comparison compares zeros with zeros and a
+    parameter the surgery leaves behind goes unseen."""
+    with torch.no_grad():
+        for p in module.parameters():
+            if p.numel() > 1 and bool((p == p.reshape(-1)[0]).all()):
+                p.add_(torch.randn_like(p) * 0.05)
+    return module
 
 
 def widen_first_conv(module: torch.nn.Module, channels: int) -> torch.nn.Module:

@@ -111,7 +111,10 @@ def markdown(results: list[dict[str, Any]], command: str, started: str, minutes:
              "against result on the shared units (new inputs zero, new outputs sliced to the old). An exporter "
              "failure is the exporter's row, never the tool's; `SILENT WRONG` (the tool says PRESERVED, the "
              "own comparison differs) is the one outcome the sweep must never show. Time is per surgery "
-             "(both exports, surgery with verification, own comparison); peak MB is the model's child process.",
+             "(both exports, surgery with verification, own comparison); peak MB is the model's child process. "
+             "Every parameter a constructor starts constant (torchvision's ViT head and class token at zero, "
+             "norms at one) gets noise of 0.05 (`zoo_cases.trained_looking`), so that the own comparison does "
+             "not compare zeros with zeros; rows run before 2026-12-17 18:35 UTC kept the constructors' values.",
              "", f"Regenerate: `{command}` (`--zoo`, `--only`, `--smoke`, `--timeout`; `--render` rewrites this "
              "file from benchmarks/zoo.json)", "",
              f"Run {started} on {machine(load)}, shared with other work, under `nice -n 19`: "
