@@ -71,6 +71,8 @@ class Findings:
     named_ids: dict[int, str] = field(default_factory=dict)
     # MatMul output -> output of the Reshape between that MatMul and its bias Add (a Tensordot)
     tensordot: dict[str, str] = field(default_factory=dict)
+    # Transpose output -> the 2-D weight it transposes at run time for a MatMul (normalise/transposed.py)
+    transposed: dict[str, str] = field(default_factory=dict)
     # pass name -> what it found, one line each (passes that found nothing are absent)
     by_pass: dict[str, list[str]] = field(default_factory=dict)
 
@@ -220,6 +222,15 @@ class GraphIndex:
         src = self._mapped(name)
         if src is not None:
             self.data.release(src)
+
+    def first_input(self, name: str) -> str | None:
+        """The first input of the node producing `name`; None for a graph input, an initializer, or a
+        node without inputs (a Constant): every walk back up the graph stops there."""
+        k = self.producer.get(name)
+        if k is None:
+            return None
+        node = self.graph.node[k]
+        return node.input[0] if node.input else None
 
     def node_label(self, k: int) -> str:
         n = self.graph.node[k]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import heads
+from ..contract import PARAM_MAP_KEY
 from ..errors import SurgeryError
 from ..graph import attr
 from ..units import TU
@@ -53,11 +54,7 @@ def _matmul_activations(p: Walk, k, node, ins):
         j = sides.index(cons[0])
         src = weight_source(p, node.input[1 - j])
         if src is not None:
-            raise SurgeryError(
-                f"{where} multiplies units by a weight computed at run time from initializer {src!r} "
-                "(a packed projection cut by Slice/Split); export with onnx_surgery.converters.torch.export, which "
-                "gives each block its own initializer"
-            )
+            raise runtime_weight(p, where, node.input[1 - j], src)
         p.mixers.append((f"MatMul {p.gi.node_label(k)} sums over units with a computed operand", cons[0][0].ids))
     # one attention head has no head axis: name its units as head 0 of a split (as a model with more heads does)
     for j, s in enumerate(sides):
@@ -144,6 +141,32 @@ def weight_source(p: Walk, name: str) -> str | None:
     return found
 
 
+def runtime_weight(p: Walk, where: str, name: str, src: str) -> SurgeryError:
+    """The refusal of a MatMul whose weight `name` is computed at run time from initializer `src`."""
+    ops = ", ".join(weight_ops(p, name)) or "other ops"
+    converted = any(m.key == PARAM_MAP_KEY for m in p.gi.model.metadata_props)
+    advice = (
+        "fold those ops into an initializer of its own (constant folding at any size)"
+        if converted  # converters.torch.export wrote it already: sending the user back there is no help
+        else "export with onnx_surgery.converters.torch.export, which gives each block its own initializer"
+    )
+    return SurgeryError(
+        f"{where} multiplies units by a weight computed at run time from initializer {src!r} "
+        f"(through {ops}; onnx-surgery follows a weight read directly or through one Transpose); {advice}"
+    )
+
+
+def weight_ops(p: Walk, name: str) -> list[str]:
+    """The op types between a weight and `name` (at most 8, nearest first), for a message."""
+    ops: list[str] = []
+    t = name
+    while t in p.gi.producer and t not in p.gi.weights and len(ops) < 8:
+        node = p.gi.node(p.gi.producer[t])
+        ops.append(node.op_type)
+        t = next((i for i in node.input if i in p.gi.weights), node.input[0] if node.input else "")
+    return list(dict.fromkeys(ops))
+
+
 def halves_of(p: Walk, node) -> str | None:
     """The tensor whose Slices (each maybe negated) along the concat axis this Concat puts back
     together in another order, covering it whole; else None."""
@@ -152,7 +175,7 @@ def halves_of(p: Walk, node) -> str | None:
     for name in node.input:
         t = name
         if t in gi.producer and gi.node(gi.producer[t]).op_type == "Neg":
-            t = gi.node(gi.producer[t]).input[0]
+            t = gi.first_input(t) or ""
         if t not in gi.producer or gi.node(gi.producer[t]).op_type != "Slice":
             return None
         sl = gi.node(gi.producer[t])
