@@ -17,6 +17,7 @@ import torch  # noqa: E402
 from flax import nnx  # noqa: E402
 from helpers import compare_shared, layer_ids, run  # noqa: E402
 from torch import nn  # noqa: E402
+from torch_cnn import TorchCNN  # noqa: E402
 
 import onnx_surgery  # noqa: E402
 from onnx_surgery.converters import ConversionError  # noqa: E402
@@ -453,17 +454,6 @@ def test_flax_mlp_into_torch(tmp_path):
     x_new[:, [0, 2]] = x
     np.testing.assert_allclose(torch_forward(new, x_new), np.asarray(old(x)), rtol=1e-5, atol=1e-5)
 
-
-class TorchCNN(nn.Module):
-    def __init__(self, filters: int = 4):
-        super().__init__()
-        self.conv1 = nn.Conv2d(2, filters, 3)
-        self.conv2 = nn.Conv2d(filters, 3, 3, padding=1)
-        self.out = nn.Linear(3, 2)
-
-    def forward(self, img):
-        x = self.conv2(torch.relu(self.conv1(img)))
-        return self.out(x.mean(dim=(2, 3)))
 
 
 def test_torch_cnn_into_flax_with_more_filters(tmp_path):

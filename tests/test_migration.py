@@ -7,14 +7,13 @@ import warnings
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 import gymnasium as gym  # noqa: E402
+import keras  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
-from torch import nn  # noqa: E402
-
-
-import keras  # noqa: E402
 from stable_baselines3 import DQN  # noqa: E402
+from torch import nn  # noqa: E402
+from torch_cnn import TorchCNN  # noqa: E402
 
 import onnx_surgery  # noqa: E402
 from onnx_surgery.converters import keras as ck  # noqa: E402
@@ -48,17 +47,6 @@ def keras_mlp(n_in, hidden, n_out=3, seed=0):
     model.set_weights([rng.uniform(-0.5, 0.5, w.shape).astype(np.float32) for w in model.get_weights()])
     return model
 
-
-class TorchCNN(nn.Module):
-    def __init__(self, filters=4):
-        super().__init__()
-        self.conv1 = nn.Conv2d(2, filters, 3)
-        self.conv2 = nn.Conv2d(filters, 3, 3, padding=1)
-        self.out = nn.Linear(3, 2)
-
-    def forward(self, img):
-        x = self.conv2(torch.relu(self.conv1(img)))
-        return self.out(x.mean(dim=(2, 3)))
 
 
 def keras_cnn(seed=0):
