@@ -169,7 +169,7 @@ def probe(model: bytes) -> tuple[dict, str | None]:
     """Shapes of every output of `model` on the SAMPLES, from onnxruntime in a child process (see
     shape_probe.py): a native abort there ends the child, not the command. (shapes, None) or ({}, why)."""
     try:
-        code, answer = run_forked(model) if sys.platform.startswith("linux") else run_spawned(model)
+        code, answer = run_forked(model) if _fork_is_safe() else run_spawned(model)
     except OSError as exc:  # no process can be started (a sandbox, a limit)
         return {}, f"the shape probe could not start ({type(exc).__name__})"
     if code != 0:
@@ -182,6 +182,15 @@ def probe(model: bytes) -> tuple[dict, str | None]:
     if "error" in out:
         return {}, f"running the model for its shapes failed ({out['error']})"
     return {n: (list(a), list(b)) for n, (a, b) in zip(out["names"], out["shapes"])}, None
+
+
+# Runtimes whose own threads make a fork of this process unsafe (JAX warns at every fork that the
+# child may deadlock): with one of them loaded, the probe starts a fresh interpreter instead.
+FORK_UNSAFE = ("jax",)
+
+
+def _fork_is_safe() -> bool:
+    return sys.platform.startswith("linux") and not any(name in sys.modules for name in FORK_UNSAFE)
 
 
 def run_forked(model: bytes) -> tuple[int, bytes]:

@@ -571,7 +571,7 @@ def _compare(
 class _Clock:
     """Seconds spent per step of a verification (sessions of both models, their runs, ...)."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.times: dict[str, float] = {}
         self.t = time.perf_counter()
 

@@ -59,3 +59,14 @@ def test_the_command_survives_an_abort_in_the_probe(legacy_attention, tmp_path):
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "signal 6" in lines[0] and not (tmp_path / "out.onnx").exists()
+
+
+def test_with_jax_loaded_the_probe_starts_an_interpreter_instead_of_forking(legacy_attention, tmp_path):
+    """JAX's threads make a fork of the process unsafe (JAX warns that the child may deadlock): a Flax
+    user's process that plans a model needing the probe neither forks nor sees that warning."""
+    code = ("import os, sys, warnings; warnings.simplefilter('error'); import jax; "
+            "from onnx_surgery import cli; os.fork = None; sys.exit(cli.main(sys.argv[1:]))")
+    r = subprocess.run([sys.executable, "-c", code, str(legacy_attention), str(legacy_attention), "-o",
+                        str(tmp_path / "out.onnx"), "--quiet"], capture_output=True, text=True, check=False)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    assert "fork" not in r.stderr and (tmp_path / "out.onnx").exists()
