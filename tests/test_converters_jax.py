@@ -17,7 +17,7 @@ import torch  # noqa: E402
 from flax import nnx  # noqa: E402
 from helpers import compare_shared, layer_ids, run  # noqa: E402
 from torch import nn  # noqa: E402
-from torch_cnn import TorchCNN  # noqa: E402
+from torch_models import TorchCNN, TorchMLP  # noqa: E402
 
 import onnx_surgery  # noqa: E402
 from onnx_surgery.converters import ConversionError  # noqa: E402
@@ -402,16 +402,6 @@ def test_attention_surgery_more_heads_or_inputs(old_shape, new_shape, tmp_path):
     x_new = np.concatenate([x, np.zeros((3, 5, d_new - d_old), np.float32)], axis=2)
     np.testing.assert_allclose(np.asarray(new(x_new)), np.asarray(old(x)), rtol=1e-5, atol=1e-5)
 
-
-class TorchMLP(nn.Module):
-    def __init__(self, n_in: int, hidden: int, n_out: int = 3):
-        super().__init__()
-        self.fc1 = nn.Linear(n_in, hidden)
-        self.fc2 = nn.Linear(hidden, hidden)
-        self.q = nn.Linear(hidden, n_out)
-
-    def forward(self, obs):
-        return self.q(torch.tanh(self.fc2(torch.relu(self.fc1(obs)))))
 
 
 def torch_forward(module: nn.Module, x: np.ndarray) -> np.ndarray:

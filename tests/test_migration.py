@@ -12,8 +12,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 from stable_baselines3 import DQN  # noqa: E402
-from torch import nn  # noqa: E402
-from torch_cnn import TorchCNN  # noqa: E402
+from torch_models import TorchCNN, TorchMLP  # noqa: E402
 
 import onnx_surgery  # noqa: E402
 from onnx_surgery.converters import keras as ck  # noqa: E402
@@ -25,16 +24,6 @@ TOL = dict(rtol=1e-5, atol=1e-5)
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 L = keras.layers
 
-
-class TorchMLP(nn.Module):
-    def __init__(self, n_in, hidden, n_out=3):
-        super().__init__()
-        self.fc1 = nn.Linear(n_in, hidden)
-        self.fc2 = nn.Linear(hidden, hidden)
-        self.q = nn.Linear(hidden, n_out)
-
-    def forward(self, obs):
-        return self.q(torch.tanh(self.fc2(torch.relu(self.fc1(obs)))))
 
 
 def keras_mlp(n_in, hidden, n_out=3, seed=0):

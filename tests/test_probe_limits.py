@@ -3,8 +3,11 @@ probe instead of copies, the shapes it learns are those of the model itself, and
 from the memory available (a fixed 512 MiB refused GPT-2 small)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import onnx
 import pytest
+from helpers import legacy_attention_file
 
 import onnx_surgery
 from onnx_surgery import shapes
@@ -17,15 +20,7 @@ T = 4
 def legacy_attention(tmp_path_factory):
     """nn.MultiheadAttention under torch's legacy exporter, wide enough that its weights are stood in
     for: its head split needs the probe's shapes."""
-    from fuzz_options import attention_modules
-    from helpers import torch_export
-    torch, SelfAttention, _ = attention_modules()
-    torch.backends.mha.set_fastpath_enabled(False)
-    torch.manual_seed(0)
-    model = torch_export(SelfAttention(3, 128, 4, 2, False).eval(), (torch.randn(2, T, 3),), dynamo=False)
-    path = tmp_path_factory.mktemp("probe") / "attn.onnx"
-    onnx.save(model, path)
-    return path
+    return Path(legacy_attention_file(tmp_path_factory.mktemp("probe"), 128, 4, T))
 
 
 def test_large_weights_are_zeros_computed_in_the_probe(legacy_attention):

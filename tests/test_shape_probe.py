@@ -8,6 +8,7 @@ from pathlib import Path
 
 import onnx
 import pytest
+from helpers import legacy_attention_file
 
 import onnx_surgery
 from onnx_surgery import shape_probe, shapes
@@ -18,15 +19,7 @@ T = 4
 @pytest.fixture(scope="module")
 def legacy_attention(tmp_path_factory) -> Path:
     """nn.MultiheadAttention under torch's legacy exporter: its head split needs the probe's shapes."""
-    from fuzz_options import attention_modules
-    from helpers import torch_export
-    torch, SelfAttention, _ = attention_modules()
-    torch.backends.mha.set_fastpath_enabled(False)
-    torch.manual_seed(0)
-    model = torch_export(SelfAttention(3, 8, 2, 2, False).eval(), (torch.randn(2, T, 3),), dynamo=False)
-    path = tmp_path_factory.mktemp("probe") / "attn.onnx"
-    onnx.save(model, path)
-    return path
+    return Path(legacy_attention_file(tmp_path_factory.mktemp("probe"), 8, 2, T))
 
 
 def test_probe_answers_as_an_in_process_run(legacy_attention):
@@ -45,6 +38,7 @@ def test_probe_answers_as_an_in_process_run(legacy_attention):
 def test_a_native_abort_in_the_probe_is_a_one_line_error(legacy_attention, monkeypatch):
     import os
     monkeypatch.setattr(shape_probe, "run", lambda model, samples: os.abort())
+    monkeypatch.setattr(shapes, "FORK_UNSAFE", ())  # the fork, whose child runs the patched probe (jax may be loaded here)
     with pytest.raises(onnx_surgery.SurgeryError) as exc:
         onnx_surgery.plan(legacy_attention, legacy_attention)
     assert "onnxruntime stopped while running the model for its shapes (signal 6)" in str(exc.value)
