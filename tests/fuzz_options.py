@@ -235,3 +235,17 @@ def _check_independently(old: onnx.ModelProto, new: onnx.ModelProto, result, kw:
         ok = np.abs(a64 - b64) <= 10 * (max(atol, slack) + max(rtol, slack) * np.abs(b64)) + 1e-4
         assert bool(np.all(ok | (np.isnan(a64) & np.isnan(b64)))), \
             f"{name}: PRESERVED, but our own run differs by {float(np.nanmax(np.abs(a64 - b64)))}"
+
+
+def legacy_attention_file(folder, width: int, heads: int, seq: int) -> str:
+    """nn.MultiheadAttention (3 inputs -> `width`, `heads` heads) under torch's legacy exporter,
+    saved in `folder`: its head split needs the shape probe's shapes."""
+    from helpers import torch_export
+
+    torch, SelfAttention, _ = attention_modules()
+    torch.backends.mha.set_fastpath_enabled(False)
+    torch.manual_seed(0)
+    model = torch_export(SelfAttention(3, width, heads, 2, False).eval(), (torch.randn(2, seq, 3),), dynamo=False)
+    path = Path(folder) / "attn.onnx"
+    onnx.save(model, path)
+    return str(path)

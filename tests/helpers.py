@@ -98,20 +98,6 @@ def compare_shared(old, new, *, old_units: list[str], new_units: list[str], shap
     return float(np.abs(a - b).max())
 
 
-def legacy_attention_file(folder, width: int, heads: int, seq: int) -> str:
-    """nn.MultiheadAttention (3 inputs -> `width`, `heads` heads) under torch's legacy exporter,
-    saved in `folder`: its head split needs the shape probe's shapes."""
-    from fuzz_options import attention_modules
-
-    torch, SelfAttention, _ = attention_modules()
-    torch.backends.mha.set_fastpath_enabled(False)
-    torch.manual_seed(0)
-    model = torch_export(SelfAttention(3, width, heads, 2, False).eval(), (torch.randn(2, seq, 3),), dynamo=False)
-    path = os.path.join(folder, "attn.onnx")
-    onnx.save(model, path)
-    return path
-
-
 def torch_export(module, example, *, dynamo: bool, inputs=("obs",), outputs=("q",)) -> onnx.ModelProto:
     import tempfile
 

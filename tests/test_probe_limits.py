@@ -7,7 +7,7 @@ from pathlib import Path
 
 import onnx
 import pytest
-from helpers import legacy_attention_file
+from fuzz_options import legacy_attention_file
 
 import onnx_surgery
 from onnx_surgery import shapes
