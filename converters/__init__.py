@@ -6,6 +6,7 @@ folder, which the build installs under that name):
 ``onnx_surgery.converters.torch``  PyTorch modules (both torch exporters)
 ``onnx_surgery.converters.keras``  Keras 3 models on TensorFlow (through tf2onnx)
 ``onnx_surgery.converters.sb3``    Stable-Baselines3 / sb3-contrib algorithms
+``onnx_surgery.converters.rllib``  RLlib (Ray) RLModules and Algorithms, new API stack
 ``onnx_surgery.converters.jax``    Flax NNX modules (through jax2onnx)
 
 Each submodule has ``export(...)``, which writes an ONNX file annotated with the
@@ -37,9 +38,9 @@ if __name__ != "onnx_surgery.converters":
         "`from onnx_surgery.converters import torch as ct`"
     )
 
-__all__ = ["ConversionError", "torch", "keras", "sb3", "jax"]
+__all__ = ["ConversionError", "torch", "keras", "sb3", "rllib", "jax"]
 
-_SUBMODULES = ("torch", "keras", "sb3", "jax")
+_SUBMODULES = ("torch", "keras", "sb3", "rllib", "jax")
 
 
 class ConversionError(SurgeryError, ValueError):

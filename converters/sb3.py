@@ -85,7 +85,6 @@ supported: export the policy's modules with ``converters.torch`` instead.
 from __future__ import annotations
 
 import copy
-import json
 import pickle
 import re
 from collections.abc import Mapping, Sequence
@@ -98,7 +97,7 @@ from torch import nn
 
 from onnx_surgery import contract
 
-from . import ConversionError
+from . import ConversionError, roles
 from . import _common as C
 from . import torch as _ct
 from .sb3_policies import HELP, MAX_INPUTS, POLICIES, SUPPORTED, Spec, example_obs, load_policy, policy_spec
@@ -119,50 +118,9 @@ def _default_units(space: Any) -> list[str] | None:
     return None
 
 
-# --------------------------------------------------------------------------
-# role names
-# --------------------------------------------------------------------------
-
-
 def role_names(module: nn.Module) -> dict[str, str]:
-    """Module name -> role name for every Linear / Conv2d inside an nn.Sequential."""
-    roles: dict[str, str] = {}
-    for name, mod in module.named_modules():
-        if not isinstance(mod, nn.Sequential):
-            continue
-        prefix = f"{name}." if name else ""
-        children = list(mod.named_children())
-        linears = [n for n, c in children if isinstance(c, nn.Linear)]
-        ends_in_output = bool(_OUTPUT_STACKS.search(name))
-        convs = 0
-        for n, child in children:
-            if isinstance(child, nn.Linear):
-                k = linears.index(n)
-                last = ends_in_output and k == len(linears) - 1
-                roles[prefix + n] = prefix + ("out" if last else f"hidden{k}")
-            elif isinstance(child, nn.Conv2d):
-                roles[prefix + n] = f"{prefix}conv{convs}"
-                convs += 1
-    return roles
-
-
-def _role(layer: str, roles: Mapping[str, str]) -> str:
-    # the longest module name that is the layer id or its prefix ("lstm.l0" of "lstm")
-    best = max((m for m in roles if layer == m or layer.startswith(m + ".")), key=len, default=None)
-    return layer if best is None else roles[best] + layer[len(best) :]
-
-
-def _relabel(model: onnx.ModelProto, roles: Mapping[str, str]) -> None:
-    for node in model.graph.node:
-        lid = C.get_meta(node.metadata_props, contract.LAYER_ID)
-        if lid is not None:
-            C.set_meta(node.metadata_props, contract.LAYER_ID, _role(lid, roles))
-    raw = C.get_meta(model.metadata_props, contract.PARAM_MAP_KEY)
-    assert raw is not None, "export wrote the param map"
-    doc = json.loads(raw)
-    for entry in doc["params"]:
-        entry["layer"] = _role(entry["layer"], roles)
-    C.set_meta(model.metadata_props, contract.PARAM_MAP_KEY, json.dumps(doc))
+    """Module name -> role name for every Linear / Conv2d inside an nn.Sequential (converters.roles)."""
+    return roles.role_names(module, lambda name: bool(_OUTPUT_STACKS.search(name)))
 
 
 # --------------------------------------------------------------------------
@@ -259,7 +217,7 @@ def export(
         line = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))  # the exporters colour their messages
         raise ConversionError(f"{type(algo).__name__} with {type(algo.policy).__name__}: {line} ({HELP})") from None
     _check_other_inputs(algo, spec, model)
-    _relabel(model, role_names(module))
+    roles.relabel(model, role_names(module))
     for inp in spec.obs:  # the unit axis, so that no inference behind the preprocessing is needed
         C.set_meta(model.metadata_props, contract.axis_key(inp.name), str(inp.axis))
     if path is not None:

@@ -57,6 +57,7 @@ import torch
 
 from . import ConversionError
 from . import _common as C
+from . import optimizer_state as O
 from . import sb3_policies as P
 
 # The recipe the study in experiments/ chose by its rule (experiments/RESULTS.md, "Continuing to
@@ -160,14 +161,14 @@ def _prepare_log_std(algo, old_algo, plan) -> dict | None:
         if full[0] != full[1]:
             return {"left": "gSDE full_std differs: the new agent's init kept", "new": n_new}
         return {"index": np.zeros(1, dtype=np.int64)}
-    a_old, a_new = _port_units(plan, "output", "action_mean")
+    a_old, a_new = O.port_units(plan, "output", "action_mean")
     if (a_old is None or a_new is None) and old_p.shape[-1] != n_new:
         return {
             "left": "the actions changed and the surgery paired no action_mean with unit ids: the new "
             "agent's init kept",
             "new": n_new,
         }
-    return {"index": _index(a_old, a_new, int(old_p.shape[-1]), n_new, "action space")}
+    return {"index": O.unit_index(a_old, a_new, int(old_p.shape[-1]), n_new, "action space")}
 
 
 def _carry_log_std(algo, old_algo, prep: dict, *, moments: bool) -> dict:
@@ -201,10 +202,6 @@ def _carry_log_std(algo, old_algo, prep: dict, *, moments: bool) -> dict:
 # ---------------------------------------------------------------- optimiser
 
 
-def _named(module: torch.nn.Module) -> dict[int, str]:
-    return {id(p): n for n, p in module.named_parameters()}
-
-
 def _carry_optimizer(algo, old_algo, plan, new_model) -> dict:
     kind = P.algo_kind(algo)
     old_mod, new_mod = P.policy_spec(old_algo, kind).module, P.policy_spec(algo, kind).module
@@ -213,7 +210,7 @@ def _carry_optimizer(algo, old_algo, plan, new_model) -> dict:
         return {"carried": [], "fresh": []}
     out: dict = {"carried": [], "fresh": []}
     for old_h, new_h in holders:
-        part = _carry_one(old_h.optimizer, new_h.optimizer, old_mod, new_mod, plan, new_model)
+        part = O.carry(old_h.optimizer, new_h.optimizer, old_mod, new_mod, plan, new_model)
         out["carried"] += part["carried"]
         out["fresh"] += part["fresh"]
     return out
@@ -227,53 +224,6 @@ def _check_optimizers(algo, old_algo) -> None:
                 f"continue_from: optimiser {type(old_opt).__name__} in the old agent, "
                 f"{type(new_opt).__name__} in the new one"
             )
-
-
-def _carry_one(old_opt, new_opt, old_mod, new_mod, plan, new_model) -> dict:
-    from onnx_surgery.remap import sources
-
-    in_opt = {id(p) for g in new_opt.param_groups for p in g["params"]}
-    old_entries = C.read_param_map(plan.old.model, "torch")
-    new_entries = C.read_param_map(new_model, "torch")
-    old_names = _named(old_mod)
-    old_state = {old_names[id(p)]: s for p, s in old_opt.state.items() if id(p) in old_names}
-    by_init: dict[str, list] = {}
-    for e in old_entries:
-        if e.get("initializer"):
-            by_init.setdefault(e["initializer"], []).append(e)
-    srcs = sources(plan)
-    new_params = dict(new_mod.named_parameters())
-    carried, fresh = [], []
-    for e in new_entries:
-        name, init = e["param"], e.get("initializer")
-        p = new_params.get(name)
-        if p is not None and id(p) not in in_opt:  # another optimiser's (SAC: actor / critic)
-            continue
-        src = srcs.get(init) if init else None
-        if p is None or src is None or not src.old_tensor or src.old_tensor not in by_init:
-            if p is not None:
-                fresh.append(name)
-            continue
-        olds = [o for o in by_init[src.old_tensor] if o["param"] in old_state]
-        if not olds:
-            fresh.append(name)
-            continue
-        old_init = plan.old.gi.array(src.old_tensor)
-        state: dict = {}
-        keys = set.intersection(*(set(old_state[o["param"]]) for o in olds))
-        for k in keys:
-            vals = [old_state[o["param"]][k] for o in olds]
-            if not all(torch.is_tensor(v) and v.dim() > 0 for v in vals):  # step: a scalar
-                state[k] = vals[0].clone() if torch.is_tensor(vals[0]) else vals[0]
-                continue
-            arr = np.zeros(old_init.shape, dtype=np.float32)
-            for o, v in zip(olds, vals):
-                arr = C.to_onnx(o, v.detach().cpu().numpy(), arr)
-            moved = C.from_onnx(e, src.remap(arr))
-            state[k] = torch.as_tensor(np.array(moved, dtype=np.float32)).to(p.device, p.dtype).reshape(p.shape)
-        new_opt.state[p] = state
-        carried.append(name)
-    return {"carried": carried, "fresh": fresh}
 
 
 # ---------------------------------------------------------------- exploration
@@ -297,33 +247,9 @@ def _carry_exploration(algo, old_algo) -> dict:
 # ---------------------------------------------------------------- replay buffer
 
 
-def _port_units(plan, kind: str, name: str | None = None):
-    """(old unit ids, new unit ids) of the first paired input (kind "input") or output, or of the
-    port `name` (its name in the new model)."""
-    for p in plan.ports:
-        if p.kind == kind and p.status == "paired" and (name is None or p.name == name):
-            side_new = plan.new.inputs if kind == "input" else plan.new.outputs
-            side_old = plan.old.inputs if kind == "input" else plan.old.outputs
-            return side_old[p.old_name].units, side_new[p.name].units
-    return None, None
-
-
 def _without(shape: tuple, axis: int) -> tuple:
     """`shape` without its `axis`: the part of an observation's shape the units do not touch."""
     return shape[:axis] + shape[axis + 1 :]
-
-
-def _index(old_units, new_units, n_old: int, n_new: int, what: str) -> np.ndarray:
-    """For each new position, the old one with the same unit id, or -1."""
-    if old_units is None or new_units is None:
-        if n_old != n_new:
-            raise ConversionError(
-                f"continue_from: the {what} changed size ({n_old} -> {n_new}) and the "
-                "surgery paired no port with unit ids to match them by"
-            )
-        return np.arange(n_new)
-    where = {u: i for i, u in enumerate(old_units)}
-    return np.array([where.get(u, -1) for u in new_units], dtype=np.int64)
 
 
 def _take_units(x: np.ndarray, idx: np.ndarray, axis: int, shape, dtype) -> np.ndarray:
@@ -375,7 +301,7 @@ def _obs_maps(plan, old_b, new_b) -> tuple[dict, list]:
                 f"continue_from: observation {name!r} changed shape {list(old_shape)} -> "
                 f"{list(shape)} beyond its unit axis {axis}; the replay buffer cannot be carried"
             )
-        idx = _index(old_port.units, new_port.units, old_shape[axis], shape[axis], f"observation {name!r}")
+        idx = O.unit_index(old_port.units, new_port.units, old_shape[axis], shape[axis], f"observation {name!r}")
         maps[key] = (old_key, idx, axis)
     read = {m[0] for m in maps.values() if m is not None}
     return maps, [_obs_port(k) for k in old_shapes if k not in read]
@@ -387,17 +313,17 @@ def _action_index(plan, old_b, new_b) -> tuple[str, np.ndarray]:
 
     old_s, new_s = old_b.action_space, new_b.action_space
     port = _action_port(plan)
-    a_old, a_new = _port_units(plan, "output", port)
+    a_old, a_new = O.port_units(plan, "output", port)
     if port == "quantiles" and a_old is not None and a_new is not None:  # "<action>:q0" come first
         a_old = [u.rsplit(":q", 1)[0] for u in a_old[: int(old_s.n)]]
         a_new = [u.rsplit(":q", 1)[0] for u in a_new[: int(new_s.n)]]
     if isinstance(new_s, gym.spaces.Discrete) and isinstance(old_s, gym.spaces.Discrete):
-        a_idx = _index(a_old, a_new, int(old_s.n), int(new_s.n), "action space")
+        a_idx = O.unit_index(a_old, a_new, int(old_s.n), int(new_s.n), "action space")
         to_new = np.full(int(old_s.n), -1, dtype=np.int64)
         to_new[a_idx[a_idx >= 0]] = np.flatnonzero(a_idx >= 0)
         return "discrete", to_new
     if isinstance(new_s, gym.spaces.Box) and isinstance(old_s, gym.spaces.Box):
-        return "box", _index(a_old, a_new, old_b.action_dim, new_b.action_dim, "action space")
+        return "box", O.unit_index(a_old, a_new, old_b.action_dim, new_b.action_dim, "action space")
     what = (
         f"is {type(new_s).__name__}"
         if type(old_s) is type(new_s)

@@ -1,0 +1,184 @@
+"""The RLlib RLModules ``converters.rllib`` exports, and the torch module each one is exported as.
+
+Each wrapper holds the RLModule's own networks under their attribute names (``encoder``, ``pi``,
+``vf``, ...), so that the parameters of the exported graph have the RLModule's own ``state_dict``
+names, and calls the RLModule's forward pieces on a batch ``{"obs": obs}``; the target networks
+(DQN, SAC) are left out: they are copies, refreshed from the online networks after a load.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import ConversionError
+
+SUPPORTED = ("PPO", "APPO", "IMPALA", "DQN", "SAC")
+HELP = (
+    f"supported: RLlib new API stack torch RLModules of {', '.join(SUPPORTED)} with the default MLP or "
+    "CNN encoder, on a Box observation space; for anything else export the module's networks with "
+    "onnx_surgery.converters.torch"
+)
+
+
+@dataclass
+class Spec:
+    """How one RLModule becomes a graph."""
+
+    kind: str  # "ppo" (PPO, APPO, IMPALA), "dqn" or "sac"
+    net: nn.Module  # the wrapper that is exported
+    input_names: list[str]
+    output_names: list[str]
+
+
+class _Net(nn.Module):
+    """The RLModule's networks under their own names, the target networks left out."""
+
+    def __init__(self, module: Any) -> None:
+        super().__init__()
+        self._module = [module]  # not a submodule: the parameter names stay the RLModule's
+        targets = {id(t) for _, t in target_pairs(module)}
+        for name, child in module.named_children():
+            if id(child) not in targets:
+                setattr(self, name, child)
+
+    @property
+    def module(self) -> Any:
+        return self._module[0]
+
+
+class _ActorCritic(_Net):
+    """PPO's DefaultPPOTorchRLModule (APPO, IMPALA): obs -> (action_dist_inputs, value [B, 1]).
+
+    The value is the head's [B, 1], not compute_values' squeezed [B]: the core's unit flow does not
+    follow a Squeeze of a one-unit axis down to a 1-D output."""
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.module.forward_train({"obs": obs})
+        return out["action_dist_inputs"], self.module.vf(out["embeddings"])
+
+
+class _QNet(_Net):
+    """DQN's DefaultDQNTorchRLModule: obs -> Q-values [B, actions] (dueling combined)."""
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.module.compute_q_values({"obs": obs})["qf_preds"]
+
+
+class _SoftActorCritic(_Net):
+    """SAC's DefaultSACTorchRLModule (Box actions): (obs, actions) -> (action_dist_inputs, q, q_twin),
+    the Q-values [B, 1] (not squeezed, as PPO's value)."""
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        from ray.rllib.core.models.base import ENCODER_OUT
+
+        m = self.module
+        pi = m.pi(m.pi_encoder({"obs": obs})[ENCODER_OUT])
+        batch = {"obs": obs, "actions": actions}
+        qs = [m.qf(m.qf_encoder(batch)[ENCODER_OUT])]
+        if m.twin_q:
+            qs.append(m.qf_twin(m.qf_twin_encoder(batch)[ENCODER_OUT]))
+        return (pi, *qs)
+
+
+def target_pairs(module: Any) -> list[tuple[nn.Module, nn.Module]]:
+    """(online, target) network pairs of an RLModule with target networks (none before its learner
+    made them)."""
+    get = getattr(module, "get_target_network_pairs", None)
+    if get is None:
+        return []
+    try:
+        return list(get())
+    except AttributeError:  # the targets are made by the learner (make_target_networks)
+        return []
+
+
+def sync_targets(module: Any) -> None:
+    """Copy the online networks into their targets (the learner's hard update)."""
+    for online, target in target_pairs(module):
+        target.load_state_dict(online.state_dict())
+
+
+def module_spec(module: Any) -> Spec:
+    """The graph an RLModule becomes, or a one-line ConversionError saying what is supported."""
+    import gymnasium as gym
+    from ray.rllib.algorithms.dqn.torch.default_dqn_torch_rl_module import DefaultDQNTorchRLModule
+    from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import DefaultPPOTorchRLModule
+    from ray.rllib.algorithms.sac.torch.default_sac_torch_rl_module import DefaultSACTorchRLModule
+    from ray.rllib.core.rl_module.torch import TorchRLModule
+
+    what = type(module).__name__
+    if not isinstance(module, TorchRLModule):
+        raise ConversionError(f"{what} is not a torch RLModule; {HELP}")
+    if module.inference_only:
+        raise ConversionError(
+            f"{what} is inference-only (an env runner's copy, without the value function); export the "
+            f"Algorithm or its learner's module; {HELP}"
+        )
+    if module.is_stateful():
+        raise ConversionError(f"{what} is stateful (use_lstm / use_attention): its state is not exported; {HELP}")
+    if not isinstance(module.observation_space, gym.spaces.Box):
+        raise ConversionError(f"{what}: the observation space is {type(module.observation_space).__name__}; {HELP}")
+    if isinstance(module, DefaultPPOTorchRLModule):
+        return Spec("ppo", _ActorCritic(module), ["obs"], ["action_dist_inputs", "value"])
+    if isinstance(module, DefaultDQNTorchRLModule):
+        return Spec("dqn", _QNet(module), ["obs"], ["q"])
+    if isinstance(module, DefaultSACTorchRLModule):
+        if not isinstance(module.action_space, gym.spaces.Box):
+            raise ConversionError(f"{what} with a {type(module.action_space).__name__} action space; {HELP}")
+        outputs = ["action_dist_inputs", "q"] + (["q_twin"] if module.twin_q else [])
+        return Spec("sac", _SoftActorCritic(module), ["obs", "actions"], outputs)
+    raise ConversionError(f"unsupported RLModule {what}; {HELP}")
+
+
+def example_inputs(module: Any, spec: Spec, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """Samples of the observation (and action) space, drawn without touching the module's RNG."""
+    spaces = [module.observation_space] + ([module.action_space] if spec.kind == "sac" else [])
+    out = []
+    for i, space in enumerate(spaces):
+        space = copy.deepcopy(space)
+        space.seed(seed * 1000 + i)
+        out.append(torch.as_tensor(np.stack([np.asarray(space.sample()) for _ in range(batch)])).float())
+    return tuple(out)
+
+
+def obs_axis(module: Any) -> int:
+    """The unit axis of the observation input: features, or an image's channels ([B, H, W, C])."""
+    shape = module.observation_space.shape
+    if len(shape) not in (1, 3):
+        raise ConversionError(
+            f"{type(module).__name__}: observations of shape {list(shape)}; 1-D Boxes and images [H, W, C] are "
+            f"supported ({HELP})"
+        )
+    return len(shape)
+
+
+def action_units(module: Any, spec: Spec, ids: Sequence[str] | None) -> dict[str, list[str]]:
+    """Unit ids of the action outputs: Discrete(n) "0".."n-1"; a Box's distribution inputs are the means
+    then the log-stds, ``"<action>:mean"`` and ``"<action>:log_std"``."""
+    import gymnasium as gym
+
+    space = module.action_space
+    if isinstance(space, gym.spaces.Discrete):
+        n = int(space.n)
+    elif isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
+        n = int(space.shape[0])
+    else:
+        raise ConversionError(f"{type(module).__name__}: action space {space}; Discrete and 1-D Box are supported")
+    acts = [str(u) for u in ids] if ids is not None else [str(i) for i in range(n)]
+    if len(acts) != n:
+        raise ConversionError(f"{len(acts)} action_units given for an action space of {n}")
+    if spec.kind == "dqn":
+        return {"q": acts}
+    if isinstance(space, gym.spaces.Discrete):
+        return {"action_dist_inputs": acts}
+    units = {"action_dist_inputs": [f"{a}:mean" for a in acts] + [f"{a}:log_std" for a in acts]}
+    if spec.kind == "sac":
+        units["actions"] = acts
+    return units

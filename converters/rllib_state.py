@@ -1,0 +1,122 @@
+"""An RLlib Algorithm's learner module, read and written (``converters.rllib`` and ``rllib_continue``).
+
+The env runners hold inference-only modules (no value function): the module a surgery reads and
+writes is the learner's, copied here from the learner group's spec and state
+(``LearnerGroup.get_state``), and written back through ``LearnerGroup.set_state``, from which every
+env runner is synced: all works the same with remote learners and env runners.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import onnx
+
+from . import ConversionError
+from . import _common as C
+from . import torch as ct
+from .rllib_modules import HELP, module_spec, sync_targets
+
+LEARNER_MODULES = "learner/rl_module"
+
+
+def is_algorithm(obj: Any) -> bool:
+    from ray.rllib.algorithms.algorithm import Algorithm
+
+    return isinstance(obj, Algorithm)
+
+
+def check_new_stack(algo: Any) -> None:
+    config = algo.config
+    if not (config.enable_rl_module_and_learner and config.enable_env_runner_and_connector_v2):
+        raise ConversionError(
+            f"{type(algo).__name__} runs on RLlib's old API stack (Policy, ModelV2); {HELP} "
+            "(config.api_stack(enable_rl_module_and_learner=True, enable_env_runner_and_connector_v2=True))"
+        )
+
+
+def pick(multi: Any, module_id: str | None) -> tuple[str, Any]:
+    ids = list(multi.keys())
+    if module_id is None:
+        if len(ids) != 1:
+            raise ConversionError(f"the MultiRLModule holds the modules {ids}: pass module_id= (one ONNX model each)")
+        module_id = ids[0]
+    if module_id not in ids:
+        raise ConversionError(f"module_id={module_id!r} is not a module of the MultiRLModule {ids}")
+    return module_id, multi[module_id]
+
+
+def learner_module(algo: Any, module_id: str | None = None) -> tuple[str, Any]:
+    """(module id, a local copy of the learner's module): the full module (the env runners hold an
+    inference-only one), built from the learner group's spec and holding its state."""
+    check_new_stack(algo)
+    group = algo.learner_group
+    multi = group.get_ctor_args_and_kwargs()[1]["module_spec"].build()
+    module_id, module = pick(multi, module_id)
+    if hasattr(module, "make_target_networks"):  # the learner made its targets: the state holds them
+        module.make_target_networks()
+    module.set_state(group.get_state(components=f"{LEARNER_MODULES}/{module_id}")["learner"]["rl_module"][module_id])
+    return module_id, module
+
+
+def resolve(obj: Any, module_id: str | None = None) -> tuple[str | None, Any]:
+    """(module id, torch RLModule) of an Algorithm, a MultiRLModule or an RLModule."""
+    from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
+    from ray.rllib.core.rl_module.rl_module import RLModule
+
+    if is_algorithm(obj):
+        return learner_module(obj, module_id)
+    if isinstance(obj, MultiRLModule):
+        return pick(obj, module_id)
+    if isinstance(obj, RLModule):
+        return None, obj
+    try:
+        from ray.rllib.policy.policy import Policy
+    except ImportError:  # pragma: no cover - a Ray without the old stack
+        Policy = ()  # noqa: N806
+    if isinstance(obj, Policy):
+        raise ConversionError(f"{type(obj).__name__} is an old API stack Policy; {HELP}")
+    raise ConversionError(f"expected an RLlib Algorithm, MultiRLModule or RLModule, got {type(obj).__name__}; {HELP}")
+
+
+def load_into(module: Any, model: onnx.ModelProto, *, strict: bool = True) -> list[str]:
+    """Load an exported graph's weights into a torch RLModule (all or nothing); its targets follow."""
+    net = module_spec(module).net
+    entries = C.read_param_map(model, "torch")
+    mapped = {e["param"] for e in entries}
+    params = {n for n, _ in net.named_parameters()}
+    state = set(net.state_dict())
+    if strict:
+        extra = sorted(mapped - state)
+        if extra:
+            raise ConversionError(
+                f"parameter {extra[0]} of the ONNX parameter map does not exist in the {type(module).__name__} "
+                f"(different architecture?)"
+            )
+        lacking = sorted(params - mapped)
+        if lacking:
+            raise ConversionError(
+                f"parameter {lacking[0]} of the {type(module).__name__} has no entry in the ONNX parameter map "
+                f"(different architecture?)"
+            )
+    loaded = ct.load_weights(net, model, strict=False)
+    sync_targets(module)
+    return loaded
+
+
+def push(algo: Any, module_id: str, module: Any) -> None:
+    """The local module's state into every learner, then into every env runner (and evaluation one)."""
+    state = {name: value.detach().cpu().numpy() for name, value in module.state_dict().items()}
+    algo.learner_group.set_state({"learner": {"rl_module": {module_id: state}}})
+    for group in (algo.env_runner_group, getattr(algo, "eval_env_runner_group", None)):
+        if group is not None:
+            group.sync_weights(
+                from_worker_or_learner_group=algo.learner_group, inference_only=True, timeout_seconds=None
+            )
+
+
+def module_state(algo_or_module: Any, module_id: str | None = None) -> dict[str, np.ndarray]:
+    """The state dict (numpy) of an Algorithm's learner module or of an RLModule, for comparisons."""
+    _, module = resolve(algo_or_module, module_id)
+    return {name: value.detach().cpu().numpy() for name, value in module.state_dict().items()}
