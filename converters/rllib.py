@@ -14,7 +14,9 @@ synced.
     - PPO, APPO, IMPALA (``DefaultPPOTorchRLModule``): input ``obs``; outputs
       ``action_dist_inputs`` (the logits of a Discrete action, or a Box action's means then
       log-stds) and ``value`` [B, 1] (``compute_values`` squeezes it to [B]);
-    - DQN (``DefaultDQNTorchRLModule``, dueling or not): input ``obs``; output ``q`` [B, actions];
+    - DQN (``DefaultDQNTorchRLModule``): input ``obs``; output ``q`` [B, actions], or with dueling
+      (the default) ``advantages`` [B, actions] and ``state_value`` [B, 1], the Q-values being
+      ``advantages - advantages.mean(-1) + state_value``;
     - SAC (``DefaultSACTorchRLModule``, Box actions): inputs ``obs`` and ``actions``; outputs
       ``action_dist_inputs``, ``q`` and ``q_twin`` [B, 1] (with ``twin_q``).
 
@@ -56,9 +58,9 @@ from . import _common as C
 from . import torch as ct
 from .rllib_continue import load_continuing
 from .rllib_modules import HELP, SUPPORTED, action_units, example_inputs, module_spec, obs_axis
-from .rllib_state import is_algorithm, learner_module, load_into, push, resolve
+from .rllib_state import is_algorithm, learner_module, load_into, module_state, push, resolve
 
-__all__ = ["export", "load_weights", "SUPPORTED", "ConversionError"]
+__all__ = ["export", "load_weights", "module_state", "SUPPORTED", "ConversionError"]
 
 # a head (pi, vf, af, qf, ...) ends in its output layer; an encoder's stacks are all hidden layers
 _ENCODER = re.compile(r"(^|\.|_)encoders?(\.|$)")

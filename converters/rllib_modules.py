@@ -65,10 +65,19 @@ class _ActorCritic(_Net):
 
 
 class _QNet(_Net):
-    """DQN's DefaultDQNTorchRLModule: obs -> Q-values [B, actions] (dueling combined)."""
+    """DQN's DefaultDQNTorchRLModule: obs -> Q-values [B, actions]; dueling: obs -> (advantages
+    [B, actions], state_value [B, 1]), from which compute_q_values makes the Q-values
+    ``advantages - advantages.mean(-1) + state_value``: that sum broadcasts one unit over all
+    the actions, which the core's unit flow does not follow, so the graph stops at the heads."""
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.module.compute_q_values({"obs": obs})["qf_preds"]
+    def forward(self, obs: torch.Tensor) -> Any:
+        from ray.rllib.core.models.base import ENCODER_OUT
+
+        m = self.module
+        features = m.encoder({"obs": obs})[ENCODER_OUT]
+        if not m.uses_dueling:
+            return m.af(features)
+        return m.af(features), m.vf(features)
 
 
 class _SoftActorCritic(_Net):
@@ -128,7 +137,9 @@ def module_spec(module: Any) -> Spec:
     if isinstance(module, DefaultPPOTorchRLModule):
         return Spec("ppo", _ActorCritic(module), ["obs"], ["action_dist_inputs", "value"])
     if isinstance(module, DefaultDQNTorchRLModule):
-        return Spec("dqn", _QNet(module), ["obs"], ["q"])
+        if module.num_atoms > 1:
+            raise ConversionError(f"{what} with num_atoms={module.num_atoms} (distributional Q): {HELP}")
+        return Spec("dqn", _QNet(module), ["obs"], ["advantages", "state_value"] if module.uses_dueling else ["q"])
     if isinstance(module, DefaultSACTorchRLModule):
         if not isinstance(module.action_space, gym.spaces.Box):
             raise ConversionError(f"{what} with a {type(module.action_space).__name__} action space; {HELP}")
@@ -175,7 +186,7 @@ def action_units(module: Any, spec: Spec, ids: Sequence[str] | None) -> dict[str
     if len(acts) != n:
         raise ConversionError(f"{len(acts)} action_units given for an action space of {n}")
     if spec.kind == "dqn":
-        return {"q": acts}
+        return {spec.output_names[0]: acts}
     if isinstance(space, gym.spaces.Discrete):
         return {"action_dist_inputs": acts}
     units = {"action_dist_inputs": [f"{a}:mean" for a in acts] + [f"{a}:log_std" for a in acts]}
