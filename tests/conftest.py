@@ -40,6 +40,7 @@ SLOW_FIRST = (
     "test_migration.py",
     "test_sb3_surgery.py",
     "test_converters_jax.py",   # jax2onnx traces and onnxruntime checks of Flax modules
+    "test_converters_rllib.py",  # Ray started once, two PPO agents trained a few iterations
 )
 
 
@@ -47,7 +48,7 @@ SLOW_FIRST = (
 # their tests go to one worker (`--dist loadgroup` in pyproject), so the fixture runs once, not
 # once per worker.
 ONE_WORKER = ("test_zoo_smoke.py", "test_experiments_smoke.py", "test_structure.py", "test_crash.py",
-              "test_continue.py")
+              "test_continue.py", "test_converters_rllib.py")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
