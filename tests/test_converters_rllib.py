@@ -1,6 +1,6 @@
 """onnx_surgery.converters.rllib: RLlib RLModules through a surgery, and an Algorithm trained on after it.
 
-Slow-ish (about 40 s CPU): Ray starts once for the file (a module fixture, one local CPU, no
+Slow-ish (about 60 s CPU): Ray starts once for the file (a module fixture, one local CPU, no
 dashboard, no env runner processes) and two small PPO agents train a few iterations."""
 
 from __future__ import annotations
@@ -125,13 +125,14 @@ def test_ppo_surgery_then_training_on(local_ray, tmp_path):
         new.stop()
 
 
-@pytest.mark.parametrize("algo", ["PPO", "DQN", "SAC"])
+@pytest.mark.parametrize("algo", ["PPO", "APPO", "DQN", "SAC"])
 def test_identity_round_trip(algo, tmp_path):
+    from ray.rllib.algorithms.appo import APPOConfig
     from ray.rllib.algorithms.dqn import DQNConfig
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.algorithms.sac import SACConfig
 
-    config = {"PPO": PPOConfig, "DQN": DQNConfig, "SAC": SACConfig}[algo]()
+    config = {"PPO": PPOConfig, "APPO": APPOConfig, "DQN": DQNConfig, "SAC": SACConfig}[algo]()
     obs_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
     act_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32) if algo == "SAC" else gym.spaces.Discrete(2)
     torch.manual_seed(0)
