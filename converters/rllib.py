@@ -21,7 +21,10 @@ synced.
       ``action_dist_inputs``, ``q`` and ``q_twin`` [B, 1] (with ``twin_q``).
 
     Encoders: the default MLP and CNN ones (an image observation is [B, H, W, C], its unit axis
-    the channels, 3).  Unit ids default from the spaces: positional along the observation's unit
+    the channels, 3), and PPO's LSTM one (``use_lstm``): the graph runs a sequence from a given
+    state, inputs ``obs`` [B, T, F] (unit axis 2) and ``state_in.actor.h``, ``state_in.actor.c``,
+    ``state_in.critic.h``, ``state_in.critic.c`` [B, layers, cells] (``state_in.h``, ``.c`` with
+    ``vf_share_layers``), outputs [B, T, ...] and ``state_out.*``.  Unit ids default from the spaces: positional along the observation's unit
     axis; a Discrete(n) action "0".."n-1"; a Box action's ``"<a>:mean"``, ``"<a>:log_std"``.
     Layer ids are the module's attribute paths with each ``nn.Sequential`` position named by role
     (``converters.roles``): ``encoder.actor_encoder.net.mlp.hidden0``, ``pi.net.mlp.out``,
@@ -35,7 +38,8 @@ synced.
     the old learner's optimiser state is carried too (``converters.rllib_continue``).
 
 Not supported, each a one-line ConversionError saying what is: the old API stack (``Policy``,
-``ModelV2``), TensorFlow modules, stateful modules (``use_lstm``), other RLModule classes.
+``ModelV2``), TensorFlow modules, stateful modules other than PPO's LSTM, distributional DQN,
+other RLModule classes, a module the exporter cannot trace.
 Observation filters (``MeanStdFilter``) and other connectors run outside the module and are not
 part of the graph.
 """
@@ -93,7 +97,7 @@ def export(
     _, module = resolve(algo_or_module, module_id)
     spec = module_spec(module)
     axis = obs_axis(module)
-    width = int(module.observation_space.shape[axis - 1])
+    width = int(module.observation_space.shape[-1])  # features, or an image's channels
     obs = [str(u) for u in obs_units] if obs_units is not None else [str(i) for i in range(width)]
     if len(obs) != width:
         raise ConversionError(f"{len(obs)} obs_units given for an observation of {width} along axis {axis}")
@@ -109,6 +113,7 @@ def export(
                 input_names=spec.input_names,
                 output_names=spec.output_names,
                 dynamo=dynamo,
+                dynamic_axes={"obs": {1: "time"}} if spec.recurrent else None,
             )
         except ConversionError as exc:
             line = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))  # the exporters colour their messages

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -22,8 +22,8 @@ from . import ConversionError
 SUPPORTED = ("PPO", "APPO", "IMPALA", "DQN", "SAC")
 HELP = (
     f"supported: RLlib new API stack torch RLModules of {', '.join(SUPPORTED)} with the default MLP or "
-    "CNN encoder, on a Box observation space; for anything else export the module's networks with "
-    "onnx_surgery.converters.torch"
+    "CNN encoder (PPO's also the LSTM one), on a Box observation space; for anything else export the "
+    "module's networks with onnx_surgery.converters.torch"
 )
 
 
@@ -35,6 +35,11 @@ class Spec:
     net: nn.Module  # the wrapper that is exported
     input_names: list[str]
     output_names: list[str]
+    states: list[tuple[str, ...]] = field(default_factory=list)  # use_lstm: the state's paths, in order
+
+    @property
+    def recurrent(self) -> bool:
+        return bool(self.states)
 
 
 class _Net(nn.Module):
@@ -62,6 +67,42 @@ class _ActorCritic(_Net):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.module.forward_train({"obs": obs})
         return out["action_dist_inputs"], self.module.vf(out["embeddings"])
+
+
+class _RecurrentActorCritic(_Net):
+    """PPO with ``use_lstm``: (obs [B, T, F], the state's tensors [B, layers, cells]) ->
+    (action_dist_inputs [B, T, A], value [B, T, 1], the state's next tensors), a sequence of T steps
+    from the given state, as the learner runs it (the env runner runs T = 1)."""
+
+    def __init__(self, module: Any, states: list[tuple[str, ...]]) -> None:
+        super().__init__(module)
+        self._states = states
+
+    # named positional parameters, not *args: torch.export wants one dynamic shape per input
+    def forward(self, obs: torch.Tensor, s0: Any, s1: Any = None, s2: Any = None, s3: Any = None) -> Any:
+        given = [t for t in (s0, s1, s2, s3) if t is not None]
+        state: dict = {}
+        for path, tensor in zip(self._states, given):
+            inner = state
+            for key in path[:-1]:
+                inner = inner.setdefault(key, {})
+            inner[path[-1]] = tensor
+        out = self.module.forward_train({"obs": obs, "state_in": state})
+        nxt = out["state_out"]
+        outs = []
+        for path in self._states:
+            inner = nxt
+            for key in path:
+                inner = inner[key]
+            outs.append(inner)
+        return (out["action_dist_inputs"], self.module.vf(out["embeddings"]), *outs)
+
+
+def state_paths(tree: Any, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    """The leaves of a nested state dict ({"actor": {"h": .., "c": ..}, "critic": ..}), in order."""
+    if isinstance(tree, dict):
+        return [p for k in tree for p in state_paths(tree[k], (*prefix, str(k)))]
+    return [prefix]
 
 
 class _QNet(_Net):
@@ -130,10 +171,26 @@ def module_spec(module: Any) -> Spec:
             f"{what} is inference-only (an env runner's copy, without the value function); export the "
             f"Algorithm or its learner's module; {HELP}"
         )
-    if module.is_stateful():
-        raise ConversionError(f"{what} is stateful (use_lstm / use_attention): its state is not exported; {HELP}")
     if not isinstance(module.observation_space, gym.spaces.Box):
         raise ConversionError(f"{what}: the observation space is {type(module.observation_space).__name__}; {HELP}")
+    if module.is_stateful():
+        paths = state_paths(module.get_initial_state())
+        if (
+            not isinstance(module, DefaultPPOTorchRLModule)
+            or len(paths) > 4
+            or len(module.observation_space.shape) != 1
+        ):
+            raise ConversionError(
+                f"{what} is stateful: only PPO's LSTM encoder (use_lstm) on a 1-D Box exports with its state; {HELP}"
+            )
+        names = [".".join(p) for p in paths]
+        return Spec(
+            "ppo",
+            _RecurrentActorCritic(module, paths),
+            ["obs"] + [f"state_in.{n}" for n in names],
+            ["action_dist_inputs", "value"] + [f"state_out.{n}" for n in names],
+            paths,
+        )
     if isinstance(module, DefaultPPOTorchRLModule):
         return Spec("ppo", _ActorCritic(module), ["obs"], ["action_dist_inputs", "value"])
     if isinstance(module, DefaultDQNTorchRLModule):
@@ -151,17 +208,31 @@ def module_spec(module: Any) -> Spec:
 def example_inputs(module: Any, spec: Spec, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...]:
     """Samples of the observation (and action) space, drawn without touching the module's RNG."""
     spaces = [module.observation_space] + ([module.action_space] if spec.kind == "sac" else [])
+    steps = 3 if spec.recurrent else 1  # a recurrent module reads sequences [B, T, ...]
     out = []
     for i, space in enumerate(spaces):
         space = copy.deepcopy(space)
         space.seed(seed * 1000 + i)
-        out.append(torch.as_tensor(np.stack([np.asarray(space.sample()) for _ in range(batch)])).float())
+        samples = np.stack([np.asarray(space.sample()) for _ in range(batch * steps)])
+        samples = samples.reshape(batch, steps, *samples.shape[1:]) if spec.recurrent else samples
+        out.append(torch.as_tensor(samples).float())
+    if spec.recurrent:
+        gen = torch.Generator().manual_seed(seed)
+        initial = module.get_initial_state()
+        for path in spec.states:
+            leaf = initial
+            for key in path:
+                leaf = leaf[key]
+            out.append(torch.randn(batch, *torch.as_tensor(leaf).shape, generator=gen))
     return tuple(out)
 
 
 def obs_axis(module: Any) -> int:
-    """The unit axis of the observation input: features, or an image's channels ([B, H, W, C])."""
+    """The unit axis of the observation input: features, or an image's channels ([B, H, W, C]); a
+    recurrent module's observations have a time axis ([B, T, F])."""
     shape = module.observation_space.shape
+    if module.is_stateful():
+        return 2
     if len(shape) not in (1, 3):
         raise ConversionError(
             f"{type(module).__name__}: observations of shape {list(shape)}; 1-D Boxes and images [H, W, C] are "

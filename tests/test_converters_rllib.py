@@ -168,6 +168,42 @@ def test_cnn_encoder_exports_with_channel_units(tmp_path):
     assert result.verification.preserved
 
 
+def test_lstm_encoder_grows_with_its_state():
+    from ray.rllib.algorithms.ppo import PPOConfig
+
+    def build(n: int, cells: int, seed: int):
+        torch.manual_seed(seed)
+        space = gym.spaces.Box(-1.0, 1.0, (n,), np.float32)
+        return _module(
+            PPOConfig(), space, gym.spaces.Discrete(2), use_lstm=True, lstm_cell_size=cells, fcnet_hiddens=[8]
+        )
+
+    old, new = build(3, 8, 0), build(4, 16, 1)
+    a = cr.export(old, obs_units=["x", "y", "z"])
+    b = cr.export(new, obs_units=["x", "y", "z", "w"])
+    assert [i.name for i in a.graph.input] == [
+        "obs",
+        "state_in.actor.h",
+        "state_in.actor.c",
+        "state_in.critic.h",
+        "state_in.critic.c",
+    ]
+    result = onnx_surgery.surgery(a, b)
+    assert result.verification.preserved
+    cr.load_weights(new, result)
+    obs = torch.randn(2, 5, 4)
+
+    def run(module, x):
+        state = {
+            k: {n: torch.zeros(2, *torch.as_tensor(v).shape) for n, v in s.items()}
+            for k, s in module.get_initial_state().items()
+        }
+        with torch.no_grad():
+            return module.forward_train({"obs": x, "state_in": state})["action_dist_inputs"]
+
+    torch.testing.assert_close(run(new, obs), run(old, obs[..., :3]), rtol=0, atol=1e-5)
+
+
 def _one_line(exc: pytest.ExceptionInfo) -> str:
     text = str(exc.value)
     assert "\n" not in text
@@ -175,6 +211,7 @@ def _one_line(exc: pytest.ExceptionInfo) -> str:
 
 
 def test_bad_input_is_one_line():
+    from ray.rllib.algorithms.dqn import DQNConfig
     from ray.rllib.algorithms.ppo import PPO, PPOConfig
     from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import DefaultPPOTorchRLModule
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
@@ -188,8 +225,8 @@ def test_bad_input_is_one_line():
     with pytest.raises(ConversionError) as exc:
         cr.export(old_stack)
     assert "old API stack" in _one_line(exc) and "supported:" in str(exc.value)
-    # a stateful module
-    lstm = _module(PPOConfig(), space, actions, use_lstm=True, lstm_cell_size=8)
+    # a stateful module other than PPO's
+    lstm = _module(DQNConfig(), space, actions, use_lstm=True, lstm_cell_size=8)
     with pytest.raises(ConversionError) as exc:
         cr.export(lstm)
     assert "stateful" in _one_line(exc)
