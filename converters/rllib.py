@@ -24,8 +24,9 @@ synced.
     the channels, 3), and PPO's LSTM one (``use_lstm``): the graph runs a sequence from a given
     state, inputs ``obs`` [B, T, F] (unit axis 2) and ``state_in.actor.h``, ``state_in.actor.c``,
     ``state_in.critic.h``, ``state_in.critic.c`` [B, layers, cells] (``state_in.h``, ``.c`` with
-    ``vf_share_layers``), outputs [B, T, ...] and ``state_out.*``.  Unit ids default from the spaces: positional along the observation's unit
-    axis; a Discrete(n) action "0".."n-1"; a Box action's ``"<a>:mean"``, ``"<a>:log_std"``.
+    ``vf_share_layers``), outputs [B, T, ...] and ``state_out.*``.  Unit ids default from the
+    spaces: positional along the observation's unit axis; a Discrete(n) action "0".."n-1"; a Box
+    action's ``"<a>:mean"``, ``"<a>:log_std"``.
     Layer ids are the module's attribute paths with each ``nn.Sequential`` position named by role
     (``converters.roles``): ``encoder.actor_encoder.net.mlp.hidden0``, ``pi.net.mlp.out``,
     ``vf.net.mlp.out``, ``encoder.net.mlp.hidden0`` and ``af.net.mlp.out`` (DQN),
@@ -33,7 +34,8 @@ synced.
 ``load_weights(algo_or_module, result, *, module_id=None, continue_from=None, strict=True)``
     A surgery's result (a path, an ``onnx.ModelProto`` or the ``onnx_surgery.Result``) into a new
     ``Algorithm`` (its learners, then every env runner, local and remote, and the evaluation env
-    runners) or a bare RLModule; target networks become copies of the loaded networks.  With
+    runners) or a bare RLModule; target networks become copies of the loaded networks, and the
+    learners' optimisers start fresh (the moments they held belong to other weights).  With
     ``continue_from=old_algo`` (needs the ``Result``: the plan says where each old position went)
     the old learner's optimiser state is carried too (``converters.rllib_continue``).
 

@@ -17,41 +17,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import torch
-
 from . import ConversionError
 from . import optimizer_state as O
-from .rllib_state import is_algorithm, learner_module, load_into, pick, push
-
-
-def optimizer_states(learner: Any, module_id: str) -> dict[str, dict[str, Any]]:
-    """Run in a learner: per optimiser of ``module_id``, its class, its parameters' names and shapes
-    and their state, on the CPU."""
-    module = learner.module[module_id]
-    names = {id(p): n for n, p in module.named_parameters()}
-    out: dict[str, dict[str, Any]] = {}
-    for opt_name, opt in learner.get_optimizers_for_module(module_id):
-        params = [p for g in opt.param_groups for p in g["params"] if id(p) in names]
-        out[opt_name] = {
-            "type": type(opt).__name__,
-            "params": {names[id(p)]: torch.empty(p.shape, dtype=p.dtype) for p in params},
-            "state": {
-                names[id(p)]: {k: v.detach().cpu().clone() if torch.is_tensor(v) else v for k, v in s.items()}
-                for p, s in opt.state.items()
-                if id(p) in names
-            },
-        }
-    return out
-
-
-def set_optimizer_states(learner: Any, module_id: str, states: dict[str, dict[str, dict[str, Any]]]) -> None:
-    """Run in a learner: put the states (optimiser name -> parameter name -> state) in place; Adam's
-    ``step`` stays a CPU scalar, the moments go to the parameter's device."""
-    params = dict(learner.module[module_id].named_parameters())
-    for opt_name, opt in learner.get_optimizers_for_module(module_id):
-        for name, state in states.get(opt_name, {}).items():
-            p = params[name]
-            opt.state[p] = {k: v.to(p.device) if torch.is_tensor(v) and v.dim() > 0 else v for k, v in state.items()}
+from .rllib_state import is_algorithm, learner_module, load_into, optimizer_states, pick, push
 
 
 def _first(results: Any) -> Any:
@@ -99,6 +67,5 @@ def load_continuing(
         states[name], c, f = O.remap_state(old[name]["state"], spec["params"], plan, model)
         carried += c
         fresh += f
-    push(algo, module_id, module)
-    algo.learner_group.foreach_learner(set_optimizer_states, module_id=module_id, states=states)
+    push(algo, module_id, module, states)
     return {"loaded": loaded, "optimizer": {"carried": carried, "fresh": fresh}}

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import onnx
+import torch
 
 from . import ConversionError
 from . import _common as C
@@ -105,15 +106,49 @@ def load_into(module: Any, model: onnx.ModelProto, *, strict: bool = True) -> li
     return loaded
 
 
-def push(algo: Any, module_id: str, module: Any) -> None:
-    """The local module's state into every learner, then into every env runner (and evaluation one)."""
+def push(algo: Any, module_id: str, module: Any, optimizer: dict[str, dict[str, dict[str, Any]]] | None = None) -> None:
+    """The local module's state into every learner, with the optimiser states given (fresh without),
+    then into every env runner (and evaluation one)."""
     state = {name: value.detach().cpu().numpy() for name, value in module.state_dict().items()}
     algo.learner_group.set_state({"learner": {"rl_module": {module_id: state}}})
+    algo.learner_group.foreach_learner(set_optimizer_states, module_id=module_id, states=optimizer or {})
     for group in (algo.env_runner_group, getattr(algo, "eval_env_runner_group", None)):
         if group is not None:
             group.sync_weights(
                 from_worker_or_learner_group=algo.learner_group, inference_only=True, timeout_seconds=None
             )
+
+
+def optimizer_states(learner: Any, module_id: str) -> dict[str, dict[str, Any]]:
+    """Run in a learner: per optimiser of ``module_id``, its class, its parameters' names and shapes
+    and their state, on the CPU."""
+    module = learner.module[module_id]
+    names = {id(p): n for n, p in module.named_parameters()}
+    out: dict[str, dict[str, Any]] = {}
+    for opt_name, opt in learner.get_optimizers_for_module(module_id):
+        params = [p for g in opt.param_groups for p in g["params"] if id(p) in names]
+        out[opt_name] = {
+            "type": type(opt).__name__,
+            "params": {names[id(p)]: torch.empty(p.shape, dtype=p.dtype) for p in params},
+            "state": {
+                names[id(p)]: {k: v.detach().cpu().clone() if torch.is_tensor(v) else v for k, v in s.items()}
+                for p, s in opt.state.items()
+                if id(p) in names
+            },
+        }
+    return out
+
+
+def set_optimizer_states(learner: Any, module_id: str, states: dict[str, dict[str, dict[str, Any]]]) -> None:
+    """Run in a learner: the optimisers of ``module_id`` start fresh but for the states given
+    (optimiser name -> parameter name -> state): moments kept from before a load belong to other
+    weights.  Adam's ``step`` stays a CPU scalar, the moments go to the parameter's device."""
+    params = dict(learner.module[module_id].named_parameters())
+    for opt_name, opt in learner.get_optimizers_for_module(module_id):
+        opt.state.clear()
+        for name, state in states.get(opt_name, {}).items():
+            p = params[name]
+            opt.state[p] = {k: v.to(p.device) if torch.is_tensor(v) and v.dim() > 0 else v for k, v in state.items()}
 
 
 def module_state(algo_or_module: Any, module_id: str | None = None) -> dict[str, np.ndarray]:
