@@ -61,9 +61,10 @@ from onnx_surgery import contract
 
 from . import ConversionError, roles
 from . import _common as C
+from . import rllib_modules as M
 from . import torch as ct
 from .rllib_continue import load_continuing
-from .rllib_modules import HELP, SUPPORTED, action_units, example_inputs, module_spec, obs_axis
+from .rllib_modules import HELP, SUPPORTED, example_inputs, module_spec, obs_axis
 from .rllib_state import is_algorithm, learner_module, load_into, module_state, push, resolve
 
 __all__ = ["export", "load_weights", "module_state", "SUPPORTED", "ConversionError"]
@@ -103,7 +104,7 @@ def export(
     obs = [str(u) for u in obs_units] if obs_units is not None else [str(i) for i in range(width)]
     if len(obs) != width:
         raise ConversionError(f"{len(obs)} obs_units given for an observation of {width} along axis {axis}")
-    units = {"obs": obs, **_action_units(module, spec, action_units)}
+    units = {"obs": obs, **M.action_units(module, spec, action_units)}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
@@ -129,10 +130,6 @@ def export(
     if path is not None:
         C.save_model(model, path)
     return model
-
-
-def _action_units(module: Any, spec: Any, ids: Sequence[Any] | None) -> dict[str, list[str]]:
-    return action_units(module, spec, None if ids is None else [str(i) for i in ids])
 
 
 def _drop_constants(model: onnx.ModelProto) -> None:

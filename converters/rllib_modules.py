@@ -241,7 +241,7 @@ def obs_axis(module: Any) -> int:
     return len(shape)
 
 
-def action_units(module: Any, spec: Spec, ids: Sequence[str] | None) -> dict[str, list[str]]:
+def action_units(module: Any, spec: Spec, ids: Sequence[Any] | None) -> dict[str, list[str]]:
     """Unit ids of the action outputs: Discrete(n) "0".."n-1"; a Box's distribution inputs are the means
     then the log-stds, ``"<action>:mean"`` and ``"<action>:log_std"``."""
     import gymnasium as gym
