@@ -6,7 +6,7 @@ from __future__ import annotations
 import itertools
 import math
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import onnx
@@ -15,7 +15,8 @@ from onnx import helper, numpy_helper
 from .errors import SurgeryError
 from .init import zeros_
 from .plan_value import LayerPlan, Plan, SlotPlan
-from .tensorplan import TensorPlan, core_axes
+from .remapped import RemappedTensor, slab_axis
+from .tensorplan import Fill, TensorPlan, core_axes
 from .unchanged import UnchangedTensor
 
 
@@ -115,7 +116,7 @@ class Applier:
         old = self._old_array(lp, slot, new.dtype, count=not (slabs and big), release=not slabs)
         if slabs:
             return RemappedTensor.make(self, lp, slot, new, old, counted=not big)
-        return self._remap(lp, slot, new, old)
+        return self.remap(lp, slot, new, old)
 
     def _unchanged(self, lp: LayerPlan, slot: SlotPlan, new: np.ndarray):
         """The old tensor itself, as a source of bytes, when the remap maps every position to the same
@@ -138,7 +139,7 @@ class Applier:
             self._old_array(lp, slot, new.dtype)  # counts its NaN/Inf
         return UnchangedTensor(self.old_gi, self.old_gi.inits[slot.old_tensor]), _maps_key(maps, tp), slot.old_tensor
 
-    def _count_rows(self, name: str, old: np.ndarray, ax: int, m: np.ndarray) -> None:
+    def count_rows(self, name: str, old: np.ndarray, ax: int, m: np.ndarray) -> None:
         """NaN/Inf in the old rows (along `ax`) a slab copies, each old row counted once."""
         seen = self.counted.setdefault(name, np.zeros(old.shape[ax], dtype=bool))
         rows = np.unique(m[m >= 0])
@@ -173,10 +174,11 @@ class Applier:
             old = old.astype(dtype)
         return old
 
-    def _remap(self, lp: LayerPlan, slot: SlotPlan, new: np.ndarray, old: np.ndarray, rows=None, count: bool = True):
+    def remap(self, lp: LayerPlan, slot: SlotPlan, new: np.ndarray, old: np.ndarray, rows=None, count=True, cols=None):
         """The new tensor with the old values moved in; with rows=(lo, hi), only those rows of its
-        first axis longer than 1 (_slab_axis), as (rows, maps key, old tensor), counting the NaN/Inf
-        of the old rows they copy unless count is False (counted before)."""
+        first axis longer than 1 (remapped.slab_axis), as (rows, maps key, old tensor), counting the NaN/Inf
+        of the old rows they copy unless count is False (counted before); with cols=k too, only their
+        columns from k on, which copy nothing old (remapped.RemappedTensor.pieces copies the rest)."""
         roles, new_shape = core_axes(slot.roles, new.shape)
         old_roles_full = slot.old_roles if slot.old_tensor else slot.roles
         old_roles, old_shape = core_axes(old_roles_full, old.shape)
@@ -202,16 +204,19 @@ class Applier:
         lo = 0
         if rows is not None:
             key = _maps_key(maps, tp)
-            ax = _slab_axis(out.shape)
+            ax = slab_axis(out.shape)
             lo = rows[0]
             maps[ax] = maps[ax][rows[0] : rows[1]]
             out = out[(slice(None),) * ax + (slice(rows[0], rows[1]),)]
+        if cols is not None:
+            maps[1], out = maps[1][cols:], out[:, cols:]
+            tp = replace(tp, fills=tuple(_from_column(f, cols) for f in tp.fills))
         out, old = _move_values(out, old, maps, tp)
         if tp.share or tp.noisy is not None:
             _share_and_perturb(out, roles, tp, self.plan.noise, None if rows is None else (ax, lo))
         if rows is not None:
             if count and slot.old_tensor and np.issubdtype(old.dtype, np.floating):
-                self._count_rows(slot.old_tensor, old, ax, maps[ax])
+                self.count_rows(slot.old_tensor, old, ax, maps[ax])
             return out, key, slot.old_tensor
         return out.reshape(new.shape), _maps_key(maps, tp), slot.old_tensor  # a mean fill's maps included
 
@@ -319,6 +324,13 @@ def _move_values(
     if all(len(s) for s in sel_new):
         _block_copy(out, old, sel_new, sel_old)
     return out, old
+
+
+def _from_column(fill: Fill, k: int) -> Fill:
+    """The fill of a tensor's columns from k on, as a fill of that slice."""
+    if fill.axis != 1 or fill.positions is None:
+        return fill
+    return replace(fill, positions=fill.positions[fill.positions >= k] - k)
 
 
 def _wire_input(
@@ -482,91 +494,3 @@ def _runs(sn: np.ndarray, so: np.ndarray):
         (slice(int(sn[lo]), int(sn[lo]) + hi - lo), slice(int(so[lo]), int(so[lo]) + hi - lo))
         for lo, hi in zip(bounds[:-1], bounds[1:])
     ]
-
-
-def _slab_axis(shape) -> int:
-    """The axis slabs are cut along: the first longer than 1 (slabs of it are contiguous in C order)."""
-    return next((i for i, n in enumerate(shape) if n > 1), len(shape))
-
-
-class RemappedTensor:
-    """A remapped tensor computed when it is written, in slabs of rows of its first axis, so that
-    a tensor larger than memory is never whole; array() computes it whole (verification, Result.model).
-    An io.LazyTensor."""
-
-    def __init__(
-        self, applier: Applier, lp: LayerPlan, slot: SlotPlan, new: np.ndarray, old: np.ndarray, counted: bool = False
-    ):
-        self.applier, self.lp, self.slot, self.new, self.old = applier, lp, slot, new, old
-        self.count = not counted  # the old values' NaN/Inf are counted by the slabs unless counted before
-        self.shape, self.dtype, self.nbytes = new.shape, new.dtype, new.nbytes
-        core = core_axes(slot.roles, new.shape)[1]
-        self.rows = core[_slab_axis(core)]
-        self.row_bytes = max(1, self.nbytes // max(1, self.rows))
-        self._whole: np.ndarray | None = None
-
-    @staticmethod
-    def possible(applier: Applier, lp: LayerPlan, slot: SlotPlan, new: np.ndarray) -> bool:
-        roles, core = core_axes(slot.roles, new.shape)
-        ax = _slab_axis(core)
-        if ax >= len(core):
-            return False
-        # new output units are placed by absolute position, the mean of old units needs them all
-        return not (lp.new_outputs and "out" in roles and (roles[ax] == "out" or applier.plan.new_units == "mean"))
-
-    @classmethod
-    def make(cls, applier, lp, slot, new, old, counted: bool = False):
-        first = applier._remap(lp, slot, new, old, rows=(0, 0))  # checks the layout, gives the key
-        if first is None:
-            return None
-        return cls(applier, lp, slot, new, old, counted), first[1], first[2]
-
-    def slab(self, lo: int, hi: int) -> np.ndarray:
-        return self.applier._remap(self.lp, self.slot, self.new, self.old, rows=(lo, hi), count=self.count)[0]
-
-    def array(self) -> np.ndarray:
-        if self._whole is not None:
-            return self._whole
-        return self.slab(0, self.rows).reshape(self.shape)
-
-    def __array__(self, dtype=None, copy=None):
-        a = self.array()
-        return a if dtype is None else a.astype(dtype)
-
-    def keep(self) -> np.ndarray:
-        """Compute it whole once and keep it (verification runs on it, then it is written)."""
-        self._prefetch()
-        self._whole = self.array()
-        self._release()  # the inputs' pages: the tensor is computed, they are not needed again
-        return self._whole
-
-    def drop(self) -> None:
-        self._whole = None
-
-    def file_range(self) -> None:
-        """Computed, not read: its bytes lie in no file."""
-        return None
-
-    def _prefetch(self) -> None:
-        self.applier.plan.new.gi.prefetch(self.slot.new_tensor)
-        if self.slot.old_tensor:
-            self.applier.old_gi.prefetch(self.slot.old_tensor)
-
-    def _release(self) -> None:
-        self.applier.plan.new.gi.release(self.slot.new_tensor)
-        if self.slot.old_tensor:
-            self.applier.old_gi.release(self.slot.old_tensor)
-
-    def iter_chunks(self, limit: int):
-        if self._whole is not None:
-            flat = self._whole.reshape(-1)
-            step = max(1, limit // flat.itemsize)
-            for lo in range(0, flat.size, step):
-                yield flat[lo : lo + step]
-            return
-        step = max(1, limit // self.row_bytes)
-        self._prefetch()
-        for lo in range(0, self.rows, step):
-            chunk = self.slab(lo, min(self.rows, lo + step))
-            yield chunk.reshape(-1)
-            self._release()

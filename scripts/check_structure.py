@@ -60,7 +60,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("plan_value",),
     ("clone", "kept"),
     ("planner",),
-    ("apply", "unchanged", "remap"),
+    ("apply", "remapped", "unchanged", "remap"),
     ("cuts", "verify_blocks"),
     ("verify",),
     ("perturb",),

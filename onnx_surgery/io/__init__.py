@@ -27,7 +27,7 @@ from . import limits
 from .atomic import atomic_write_text, check_output_path, new_data_name
 from .checks import RUNTIME_DOMAINS, check_header
 from .external import EXTERNAL_KEYS
-from .lazy import LazyTensor
+from .lazy import FileSpan, LazyTensor, SpannedTensor
 from .limits import machine_memory_bytes
 from .loading import ModelSource, load
 from .mapped import MappedData
@@ -37,7 +37,9 @@ from .tensors import all_tensors, copy_except, tensor_header, tensor_nbytes, ten
 __all__ = [
     "EXTERNAL_KEYS",
     "RUNTIME_DOMAINS",
+    "FileSpan",
     "LazyTensor",
+    "SpannedTensor",
     "MappedData",
     "ModelSource",
     "all_tensors",

@@ -8,6 +8,7 @@ levers ask for what they need through this protocol (onnx-ir's TensorProtocol pl
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -43,6 +44,25 @@ class LazyTensor(Protocol):
     def file_range(self) -> tuple[Path, int, int] | None:
         """(file, offset, length) where its bytes lie as they are, or None: the writer then copies
         them inside the kernel."""
+        ...
+
+
+@dataclass(frozen=True)
+class FileSpan:
+    """Bytes of a tensor's values that lie in a file as they are (a run of an old tensor's rows):
+    the writer copies them inside the kernel instead of through a buffer."""
+
+    path: Path
+    offset: int
+    length: int
+
+
+@runtime_checkable
+class SpannedTensor(Protocol):
+    """A lazy tensor whose values are partly spans of a file: it gives them as pieces."""
+
+    def pieces(self, limit: int) -> Iterator[np.ndarray | FileSpan]:
+        """Its values in C order: flat chunks of at most about `limit` bytes, and file spans."""
         ...
 
 

@@ -17,7 +17,7 @@ from onnx import external_data_helper as ext
 from ..errors import SurgeryError
 from . import limits
 from .atomic import new_data_name, publish, temp_file
-from .lazy import LazyTensor, iter_chunks
+from .lazy import FileSpan, LazyTensor, SpannedTensor, iter_chunks
 from .tensors import copy_except, set_external, tensor_header
 from .wire import GRAPH_INITIALIZER, MODEL_GRAPH, TENSOR_RAW_DATA, key_len
 
@@ -25,7 +25,7 @@ if TYPE_CHECKING:
     from ..progress import Progress
 
 
-class _Copier:
+class Copier:
     """Writes a value whose bytes lie in a file as they are (an untouched tensor of either model) inside
     the kernel: os.copy_file_range, else os.sendfile; False when neither is possible (the caller then
     writes the value's chunks)."""
@@ -38,18 +38,22 @@ class _Copier:
 
     def copy(self, fh: BinaryIO, value: np.ndarray | LazyTensor, wb: _Writeback, progress: Progress | None) -> bool:
         where = value.file_range() if self.ok and isinstance(value, LazyTensor) else None
-        if where is None:
+        if where is None or where[2] != _value_nbytes(value):
             return False
-        path, offset, length = where
-        if length != _value_nbytes(value):
+        return self.copy_span(fh, FileSpan(*where), wb, progress)
+
+    def copy_span(self, fh: BinaryIO, span: FileSpan, wb: _Writeback, progress: Progress | None) -> bool:
+        """The span's bytes at the file's position, inside the kernel; False (nothing written) when
+        that is not possible here."""
+        if not self.ok:
             return False
-        if path not in self.fds:
-            self.fds[path] = os.open(path, os.O_RDONLY)
-        src, dst = self.fds[path], fh.fileno()
+        if span.path not in self.fds:
+            self.fds[span.path] = os.open(span.path, os.O_RDONLY)
+        src, dst = self.fds[span.path], fh.fileno()
         start, done = os.lseek(dst, 0, os.SEEK_CUR), 0
         try:
-            while done < length:
-                n = self._step(src, dst, offset + done, min(self.STEP, length - done))
+            while done < span.length:
+                n = self._step(src, dst, span.offset + done, min(self.STEP, span.length - done))
                 if n <= 0:
                     raise OSError("no progress")
                 done += n
@@ -64,6 +68,19 @@ class _Copier:
             self.ok = False
             return False
         return True
+
+    def read_span(self, span: FileSpan) -> np.ndarray:
+        """The span's bytes read into memory (where they cannot be copied inside the kernel)."""
+        if span.path not in self.fds:
+            self.fds[span.path] = os.open(span.path, os.O_RDONLY)
+        out = np.empty(span.length, np.uint8)
+        view, at = out.data, 0
+        while at < span.length:
+            n = os.preadv(self.fds[span.path], [view[at:]], span.offset + at)
+            if n <= 0:
+                raise SurgeryError(f"{span.path}: ended before the tensor's bytes (truncated while writing?)")
+            at += n
+        return out
 
     @staticmethod
     def _step(src: int, dst: int, offset: int, count: int) -> int:
@@ -84,16 +101,22 @@ class _Copier:
 
 
 def _write_value(
-    fh: BinaryIO, value: np.ndarray | LazyTensor, wb: _Writeback, progress: Progress | None, copier: _Copier
+    fh: BinaryIO, value: np.ndarray | LazyTensor, wb: _Writeback, progress: Progress | None, copier: Copier
 ) -> None:
-    """One tensor's bytes at the file's position: copied inside the kernel when they lie in a file."""
+    """One tensor's bytes at the file's position: copied inside the kernel where they lie in a file
+    (the whole tensor, or the spans of its pieces)."""
     if copier.copy(fh, value, wb, progress):
         return
-    for chunk in iter_chunks(value, limits.CHUNK_BYTES):
-        _write_all(fh, chunk)
-        wb.wrote(chunk.nbytes)
+    pieces = value.pieces(limits.CHUNK_BYTES) if isinstance(value, SpannedTensor) else None
+    for piece in pieces if pieces is not None else iter_chunks(value, limits.CHUNK_BYTES):
+        if isinstance(piece, FileSpan):
+            if copier.copy_span(fh, piece, wb, progress):
+                continue
+            piece = copier.read_span(piece)
+        _write_all(fh, piece)
+        wb.wrote(piece.nbytes)
         if progress is not None:
-            progress.advance(chunk.nbytes)
+            progress.advance(piece.nbytes)
 
 
 def _value_nbytes(value: np.ndarray | LazyTensor) -> int:
@@ -159,7 +182,7 @@ def save_streaming(
     if progress is not None:
         progress.start("writing", sum(sizes.values()), len(data))
     tmp_model = tmp_data = None
-    copier = _Copier()
+    copier = Copier()
     try:
         if external:
             fd, tmp_data = temp_file(folder, ".data.tmp")
@@ -190,7 +213,7 @@ def _write_data_file(
     data: dict,
     data_name: str,
     progress: Progress | None,
-    copier: _Copier,
+    copier: Copier,
 ) -> None:
     """The external data file: the given values and the model's own large inline tensors, 4 KiB aligned;
     their headers then name it, and their sizes are set to -1 (written externally)."""
@@ -242,7 +265,7 @@ def _write_model_file(
     pieces: list,
     data: dict,
     progress: Progress | None,
-    copier: _Copier,
+    copier: Copier,
 ) -> None:
     """The model file: the model's fields, then the graph's, then each initializer with its values."""
     wb = _Writeback(fh)
