@@ -1,4 +1,4 @@
-"""README.md's code blocks: found, run as a user would paste them, and the generated ones rewritten.
+"""The code blocks of README.md and docs/*.md: found, run as a user would paste them, and the generated ones rewritten.
 
 Every fenced block is run by tests/test_readme.py unless an HTML comment just above it says
 otherwise:
@@ -164,20 +164,31 @@ def command_output(command: str, folder: Path) -> str:
     return r.stdout + r.stderr
 
 
-def command_reference() -> str:
-    """The usage line of every command, from the parsers themselves."""
+def parsers() -> list[argparse.ArgumentParser]:
+    """The parser of every ``onnx-surgery`` command, formatting at USAGE_WIDTH columns (not the terminal's)."""
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
     from onnx_surgery import cli
 
-    parsers = [cli.main_parser()] + [make() for make, _ in cli.COMMANDS.values()]
-    usages = []
-    for p in parsers:
+    found = [cli.main_parser()] + [make() for make, _ in cli.COMMANDS.values()]
+    for p in found:
         cls = p.formatter_class
         p.formatter_class = lambda prog, cls=cls: cls(prog, width=USAGE_WIDTH)  # type: ignore[misc]
+    return found
+
+
+def command_reference() -> str:
+    """The usage line of every command, from the parsers themselves."""
+    usages = []
+    for p in parsers():
         usage = p.format_usage().rstrip().split("\n")  # continuation lines indented under "usage: "
         usages += [usage[0].removeprefix("usage: ")] + [line.removeprefix(" " * len("usage: ")) for line in usage[1:]]
     return "\n".join(usages) + "\n"
+
+
+def command_help() -> list[tuple[str, str]]:
+    """Each command's name and its whole ``--help``, from the parsers (the site's command reference)."""
+    return [(p.prog, p.format_help()) for p in parsers()]
 
 
 def generated(block: Block, folder: Path) -> str:
