@@ -35,7 +35,24 @@ class Result:
     `model` is the complete ModelProto, built on first use. save() does not build it: it writes
     the tensors one by one from `data` (initializer name -> values: memory-mapped arrays of the
     inputs, new arrays, or slabs computed as they are written), so the output is never whole
-    in memory."""
+    in memory. `str(result)` is the text the command prints (the per-layer table, the ports,
+    the verification and its verdict); `report()` is the JSON the command's `--report` writes.
+
+    Attributes:
+        plan: the plan the surgery applied (a frozen, serialisable `Plan`).
+        verification: the onnxruntime comparison of the result with the old model, or None with
+            `verify=False`.
+        notes: what the surgery noted beyond the plan's own notes.
+        timings: seconds spent loading, planning, applying, verifying and saving.
+        perturbation: what an init lever (`perturb=`) changed after the plan, or None.
+
+    Examples:
+        >>> res = onnx_surgery.surgery("models/cartpole_obs2.onnx", "models/cartpole_obs4.onnx")
+        >>> res.verification.preserved
+        True
+        >>> res.save("cartpole_obs4.trained.onnx")
+        PosixPath('cartpole_obs4.trained.onnx')
+    """
 
     _model: onnx.ModelProto  # the new model's graph; initializers in `data` hold only headers
     plan: Plan
@@ -62,6 +79,18 @@ class Result:
         return self._model
 
     def save(self, path: str | os.PathLike) -> Path:
+        """Write the result to `path`, atomically, tensor by tensor.
+
+        Args:
+            path: where to write; refused when it is one of the inputs (also through a link).
+
+        Returns:
+            The path written.
+
+        Examples:
+            >>> res.save("cartpole_obs4.trained.onnx")
+            PosixPath('cartpole_obs4.trained.onnx')
+        """
         start = time.perf_counter()
         if self.data is None:
             out = save(self._model, path, inputs=list(self.inputs))
@@ -79,6 +108,15 @@ class Result:
         return out
 
     def report(self) -> dict:
+        """The JSON report the command's `--report` writes.
+
+        Returns:
+            The plan's dict with the notes, the verification, the timings and the perturbation.
+
+        Examples:
+            >>> res.report()["verification"]["preserved"]
+            True
+        """
         d = self.plan.to_dict()
         d["notes"] = list(dict.fromkeys(d["notes"] + self.notes))
         d["verification"] = self.verification.as_dict() if self.verification else None
@@ -88,7 +126,20 @@ class Result:
 
     def remap_like(self, new_tensor: str, old_array: ArrayLike) -> np.ndarray:
         """An array shaped like the old initializer feeding `new_tensor` (an optimiser moment, say),
-        moved by the plan into `new_tensor`'s shape; new positions zero (onnx_surgery.remap)."""
+        moved by the plan into `new_tensor`'s shape; new positions zero (onnx_surgery.remap).
+
+        Args:
+            new_tensor: the name of an initializer of the new model.
+            old_array: an array shaped like the old initializer the plan maps into `new_tensor`.
+
+        Returns:
+            The array moved the way the weights moved, shaped like `new_tensor`.
+
+        Examples:
+            >>> moment = np.ones((16, 2), np.float32)   # shaped like the old hidden.0 weight
+            >>> res.remap_like("hidden.0.weight", moment).shape
+            (16, 4)
+        """
         from .remap import remap_like
 
         return remap_like(self.plan, new_tensor, old_array)
@@ -173,8 +224,32 @@ def plan(
     pairing: str = "auto",
     pairs: dict[str, str] | None = None,
 ) -> Plan:
-    """The plan of a surgery. pairing: how layers pair (ids, names, auto: ids, then names, then the
-    structure of both graphs); pairs: old layer id -> new layer id, set by hand (--pair OLD=NEW)."""
+    """The plan of a surgery, without touching a weight: what `surgery` would copy and initialise.
+
+    Args:
+        old: the trained model, a path or an `onnx.ModelProto` (never modified).
+        new: the changed architecture, a path or an `onnx.ModelProto` (never modified).
+        init: how new units and layers start: "preserve", "keep" or "clone" (see `surgery`).
+        new_units: how new output units start: "keep", "zero", "mean" or "copy:ID".
+        rename: new port name -> old port name, for inputs and outputs renamed between the models.
+        max_bytes: the largest total of tensor bytes accepted (default 80% of memory).
+        timings: a dict that receives the seconds spent loading and planning.
+        noise: with init="clone", noise of this relative size added to the copies.
+        pairing: how layers pair: "ids", "names" or "auto" (ids, then names, then the structure
+            of both graphs).
+        pairs: old layer id -> new layer id, set by hand (`--pair OLD=NEW`).
+
+    Returns:
+        The `Plan`, a frozen value (`to_dict()`, `to_json()`).
+
+    Raises:
+        SurgeryError: an input or an option is refused (the command's exit code 2).
+
+    Examples:
+        >>> p = onnx_surgery.plan("models/cartpole_obs2.onnx", "models/cartpole_obs4.onnx")
+        >>> [layer.id for layer in p.layers]
+        ['hidden.0', 'out']
+    """
     rename, pairs = options.surgery(
         init=init, noise=noise, pairing=pairing, rename=rename, pairs=pairs, max_bytes_value=max_bytes
     )
@@ -232,22 +307,50 @@ def surgery(
 ) -> Result:
     """Carry the old model's weights into the new model.
 
-    old, new: paths or onnx.ModelProto (never modified). Returns a Result whose `model` is the new
-    model with its initializers replaced. With strict=True a surgery expected to preserve the old
-    function that does not raises NotPreservedError (the command's exit code 3). init: preserve,
-    keep or clone (new hidden units copy old ones, the weights reading them are shared; `noise`
-    adds noise of that relative size to the copies). progress: False
-    for silence, None for a progress bar on stderr when it is a terminal and the work takes a while.
-
     Models loaded from paths are memory-mapped, not parsed whole; the result is computed tensor
     by tensor as Result.save() writes it (see Result).
 
-    perturb: an init lever on top of the plan (onnx_surgery.perturb): "small:TOL" (the zeroed columns of new
-    inputs and units get random values moving the outputs by at most TOL) or "shrink:L:S" (shrink and perturb).
+    Args:
+        old: the trained model, a path or an `onnx.ModelProto` (never modified).
+        new: the changed architecture, a path or an `onnx.ModelProto` (never modified).
+        init: "preserve" (new inputs and units start with zero influence, new layers as
+            identities), "keep" (only the copy) or "clone" (new hidden units copy old ones, the
+            weights reading them are shared).
+        new_units: how new output units start: "keep", "zero", "mean" or "copy:ID".
+        verify: compare the result with the old model in onnxruntime.
+        samples: random samples fed to both models (default: enough for 64 input vectors per unit).
+        seed: the seed of those samples.
+        atol: the absolute tolerance of the comparison.
+        rtol: the relative tolerance of the comparison.
+        rename: new port name -> old port name, for inputs and outputs renamed between the models.
+        strict: raise NotPreservedError when a surgery expected to preserve the old function does not
+            (the command's exit code 3).
+        max_bytes: the largest total of tensor bytes accepted (default 80% of memory).
+        progress: False for silence, None for a progress bar on stderr when it is a terminal and
+            the work takes a while.
+        noise: with init="clone", noise of this relative size added to the copies.
+        perturb: an init lever on top of the plan (onnx_surgery.perturb): "small:TOL" (the zeroed
+            columns of new inputs and units get random values moving the outputs by at most TOL)
+            or "shrink:L:S" (shrink and perturb).
+        pairing: "ids", "names" or "auto" (default: explicit ids, then names, then the structure of
+            both graphs where names leave layers unpaired or contradict it).
+        pairs: old layer id -> new layer id, set by hand.
+        max_memory: bytes (or "2G") verification may use, one sub-graph at a time (verify_blocks).
 
-    pairing: ids, names or auto (default: explicit ids, then names, then the structure of both graphs
-    where names leave layers unpaired or contradict it); pairs: old layer id -> new layer id by hand.
-    max_memory: bytes (or "2G") verification may use, one sub-graph at a time (verify_blocks)."""
+    Returns:
+        A `Result` whose `model` is the new model with its initializers replaced.
+
+    Raises:
+        SurgeryError: an input or an option is refused (the command's exit code 2).
+        NotPreservedError: with strict=True, the result does not compute the old function.
+
+    Examples:
+        >>> res = onnx_surgery.surgery("models/cartpole_obs2.onnx", "models/cartpole_obs4.onnx")
+        >>> res.verification.max_abs_diff
+        0.0
+        >>> res.save("cartpole_obs4.trained.onnx")
+        PosixPath('cartpole_obs4.trained.onnx')
+    """
     from . import perturb as _perturb
 
     samples, seed, atol, rtol = options.verification(samples=samples, seed_value=seed, atol=atol, rtol=rtol)
@@ -316,7 +419,29 @@ def verify_models(
     rename: dict[str, str] | None = None,
     max_memory: int | str | None = None,
 ) -> Verification:
-    """Compare two models on shared unit ids, as surgery() does after applying a plan (max_memory: see surgery)."""
+    """Compare two models on shared unit ids, as surgery() does after applying a plan.
+
+    Args:
+        old: the reference model, a path or an `onnx.ModelProto`.
+        new: the model compared with it, a path or an `onnx.ModelProto`.
+        samples: random samples fed to both models (default: enough for 64 input vectors per unit).
+        seed: the seed of those samples.
+        atol: the absolute tolerance.
+        rtol: the relative tolerance.
+        rename: new port name -> old port name.
+        max_memory: bytes (or "2G") the comparison may use (see `surgery`).
+
+    Returns:
+        The `Verification`: the differences per output and whether the models agree.
+
+    Raises:
+        SurgeryError: an input or an option is refused.
+
+    Examples:
+        >>> v = onnx_surgery.verify_models("models/cartpole_obs2.onnx", "cartpole_obs4.trained.onnx")
+        >>> v.preserved
+        True
+    """
     samples, seed, atol, rtol = options.verification(samples=samples, seed_value=seed, atol=atol, rtol=rtol)
     max_memory = options.byte_size(max_memory, "max_memory=")
     rename = options.one_to_one(rename, "rename=", "new port", "old port")
@@ -327,7 +452,22 @@ def verify_models(
 
 
 def inspect(model: ModelSource) -> dict:
-    """Layers, ids, kinds, shapes and unit ids as the tool sees them."""
+    """Layers, ids, kinds, shapes and unit ids as the tool sees them (what `inspect --json` prints).
+
+    Args:
+        model: a path or an `onnx.ModelProto`.
+
+    Returns:
+        A JSON-serialisable dict with the model's layers and ports.
+
+    Raises:
+        SurgeryError: the model is refused.
+
+    Examples:
+        >>> info = onnx_surgery.inspect("models/cartpole_obs4.onnx")
+        >>> [layer["id"] for layer in info["layers"]]
+        ['hidden.0', 'out']
+    """
     m = load(model)
     view = analyse(m, _name(model, "the"))
     return view_dict(view)
@@ -385,7 +525,24 @@ def annotate(
 ) -> onnx.ModelProto:
     """A copy of `model` with unit ids of inputs/outputs and layer ids written into its metadata.
 
-    layers maps a node name or a weight (initializer) name to a layer id."""
+    Args:
+        model: a path or an `onnx.ModelProto` (never modified).
+        units: graph input or output name -> its unit ids, one per unit of its unit axis.
+        layers: a node name or a weight (initializer) name -> a layer id.
+        axes: graph input name -> its unit axis.
+
+    Returns:
+        The annotated copy.
+
+    Raises:
+        SurgeryError: a name that is not in the model, or ids that do not fit it.
+
+    Examples:
+        >>> m = onnx_surgery.annotate("models/cartpole_obs2.onnx", units={"q": ["left", "right"]},
+        ...                           layers={"/hidden.0/Gemm": "encoder"})
+        >>> onnx_surgery.save(m, "old.onnx")
+        PosixPath('old.onnx')
+    """
     units = {options.name(k, "units="): _id_list(v, f"units= {k!r}") for k, v in _mapping(units, "units=").items()}
     layers = {
         options.name(k, "layers="): options.name(v, f"layers= {k!r}") for k, v in _mapping(layers, "layers=").items()

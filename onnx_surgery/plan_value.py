@@ -154,6 +154,30 @@ class PortPlan:
 
 @dataclass(frozen=True, eq=False)
 class Plan:
+    """What a surgery does, decided before any weight is touched: a frozen, serialisable value.
+
+    Everything after planning only reads it: the weights are computed from its per-initializer
+    `tensors`, the report and the picture from its layers and ports.
+
+    Attributes:
+        init: the init strategy ("preserve", "keep" or "clone").
+        new_units: how new output units start ("keep", "zero", "mean" or "copy:ID").
+        layers: one `LayerPlan` per layer: its status (transferred, new or removed), how it was
+            paired, its unit counts and notes.
+        ports: one `PortPlan` per graph input and output: shared, new and removed units.
+        expected_preserved: whether the new model should compute the old function on shared units.
+        reasons: why it should not, when it should not.
+        notes: what the plan noticed (residual streams, constants it leaves, ...).
+        tensors: one `TensorPlan` per slot of a kept layer: per-axis index maps, fills, sources.
+
+    Examples:
+        >>> p = onnx_surgery.plan("models/cartpole_obs2.onnx", "models/cartpole_obs4.onnx")
+        >>> p.expected_preserved
+        True
+        >>> p.to_dict()["layers"][0]["status"]
+        'transferred'
+    """
+
     init: str
     new_units: str
     layers: tuple[LayerPlan, ...]
@@ -168,7 +192,15 @@ class Plan:
     tensors: tuple[TensorPlan, ...] = ()  # one per slot of a kept layer, in layer order
 
     def to_dict(self) -> dict:
-        """The report's form (--report)."""
+        """The report's form (--report).
+
+        Returns:
+            A JSON-serialisable dict: init, layers, ports, expected_preserved, not_preserved_because, notes.
+
+        Examples:
+            >>> sorted(p.to_dict())[:3]
+            ['expected_preserved', 'init', 'layers']
+        """
         return {
             "init": self.init,
             "new_units": self.new_units,

@@ -95,7 +95,23 @@ def sources(plan: Plan) -> dict[str, Source]:
 def remap_state(plan: Plan, arrays: dict) -> dict[str, np.ndarray]:
     """Arrays shaped like old initializers (by old name) -> arrays shaped like the new initializers
     they feed (by new name). Copied positions carry the old values, new positions are zero; a new
-    tensor whose source is not in `arrays` (or that has none) is all zeros."""
+    tensor whose source is not in `arrays` (or that has none) is all zeros.
+
+    For optimiser state: Adam's moments move the way the weights moved.
+
+    Args:
+        plan: the surgery's plan (`result.plan`).
+        arrays: old initializer name -> an array shaped like it.
+
+    Returns:
+        New initializer name -> the array moved into its shape.
+
+    Examples:
+        >>> res = onnx_surgery.surgery("models/cartpole_obs2.onnx", "models/cartpole_obs4.onnx")
+        >>> moments = onnx_surgery.remap_state(res.plan, {"hidden.0.weight": np.ones((16, 2))})
+        >>> moments["hidden.0.weight"].shape
+        (16, 4)
+    """
     out = {}
     for name, src in sources(plan).items():
         if src.old_tensor and src.old_tensor in arrays:

@@ -27,8 +27,28 @@ def load(
 ) -> onnx.ModelProto:
     """Load a model from a path (safely) or accept a ModelProto as it is.
 
-    With `mapped` (a MappedData), the payloads of large tensors are not parsed: they stay in
-    the files, memory-mapped, as read-only arrays in `mapped` (the model holds their headers)."""
+    A path is checked before anything is allocated (a regular ONNX file under 2 GB, known opsets,
+    declared sizes that match the bytes present, external data only inside the model's folder;
+    see the threat model).
+
+    Args:
+        source: a path, or an `onnx.ModelProto` (checked, never modified).
+        what: how messages name the model ("old", "new").
+        max_bytes: the largest total of tensor bytes accepted (default 80% of memory).
+        mapped: a MappedData: the payloads of large tensors are not parsed, they stay in the
+            files, memory-mapped, as read-only arrays in `mapped` (the model holds their headers).
+
+    Returns:
+        The model.
+
+    Raises:
+        SurgeryError: the file or the model is refused, in one line.
+
+    Examples:
+        >>> model = onnx_surgery.load("models/cartpole_obs2.onnx")
+        >>> [i.name for i in model.graph.input]
+        ['obs']
+    """
     if max_bytes is None:
         max_bytes = int(limits.machine_memory_bytes() * limits.DEFAULT_MAX_BYTES_FRACTION)
     if isinstance(source, onnx.ModelProto):

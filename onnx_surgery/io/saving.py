@@ -29,8 +29,29 @@ def save(
 ) -> Path:
     """Write atomically. Models over 2 GB put their tensors in `<name>.<16 hex>.data` beside the output.
 
-    `data` maps initializer names to their values (arrays or LazyTensors): those are written from there, tensor by tensor, whatever the model holds;
-    with it, external=True writes external data whatever the size."""
+    A temp file in the destination folder, fsynced, then renamed: a kill at any moment leaves no
+    output or a complete one.
+
+    Args:
+        model: the model to write.
+        path: where to write it.
+        inputs: paths the output must not be (also through a link): the models it was made from.
+        data: initializer names -> their values (arrays or LazyTensors): those are written from
+            there, tensor by tensor, whatever the model holds.
+        progress: a progress bar to advance by the bytes written.
+        external: with `data`, True writes external data whatever the size.
+
+    Returns:
+        The path written.
+
+    Raises:
+        SurgeryError: the output is one of `inputs`, or cannot be written.
+
+    Examples:
+        >>> model = onnx_surgery.annotate("models/cartpole_obs2.onnx", units={"q": ["left", "right"]})
+        >>> onnx_surgery.save(model, "old.onnx", inputs=["models/cartpole_obs2.onnx"])
+        PosixPath('old.onnx')
+    """
     out = Path(path)
     check_output_path(out, list(inputs))
     folder = output_folder(out)

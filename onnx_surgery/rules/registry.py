@@ -113,7 +113,15 @@ def ops_with(*properties: str, without: tuple[str, ...] = ()) -> frozenset[str]:
 
 
 def covered_ops() -> list[str]:
-    """The op types that have a unit rule."""
+    """The op types that have a unit rule: the ops unit ids flow through.
+
+    Returns:
+        The op types, sorted.
+
+    Examples:
+        >>> "Relu" in onnx_surgery.covered_ops()
+        True
+    """
     return sorted(RULES)
 
 
