@@ -305,17 +305,12 @@ def surgery(
     pairs: dict[str, str] | None = None,
     max_memory: int | str | None = None,
 ) -> Result:
-    """Carry the old model's weights into the new model.
-
-    Models loaded from paths are memory-mapped, not parsed whole; the result is computed tensor
-    by tensor as Result.save() writes it (see Result).
+    """Carry the old model's weights into the new model; loaded memory-mapped, written tensor by tensor.
 
     Args:
         old: the trained model, a path or an `onnx.ModelProto` (never modified).
         new: the changed architecture, a path or an `onnx.ModelProto` (never modified).
-        init: "preserve" (new inputs and units start with zero influence, new layers as
-            identities), "keep" (only the copy) or "clone" (new hidden units copy old ones, the
-            weights reading them are shared).
+        init: "preserve" (new units start with zero influence), "keep" (only the copy) or "clone" (copies).
         new_units: how new output units start: "keep", "zero", "mean" or "copy:ID".
         verify: compare the result with the old model in onnxruntime.
         samples: random samples fed to both models (default: enough for 64 input vectors per unit).
@@ -323,33 +318,21 @@ def surgery(
         atol: the absolute tolerance of the comparison.
         rtol: the relative tolerance of the comparison.
         rename: new port name -> old port name, for inputs and outputs renamed between the models.
-        strict: raise NotPreservedError when a surgery expected to preserve the old function does not
-            (the command's exit code 3).
+        strict: raise NotPreservedError (exit code 3) when a surgery expected to preserve does not.
         max_bytes: the largest total of tensor bytes accepted (default 80% of memory).
-        progress: False for silence, None for a progress bar on stderr when it is a terminal and
-            the work takes a while.
+        progress: False for silence, None for a progress bar on stderr when it is a terminal.
         noise: with init="clone", noise of this relative size added to the copies.
-        perturb: an init lever on top of the plan (onnx_surgery.perturb): "small:TOL" (the zeroed
-            columns of new inputs and units get random values moving the outputs by at most TOL)
-            or "shrink:L:S" (shrink and perturb).
-        pairing: "ids", "names" or "auto" (default: explicit ids, then names, then the structure of
-            both graphs where names leave layers unpaired or contradict it).
+        perturb: an init lever on the plan: "small:TOL" or "shrink:L:S" (shrink and perturb).
+        pairing: "ids", "names" or "auto" (default: ids, then names, then the graphs' structure).
         pairs: old layer id -> new layer id, set by hand.
-        max_memory: bytes (or "2G") verification may use, one sub-graph at a time (verify_blocks).
+        max_memory: bytes (or "2G") verification may use, one sub-graph at a time.
 
     Returns:
-        A `Result` whose `model` is the new model with its initializers replaced.
-
-    Raises:
-        SurgeryError: an input or an option is refused (the command's exit code 2).
-        NotPreservedError: with strict=True, the result does not compute the old function.
+        A `Result`; a refused input or option raises SurgeryError (exit code 2).
 
     Examples:
-        >>> res = onnx_surgery.surgery("models/cartpole_obs2.onnx", "models/cartpole_obs4.onnx")
-        >>> res.verification.max_abs_diff
-        0.0
-        >>> res.save("cartpole_obs4.trained.onnx")
-        PosixPath('cartpole_obs4.trained.onnx')
+        >>> onnx_surgery.surgery("models/cartpole_obs2.onnx", "models/cartpole_obs4.onnx").verification.preserved
+        True
     """
     from . import perturb as _perturb
 

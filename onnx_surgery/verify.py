@@ -39,26 +39,10 @@ class OutputDiff:
 
 @dataclass
 class Verification:
-    """The onnxruntime comparison of two models on their shared unit ids (`Result.verification`).
-
-    Both models run on the same random samples: shared input ids get the same values, new input
-    ids and new inputs zero; the shared output ids are compared within `atol` and `rtol`.
-
-    Attributes:
-        samples: the number of samples (batch rows) fed to both models.
-        seed: the seed of the samples.
-        atol: the absolute tolerance.
-        rtol: the relative tolerance.
-        outputs: one comparison per shared output.
-        expected_preserved: whether the surgery was expected to preserve the old function.
-        skipped: what was not checked, when nothing was (then never preserved).
-        memory: how the models ran in the memory allowed, or None when they ran whole.
+    """The onnxruntime comparison of two models on shared unit ids (`Result.verification`): per output, the differences.
 
     Examples:
-        >>> v = onnx_surgery.verify_models("models/cartpole_obs2.onnx", "cartpole_obs4.trained.onnx")
-        >>> v.preserved, v.max_abs_diff
-        (True, 0.0)
-    """
+        >>> onnx_surgery.verify_models("models/cartpole_obs2.onnx", "cartpole_obs4.trained.onnx").preserved  # True"""
 
     samples: int
     seed: int
