@@ -48,6 +48,13 @@ class ConversionError(SurgeryError, ValueError):
     The message is one line and names the offending parameter, layer or
     algorithm. A SurgeryError (the tool's own error, as the core raises it), and a
     ValueError as before.
+
+    Examples:
+        >>> from onnx_surgery.converters import ConversionError, torch as ct
+        >>> try:
+        ...     ct.load_weights(other_net, "old.onnx")   # a module of another architecture
+        ... except ConversionError as e:
+        ...     print(e)
     """
 
 

@@ -24,7 +24,19 @@ from . import _common as C
 
 
 def rnn_fields(slot: str, layer: str) -> dict[str, Any]:
-    """The param-map fields of one OptimizedLSTMCell tensor held by the fused LSTM node."""
+    """The param-map fields of one OptimizedLSTMCell tensor held by the fused LSTM node.
+
+    Args:
+        slot: which of the LSTM node's initializers holds the tensor (``W``, ``R``, ``B_sum``).
+        layer: the cell's layer id.
+
+    Returns:
+        The entry's fields (transform ``rnn``, gates and their order, layout, slot, layer).
+
+    Examples:
+        >>> rnn_fields("W", "cell")["gate_perm"] == C.LSTM_GATE_PERM
+        True
+    """
     return {
         "transform": "rnn",
         "op": "LSTM",
@@ -38,7 +50,20 @@ def rnn_fields(slot: str, layer: str) -> dict[str, Any]:
 
 
 def onnx_block(fields: Mapping[str, Any], value: np.ndarray) -> np.ndarray:
-    """The initializer the fused node holds for ``value`` (one direction, leading axis 1)."""
+    """The initializer the fused node holds for ``value`` (one direction, leading axis 1).
+
+    Args:
+        fields: the entry's fields, from ``rnn_fields``.
+        value: the Flax variable's value.
+
+    Returns:
+        The ONNX initializer's value: gates reordered to ONNX's i,o,f,c; a bias as ``[Wb, Rb]``
+        with a zero recurrent half.
+
+    Examples:
+        >>> onnx_block(rnn_fields("B_sum", "cell"), np.zeros(4 * 8, np.float32)).shape
+        (1, 64)
+    """
     if fields["slot"] == "B_sum":
         blk = C.reorder_gates(value, fields["gate_perm"])
         return np.concatenate([blk, np.zeros_like(blk)])[None]
@@ -140,10 +165,20 @@ def fuse_steps(
 ) -> dict[str, dict[str, Any]]:
     """Rewrite each traced OptimizedLSTMCell step into one ONNX LSTM node.
 
-    ``cells``: the state path of each cell -> its layer id.  ``randoms``: the values the variables
-    held while jax2onnx traced (they identify the cell's initializers).  Returns, per fused
-    variable name, the param-map fields of its entry; a cell whose graph is not the pattern keeps
-    its Gemms (and maps as two dense layers).
+    A cell whose graph is not the pattern keeps its Gemms (and maps as two dense layers).
+
+    Args:
+        model: the model jax2onnx wrote, rewritten in place.
+        cells: the state path of each cell -> its layer id.
+        randoms: the values the variables held while jax2onnx traced (they identify the cell's
+            initializers).
+        index: the model's initializers by name.
+
+    Returns:
+        Per fused variable name, the param-map fields of its entry.
+
+    Examples:
+        >>> fused = fuse_steps(model, {"cell": "cell"}, randoms, C.InitializerIndex(model))
     """
     g = _Graph(model.graph)
     fused: dict[str, dict[str, Any]] = {}

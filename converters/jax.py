@@ -353,21 +353,37 @@ def export(
 ) -> onnx.ModelProto:
     """Export a Flax NNX ``module`` to an annotated ONNX model (and save it to ``path`` if given).
 
-    ``example_inputs``: an array or a tuple of positional arrays (numpy or jax; their dtypes are
-    the graph's).  ``units``: unit ids per graph input/output name.  ``input_names`` default to
-    the names of ``__call__``'s parameters, ``output_names`` to ``output_0``, ``output_1``, ...
-    ``dynamic_batch``: True (axis 0 of every input), False, or ``{input: axis}``.
-    ``inputs_as_nchw``: input names whose ONNX input is channels-first although the module reads
-    NHWC (a torch CNN's layout; jax2onnx adds the Transpose).  ``fuse_lstm``: each traced step of an
-    ``nnx.OptimizedLSTMCell`` becomes one ONNX LSTM node (``converters/flax_lstm.py``), the
-    recurrent layer the core changes gate by gate.  ``check`` runs onnxruntime on the
-    example inputs and requires the module's outputs.
+    Through jax2onnx; every trainable node gets the module's attribute path as layer id (``fc1``,
+    ``encoder.layers.0.linear``, ``attn.query``).
 
-    Example::
+    Args:
+        module: the Flax NNX module.
+        example_inputs: an array or a tuple of positional arrays (numpy or jax; their dtypes are
+            the graph's).
+        path: where to save the model; None to only return it.
+        units: unit ids per graph input/output name; positional when absent.
+        input_names: default to the names of ``__call__``'s parameters.
+        output_names: default to ``output_0``, ``output_1``, ...
+        dynamic_batch: True (axis 0 of every input), False, or ``{input: axis}``.
+        inputs_as_nchw: input names whose ONNX input is channels-first although the module reads
+            NHWC (a torch CNN's layout; jax2onnx adds the Transpose).
+        opset: the ONNX opset jax2onnx writes.
+        fuse_lstm: each traced step of an ``nnx.OptimizedLSTMCell`` becomes one ONNX LSTM node
+            (``converters/flax_lstm.py``), the recurrent layer the core changes gate by gate.
+        check: run onnxruntime on the example inputs and require the module's outputs.
 
-        mlp = MLP(nnx.Rngs(0))  # fc1 = nnx.Linear(4, 16), fc2 = nnx.Linear(16, 2)
-        onnx_surgery.converters.jax.export(mlp, np.zeros((1, 4), np.float32), "old.onnx",
-                                           input_names=["obs"], output_names=["q"])
+    Returns:
+        The annotated model.
+
+    Raises:
+        ConversionError: the module cannot be exported (a scan over time, ``nnx.RNN``, becomes a
+            Loop the core cannot change), or its export does not compute its outputs.
+
+    Examples:
+        >>> from onnx_surgery.converters import jax as cj
+        >>> mlp = MLP(nnx.Rngs(0))  # fc1 = nnx.Linear(4, 16), fc2 = nnx.Linear(16, 2)
+        >>> model = cj.export(mlp, np.zeros((1, 4), np.float32), "old.onnx",
+        ...                   input_names=["obs"], output_names=["q"])
     """
     _check_module(module)
     _check_no_scan(module)
@@ -466,17 +482,27 @@ def _export(
 def load_weights(module: Any, path_or_model: Any, *, strict: bool = True, param_map: Any = None) -> list[str]:
     """Put the initializers of an ONNX model back into a Flax NNX ``module``; returns the names loaded.
 
-    ``path_or_model``: a path, an ``onnx.ModelProto`` or the ``Result`` of
-    ``onnx_surgery.surgery`` (the same in every converter's ``load_weights``).  The model's own
-    ``onnx_surgery.param_map`` is used, or ``param_map`` (an exported ONNX file / ModelProto /
-    the JSON object) when given.  With ``strict``, a module variable without a value, or a mapped
-    one the module lacks, raises ConversionError.  Every shape is checked before anything is
+    Written into the module's state (``nnx.update``). Every shape is checked before anything is
     assigned: on error the module is untouched.
 
-    Example::
+    Args:
+        module: the Flax NNX module to load into.
+        path_or_model: a path, an ``onnx.ModelProto`` or the ``Result`` of
+            ``onnx_surgery.surgery`` (the same in every converter's ``load_weights``).
+        strict: a module variable without a value, or a mapped one the module lacks, raises
+            ConversionError.
+        param_map: the parameter map to use (an exported ONNX file / ModelProto / the JSON
+            object) instead of the model's own ``onnx_surgery.param_map``.
 
-        result = onnx_surgery.surgery("old.onnx", "new.onnx")
-        onnx_surgery.converters.jax.load_weights(new_mlp, result)
+    Returns:
+        The attribute paths of the variables that were loaded.
+
+    Raises:
+        ConversionError: a variable that does not fit, named (nothing is assigned).
+
+    Examples:
+        >>> result = onnx_surgery.surgery("old.onnx", "new.onnx")
+        >>> loaded = cj.load_weights(new_mlp, result)
     """
     _check_module(module)
     C.check_flag(strict, "strict=")

@@ -720,10 +720,35 @@ def export(
 ) -> onnx.ModelProto:
     """Convert a built Keras model to an annotated ONNX model (saved to ``path`` if given).
 
-    ``inputs_as_nchw``: input names whose ONNX input is channels-first (NCHW, as
-    torch's) although the Keras model reads NHWC; tf2onnx adds the Transpose.
-    Useful when the other model of a surgery is a torch CNN.  ``example_inputs``
-    (Keras layout) feed the onnxruntime check; by default random normal data.
+    Through tf2onnx; every trainable node gets its Keras layer name as layer id, so name the
+    layers you want to pair (Keras default names come from a per-process counter).
+
+    Args:
+        model: a built Keras 3 model.
+        path: where to save the model; None to only return it.
+        units: unit ids per graph input/output name; positional when absent.
+        input_names: the graph inputs' names (default: the Keras inputs' names).
+        output_names: the graph outputs' names (default: the Keras outputs' names).
+        opset: the ONNX opset tf2onnx writes.
+        fuse_gru: rewrite a plain GRU, which tf2onnx turns into a Loop, into one ONNX GRU node.
+        inputs_as_nchw: input names whose ONNX input is channels-first (NCHW, as torch's)
+            although the Keras model reads NHWC; tf2onnx adds the Transpose. Useful when the
+            other model of a surgery is a torch CNN.
+        example_inputs: arrays (Keras layout) that feed the onnxruntime check; by default
+            random normal data.
+        check: run onnxruntime on the example inputs and require the model's outputs.
+
+    Returns:
+        The annotated model.
+
+    Raises:
+        ConversionError: the model cannot be converted, or its conversion does not compute its outputs.
+
+    Examples:
+        >>> from onnx_surgery.converters import keras as ck
+        >>> inp = keras.Input((4,), name="obs")
+        >>> old = keras.Model(inp, keras.layers.Dense(3, name="q")(inp))
+        >>> model = ck.export(old, "old.onnx", output_names=["q"])
     """
     import tf2onnx
 
@@ -834,13 +859,29 @@ def export(
 def load_weights(model: Any, path_or_model: Any, *, strict: bool = True, param_map: Any = None) -> list[str]:
     """Put the initializers of an ONNX model back into a Keras model (``set_weights``).
 
-    ``path_or_model``: a path, an ``onnx.ModelProto`` or the ``Result`` of
-    ``onnx_surgery.surgery`` (the same in every converter's ``load_weights``).
-
     Variables are matched by path (``fc1/kernel``); when the paths differ only
     because Keras auto-named the layers differently (``dense`` vs ``dense_3``)
     and the model has the same number of variables, by position.  All shapes
     are validated first; on error the model is untouched.
+
+    Args:
+        model: the Keras model to load into.
+        path_or_model: a path, an ``onnx.ModelProto`` or the ``Result`` of
+            ``onnx_surgery.surgery`` (the same in every converter's ``load_weights``).
+        strict: a variable without a value, or a mapped one the model lacks, raises ConversionError.
+        param_map: the parameter map to use (an exported ONNX file / ModelProto / the JSON
+            object) instead of the model's own.
+
+    Returns:
+        The paths of the variables that were loaded.
+
+    Raises:
+        ConversionError: a tensor that does not fit, named (nothing is assigned).
+
+    Examples:
+        >>> result = onnx_surgery.surgery("old.onnx", "new.onnx")
+        >>> ck.load_weights(new_keras_model, result)
+        ['fc1/kernel', 'fc1/bias', 'q/kernel', 'q/bias']
     """
     _check_model(model)
     C.check_flag(strict, "strict=")

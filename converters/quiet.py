@@ -30,21 +30,40 @@ TF_INFO_CONTINUATION = b"To enable the following instructions:"
 
 
 class DropTorchvisionNotice(logging.Filter):
-    """Drops torch's ``torchvision is not installed`` notice (the converters never use torchvision)."""
+    """Drops torch's ``torchvision is not installed`` notice (the converters never use torchvision).
+
+    Examples:
+        >>> logging.getLogger(TORCH_REGISTRATION_LOGGER).addFilter(DropTorchvisionNotice())
+    """
 
     def filter(self, record: logging.LogRecord) -> bool:
         return not str(record.msg).startswith("torchvision is not installed")
 
 
 def quiet_torch_exporter() -> None:
-    """Install the filter once on the logger of torch's op registry."""
+    """Install the filter once on the logger of torch's op registry.
+
+    Examples:
+        >>> quiet_torch_exporter()   # again: still one filter
+    """
     logger = logging.getLogger(TORCH_REGISTRATION_LOGGER)
     if not any(isinstance(f, DropTorchvisionNotice) for f in logger.filters):
         logger.addFilter(DropTorchvisionNotice())
 
 
 def without_tf_info(data: bytes) -> bytes:
-    """``data`` (captured stderr) without TensorFlow's info lines."""
+    """``data`` (captured stderr) without TensorFlow's info lines.
+
+    Args:
+        data: what a block wrote to stderr.
+
+    Returns:
+        The lines that are not TensorFlow's info log (glog lines of severity I, absl's prelude).
+
+    Examples:
+        >>> without_tf_info(b"I0000 00:00:1.0 1 cpu_feature_guard.cc:210] AVX2\\nreal warning\\n")
+        b'real warning\\n'
+    """
     kept = [
         line
         for line in data.splitlines(keepends=True)
@@ -55,7 +74,12 @@ def without_tf_info(data: bytes) -> bytes:
 
 @contextlib.contextmanager
 def tf_info_silenced() -> Iterator[None]:
-    """Capture file descriptor 2 for the block, then write back all but TensorFlow's info lines."""
+    """Capture file descriptor 2 for the block, then write back all but TensorFlow's info lines.
+
+    Examples:
+        >>> with tf_info_silenced():
+        ...     import tensorflow
+    """
     try:
         fd = sys.stderr.fileno()
     except (AttributeError, OSError, ValueError):  # no real descriptor (an embedding host)

@@ -125,7 +125,22 @@ def _default_units(space: Any) -> list[str] | None:
 
 
 def role_names(module: nn.Module) -> dict[str, str]:
-    """Module name -> role name for every Linear / Conv2d inside an nn.Sequential."""
+    """Module name -> role name for every Linear / Conv2d inside an nn.Sequential.
+
+    The k-th Linear of a hidden stack is ``<stack>.hidden<k>``, the last Linear of a network that
+    ends in its output ``<stack>.out``, the k-th Conv2d ``<stack>.conv<k>``: ids that survive a
+    wider layer or an appended hidden layer, where ``nn.Sequential`` positions shift.
+
+    Args:
+        module: a torch module (an SB3 policy).
+
+    Returns:
+        The module name of each such layer -> its role name.
+
+    Examples:
+        >>> role_names(DQN("MlpPolicy", "CartPole-v1").policy.q_net)
+        {'q_net.0': 'q_net.hidden0', 'q_net.2': 'q_net.hidden1', 'q_net.4': 'q_net.out'}
+    """
     roles: dict[str, str] = {}
     for name, mod in module.named_modules():
         if not isinstance(mod, nn.Sequential):
@@ -209,7 +224,31 @@ def export(
     action_units: Sequence[Any] | None = None,
     dynamo: bool = True,
 ) -> onnx.ModelProto:
-    """Export an SB3 algorithm's network(s) to an annotated ONNX model (see the module doc)."""
+    """Export an SB3 algorithm's network(s) to an annotated ONNX model (see the module doc).
+
+    One graph that reads the raw observation (SB3's preprocessing included) and holds all the
+    algorithm's networks, with role names as layer ids and unit ids from the spaces.
+
+    Args:
+        algo: an SB3 or sb3-contrib algorithm (``DQN``, ``PPO``, ``SAC``, ...).
+        path: where to save the model; None to only return it.
+        obs_units: unit ids of the observation features (a Dict space: ``{key: ids}``);
+            positional when absent. With frame stacking, name frames by their age
+            (``["t-1", "t"]``) so that the newest frames pair.
+        action_units: unit ids of the actions; positional when absent.
+        dynamo: True for torch's dynamo exporter, False for the legacy one.
+
+    Returns:
+        The annotated model.
+
+    Raises:
+        ConversionError: an algorithm, policy or space that is not supported, in one line.
+
+    Examples:
+        >>> from onnx_surgery.converters import sb3 as cs
+        >>> old = DQN("MlpPolicy", TwoObservations(gym.make("CartPole-v1")))
+        >>> model = cs.export(old, "old.onnx", obs_units=["x", "theta"])   # input "obs", output "q"
+    """
     C.check_flag(dynamo, "dynamo=")
     if action_units is not None:
         C.check_ids(action_units, "action_units=")
@@ -334,9 +373,28 @@ def load_weights(
     All or nothing (see ``converters.torch.load_weights``).  The target networks
     become copies of the loaded ones; every optimiser is recreated with a fresh
     state (``reset_optimizer=False`` keeps them as they are).
-    ``continue_from=old_algo``: also carry the old agent's training state, see
-    ``converters.sb3_continue``; returns what was carried.  Only this needs the
-    ``Result`` (a file has no plan, and the plan says where each old position went).
+
+    Args:
+        algo: the new algorithm, built on the new spaces.
+        path_or_model: a path, an ``onnx.ModelProto`` or the ``Result`` of ``onnx_surgery.surgery``.
+        strict: a policy tensor without a value, or a mapped one the policy lacks, raises ConversionError.
+        reset_optimizer: recreate every optimiser with a fresh state.
+        continue_from: the old algorithm: also carry its training state (``converters.sb3_continue``).
+            Only this needs the ``Result`` (a file has no plan, and the plan says where each old
+            position went).
+        **carry: with ``continue_from``, the parts to carry or not (``optimizer``, ``exploration``,
+            ``counters``, ``replay_buffer``: True or False); the others follow the recipe.
+
+    Returns:
+        The names loaded; with ``continue_from``, what was carried, part by part.
+
+    Raises:
+        ConversionError: a tensor that does not fit, or a part that cannot be carried (nothing is loaded).
+
+    Examples:
+        >>> result = onnx_surgery.surgery("old.onnx", "new.onnx", perturb="shrink:0.8:0.2")
+        >>> done = cs.load_weights(new, result, continue_from=old)   # the recipe
+        >>> new.learn(total_timesteps=500)
     """
     C.check_flag(strict, "strict=")
     C.check_flag(reset_optimizer, "reset_optimizer=")
@@ -361,15 +419,28 @@ def _ports(result: Any) -> tuple[Any, Any]:
 
 def remap_vecnormalize(old: Any, result: Any, new_env: Any) -> Any:
     """A VecNormalize around ``new_env`` holding ``old``'s observation statistics, remapped
-    by the unit ids of the surgery ``result`` (a path to a saved VecNormalize or the object).
-    A path is unpickled, which runs the code it holds: pass only your own files, never
-    untrusted input (docs/THREAT_MODEL.md).
+    by the unit ids of the surgery ``result``.
 
     Shared features keep their running mean and variance, new features (and new Dict keys)
     start at mean 0 and variance 1, so that a zero input stays zero after normalisation,
     removed ones are dropped.  The reward statistics and settings are kept as they are;
     the observation count stays the old one (it weighs the old statistics when they update).
     ``old`` is never modified.
+
+    Args:
+        old: a path to a saved VecNormalize or the object. A path is unpickled, which runs the
+            code it holds: pass only your own files, never untrusted input (docs/THREAT_MODEL.md).
+        result: the surgery's ``Result`` (or its ``Plan``).
+        new_env: the new agent's VecEnv (e.g. a DummyVecEnv).
+
+    Returns:
+        A new VecNormalize around ``new_env``.
+
+    Raises:
+        ConversionError: ``old`` is not a VecNormalize, or ``new_env`` not a VecEnv.
+
+    Examples:
+        >>> new.set_env(cs.remap_vecnormalize("vecnormalize.pkl", result, new_env))
     """
     from stable_baselines3.common.running_mean_std import RunningMeanStd
     from stable_baselines3.common.vec_env import VecEnv, VecNormalize

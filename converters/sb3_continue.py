@@ -74,7 +74,28 @@ PARTS = tuple(RECIPE)
 
 def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = True, **parts: Any) -> dict:
     """Load ``result`` into ``algo`` and carry the parts of ``old_algo``'s state (see the module
-    doc); unspecified parts follow RECIPE.  Returns what was carried, part by part."""
+    doc); unspecified parts follow RECIPE.  Returns what was carried, part by part.
+
+    What ``converters.sb3.load_weights(..., continue_from=old_algo)`` runs. Every check that can
+    refuse runs before anything is loaded.
+
+    Args:
+        algo: the new algorithm.
+        result: the surgery's ``Result`` (not a file: the plan says where each old position went).
+        old_algo: the old algorithm, of the same type.
+        strict: as in ``converters.sb3.load_weights``.
+        **parts: ``optimizer``, ``exploration``, ``counters``, ``replay_buffer``: True or False.
+
+    Returns:
+        What was carried, part by part, and why a part was skipped.
+
+    Raises:
+        ConversionError: an unknown part, a file instead of a Result, agents of different types, or
+            a part asked for that cannot be carried.
+
+    Examples:
+        >>> done = load_continuing(new, result, old, optimizer=True)
+    """
     unknown = sorted(set(parts) - set(PARTS))
     if unknown:
         raise ConversionError(f"continue_from: unknown part(s) {unknown}; the parts are {list(PARTS)}")

@@ -39,6 +39,13 @@ HELP = (
 
 @dataclass
 class ObsInput:
+    """One graph input of an exported policy: a Box observation, or one key of a Dict observation.
+
+    Examples:
+        >>> [(o.name, o.key, o.axis) for o in obs_inputs(DQN("MlpPolicy", "CartPole-v1"))]
+        [('obs', None, 1)]
+    """
+
     name: str  # graph input name
     key: str | None  # Dict key, None for a plain Box
     space: Any  # the (sub)space after SB3's wrappers
@@ -50,6 +57,21 @@ class ObsInput:
 
 
 def obs_inputs(algo: Any) -> list[ObsInput]:
+    """The graph inputs an algorithm's observation space becomes (``obs``, or ``obs.<key>`` per Dict key).
+
+    Args:
+        algo: an SB3 or sb3-contrib algorithm.
+
+    Returns:
+        One ObsInput per graph input, in the order the graph reads them.
+
+    Raises:
+        ConversionError: an observation (or a Dict key) that is not a Box.
+
+    Examples:
+        >>> [o.name for o in obs_inputs(DQN("MlpPolicy", "CartPole-v1"))]
+        ['obs']
+    """
     import gymnasium as gym
     from stable_baselines3.common.preprocessing import is_image_space
 
@@ -76,6 +98,22 @@ def obs_inputs(algo: Any) -> list[ObsInput]:
 
 
 def example_obs(algo: Any, inputs: list[ObsInput], batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """Sampled observations, one tensor per graph input, for the export and its check.
+
+    Args:
+        algo: the algorithm (its device).
+        inputs: the graph inputs, from ``obs_inputs``.
+        batch: the number of observations per input.
+        seed: the seed of the samples (the algorithm's own spaces are not touched).
+
+    Returns:
+        One tensor per input, ``[batch, ...]``.
+
+    Examples:
+        >>> dqn = DQN("MlpPolicy", "CartPole-v1")
+        >>> [tuple(t.shape) for t in example_obs(dqn, obs_inputs(dqn))]
+        [(2, 4)]
+    """
     out = []
     for i, inp in enumerate(inputs):
         space = copy.deepcopy(inp.space)  # do not touch the algo's RNG
@@ -289,6 +327,21 @@ _KIND = {
 
 
 def algo_kind(algo: Any) -> str:
+    """Which kind of graph an algorithm exports as (the most derived class first).
+
+    Args:
+        algo: an SB3 or sb3-contrib algorithm.
+
+    Returns:
+        The kind: ``"dqn"``, ``"qrdqn"``, ``"actor_critic"``, ``"recurrent"``, ``"sac"``, ...
+
+    Raises:
+        ConversionError: an unsupported algorithm, or a setting of it (gSDE for SAC/TQC).
+
+    Examples:
+        >>> algo_kind(DQN("MlpPolicy", "CartPole-v1"))
+        'dqn'
+    """
     classes = _classes()
     # the most derived class first (DDPG is a TD3, RecurrentPPO and MaskablePPO are not PPOs)
     for name in ("RecurrentPPO", "MaskablePPO", "QRDQN", "TQC", "DDPG", "TD3", "SAC", "DQN", "PPO", "A2C"):
@@ -308,6 +361,14 @@ def algo_kind(algo: Any) -> str:
 
 @dataclass
 class Spec:
+    """What an algorithm exports: its kind, the module wrapping its networks, and the graph's names.
+
+    Examples:
+        >>> spec = policy_spec(DQN("MlpPolicy", "CartPole-v1"))
+        >>> spec.input_names, spec.output_names
+        (['obs'], ['q'])
+    """
+
     kind: str
     module: nn.Module
     obs: list[ObsInput]
@@ -316,6 +377,19 @@ class Spec:
 
 
 def policy_spec(algo: Any, kind: str | None = None) -> Spec:
+    """The module to export for ``algo`` (its networks, reading the raw observation) and its names.
+
+    Args:
+        algo: an SB3 or sb3-contrib algorithm.
+        kind: its kind, from ``algo_kind`` (found when None).
+
+    Returns:
+        The Spec.
+
+    Examples:
+        >>> policy_spec(DQN("MlpPolicy", "CartPole-v1")).output_names
+        ['q']
+    """
     kind = kind or algo_kind(algo)
     obs = obs_inputs(algo)
     keys = [o.key for o in obs]
@@ -343,6 +417,18 @@ def policy_spec(algo: Any, kind: str | None = None) -> Spec:
 
 
 def action_output(algo: Any) -> str:
+    """The name of a policy's action output: ``action_mean`` for a Box action space, else ``action_logits``.
+
+    Args:
+        algo: an SB3 or sb3-contrib algorithm.
+
+    Returns:
+        The output name.
+
+    Examples:
+        >>> action_output(PPO("MlpPolicy", "CartPole-v1"))
+        'action_logits'
+    """
     import gymnasium as gym
 
     return "action_mean" if isinstance(algo.action_space, gym.spaces.Box) else "action_logits"
@@ -363,7 +449,23 @@ _TARGETS = {
 
 def load_policy(algo: Any, path_or_model: Any, *, strict: bool = True, reset_optimizer: bool = True) -> list[str]:
     """Load an ONNX file into ``algo``'s policy and its target networks, carrying no training
-    state (``converters.sb3.load_weights`` without ``continue_from``); returns what was loaded."""
+    state (``converters.sb3.load_weights`` without ``continue_from``); returns what was loaded.
+
+    Args:
+        algo: the algorithm to load into.
+        path_or_model: a path, an ``onnx.ModelProto`` or the ``Result`` of ``onnx_surgery.surgery``.
+        strict: as in ``converters.torch.load_weights``.
+        reset_optimizer: recreate every optimiser with a fresh state.
+
+    Returns:
+        The names of the policy's tensors that were loaded.
+
+    Raises:
+        ConversionError: a tensor that does not fit (nothing is assigned).
+
+    Examples:
+        >>> loaded = load_policy(new, "result.onnx")
+    """
     kind = algo_kind(algo)
     loaded = ct.load_weights(policy_spec(algo, kind).module, path_or_model, strict=strict)
     sync_targets(algo, kind)
@@ -374,14 +476,33 @@ def load_policy(algo: Any, path_or_model: Any, *, strict: bool = True, reset_opt
 
 
 def sync_targets(algo: Any, kind: str | None = None) -> None:
-    """Copy the online networks into their target networks (as SB3 does at a hard update)."""
+    """Copy the online networks into their target networks (as SB3 does at a hard update).
+
+    Args:
+        algo: the algorithm.
+        kind: its kind, from ``algo_kind`` (found when None).
+
+    Examples:
+        >>> sync_targets(dqn)   # dqn.q_net_target now equals dqn.q_net
+    """
     policy = algo.policy
     for online, target in _TARGETS.get(kind or algo_kind(algo), ()):
         getattr(policy, target).load_state_dict(getattr(policy, online).state_dict())
 
 
 def optimizer_holders(algo: Any) -> list[Any]:
-    """The modules whose ``optimizer`` attribute trains the exported networks."""
+    """The modules whose ``optimizer`` attribute trains the exported networks.
+
+    Args:
+        algo: the algorithm.
+
+    Returns:
+        The policy, and its actor and critic when they have optimisers of their own; each once.
+
+    Examples:
+        >>> len(optimizer_holders(SAC("MlpPolicy", "Pendulum-v1")))
+        2
+    """
     policy = algo.policy
     holders = [
         m

@@ -133,7 +133,18 @@ def _randomized(module: torch.nn.Module, seed: int = 20240613) -> Iterator[dict[
 
 
 def flatten_tensors(obj: Any) -> list[torch.Tensor]:
-    """The tensors of a module's output (nested tuples, lists and dicts), in order."""
+    """The tensors of a module's output (nested tuples, lists and dicts), in order.
+
+    Args:
+        obj: a tensor, or tuples, lists and dicts of them.
+
+    Returns:
+        The tensors, depth first (a dict's in its order).
+
+    Examples:
+        >>> [t.shape for t in flatten_tensors((torch.zeros(2), {"v": torch.zeros(1, 3)}))]
+        [torch.Size([2]), torch.Size([1, 3])]
+    """
     if isinstance(obj, torch.Tensor):
         return [obj]
     if isinstance(obj, (list, tuple)):
@@ -446,15 +457,37 @@ def export(
 ) -> onnx.ModelProto:
     """Export ``module`` to an annotated ONNX model (and save it to ``path`` if given).
 
-    ``example_inputs``: a tensor or a tuple of positional inputs.  ``units``: unit
-    ids per graph input/output name.  ``input_names`` default to the names of
-    ``forward``'s parameters, ``output_names`` to ``output_0``, ``output_1``, ...
-    ``dynamic_batch``: True (axis 0 of every input), False, or ``{input: axis}``
-    (e.g. ``{"seq": 1}`` for a sequence-first LSTM input).  ``dynamic_axes``: further
-    dynamic axes, ``{input: {axis: dim name}}`` (``{"ids": {1: "seq"}}`` for a language
-    model: with a static sequence length the exporter folds the position-embedding lookup
-    into a constant, and the position table is lost).  ``check`` runs
-    onnxruntime on the example inputs and requires the module's outputs.
+    Every trainable node gets its module name as layer id (``fc1``, ``head.2``), the graph
+    inputs and outputs their unit ids, and the model a parameter map that ``load_weights``
+    reads back.
+
+    Args:
+        module: the torch module.
+        example_inputs: a tensor or a tuple of positional inputs.
+        path: where to save the model; None to only return it.
+        units: unit ids per graph input/output name (``{"obs": ["x", "v"]}``); positional when absent.
+        input_names: default to the names of ``forward``'s parameters.
+        output_names: default to ``output_0``, ``output_1``, ...
+        dynamo: True for torch's dynamo exporter, False for the legacy one.
+        dynamic_batch: True (axis 0 of every input), False, or ``{input: axis}``
+            (e.g. ``{"seq": 1}`` for a sequence-first LSTM input).
+        opset_version: the ONNX opset; the exporter's default when None.
+        dynamic_axes: further dynamic axes, ``{input: {axis: dim name}}`` (``{"ids": {1: "seq"}}``
+            for a language model: with a static sequence length the exporter folds the
+            position-embedding lookup into a constant, and the position table is lost).
+        check: run onnxruntime on the example inputs and require the module's outputs.
+
+    Returns:
+        The annotated model.
+
+    Raises:
+        ConversionError: the module cannot be exported, or its export does not compute its outputs.
+
+    Examples:
+        >>> from onnx_surgery.converters import torch as ct
+        >>> net = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.ReLU(), torch.nn.Linear(16, 2))
+        >>> model = ct.export(net, torch.zeros(1, 4), "old.onnx", input_names=["obs"], output_names=["q"],
+        ...                   units={"obs": ["x", "v", "theta", "omega"]})
     """
     if not isinstance(module, torch.nn.Module):
         raise ConversionError(f"expected a torch.nn.Module, got {type(module).__name__}")
@@ -588,14 +621,29 @@ def load_weights(
 ) -> list[str]:
     """Put the initializers of an ONNX model back into ``module``; returns the names loaded.
 
-    ``path_or_model``: a path, an ``onnx.ModelProto`` or the ``Result`` of
-    ``onnx_surgery.surgery`` (the same in every converter's ``load_weights``).
+    Every transform the export made (a transposed weight, reordered gates) is undone. Every
+    shape is checked before anything is assigned: on error the module is untouched.
 
-    The model's own ``onnx_surgery.param_map`` is used, or ``param_map`` (an
-    exported ONNX file / ModelProto / the JSON object) when given.  With
-    ``strict``, a module tensor without a value, or a mapped tensor the module
-    lacks, raises ConversionError.  Every shape is checked before anything is
-    assigned: on error the module is untouched.
+    Args:
+        module: the torch module the model was exported from (or one of the same architecture).
+        path_or_model: a path, an ``onnx.ModelProto`` or the ``Result`` of
+            ``onnx_surgery.surgery`` (the same in every converter's ``load_weights``).
+        strict: a module tensor without a value, or a mapped tensor the module lacks, raises
+            ConversionError.
+        param_map: the parameter map to use (an exported ONNX file / ModelProto / the JSON
+            object) instead of the model's own ``onnx_surgery.param_map``.
+
+    Returns:
+        The names of the module's tensors that were loaded.
+
+    Raises:
+        ConversionError: a tensor that does not fit, named (nothing is assigned).
+
+    Examples:
+        >>> result = onnx_surgery.surgery("old.onnx", "new.onnx")
+        >>> loaded = ct.load_weights(new_net, result)
+        >>> loaded[:2]
+        ['0.weight', '0.bias']
     """
     if not isinstance(module, torch.nn.Module):
         raise ConversionError(f"expected a torch.nn.Module, got {type(module).__name__}")

@@ -46,7 +46,13 @@ def _has_op(torch: types.ModuleType, name: str) -> bool:
 def prepare() -> None:
     """Make a later ``import torchvision`` (and so ``import transformers``, ``import timm``) work beside
     the CPU torch: declare the missing schemas if torchvision is installed and not yet imported.
-    converters.torch calls it on import; a script that imports transformers first calls it itself."""
+    converters.torch calls it on import; a script that imports transformers first calls it itself.
+
+    Examples:
+        >>> from onnx_surgery.converters import torchvision_shim
+        >>> torchvision_shim.prepare()
+        >>> import transformers
+    """
     import importlib.util
     import sys
 
@@ -55,7 +61,15 @@ def prepare() -> None:
 
 
 def import_torchvision() -> types.ModuleType:
-    """``import torchvision``, declaring first the op schemas a CPU torch lacks (idempotent)."""
+    """``import torchvision``, declaring first the op schemas a CPU torch lacks (idempotent).
+
+    Returns:
+        The torchvision module.
+
+    Examples:
+        >>> torchvision = import_torchvision()
+        >>> net = torchvision.models.resnet18()
+    """
     import sys
 
     if "torchvision" in sys.modules:

@@ -25,8 +25,8 @@ class NotPreservedError(SurgeryError):
     Raised by `surgery(..., strict=True)`; the command exits 3 and writes nothing unless `--force`.
 
     Args:
-        message: the one-line message.
-        result: the `Result` that failed its verification, for a look at it.
+        message (str): the one-line message.
+        result (Result | None): the `Result` that failed its verification, for a look at it.
 
     Examples:
         >>> try:

@@ -15,7 +15,7 @@ griffe = pytest.importorskip("griffe", reason="the docs extra")
 
 ROOT = Path(__file__).resolve().parents[1]
 CONVERTERS = sorted(p.stem for p in (ROOT / "converters").glob("*.py") if not p.stem.startswith("_"))
-NO_VALUE = {"None", "NoReturn"}
+NO_VALUE = {"None", "NoReturn", "Iterator[None]"}  # a context manager yields nothing
 
 
 def _loader() -> griffe.GriffeLoader:
@@ -54,15 +54,10 @@ PATHS = _core_paths() + _converter_paths()
 
 
 def _parameters(obj: griffe.Object) -> list[str]:
+    """The names of the parameters a caller passes (``*args`` and ``**kwargs`` without their stars)."""
     if not obj.is_function:
         return []
-    names = []
-    for p in obj.parameters:
-        if p.name in ("self", "cls"):
-            continue
-        prefix = {"var_positional": "*", "var_keyword": "**"}.get(p.kind.value if p.kind else "", "")
-        names.append(prefix + p.name)
-    return names
+    return [p.name for p in obj.parameters if p.name not in ("self", "cls")]
 
 
 def problems(path: str) -> list[str]:
@@ -77,8 +72,8 @@ def problems(path: str) -> list[str]:
     if "text" not in sections:
         missing.append("no summary")
     wanted = _parameters(obj)
-    documented = [p.name for p in sections["parameters"].value] if "parameters" in sections else []
-    undocumented = [p for p in wanted if p not in documented and p.lstrip("*") not in documented]
+    documented = {p.name.lstrip("*") for p in sections["parameters"].value} if "parameters" in sections else set()
+    undocumented = [p for p in wanted if p not in documented]
     if undocumented:
         missing.append(f"Args: lacks {', '.join(undocumented)}")
     returns = obj.is_function and obj.returns is not None and str(obj.returns) not in NO_VALUE
