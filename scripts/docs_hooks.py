@@ -10,6 +10,7 @@
 - ``<!-- docs-generated: api-reference -->`` becomes a mkdocstrings entry for every name in
   ``onnx_surgery.__all__`` and one per converter module (API_MODULES).
 """
+
 from __future__ import annotations
 
 import re
@@ -65,8 +66,10 @@ def api_reference() -> str:
             parts.append(f"::: {obj.__module__}.{obj.__qualname__}\n")
     parts.append("## onnx_surgery.converters\n\n::: converters.ConversionError\n")
     for module in API_MODULES:
-        parts.append(f"## onnx_surgery.converters.{module}\n\n::: converters.{module}\n"
-                     "    options:\n      show_root_heading: false\n      filters: [\"!^_\", \"!^ConversionError$\"]\n")
+        parts.append(
+            f"## onnx_surgery.converters.{module}\n\n::: converters.{module}\n"
+            '    options:\n      show_root_heading: false\n      filters: ["!^_", "!^ConversionError$"]\n'
+        )
     return "\n".join(parts)
 
 

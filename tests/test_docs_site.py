@@ -6,6 +6,7 @@ chromium (``/usr/bin/chromium``, ``/usr/bin/chromedriver``; the README's test co
 them): every page reachable from the home page loads without a JavaScript error, every internal
 link (and its ``#anchor``) resolves, and the search box finds a term. Material's search runs in a
 web worker, which works over http (not from file://)."""
+
 from __future__ import annotations
 
 import functools
@@ -25,23 +26,50 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
-FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync")
+FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+)
 SEARCH_TERM = "surgery"
 # the pages every build must have: the home page (README.md), a how-to, the generated references
 # and a results file the hook pulls in
-EXPECTED = ("index.html", "pytorch/index.html", "commands/index.html", "api/index.html",
-            "experiments/RESULTS/index.html")
+EXPECTED = (
+    "index.html",
+    "pytorch/index.html",
+    "commands/index.html",
+    "api/index.html",
+    "experiments/RESULTS/index.html",
+)
 
-pytestmark = [pytest.mark.xdist_group("docs_site"),  # one worker builds the site once
-              pytest.mark.filterwarnings("ignore::DeprecationWarning")]
+pytestmark = [
+    pytest.mark.xdist_group("docs_site"),  # one worker builds the site once
+    pytest.mark.filterwarnings("ignore::DeprecationWarning"),
+]
 
 
 def build(out: Path) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1",
-           "PYTHONPATH": os.pathsep.join([str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
-    return subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-f", str(ROOT / "mkdocs.yml"),
-                           "-d", str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600, check=False)
+    env = {
+        **os.environ,
+        "NO_MKDOCS_2_WARNING": "1",
+        "PYTHONPATH": os.pathsep.join(
+            [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+        ),
+    }
+    return subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-f", str(ROOT / "mkdocs.yml"), "-d", str(out)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,7 @@ The public names: ``onnx_surgery.__all__`` and the public functions and classes 
 the site's mkdocstrings reads it (griffe, Google style, mkdocs.yml): a summary, an ``Args:`` entry
 for every parameter a function takes, a ``Returns:`` (or ``Yields:``) section when it returns a
 value, and an ``Examples:`` section. Read from the source, so no framework is imported."""
+
 from __future__ import annotations
 
 from pathlib import Path
