@@ -60,10 +60,10 @@ def api_reference() -> str:
     import onnx_surgery
 
     parts = ["## onnx_surgery\n"]
-    for name in onnx_surgery.__all__:
-        obj = getattr(onnx_surgery, name)
-        if hasattr(obj, "__module__") and hasattr(obj, "__qualname__"):
-            parts.append(f"::: {obj.__module__}.{obj.__qualname__}\n")
+    named = [getattr(onnx_surgery, name) for name in onnx_surgery.__all__]
+    # functions first (what a user calls), then the classes they return and raise
+    for obj in sorted((o for o in named if callable(o)), key=lambda o: (isinstance(o, type), o.__name__)):
+        parts.append(f"::: {obj.__module__}.{obj.__qualname__}\n")
     parts.append("## onnx_surgery.converters\n\n::: converters.ConversionError\n")
     for module in API_MODULES:
         parts.append(

@@ -1,4 +1,4 @@
-"""Every code block of README.md runs as a user would paste it (issue 26).
+"""Every code block of README.md and docs/*.md runs as a user would paste it (issue 26).
 
 Each runnable block (with the blocks that continue it) runs in a fresh temporary folder with the
 checkout's `models/` linked in, as at the root of a fresh clone: python blocks with `python -`,
