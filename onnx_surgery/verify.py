@@ -39,6 +39,11 @@ class OutputDiff:
 
 @dataclass
 class Verification:
+    """The onnxruntime comparison of two models on shared unit ids (`Result.verification`): per output, the differences.
+
+    Examples:
+        >>> onnx_surgery.verify_models("models/cartpole_obs2.onnx", "cartpole_obs4.trained.onnx").preserved  # True"""
+
     samples: int
     seed: int
     atol: float
