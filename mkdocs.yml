@@ -56,7 +56,7 @@ nav:
       - Hugging Face: huggingface.md
       - JAX/Flax: jax.md
       - CleanRL: CLEANRL.md
-      # RLlib: the lead adds `- RLlib: rllib.md` here when docs/rllib.md (branch rllib23) merges
+      - RLlib: rllib.md
       - Transformers and --init clone: transformers.md
       - Continuing to train: continue-training.md
   - Reference:

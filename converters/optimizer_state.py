@@ -22,8 +22,20 @@ from . import _common as C
 
 
 def port_units(plan: Any, kind: str, name: str | None = None) -> tuple[list[str] | None, list[str] | None]:
-    """(old unit ids, new unit ids) of the first paired input (kind "input") or output, or of the
-    port `name` (its name in the new model)."""
+    """The unit ids of a port the surgery paired, in the old and the new model.
+
+    Args:
+        plan: the surgery's plan (``Result.plan``).
+        kind: ``"input"`` or ``"output"``.
+        name: the port's name in the new model; None for the first paired port of that kind.
+
+    Returns:
+        (old unit ids, new unit ids), or (None, None) when no such port was paired.
+
+    Examples:
+        >>> port_units(result.plan, "output", "action_mean")
+        (['0', '1'], ['0', '1', '2'])
+    """
     for p in plan.ports:
         if p.kind == kind and p.status == "paired" and (name is None or p.name == name):
             side_new = plan.new.inputs if kind == "input" else plan.new.outputs
@@ -35,7 +47,25 @@ def port_units(plan: Any, kind: str, name: str | None = None) -> tuple[list[str]
 def unit_index(
     old_units: Sequence[str] | None, new_units: Sequence[str] | None, n_old: int, n_new: int, what: str
 ) -> np.ndarray:
-    """For each new position, the old one with the same unit id, or -1."""
+    """For each new position, the old one with the same unit id, or -1.
+
+    Args:
+        old_units: the old unit ids, or None (positions then match one to one).
+        new_units: the new unit ids, or None.
+        n_old: the old number of positions.
+        n_new: the new number of positions.
+        what: what the positions are, for the message.
+
+    Returns:
+        An int64 array of length ``n_new``.
+
+    Raises:
+        ConversionError: the size changed and there are no unit ids to match by.
+
+    Examples:
+        >>> unit_index(["a", "b"], ["b", "c", "a"], 2, 3, "action space")
+        array([ 1, -1,  0])
+    """
     if old_units is None or new_units is None:
         if n_old != n_new:
             raise ConversionError(
@@ -53,9 +83,20 @@ def remap_state(
     plan: Any,
     new_model: onnx.ModelProto,
 ) -> tuple[dict[str, dict[str, Any]], list[str], list[str]]:
-    """The optimiser state of the new parameters, from ``old_state`` (old parameter name -> its
-    state) through the plan; ``new_params`` are the new optimiser's parameters by name (their
-    shape, dtype and device).  Returns (new name -> state, names carried, names that start fresh)."""
+    """The optimiser state of the new parameters, moved from the old ones through the plan.
+
+    Args:
+        old_state: old parameter name -> its optimiser state (``exp_avg``, ``exp_avg_sq``, ``step``).
+        new_params: the new optimiser's parameters by name (their shape, dtype and device).
+        plan: the surgery's plan (``Result.plan``).
+        new_model: the surgery's new model (its torch parameter map names the new parameters).
+
+    Returns:
+        (new parameter name -> state, the names carried, the names that start fresh).
+
+    Examples:
+        >>> states, carried, fresh = remap_state(old_state, dict(net.named_parameters()), result.plan, result.model)
+    """
     from onnx_surgery.remap import sources
 
     old_entries = C.read_param_map(plan.old.model, "torch")
@@ -106,8 +147,23 @@ def carry(
     plan: Any,
     new_model: onnx.ModelProto,
 ) -> dict[str, list[str]]:
-    """Carry ``old_opt``'s state into ``new_opt`` (both live, in this process), the parameters named
-    by the exported modules ``old_mod`` and ``new_mod``."""
+    """Carry ``old_opt``'s state into ``new_opt``, both live in this process (``remap_state``).
+
+    Args:
+        old_opt: the old agent's optimiser.
+        new_opt: the new agent's optimiser.
+        old_mod: the old exported module (its parameter names are the old parameter map's).
+        new_mod: the new exported module.
+        plan: the surgery's plan (``Result.plan``).
+        new_model: the surgery's new model.
+
+    Returns:
+        ``{"carried": [...], "fresh": [...]}``: the new parameter names.
+
+    Examples:
+        >>> carry(old.policy.optimizer, new.policy.optimizer, old_net, new_net, result.plan, result.model)
+        {'carried': ['q_net.0.weight', ...], 'fresh': []}
+    """
     old_names = {id(p): n for n, p in old_mod.named_parameters()}
     old_state = {old_names[id(p)]: s for p, s in old_opt.state.items() if id(p) in old_names}
     in_opt = {id(p) for g in new_opt.param_groups for p in g["params"]}

@@ -91,7 +91,28 @@ def export(
     action_units: Sequence[Any] | None = None,
     dynamo: bool = True,
 ) -> onnx.ModelProto:
-    """Export an RLlib Algorithm's or RLModule's networks to an annotated ONNX model (module doc)."""
+    """Export an RLlib Algorithm's or RLModule's networks to an annotated ONNX model (module doc).
+
+    Args:
+        algo_or_module: an Algorithm (new API stack; its learner's module), a MultiRLModule or a
+            torch RLModule.
+        path: where to save the model; None to only return it.
+        module_id: the module's id in an Algorithm or a MultiRLModule; None when it holds one.
+        obs_units: one unit id per observation feature (an image's channels); None for positions.
+        action_units: one unit id per action (Discrete) or action dimension (Box).
+        dynamo: the torch exporter (``converters.torch.export``).
+
+    Returns:
+        The annotated model.
+
+    Raises:
+        ConversionError: one line saying what is supported, for what cannot be exported.
+
+    Examples:
+        >>> export(algo, "old.onnx", obs_units=["cart_velocity", "pole_angle"])
+        >>> [o.name for o in export(algo).graph.output]
+        ['action_dist_inputs', 'value']
+    """
     C.check_flag(dynamo, "dynamo=")
     if obs_units is not None:
         C.check_ids(obs_units, "obs_units=")
@@ -161,9 +182,28 @@ def load_weights(
     continue_from: Any = None,
     strict: bool = True,
 ) -> Any:
-    """Load a surgery's result into an Algorithm (learners and env runners) or an RLModule: a path, an
-    ``onnx.ModelProto`` or the ``Result`` of ``onnx_surgery.surgery``; returns the names loaded, or
-    with ``continue_from=old_algo`` what was carried (``converters.rllib_continue``)."""
+    """Load a surgery's result into an Algorithm (learners and env runners) or an RLModule.
+
+    Args:
+        algo_or_module: the new Algorithm, MultiRLModule or RLModule.
+        result: a path, an ``onnx.ModelProto`` or the ``Result`` of ``onnx_surgery.surgery``.
+        module_id: the module's id in an Algorithm or a MultiRLModule; None when it holds one.
+        continue_from: the old Algorithm, to carry its learner's optimiser state too
+            (``converters.rllib_continue``; needs the ``Result``).
+        strict: refuse a parameter the module lacks or the map lacks.
+
+    Returns:
+        The parameter names loaded; with ``continue_from``, ``{"loaded": [...], "optimizer":
+        {"carried": [...], "fresh": [...]}}``.
+
+    Raises:
+        ConversionError: the architectures differ, or what ``continue_from`` needs is missing.
+
+    Examples:
+        >>> result = onnx_surgery.surgery("old.onnx", "new.onnx")
+        >>> load_weights(new_algo, result, continue_from=old_algo)["optimizer"]["fresh"]
+        []
+    """
     C.check_flag(strict, "strict=")
     if continue_from is not None:
         return load_continuing(algo_or_module, result, continue_from, module_id=module_id, strict=strict)

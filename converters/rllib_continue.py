@@ -29,7 +29,25 @@ def _first(results: Any) -> Any:
 def load_continuing(
     algo: Any, result: Any, old_algo: Any, *, module_id: str | None = None, strict: bool = True
 ) -> dict:
-    """Load ``result`` into ``algo`` and carry ``old_algo``'s optimiser state (the module doc)."""
+    """Load ``result`` into ``algo`` and carry ``old_algo``'s optimiser state (the module doc).
+
+    Args:
+        algo: the new Algorithm.
+        result: the surgery's ``Result`` (it holds the plan).
+        old_algo: the old Algorithm, of the same class.
+        module_id: the module's id; None when the algorithm has one module.
+        strict: refuse a parameter the module lacks or the map lacks.
+
+    Returns:
+        ``{"loaded": [...], "optimizer": {"carried": [...], "fresh": [...]}}``: parameter names.
+
+    Raises:
+        ConversionError: no plan, different algorithms or optimisers, different architectures.
+
+    Examples:
+        >>> load_continuing(new, result, old)["optimizer"]["fresh"]
+        []
+    """
     plan = getattr(result, "plan", None)
     if plan is None:
         raise ConversionError(

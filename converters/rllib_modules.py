@@ -29,7 +29,13 @@ HELP = (
 
 @dataclass
 class Spec:
-    """How one RLModule becomes a graph."""
+    """How one RLModule becomes a graph: the torch module exported, its graph input and output
+    names, and (``use_lstm``) the paths of the recurrent state's tensors.
+
+    Examples:
+        >>> module_spec(module).output_names
+        ['action_dist_inputs', 'value']
+    """
 
     kind: str  # "ppo" (PPO, APPO, IMPALA), "dqn" or "sac"
     net: nn.Module  # the wrapper that is exported
@@ -99,7 +105,19 @@ class _RecurrentActorCritic(_Net):
 
 
 def state_paths(tree: Any, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
-    """The leaves of a nested state dict ({"actor": {"h": .., "c": ..}, "critic": ..}), in order."""
+    """The leaves of a nested state dict, in order.
+
+    Args:
+        tree: a recurrent RLModule's state (``get_initial_state()``), a dict of dicts of tensors.
+        prefix: the keys above ``tree``.
+
+    Returns:
+        The key path of each tensor.
+
+    Examples:
+        >>> state_paths({"actor": {"h": h, "c": c}})
+        [('actor', 'h'), ('actor', 'c')]
+    """
     if isinstance(tree, dict):
         return [p for k in tree for p in state_paths(tree[k], (*prefix, str(k)))]
     return [prefix]
@@ -138,8 +156,18 @@ class _SoftActorCritic(_Net):
 
 
 def target_pairs(module: Any) -> list[tuple[nn.Module, nn.Module]]:
-    """(online, target) network pairs of an RLModule with target networks (none before its learner
-    made them)."""
+    """The (online, target) network pairs of an RLModule with target networks (DQN, SAC, APPO).
+
+    Args:
+        module: an RLModule.
+
+    Returns:
+        The pairs; none for a module without target networks, or before its learner made them.
+
+    Examples:
+        >>> [type(t).__name__ for _, t in target_pairs(dqn_module)]
+        ['TorchMLPEncoder', 'TorchMLPHead', 'TorchMLPHead']
+    """
     get = getattr(module, "get_target_network_pairs", None)
     if get is None:
         return []
@@ -150,13 +178,34 @@ def target_pairs(module: Any) -> list[tuple[nn.Module, nn.Module]]:
 
 
 def sync_targets(module: Any) -> None:
-    """Copy the online networks into their targets (the learner's hard update)."""
+    """Copy the online networks into their targets (the learner's hard update), in place.
+
+    Args:
+        module: an RLModule (one without target networks is left as it is).
+
+    Examples:
+        >>> sync_targets(dqn_module)
+    """
     for online, target in target_pairs(module):
         target.load_state_dict(online.state_dict())
 
 
 def module_spec(module: Any) -> Spec:
-    """The graph an RLModule becomes, or a one-line ConversionError saying what is supported."""
+    """The graph an RLModule becomes.
+
+    Args:
+        module: a torch RLModule (the full one, not an env runner's inference-only copy).
+
+    Returns:
+        Its ``Spec``.
+
+    Raises:
+        ConversionError: one line saying what is supported, for any other module.
+
+    Examples:
+        >>> module_spec(ppo_module).input_names
+        ['obs']
+    """
     import gymnasium as gym
     from ray.rllib.algorithms.dqn.torch.default_dqn_torch_rl_module import DefaultDQNTorchRLModule
     from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import DefaultPPOTorchRLModule
@@ -206,7 +255,22 @@ def module_spec(module: Any) -> Spec:
 
 
 def example_inputs(module: Any, spec: Spec, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...]:
-    """Samples of the observation (and action) space, drawn without touching the module's RNG."""
+    """Inputs for one run of the graph: samples of the spaces (the module's RNG untouched).
+
+    Args:
+        module: the RLModule.
+        spec: its ``Spec``.
+        batch: the batch size.
+        seed: the samples' seed.
+
+    Returns:
+        The observations (SAC: and actions; ``use_lstm``: sequences of 3 steps and the state's
+        tensors), one tensor per graph input.
+
+    Examples:
+        >>> [tuple(t.shape) for t in example_inputs(ppo_module, module_spec(ppo_module))]
+        [(2, 4)]
+    """
     spaces = [module.observation_space] + ([module.action_space] if spec.kind == "sac" else [])
     steps = 3 if spec.recurrent else 1  # a recurrent module reads sequences [B, T, ...]
     out = []
@@ -228,8 +292,22 @@ def example_inputs(module: Any, spec: Spec, batch: int = 2, seed: int = 0) -> tu
 
 
 def obs_axis(module: Any) -> int:
-    """The unit axis of the observation input: features, or an image's channels ([B, H, W, C]); a
-    recurrent module's observations have a time axis ([B, T, F])."""
+    """The unit axis of the observation input.
+
+    Args:
+        module: the RLModule.
+
+    Returns:
+        1 for features [B, F], 3 for an image's channels [B, H, W, C], 2 for a recurrent module's
+        sequences [B, T, F].
+
+    Raises:
+        ConversionError: observations of another rank.
+
+    Examples:
+        >>> obs_axis(ppo_module)
+        1
+    """
     shape = module.observation_space.shape
     if module.is_stateful():
         return 2
@@ -242,8 +320,24 @@ def obs_axis(module: Any) -> int:
 
 
 def action_units(module: Any, spec: Spec, ids: Sequence[Any] | None) -> dict[str, list[str]]:
-    """Unit ids of the action outputs: Discrete(n) "0".."n-1"; a Box's distribution inputs are the means
-    then the log-stds, ``"<action>:mean"`` and ``"<action>:log_std"``."""
+    """Unit ids of the graph outputs (and SAC's ``actions`` input) that carry the actions.
+
+    Args:
+        module: the RLModule.
+        spec: its ``Spec``.
+        ids: one id per action (Discrete) or action dimension (Box); None for positions.
+
+    Returns:
+        Graph tensor name -> unit ids: Discrete(n) ``"0"``..; a Box's distribution inputs are the
+        means then the log-stds, ``"<action>:mean"`` and ``"<action>:log_std"``.
+
+    Raises:
+        ConversionError: another action space, or ids of the wrong number.
+
+    Examples:
+        >>> action_units(ppo_module, module_spec(ppo_module), ["left", "right"])
+        {'action_dist_inputs': ['left', 'right']}
+    """
     import gymnasium as gym
 
     space = module.action_space

@@ -23,12 +23,35 @@ LEARNER_MODULES = "learner/rl_module"
 
 
 def is_algorithm(obj: Any) -> bool:
+    """Whether ``obj`` is an RLlib Algorithm.
+
+    Args:
+        obj: anything.
+
+    Returns:
+        True for an ``Algorithm`` (of any API stack).
+
+    Examples:
+        >>> is_algorithm(PPOConfig().environment("CartPole-v1").build_algo())
+        True
+    """
     from ray.rllib.algorithms.algorithm import Algorithm
 
     return isinstance(obj, Algorithm)
 
 
 def check_new_stack(algo: Any) -> None:
+    """Refuse an Algorithm on RLlib's old API stack.
+
+    Args:
+        algo: an Algorithm.
+
+    Raises:
+        ConversionError: one line saying what is supported.
+
+    Examples:
+        >>> check_new_stack(algo)
+    """
     config = algo.config
     if not (config.enable_rl_module_and_learner and config.enable_env_runner_and_connector_v2):
         raise ConversionError(
@@ -38,6 +61,22 @@ def check_new_stack(algo: Any) -> None:
 
 
 def pick(multi: Any, module_id: str | None) -> tuple[str, Any]:
+    """One module of a MultiRLModule (or of anything with ``keys()`` and ``[]``).
+
+    Args:
+        multi: the MultiRLModule.
+        module_id: the module's id; None when it holds one module.
+
+    Returns:
+        (module id, module).
+
+    Raises:
+        ConversionError: no such id, or several modules and no id.
+
+    Examples:
+        >>> pick(multi, "b")[0]
+        'b'
+    """
     ids = list(multi.keys())
     if module_id is None:
         if len(ids) != 1:
@@ -49,8 +88,23 @@ def pick(multi: Any, module_id: str | None) -> tuple[str, Any]:
 
 
 def learner_module(algo: Any, module_id: str | None = None) -> tuple[str, Any]:
-    """(module id, a local copy of the learner's module): the full module (the env runners hold an
-    inference-only one), built from the learner group's spec and holding its state."""
+    """A local copy of an Algorithm's learner module, with the learners' state.
+
+    The env runners hold an inference-only copy (no value function): the copy is built from the
+    learner group's module spec and its state read through ``LearnerGroup.get_state``, so the
+    learners may be remote.
+
+    Args:
+        algo: an Algorithm on the new API stack.
+        module_id: the module's id; None when the algorithm has one module.
+
+    Returns:
+        (module id, the torch RLModule).
+
+    Examples:
+        >>> learner_module(algo)[0]
+        'default_policy'
+    """
     check_new_stack(algo)
     group = algo.learner_group
     multi = group.get_ctor_args_and_kwargs()[1]["module_spec"].build()
@@ -62,7 +116,22 @@ def learner_module(algo: Any, module_id: str | None = None) -> tuple[str, Any]:
 
 
 def resolve(obj: Any, module_id: str | None = None) -> tuple[str | None, Any]:
-    """(module id, torch RLModule) of an Algorithm, a MultiRLModule or an RLModule."""
+    """The torch RLModule an Algorithm, a MultiRLModule or an RLModule stands for.
+
+    Args:
+        obj: an Algorithm (its learner's module), a MultiRLModule or an RLModule.
+        module_id: the module's id in an Algorithm or a MultiRLModule.
+
+    Returns:
+        (module id or None for a bare RLModule, the RLModule).
+
+    Raises:
+        ConversionError: an old API stack Policy or anything else.
+
+    Examples:
+        >>> resolve(algo)[0]
+        'default_policy'
+    """
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
     from ray.rllib.core.rl_module.rl_module import RLModule
 
@@ -82,7 +151,23 @@ def resolve(obj: Any, module_id: str | None = None) -> tuple[str | None, Any]:
 
 
 def load_into(module: Any, model: onnx.ModelProto, *, strict: bool = True) -> list[str]:
-    """Load an exported graph's weights into a torch RLModule (all or nothing); its targets follow."""
+    """Load an exported graph's weights into a torch RLModule, all or nothing; its targets follow.
+
+    Args:
+        module: the RLModule (the new agent's).
+        model: the ONNX model (a surgery's result, exported by ``converters.rllib.export``).
+        strict: refuse a parameter the module lacks or the map lacks.
+
+    Returns:
+        The parameter names loaded.
+
+    Raises:
+        ConversionError: the architectures differ (names or shapes).
+
+    Examples:
+        >>> load_into(module, result.model)
+        ['encoder.actor_encoder.net.mlp.0.weight', ...]
+    """
     net = module_spec(module).net
     entries = C.read_param_map(model, "torch")
     mapped = {e["param"] for e in entries}
@@ -107,8 +192,18 @@ def load_into(module: Any, model: onnx.ModelProto, *, strict: bool = True) -> li
 
 
 def push(algo: Any, module_id: str, module: Any, optimizer: dict[str, dict[str, dict[str, Any]]] | None = None) -> None:
-    """The local module's state into every learner, with the optimiser states given (fresh without),
-    then into every env runner (and evaluation one)."""
+    """The local module's state into every learner, then every env runner and evaluation one.
+
+    Args:
+        algo: the Algorithm.
+        module_id: the module's id.
+        module: the local copy of the learner module (``learner_module``), loaded.
+        optimizer: the optimiser states to put in place (``set_optimizer_states``); None: the
+            optimisers start fresh.
+
+    Examples:
+        >>> push(algo, "default_policy", module)
+    """
     state = {name: value.detach().cpu().numpy() for name, value in module.state_dict().items()}
     algo.learner_group.set_state({"learner": {"rl_module": {module_id: state}}})
     algo.learner_group.foreach_learner(set_optimizer_states, module_id=module_id, states=optimizer or {})
@@ -120,8 +215,20 @@ def push(algo: Any, module_id: str, module: Any, optimizer: dict[str, dict[str, 
 
 
 def optimizer_states(learner: Any, module_id: str) -> dict[str, dict[str, Any]]:
-    """Run in a learner: per optimiser of ``module_id``, its class, its parameters' names and shapes
-    and their state, on the CPU."""
+    """Run in a learner (``LearnerGroup.foreach_learner``): the optimisers of a module.
+
+    Args:
+        learner: the Learner.
+        module_id: the module's id.
+
+    Returns:
+        Optimiser name -> {"type": class name, "params": name -> an empty tensor of the
+        parameter's shape and dtype, "state": name -> its state, on the CPU}.
+
+    Examples:
+        >>> next(iter(algo.learner_group.foreach_learner(optimizer_states, module_id="default_policy"))).get()
+        {'default_optimizer': {'type': 'Adam', 'params': {...}, 'state': {...}}}
+    """
     module = learner.module[module_id]
     names = {id(p): n for n, p in module.named_parameters()}
     out: dict[str, dict[str, Any]] = {}
@@ -140,9 +247,19 @@ def optimizer_states(learner: Any, module_id: str) -> dict[str, dict[str, Any]]:
 
 
 def set_optimizer_states(learner: Any, module_id: str, states: dict[str, dict[str, dict[str, Any]]]) -> None:
-    """Run in a learner: the optimisers of ``module_id`` start fresh but for the states given
-    (optimiser name -> parameter name -> state): moments kept from before a load belong to other
-    weights.  Adam's ``step`` stays a CPU scalar, the moments go to the parameter's device."""
+    """Run in a learner: the optimisers of a module start fresh but for the states given.
+
+    The moments an optimiser held before a load belong to other weights.  Adam's ``step`` stays a
+    CPU scalar, the moments go to the parameter's device.
+
+    Args:
+        learner: the Learner.
+        module_id: the module's id.
+        states: optimiser name -> parameter name -> state.
+
+    Examples:
+        >>> algo.learner_group.foreach_learner(set_optimizer_states, module_id="default_policy", states={})
+    """
     params = dict(learner.module[module_id].named_parameters())
     for opt_name, opt in learner.get_optimizers_for_module(module_id):
         opt.state.clear()
@@ -152,6 +269,18 @@ def set_optimizer_states(learner: Any, module_id: str, states: dict[str, dict[st
 
 
 def module_state(algo_or_module: Any, module_id: str | None = None) -> dict[str, np.ndarray]:
-    """The state dict (numpy) of an Algorithm's learner module or of an RLModule, for comparisons."""
+    """The state dict of an Algorithm's learner module or of an RLModule, as numpy arrays.
+
+    Args:
+        algo_or_module: an Algorithm, a MultiRLModule or an RLModule.
+        module_id: the module's id in an Algorithm or a MultiRLModule.
+
+    Returns:
+        Parameter and buffer name -> array.
+
+    Examples:
+        >>> sorted(module_state(algo))[:1]
+        ['encoder.actor_encoder.net.mlp.0.bias']
+    """
     _, module = resolve(algo_or_module, module_id)
     return {name: value.detach().cpu().numpy() for name, value in module.state_dict().items()}

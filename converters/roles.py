@@ -21,8 +21,21 @@ from . import _common as C
 
 
 def role_names(module: nn.Module, ends_in_output: Callable[[str], bool]) -> dict[str, str]:
-    """Module name -> role name for every Linear / Conv2d inside an nn.Sequential; ``ends_in_output``
-    says of a Sequential's module name whether its last Linear is the network's output layer."""
+    """Module name -> role name for every Linear / Conv2d inside an nn.Sequential.
+
+    Args:
+        module: a torch module.
+        ends_in_output: says of an ``nn.Sequential``'s module name whether its last Linear is the
+            network's output layer (``<stack>.out``) rather than a hidden one.
+
+    Returns:
+        The module name of each such layer -> its role name.
+
+    Examples:
+        >>> net = nn.Sequential(nn.Linear(4, 8), nn.Tanh(), nn.Linear(8, 2))
+        >>> role_names(net, lambda name: True)
+        {'0': 'hidden0', '2': 'out'}
+    """
     roles: dict[str, str] = {}
     for name, mod in module.named_modules():
         if not isinstance(mod, nn.Sequential):
@@ -44,13 +57,33 @@ def role_names(module: nn.Module, ends_in_output: Callable[[str], bool]) -> dict
 
 
 def role(layer: str, roles: Mapping[str, str]) -> str:
-    """The role id of a layer id: the longest module name that is the id or its prefix ("lstm.l0")."""
+    """The role id of a layer id: by the longest module name that is the id or its prefix.
+
+    Args:
+        layer: a layer id as the torch export writes it (``q_net.4``, ``lstm.l0``).
+        roles: module name -> role name (``role_names``).
+
+    Returns:
+        The layer id with its module name replaced by the role name (unchanged when none is).
+
+    Examples:
+        >>> role("pi.net.mlp.0", {"pi.net.mlp.0": "pi.net.mlp.out"})
+        'pi.net.mlp.out'
+    """
     best = max((m for m in roles if layer == m or layer.startswith(m + ".")), key=len, default=None)
     return layer if best is None else roles[best] + layer[len(best) :]
 
 
 def relabel(model: onnx.ModelProto, roles: Mapping[str, str]) -> None:
-    """Rename the layer ids of an exported model's nodes and parameter map by ``roles``."""
+    """Rename the layer ids of an exported model's nodes and parameter map by ``roles``, in place.
+
+    Args:
+        model: a model exported by ``converters.torch.export`` (it has a parameter map).
+        roles: module name -> role name (``role_names``).
+
+    Examples:
+        >>> relabel(model, role_names(net, lambda name: True))
+    """
     for node in model.graph.node:
         lid = C.get_meta(node.metadata_props, contract.LAYER_ID)
         if lid is not None:

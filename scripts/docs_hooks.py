@@ -28,7 +28,7 @@ IMAGE = re.compile(r"!\[[^\]]*\]\(([^)\s#]+)\)")
 GENERATED = re.compile(r"^<!-- docs-generated: *(\S+) *-->$", re.M)
 # The converter modules a user calls, as they are imported, and the folder their code is in
 # (the build installs converters/ as onnx_surgery.converters; the reference is read from the source).
-API_MODULES = ("torch", "keras", "sb3", "jax", "torchvision_shim")
+API_MODULES = ("torch", "keras", "sb3", "rllib", "jax", "torchvision_shim")
 
 
 def _add(files: Files, config: Any, src_uri: str, source: Path) -> None:
