@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 import warnings
 
 import numpy as np
@@ -61,6 +62,15 @@ def dense_model(sizes: list[int], *, gemm=True, ids=None, seed=0, bias=True, nam
     if ids:
         set_units(model, **ids)
     return model
+
+
+def forked_cli(*args, cwd=None, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    """`onnx-surgery ARGS` in its own process (exit code, stdout, stderr, files written), forked from a
+    server that imported the package once (tests/hostile/make_corpus.py): a fresh `python -m
+    onnx_surgery` pays about 2 s of CPU for its imports. The tests of the entry point itself and of
+    the exit codes keep a fresh interpreter (test_cli.py's `fresh`)."""
+    import make_corpus
+    return make_corpus.run_cli_forked([str(a) for a in args], cwd, timeout)
 
 
 def run(model, feeds: dict) -> dict:

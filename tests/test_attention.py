@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 import onnx_surgery
-from helpers import compare_shared, torch_export
+from helpers import compare_shared, forked_cli, torch_export
 
 T, NF = 5, 4
 
@@ -137,14 +137,11 @@ def test_block_added_to_pre_norm_stack_starts_at_zero(dynamo):
 
 
 def test_block_added_to_post_norm_stack_is_not_an_identity(tmp_path):
-    import subprocess
-    import sys
     torch.manual_seed(5)
     x = torch.randn(2, T, NF)
     ct.export(Encoder(layers=1, norm_first=False), (x,), tmp_path / "old.onnx", dynamo=False, output_names=["q"])
     ct.export(Encoder(layers=2, norm_first=False), (x,), tmp_path / "new.onnx", dynamo=False, output_names=["q"])
-    run = subprocess.run([sys.executable, "-m", "onnx_surgery", str(tmp_path / "old.onnx"), str(tmp_path / "new.onnx"),
-                          "-o", str(tmp_path / "out.onnx")], capture_output=True, text=True)
+    run = forked_cli(tmp_path / "old.onnx", tmp_path / "new.onnx", "-o", tmp_path / "out.onnx")
     assert run.returncode == 0, run.stderr
     assert "not expected to preserve" in run.stdout
     assert "post-norm" in run.stdout and "enc.layers.1.norm1" in run.stdout
@@ -242,15 +239,12 @@ def test_entity_attention_example_pair(tmp_path):
     """models/entity_attn_old.onnx -> entity_attn_new.onnx (one more token feature, 3 heads instead of 2,
     a feed-forward layer twice as wide) through the CLI, then our own onnxruntime comparison."""
     import json
-    import subprocess
-    import sys
     from pathlib import Path
 
     import onnx
     models = Path(__file__).resolve().parent.parent / "models"
     out = tmp_path / "trained.onnx"
-    run = subprocess.run([sys.executable, "-m", "onnx_surgery", str(models / "entity_attn_old.onnx"),
-                          str(models / "entity_attn_new.onnx"), "-o", str(out)], capture_output=True, text=True)
+    run = forked_cli(models / "entity_attn_old.onnx", models / "entity_attn_new.onnx", "-o", out)
     assert run.returncode == 0, run.stderr
     assert "PRESERVED" in run.stdout
     old = onnx.load(str(models / "entity_attn_old.onnx"))
@@ -301,14 +295,11 @@ def test_unknown_op_on_heads_is_a_one_line_error():
 
 
 def test_heads_that_do_not_divide_exit_2(tmp_path):
-    import subprocess
-    import sys
 
     import onnx
     model = _heads_graph("Identity", [3, 4], n=6, static_batch=2)   # 2 x 6 -> 3 x 4 cuts the 6 units
     onnx.save(model, tmp_path / "m.onnx")
-    run = subprocess.run([sys.executable, "-m", "onnx_surgery", str(tmp_path / "m.onnx"), str(tmp_path / "m.onnx"),
-                          "--dry-run"], capture_output=True, text=True)
+    run = forked_cli(tmp_path / "m.onnx", tmp_path / "m.onnx", "--dry-run")
     assert run.returncode == 2, (run.stdout, run.stderr)
     assert "split_heads" in run.stderr and "does not divide" in run.stderr
     assert len(run.stderr.strip().splitlines()) == 1 and "Traceback" not in run.stderr

@@ -1,4 +1,8 @@
-"""The command, run as a user would: a subprocess on the shipped example models."""
+"""The command, run as a user would: its own process on the shipped example models.
+
+Most runs are forked from a server that imported the package once (helpers.forked_cli: a fresh
+interpreter costs about 2 s of CPU a run); the README's examples and the exit codes of `verify`
+run in a fresh `python -m onnx_surgery` (`fresh`), the entry point a user types."""
 import json
 import subprocess
 import sys
@@ -7,20 +11,20 @@ from pathlib import Path
 import onnx
 import pytest
 
-from helpers import compare_shared
+from helpers import compare_shared, forked_cli as cli
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 CARTPOLE = ["cart_position", "cart_velocity", "pole_angle", "pole_angular_velocity"]
 
 
-def cli(*args, cwd=None):
+def fresh(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "onnx_surgery", *map(str, args)], capture_output=True, text=True, cwd=cwd)
 
 
 def test_readme_example(tmp_path):
     out = tmp_path / "trained.onnx"
     report = tmp_path / "report.json"
-    r = cli(MODELS / "cartpole_obs2.onnx", MODELS / "cartpole_obs4.onnx", "-o", out, "--report", report)
+    r = fresh(MODELS / "cartpole_obs2.onnx", MODELS / "cartpole_obs4.onnx", "-o", out, "--report", report)
     assert r.returncode == 0, r.stderr
     assert "PRESERVED" in r.stdout and "2 copied, 2 new" in r.stdout
     d = json.loads(report.read_text())
@@ -82,9 +86,9 @@ def test_annotate_then_surgery_pairs_by_the_new_ids(tmp_path):
 
 
 def test_verify_command():
-    r = cli("verify", MODELS / "cartpole_obs2.onnx", MODELS / "cartpole_obs4.onnx")
+    r = fresh("verify", MODELS / "cartpole_obs2.onnx", MODELS / "cartpole_obs4.onnx")
     assert r.returncode == 1 and "DIFFERS" in r.stdout   # an untrained new model differs
-    r = cli("verify", MODELS / "cartpole_obs2.onnx", MODELS / "cartpole_obs2.onnx")
+    r = fresh("verify", MODELS / "cartpole_obs2.onnx", MODELS / "cartpole_obs2.onnx")
     assert r.returncode == 0
 
 
@@ -130,7 +134,7 @@ def test_readme_main_command_runs_as_written(tmp_path):
     assert command.startswith("onnx-surgery ")
     shutil.copytree(root / "models", tmp_path / "models")
     argv = shlex.split(command)[1:]
-    r = cli(*argv, cwd=tmp_path)
+    r = fresh(*argv, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "PRESERVED" in r.stdout and (tmp_path / argv[argv.index("-o") + 1]).exists()
 

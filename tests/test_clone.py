@@ -12,7 +12,7 @@ from onnx import numpy_helper
 from torch import nn
 
 import onnx_surgery as S
-from helpers import compare_shared, dense_model, torch_export
+from helpers import compare_shared, dense_model, forked_cli, torch_export
 
 IN4 = ["0", "1", "2", "3"]
 
@@ -163,15 +163,15 @@ def test_cli_clone_and_noise(tmp_path):
     onnx.save(dense_model([4, 8, 3], seed=0), old)
     onnx.save(dense_model([4, 16, 3], seed=1), new)
     out = tmp_path / "out.onnx"
-    cmd = [sys.executable, "-m", "onnx_surgery", str(old), str(new), "-o", str(out)]
-    r = subprocess.run(cmd + ["--init", "clone"], capture_output=True, text=True)
+    cmd = [old, new, "-o", out]
+    r = forked_cli(*cmd, "--init", "clone")
     assert r.returncode == 0, r.stderr
     assert "init clone: expected to preserve" in r.stdout and "PRESERVED" in r.stdout
-    r = subprocess.run(cmd + ["--init", "clone", "--noise", "0.05", "--dry-run"], capture_output=True, text=True)
+    r = forked_cli(*cmd, "--init", "clone", "--noise", "0.05", "--dry-run")
     assert r.returncode == 0 and "--noise 0.05" in r.stdout
     for bad in (["--noise", "0.1"], ["--init", "clone", "--noise", "-1"], ["--init", "clone", "--noise", "nan"]):
         out2 = tmp_path / "bad.onnx"
-        r = subprocess.run(cmd[:-1] + [str(out2)] + bad, capture_output=True, text=True)
+        r = forked_cli(*cmd[:-1], out2, *bad)
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--noise" in r.stderr, (bad, r.stderr)
         assert not out2.exists()
 

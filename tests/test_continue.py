@@ -3,8 +3,6 @@ and continuing an SB3 agent after the surgery (converters.sb3.load_weights(..., 
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import warnings
 from pathlib import Path
 
@@ -16,7 +14,7 @@ import torch
 from onnx import numpy_helper
 
 ROOT = Path(__file__).resolve().parents[1]
-from helpers import compare_shared, dense_model, run  # noqa: E402
+from helpers import compare_shared, dense_model, forked_cli, run  # noqa: E402
 
 import onnx_surgery  # noqa: E402
 from onnx_surgery.errors import SurgeryError  # noqa: E402
@@ -113,15 +111,14 @@ def test_perturb_command(tmp_path):
     onnx.save(old, tmp_path / "old.onnx")
     onnx.save(new, tmp_path / "new.onnx")
     out = tmp_path / "out.onnx"
-    cmd = [sys.executable, "-m", "onnx_surgery", str(tmp_path / "old.onnx"), str(tmp_path / "new.onnx"),
-           "-o", str(out)]
-    p = subprocess.run(cmd + ["--perturb", "small:0.02"], capture_output=True, text=True)
+    cmd = [tmp_path / "old.onnx", tmp_path / "new.onnx", "-o", out]
+    p = forked_cli(*cmd, "--perturb", "small:0.02")
     assert p.returncode == 0, p.stderr
     assert "perturb small" in p.stdout
     x = np.random.default_rng(1).standard_normal((32, 4)).astype(np.float32)
     base = onnx_surgery.surgery(old, new).model
     assert 0 < np.abs(run(onnx.load(out), {"obs": x})["q"] - run(base, {"obs": x})["q"]).max() <= 0.03
-    bad = subprocess.run(cmd + ["--perturb", "wobble"], capture_output=True, text=True)
+    bad = forked_cli(*cmd, "--perturb", "wobble")
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "Traceback" not in bad.stderr
 
 

@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 import onnx_surgery as S
-from helpers import run, set_units, torch_export
+from helpers import forked_cli, run, set_units, torch_export
 
 EXPORTERS = [pytest.param(False, id="legacy"), pytest.param(True, id="dynamo")]
 
@@ -176,8 +176,6 @@ def test_plan_names_the_stream():
 
 
 def test_rename_pairs_differently_named_ports(tmp_path):
-    import subprocess
-    import sys
     torch.manual_seed(0)
     old = torch_export(TwoInput(True), (torch.zeros(2, 4), torch.zeros(2, 2)), dynamo=False, inputs=("obs", "goal"))
     new = torch_export(TwoInput(True), (torch.zeros(2, 4), torch.zeros(2, 2)), dynamo=False, inputs=("state", "target"))
@@ -189,8 +187,8 @@ def test_rename_pairs_differently_named_ports(tmp_path):
     import onnx
     onnx.save(old, tmp_path / "o.onnx")
     onnx.save(new, tmp_path / "n.onnx")
-    r = subprocess.run([sys.executable, "-m", "onnx_surgery", tmp_path / "o.onnx", tmp_path / "n.onnx", "-o", tmp_path / "x.onnx",
-                        "--rename", "state=obs", "--rename", "target=goal"], capture_output=True, text=True)
+    r = forked_cli(tmp_path / "o.onnx", tmp_path / "n.onnx", "-o", tmp_path / "x.onnx",
+                   "--rename", "state=obs", "--rename", "target=goal")
     assert r.returncode == 0 and "PRESERVED" in r.stdout, r.stderr
 
 

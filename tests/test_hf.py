@@ -3,7 +3,6 @@ converters.torch (dynamo exporter): export, load_weights round trip, and surgeri
 from __future__ import annotations
 
 import functools
-import sys
 import warnings
 
 import numpy as np
@@ -11,7 +10,7 @@ import pytest
 import torch
 import transformers as T
 
-from helpers import perturb, run  # noqa: E402
+from helpers import forked_cli, perturb, run  # noqa: E402
 
 from onnx_surgery.converters import torch as ct  # noqa: E402
 
@@ -180,15 +179,14 @@ def test_llama_twice_as_wide_with_clone():
 
 def test_cli_clone_on_files(tmp_path):
     """The command on files (weights memory-mapped, shapes found by running the model)."""
-    import subprocess
     import onnx
     _, old = exported("gpt2")
     _, new = exported("gpt2", seed=1, n_embd=32, n_head=4, n_inner=64)
     onnx.save(old, tmp_path / "old.onnx")
     onnx.save(new, tmp_path / "new.onnx")
     out = tmp_path / "wide.onnx"
-    r = subprocess.run([sys.executable, "-m", "onnx_surgery", str(tmp_path / "old.onnx"), str(tmp_path / "new.onnx"),
-                        "--init", "clone", "--atol", "1e-4", "--rtol", "1e-4", "-o", str(out)], capture_output=True, text=True)
+    r = forked_cli(tmp_path / "old.onnx", tmp_path / "new.onnx", "--init", "clone", "--atol", "1e-4", "--rtol", "1e-4",
+                   "-o", out)
     assert r.returncode == 0, r.stderr
     assert "tied projection 'm.lm_head'" in r.stdout and "PRESERVED" in r.stdout
     assert _logits_old_tokens(old, onnx.load(out), 60) < 1e-4

@@ -4,9 +4,6 @@ Every surgery here is checked by the test's own onnxruntime comparison (helpers.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 import warnings
 from pathlib import Path
 
@@ -19,7 +16,7 @@ from torch import nn
 ROOT = Path(__file__).resolve().parents[1]
 
 import onnx_surgery as S  # noqa: E402
-from helpers import compare_shared, keras_export, run, torch_export  # noqa: E402
+from helpers import compare_shared, forked_cli, keras_export, run, torch_export  # noqa: E402
 
 warnings.filterwarnings("ignore")
 TOL = 1e-5
@@ -208,17 +205,15 @@ def test_ambiguous_branches_stop_and_say_how_to_settle(tmp_path):
     po, pn, out = tmp_path / "old.onnx", tmp_path / "new.onnx", tmp_path / "out.onnx"
     onnx.save(o, po)
     onnx.save(n, pn)
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    cmd = [sys.executable, "-m", "onnx_surgery", str(po), str(pn), "-o", str(out)]
-    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    cmd = [po, pn, "-o", out]
+    p = forked_cli(*cmd)
     assert p.returncode == 2, p.stderr
     line = p.stderr.strip()
     assert "\n" not in line and "Traceback" not in line
     assert "ambiguous pairing" in line and "--pair a=left" in line and "annotate" in line and "--layer" in line
     assert not out.exists()
     # --pair settles it, either way round; the result preserves by our own comparison
-    p = subprocess.run(cmd + ["--pair", "a=right", "--pair", "b=left", "--report", str(tmp_path / "r.json")],
-                       capture_output=True, text=True, env=env)
+    p = forked_cli(*cmd, "--pair", "a=right", "--pair", "b=left", "--report", tmp_path / "r.json")
     assert p.returncode == 0, p.stderr
     layers = {d["id"]: d for d in json.loads((tmp_path / "r.json").read_text())["layers"]}
     assert (layers["right"]["source"], layers["right"]["paired_by"]) == ("a", "manual")
@@ -249,11 +244,9 @@ def test_pair_option_errors_are_one_line(tmp_path):
     o = torch_export(_seq([4, 8, 3], 0), (torch.zeros(2, 4),), dynamo=False)
     po = tmp_path / "old.onnx"
     onnx.save(o, po)
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
     for extra, msg in ((["--pair", "nope=0"], "no layer 'nope'"), (["--pair", "0"], "NAME=VALUE"),
                        (["--pairing", "sideways"], "invalid choice")):
-        p = subprocess.run([sys.executable, "-m", "onnx_surgery", str(po), str(po), "--dry-run"] + extra,
-                           capture_output=True, text=True, env=env)
+        p = forked_cli(po, po, "--dry-run", *extra)
         assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr, p.stderr
 
 
