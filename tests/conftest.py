@@ -29,25 +29,28 @@ def one_torch_thread():
 # The slowest files start first, so that the two workers end together instead of one of them
 # finishing a long test alone at the end (xdist hands tests out in collection order). Each of
 # these files says in its docstring why it is slow.
-SLOW_FIRST = (
-    "test_zoo_smoke.py",          # four real-size zoo models exported and operated on
-    "test_experiments_smoke.py",  # every experiment trains agents on a tiny budget
+SLOW_FIRST = (  # by their CPU seconds (per-test --durations, 2-core machine), the one-worker groups first
+    "test_experiments_smoke.py",  # every experiment trains agents on a tiny budget (one worker)
+    "test_hf.py",                 # dynamo exports of three Hugging Face families (one worker)
+    "test_zoo_smoke.py",          # four real-size zoo models exported and operated on (one worker)
     "test_readme.py",             # every README block in a fresh process (SB3 training, HF exports)
-    "test_benchmarks_smoke.py",   # the scale benchmark's every measurement on tiny pairs
-    "test_hf.py",                 # dynamo exports of three Hugging Face families
+    "test_attention.py",          # transformer encoders and decoders under both torch exporters
     "test_fuzz.py",
+    "test_benchmarks_smoke.py",   # the scale benchmark's every measurement on tiny pairs
+    "test_converters_torch.py",   # every module family round-tripped under both torch exporters
+    "test_sb3_surgery.py",
+    "test_converters_jax.py",     # jax2onnx traces and onnxruntime checks of Flax modules
+    "test_layers.py",
     "test_properties.py",
     "test_migration.py",
-    "test_sb3_surgery.py",
-    "test_converters_jax.py",   # jax2onnx traces and onnxruntime checks of Flax modules
 )
 
 
-# Files whose module-scoped fixture is expensive (a sweep, a training run, a structure scan): all
-# their tests go to one worker (`--dist loadgroup` in pyproject), so the fixture runs once, not
-# once per worker.
+# Files whose module-scoped fixture or per-process cache is expensive (a sweep, a training run, a
+# structure scan, test_hf's exports): all their tests go to one worker (`--dist loadgroup` in
+# pyproject), so the fixture runs, and each model is exported, once, not once per worker.
 ONE_WORKER = ("test_zoo_smoke.py", "test_experiments_smoke.py", "test_structure.py", "test_crash.py",
-              "test_continue.py")
+              "test_continue.py", "test_hf.py")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -1,4 +1,7 @@
-"""--init clone (Net2WiderNet): new hidden units copy old units, the weights reading them are shared."""
+"""--init clone (Net2WiderNet): new hidden units copy old units, the weights reading them are shared.
+
+Slow (about 25 s of CPU): LSTM, LayerNorm and GPT-2 pairs under both torch exporters, and
+benchmarks/gpt2_clone.py's smoke run in a fresh interpreter."""
 from __future__ import annotations
 
 import subprocess

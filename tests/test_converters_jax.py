@@ -1,4 +1,7 @@
-"""onnx_surgery.converters.jax: Flax NNX -> annotated ONNX (jax2onnx) -> load_weights, surgeries, torch <-> Flax."""
+"""onnx_surgery.converters.jax: Flax NNX -> annotated ONNX (jax2onnx) -> load_weights, surgeries, torch <-> Flax.
+
+Slow (about 30 s of CPU): each Flax module is traced by jax2onnx (JAX's compilation) and checked
+in onnxruntime."""
 
 from __future__ import annotations
 

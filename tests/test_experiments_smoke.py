@@ -1,5 +1,9 @@
 """Every experiment end to end on a tiny budget (one seed), through
-``python -m experiments``'s own runner, in a temporary results folder."""
+``python -m experiments``'s own runner, in a temporary results folder.
+
+Slow (the slowest file, about 150 s of CPU): 45 runs (9 experiments x 5 variants) in two worker
+processes, each training a small agent or network, exporting it and running a surgery; the fixture
+runs once, on one worker (tests/conftest.py's ONE_WORKER)."""
 from __future__ import annotations
 
 import json

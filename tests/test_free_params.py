@@ -4,7 +4,9 @@ torch exporter and checked by our own onnxruntime run of old against result.
 ViT's class token (concatenated to the patch embeddings through an Expand), DeiT's two tokens in one
 Concat and a layer-scale gamma [C, 1, 1] are copied by their units like any other tensor; a
 parameter no unit ids reach is a plan reason naming it, so the plan never expects preservation
-while it keeps a new value."""
+while it keeps a new value.
+
+Slow (about 30 s of CPU): small ViT and DeiT models traced by the dynamo exporter."""
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,7 @@
-"""Conv, recurrent, normalisation and embedding layers from real exporters (issue 3)."""
+"""Conv, recurrent, normalisation and embedding layers from real exporters (issue 3).
+
+Slow (about 30 s of CPU): each layer kind under both torch exporters; the dynamo exporter's
+traces of recurrent layers take most of it."""
 import numpy as np
 import pytest
 import torch

@@ -1,4 +1,6 @@
-"""Across frameworks: export with converters, onnx_surgery.surgery, load the result back."""
+"""Across frameworks: export with converters, onnx_surgery.surgery, load the result back.
+
+Slow (about 20 s of CPU): torch, Keras and SB3 models trained or built, exported and loaded back."""
 from __future__ import annotations
 
 import os

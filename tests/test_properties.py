@@ -1,6 +1,8 @@
 """Property tests: random dense architectures, random preservable edits, four ways to build the
 ONNX (onnx.helper, torch dynamo, torch legacy, tf2onnx). The shared outputs must match within 1e-5
-by the test's own onnxruntime comparison."""
+by the test's own onnxruntime comparison.
+
+Slow (about 20 s of CPU): hypothesis draws 77 cases; the dynamo and tf2onnx ones export real models."""
 from __future__ import annotations
 
 from dataclasses import dataclass, replace

@@ -5,7 +5,10 @@ checkout's `models/` linked in, as at the root of a fresh clone: python blocks w
 bash and console blocks with bash. It must exit 0, print none of the library noise the
 converters silence, and write only files that .gitignore covers at the root of a checkout. The
 generated blocks (sample outputs, the command reference) must be what
-`python scripts/readme_outputs.py` would write. Block markers: see that script's docstring."""
+`python scripts/readme_outputs.py` would write. Block markers: see that script's docstring.
+
+Slow (about 140 s of CPU): each block is a fresh interpreter, as a user pastes it, importing torch,
+TensorFlow or transformers and training the SB3 agents the examples train."""
 from __future__ import annotations
 
 import importlib.util

@@ -5,7 +5,9 @@ feature, image channel or Dict key; where the actions are a Box, one more action
 both exported, the surgery and its verification, our own onnxruntime comparison of old and new
 outputs on shared inputs, load_weights into the new agent, whose own forward pass (predict with
 deterministic=True, the Q-values or critic values) must match the old agent's, and a few
-training steps after loading."""
+training steps after loading.
+
+Slow (about 35 s of CPU): two agents built, exported and trained a few steps for each of 51 cases."""
 from __future__ import annotations
 
 import warnings

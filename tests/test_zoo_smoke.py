@@ -1,6 +1,9 @@
 """The zoo sweep's smoke run (scripts/zoo.py --smoke): a reduced ResNet-18, MobileNetV3-small, a timm
 ResNet and a one-layer GPT-2, each in its child process. Every row has an export status, a verdict and
-the sweep's own comparison, and no row says PRESERVED where that comparison differs."""
+the sweep's own comparison, and no row says PRESERVED where that comparison differs.
+
+Slow (about 90 s of CPU): scripts/zoo.py exports four real-size models and runs its surgeries in
+child processes; the sweep runs once, on one worker (tests/conftest.py's ONE_WORKER)."""
 from __future__ import annotations
 
 import json
