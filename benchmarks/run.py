@@ -413,6 +413,9 @@ at least 4 (the LSTM pair: 13 sequences of 5 steps; the CNN: 4 images of 32x32).
 
 {gpt2}
 
+<!-- gpt2-real-size -->
+<!-- /gpt2-real-size -->
+
 ## Scaling
 
 ![time and memory against model size](scaling.png)
@@ -499,21 +502,21 @@ DISCUSSION = """### What the core does, and why
   soon as it is computed. So the peak is about the new model's weights: the untouched ones mapped,
   the remapped ones computed whole (onnxruntime needs them whole), plus onnxruntime's activations.
 - **What limits the external-data pair.** Its output is 4.4 GB: fc3 and fc4 (2.2 GB with the small
-  tensors) are old tensors copied inside the kernel, fc1 and fc2 (2.3 GB) are remaps computed slab by
-  slab from the mapped inputs and written with 32 MiB `write`s, and everything is `fsync`ed before the
-  rename. The floor (`shutil.copyfile`, i.e. `sendfile`, of the new data file) leaves its 4.4 GB dirty
-  in the page cache; "the copy + fsync" is the comparison with the same durability. Measured in a
-  separate diagnostic run of the same pair (in process, load average 2.5, `--no-verify`, save 7.5-9.7 s
-  of a 8.1-10.1 s surgery): the 2.16 GB copied in the kernel took 1.9-2.1 s (about 1.1 GB/s), the
-  2.28 GB of remapped tensors 5.6-7.6 s (0.3-0.4 GB/s): assembling the slabs from the mapped old
-  tensor (`_block_copy`, page faults on both the mapping and the fresh slab, 3.9 s in a profile) and
-  `write` into the page cache (4.1 s), with 1.3 s of `posix_fadvise` starting the writeback that the
-  final `fsync` would otherwise wait for. So the remapped half bounds the ratio: a widened matrix is
-  a strided mix of old rows and new (or zero) columns whose bytes pass through user space, and the old
-  values must be read for their NaN/Inf count in any case. The ratio moves with the load: in the
-  same diagnostic session, quiet, the floor took 3.9 s (5.0 s with fsync) and the command 10.4 s.
-  Not done: slabs that are whole old rows (fc1's first 16384 rows) could be copied in the kernel too,
-  and slabs could be read with `preadv` into one reused buffer instead of through page faults.
+  tensors) are old tensors copied inside the kernel; fc1 and fc2 (2.3 GB) are remaps, and since
+  2026-12-17 the bytes of theirs that lie in the old file as they are go there too
+  (`onnx_surgery/remapped.py`): fc1's first 16384 rows (whole old rows) as one `copy_file_range` span,
+  and each of fc2's 16384 rows as a span of its 16384 old values followed by its 1024 new (zero) ones
+  from a small computed slab; only fc1's 1024 new rows are assembled in user space. The old values
+  are still read once from the mapping for their NaN/Inf count, in slabs whose pages are dropped
+  after. Everything is `fsync`ed before the rename. The floor (`shutil.copyfile`, i.e. `sendfile`, of
+  the new data file) leaves its 4.4 GB dirty in the page cache; "the copy + fsync" is the comparison
+  with the same durability, and there the command is now within 1.2x. In process, under
+  `cProfile` (load average 8, `--no-verify`): `copy_file_range` 6.9 s and `posix_fadvise` (starting
+  the writeback, which waits for the disk) 5.4 s of a 22 s run, `write` from user space 0.4 s (was
+  2.4 s) and the slab assembly gone from the profile (was 1.9 s); the output's data file is the same,
+  byte for byte (`cmp`), as with every slab computed. Against the copy without `fsync` the command
+  pays for the disk's write-back the copy leaves to later, plus about 1 s of interpreter start,
+  imports and planning.
 - **Progress.** When stderr is a terminal and the work lasts more than half a second, a bar per tensor
   with bytes (verification and writing); nothing with `--quiet` or when stderr is not a terminal.
 """
@@ -535,6 +538,19 @@ def _gpt2_text(r: dict | None) -> str:
     return (gpt2_clone.table(r) + f"\n\nMedian of {r.get('repeat', 1)} run(s) (verification: one run); load average "
             f"{r.get('load', 0):.1f} when it ended. Built by `benchmarks/gpt2_clone.py` (see its docstring); the "
             "floor is the same as for the external-data pair.")
+
+
+HAND_SECTIONS = ("gpt2-real-size",)  # measured by hand (each says how): a rewrite keeps them as they are
+
+
+def keep_hand_sections(old: str, new: str) -> str:
+    """`new` with each hand-measured section (between its markers) taken from `old` where `old` has it."""
+    for name in HAND_SECTIONS:
+        start, end = f"<!-- {name} -->", f"<!-- /{name} -->"
+        if start in old and end in old and start in new and end in new:
+            part = old[old.index(start) : old.index(end) + len(end)]
+            new = new[: new.index(start)] + part + new[new.index(end) + len(end) :]
+    return new
 
 
 def main(argv=None) -> int:
@@ -653,6 +669,7 @@ def main(argv=None) -> int:
     if out_md.exists():   # the bounded-memory section comes from chain_verify.py: keep it
         kept = chain_verify.kept_section(out_md.read_text())
         text = chain_verify.merge(text, kept) if kept else text
+        text = keep_hand_sections(out_md.read_text(), text)
     out_md.write_text(text)
     (out_md.parent / (out_md.stem + ".json")).write_text(json.dumps(
         {"pairs": results, "scaling": points, "loaders": loads, "gpt2": gpt2}, indent=1, default=str))
