@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .campaign_report import section as campaign_section
 from .common import COLORS, DEFAULT_SEEDS, HERE, fmt_ci, mean_ci, read_json, results_root, scale_tag
 from .metrics import rl_metrics, sup_metrics
 
@@ -425,6 +426,8 @@ def write_report(scale: float = 1.0, argv_for_report=None) -> Path:
                      f"{' --budget-scale ' + format(scale, 'g') if tag else ''}`.", "",
                  "Hyper-parameters: `" + json.dumps(exp.hparams(), default=str) + "`", "", img, ""]
     md += index + [""]
+    if not tag:   # the campaign (issue 22) has its own runner and one budget
+        md += campaign_section()
     if study_index:
         from .study import study_intro
 

@@ -1,0 +1,245 @@
+"""The surgery campaign (issue 22): one PPO agent on LunarLander carried through five changes by
+onnx-surgery, against the naive load, the paper's keep, scratch after every change and one rerun.
+
+    python -m experiments.campaign                 # 5 seeds, 2 worker processes
+    python -m experiments.campaign --smoke         # a tiny budget, cached apart (@smoke)
+    python -m experiments.campaign --report-only   # the plot and RESULTS.md from the cache
+
+One JSON per (stage, variant, seed) under ``<results>/runs/campaign[@smoke]/stage<k>-<name>/<variant>/``
+(``ONNX_SURGERY_EXPERIMENTS_RESULTS`` moves the tree); a finished run is never run again, so an
+interrupted campaign resumes. The chain's agents are saved under ``<results>/models/`` (not committed);
+one a later run needs that is missing is trained again (PPO on one CPU thread is deterministic)."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from pathlib import Path
+from typing import NamedTuple
+
+from .campaign_env import SMOKE_TAG, budget_for
+from .common import read_json, results_root, write_json
+
+VARIANTS = ("surgery", "naive", "keep", "scratch", "rerun")
+DEFAULT_SEEDS = 5
+
+
+class Task(NamedTuple):
+    variant: str
+    stage: int      # rerun: the last stage (its architecture)
+    seed: int
+
+    def deps(self) -> list[Task]:
+        if self.variant in ("surgery", "naive", "keep") and self.stage > 0:
+            return [Task("surgery", self.stage - 1, self.seed)]
+        return []
+
+
+def stage_dir(k: int) -> str:
+    from .campaign_env import STAGES
+
+    return f"stage{k}-{STAGES[k].name}"
+
+
+def run_file(task: Task, tag: str) -> Path:
+    return (results_root() / "runs" / f"campaign{tag}" / stage_dir(task.stage) / task.variant
+            / f"seed{task.seed}.json")
+
+
+def model_file(task: Task, tag: str) -> Path:
+    return results_root() / "models" / f"campaign{tag}" / f"seed{task.seed}" / f"{stage_dir(task.stage)}.zip"
+
+
+def cached(task: Task, tag: str, budget) -> dict | None:
+    p = run_file(task, tag)
+    if not p.exists():
+        return None
+    try:
+        r = read_json(p)
+    except Exception:
+        return None
+    ok = r.get("status") == "ok" and r.get("budget") == dataclasses.asdict(budget)
+    return r if ok else None
+
+
+def tasks_for(seeds: list[int]) -> list[Task]:
+    from .campaign_env import STAGES
+
+    last = len(STAGES) - 1
+    out = []
+    for s in seeds:
+        out += [Task("surgery", k, s) for k in range(last + 1)]
+        out += [Task(v, k, s) for k in range(1, last + 1) for v in ("naive", "keep")]
+        out += [Task("scratch", k, s) for k in range(1, last)]   # stage 0's is the base, the last's the rerun
+        out.append(Task("rerun", last, s))
+    return out
+
+
+def to_run(tasks: list[Task], tag: str, budget) -> list[Task]:
+    """The tasks without a finished run, and the chain runs whose saved agent a task to run needs."""
+    todo = {t for t in tasks if cached(t, tag, budget) is None}
+    frontier = list(todo)
+    while frontier:
+        for d in frontier.pop().deps():
+            if d not in todo and not model_file(d, tag).exists():
+                todo.add(d)
+                frontier.append(d)
+    return [t for t in tasks if t in todo]
+
+
+# ------------------------------------------------------------------ one run
+
+
+def _export(algo, stage):
+    from onnx_surgery.converters import sb3
+
+    return sb3.export(algo, None, obs_units=stage.obs_units(), action_units=stage.action_units(), dynamo=False)
+
+
+def _verification(res) -> dict:
+    v = res.verification
+    return {"preserved": bool(v.preserved), "max_abs_diff": float(v.max_abs_diff),
+            "expected_preserve": bool(v.expected_preserved)}
+
+
+def prepare(task: Task, budget, tag: str):
+    """The agent a run starts from, and what its JSON records about how it was made."""
+    from stable_baselines3 import PPO
+
+    import onnx_surgery
+    from onnx_surgery.converters import sb3
+
+    from .campaign_env import STAGES, build_ppo, train_seed
+
+    stage = STAGES[task.stage]
+    new = build_ppo(stage, budget, train_seed(task.seed, task.stage))
+    if not task.deps():
+        return new, {}
+    parent = task.deps()[0]
+    old = PPO.load(model_file(parent, tag), device="cpu")
+    info = {"pre_eval": read_json(run_file(parent, tag))["eval_returns"][-1]}
+    if task.variant == "naive":
+        from .campaign_env import naive_load
+
+        info["naive"] = naive_load(old, new)
+        return new, info
+    # the README's API: export both agents with unit ids, surgery, load the result back
+    res = onnx_surgery.surgery(_export(old, STAGES[parent.stage]), _export(new, stage),
+                               init="keep" if task.variant == "keep" else "preserve")
+    sb3.load_weights(new, res)
+    info["surgery"] = _verification(res)
+    return new, info
+
+
+def run_task(task: Task, smoke: bool, tag: str) -> dict:
+    """Run one task and cache its JSON (status ``error`` with the traceback when it fails)."""
+    from .campaign_env import STAGES, train
+
+    budget = budget_for(smoke)
+    base = {"variant": task.variant, "stage": task.stage, "stage_name": STAGES[task.stage].name,
+            "seed": task.seed, "budget": dataclasses.asdict(budget)}
+    t0 = time.time()
+    try:
+        model, info = prepare(task, budget, tag)
+        if task.variant == "surgery":
+            updates = budget.base_updates if task.stage == 0 else budget.stage_updates
+        elif task.variant in ("naive", "keep"):
+            updates = budget.branch_updates
+        elif task.variant == "rerun":
+            updates = budget.campaign_updates()
+        else:
+            updates = budget.scratch_cap_updates
+        stop = budget.threshold if task.variant == "scratch" else None
+        r = dict(base, status="ok", **info, **train(model, STAGES[task.stage], budget, updates, stop_at=stop))
+        if task.variant == "surgery":
+            path = model_file(task, tag)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            model.save(path)
+    except Exception as e:
+        r = dict(base, status="error", error=f"{type(e).__name__}: {e}", traceback=traceback.format_exc())
+    r["wall_seconds"] = time.time() - t0
+    write_json(run_file(task, tag), r)
+    return r
+
+
+# ------------------------------------------------------------------ the scheduler
+
+# the chain is the critical path, the rerun the longest run: both first
+PRIORITY = {"surgery": 0, "rerun": 1, "scratch": 2, "keep": 3, "naive": 3}
+
+
+def run_campaign(seeds: list[int], smoke: bool, jobs: int, log: Callable[[str], None] = print) -> list[dict]:
+    """Run every task not cached, ``jobs`` at a time, each once its parent agent exists."""
+    tag = SMOKE_TAG if smoke else ""
+    budget = budget_for(smoke)
+    todo = to_run(tasks_for(seeds), tag, budget)
+    log(f"{len(todo)} runs to do" if todo else "all runs cached")
+    pending, done, failed, results = list(todo), set(), set(), []
+
+    def ready(t: Task) -> bool:
+        return all(d in done or (d not in todo and model_file(d, tag).exists()) for d in t.deps())
+
+    def finished(t: Task, r: dict) -> None:
+        (done if r["status"] == "ok" else failed).add(t)
+        results.append(r)
+        curve = r.get("eval_returns") or [[float("nan")]]
+        last = sum(curve[-1]) / len(curve[-1])
+        log(f"{stage_dir(t.stage)}/{t.variant}/seed{t.seed} {r['status']} {r['wall_seconds']:.0f}s "
+            f"greedy {last:.1f}" + (f" {r.get('error')}" if r["status"] != "ok" else ""))
+
+    def next_ready() -> Task | None:
+        for t in sorted(pending, key=lambda t: (PRIORITY[t.variant], t.stage, t.seed)):
+            if ready(t):
+                pending.remove(t)
+                return t
+        return None
+
+    if jobs <= 1:
+        while (t := next_ready()) is not None:
+            finished(t, run_task(t, smoke, tag))
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            running: dict[Future, Task] = {}
+            while True:
+                while len(running) < jobs and (t := next_ready()) is not None:
+                    running[pool.submit(run_task, t, smoke, tag)] = t
+                if not running:
+                    break
+                for f in wait(running, return_when=FIRST_COMPLETED).done:
+                    finished(running.pop(f), f.result())
+    blocked = [t for t in pending]
+    if blocked:
+        log(f"{len(blocked)} runs not started: an earlier run they need failed")
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.campaign", description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", type=int, default=DEFAULT_SEEDS)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--smoke", action="store_true", help="a tiny budget, cached apart")
+    ap.add_argument("--report-only", action="store_true")
+    a = ap.parse_args(argv)
+    seeds = list(range(a.first_seed, a.first_seed + a.seeds))
+    if not a.report_only:
+        results = run_campaign(seeds, a.smoke, a.jobs)
+        if any(r["status"] != "ok" for r in results):
+            print("some runs failed: see their JSON's traceback", file=sys.stderr)
+    if a.smoke:
+        from .campaign_report import write_alone
+
+        print(f"wrote {write_alone(SMOKE_TAG)}")
+    else:
+        from .report import write_report
+
+        print(f"wrote {write_report(1.0)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

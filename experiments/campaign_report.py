@@ -1,0 +1,289 @@
+"""The campaign's tables and plot (issue 22), from the cached runs: a section of RESULTS.md."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from .campaign_env import SMOKE_TAG, STAGES, budget_for
+from .common import COLORS, fmt_ci, mean_ci, read_json, results_root
+from .metrics import rl_metrics
+
+# the goals of issue 22
+STEPS_RATIO_GOAL = 1 / 3       # surgery's steps to each threshold against scratch-after-each-change's
+WORST_DROP_GOAL = 0.10         # no stage's worst point more than 10% below its pre-surgery return
+
+
+def load(tag: str) -> dict[tuple[int, str], dict[int, dict]]:
+    """(stage, variant) -> seed -> run, the finished runs of the current budget only."""
+    budget = dataclasses.asdict(budget_for(tag != ""))
+    root = results_root() / "runs" / f"campaign{tag}"
+    out: dict[tuple[int, str], dict[int, dict]] = {}
+    for p in sorted(root.glob("stage*/*/seed*.json")):
+        try:
+            r = read_json(p)
+        except Exception:
+            continue
+        if r.get("status") == "ok" and r.get("budget") == budget:
+            out.setdefault((r["stage"], r["variant"]), {})[r["seed"]] = r
+    return out
+
+
+def greedy(r: dict) -> np.ndarray:
+    return np.asarray([np.mean(x) for x in r["eval_returns"]])
+
+
+def reach(r: dict, threshold: float) -> float | None:
+    """Steps from the run's start to its first greedy point at or above the threshold."""
+    return rl_metrics(r, threshold)["steps_to_threshold"]
+
+
+def worst_early(r: dict, budget: dict) -> float:
+    """The worst greedy point in the first 10% of the stage's budget, and at least through the first
+    update: the policy only moves at an update, so before it the worst is the just-after point."""
+    horizon = max(0.1 * budget["stage_updates"], 1) * budget["n_envs"] * budget["n_steps"]
+    g = greedy(r)
+    return float(g[np.asarray(r["eval_steps"]) <= horizon].min())
+
+
+def too_low(worst: float, before: float) -> bool:
+    return worst < before - WORST_DROP_GOAL * abs(before)
+
+
+def scratch_run(runs, k: int, last: int, seed: int) -> dict | None:
+    """Scratch after change k: its own run, or for the last stage the rerun (the same architecture
+    from zero, its prefix)."""
+    return runs.get((k, "rerun" if k == last else "scratch"), {}).get(seed)
+
+
+def _ci(vals, d: int = 1) -> str:
+    m, h, _ = mean_ci(vals)
+    return fmt_ci(m, h, d)
+
+
+def _k(x: float) -> str:
+    return f"{x / 1000:.0f}k"
+
+
+def stage_rows(runs, budget: dict, seeds: list[int]) -> tuple[list[str], dict]:
+    """The per-stage table (one row per surgery) and the numbers the goals are checked on."""
+    T, last = budget["threshold"], len(STAGES) - 1
+    cap = budget["scratch_cap_updates"] * budget["n_envs"] * budget["n_steps"]
+    stage_steps = budget["stage_updates"] * budget["n_envs"] * budget["n_steps"]
+    lines = ["| stage (change) | before the surgery | just after | worst, first 10% | surgery: steps to "
+             "threshold | scratch: steps to threshold | surgery / scratch | cumulative steps saved | "
+             "seeds below -10% |", "|---|---|---|---|---|---|---|---|---|"]
+    saved = {s: 0.0 for s in seeds}
+    goals: dict = {"ratio": [], "drops": []}
+    for k in range(1, last + 1):
+        sr = runs.get((k, "surgery"), {})
+        ks = [s for s in seeds if s in sr and scratch_run(runs, k, last, s) is not None]
+        if not ks:
+            continue
+        before = [float(np.mean(sr[s]["pre_eval"])) for s in ks]
+        after = [float(greedy(sr[s])[0]) for s in ks]
+        worst = [worst_early(sr[s], budget) for s in ks]
+        # not reached: counted at the budget (surgery) or the cap (scratch), so the ratio is a bound
+        su = [reach(sr[s], T) for s in ks]
+        sc = [reach(scratch_run(runs, k, last, s), T) for s in ks]
+        limit = cap if k < last else budget["base_updates"] * budget["n_envs"] * budget["n_steps"] + stage_steps * k
+        su_c = [stage_steps if x is None else x for x in su]
+        sc_c = [limit if x is None else x for x in sc]
+        for s, a, b in zip(ks, su_c, sc_c):
+            saved[s] += b - a
+        drops = [s for s, w, b in zip(ks, worst, before) if too_low(w, b)]
+        ratio = sum(su_c) / sum(sc_c) if sum(sc_c) else float("nan")
+        goals["ratio"].append((STAGES[k].name, ratio, sum(x is None for x in su), sum(x is None for x in sc)))
+        goals["drops"].append((STAGES[k].name, drops, [w - b for w, b in zip(worst, before)]))
+        miss_su = sum(x is None for x in su)
+        miss_sc = sum(x is None for x in sc)
+        lines.append(
+            f"| {k} {STAGES[k].name} ({STAGES[k].change}) | {_ci(before)} | {_ci(after)} | {_ci(worst)} | "
+            f"{_ci(su_c, 0)}{f' ({miss_su} not reached: {_k(stage_steps)})' if miss_su else ''} | "
+            f"{_ci(sc_c, 0)}{f' ({miss_sc} not reached: {_k(limit)})' if miss_sc else ''} | "
+            f"{ratio:.2f} | {_ci([saved[s] for s in ks], 0)} | {len(drops)} of {len(ks)} |")
+    return lines, goals
+
+
+def branch_rows(runs, budget: dict, seeds: list[int]) -> list[str]:
+    """surgery against naive and keep over the branches' window, paired by seed."""
+    window = budget["branch_updates"] * budget["n_envs"] * budget["n_steps"]
+    lines = [f"| stage | just after: surgery / naive / keep | worst in the first {_k(window)}: surgery / naive / "
+             f"keep | surgery - naive, greedy area | surgery - keep, greedy area |", "|---|---|---|---|---|"]
+    for k in range(1, len(STAGES)):
+        got = {v: runs.get((k, v), {}) for v in ("surgery", "naive", "keep")}
+        ks = [s for s in seeds if all(s in g for g in got.values())]
+        if not ks:
+            continue
+        cut = {v: [_upto(got[v][s], window) for s in ks] for v in got}
+        just = " / ".join(_ci([greedy(r)[0] for r in cut[v]]) for v in cut)
+        worst = " / ".join(_ci([greedy(r).min() for r in cut[v]]) for v in cut)
+        area = {v: [greedy(r).mean() for r in cut[v]] for v in cut}
+        d_n = _ci([a - b for a, b in zip(area["surgery"], area["naive"])])
+        d_k = _ci([a - b for a, b in zip(area["surgery"], area["keep"])])
+        lines.append(f"| {k} {STAGES[k].name} | {just} | {worst} | {d_n} | {d_k} |")
+    return lines
+
+
+def _upto(r: dict, steps: float) -> dict:
+    keep = [i for i, s in enumerate(r["eval_steps"]) if s <= steps]
+    return dict(r, eval_steps=[r["eval_steps"][i] for i in keep], eval_returns=[r["eval_returns"][i] for i in keep])
+
+
+def rerun_rows(runs, seeds: list[int]) -> list[str]:
+    """The campaign's final agent against one from-scratch run of its architecture, same steps."""
+    last = len(STAGES) - 1
+    sr, rr = runs.get((last, "surgery"), {}), runs.get((last, "rerun"), {})
+    ks = [s for s in seeds if s in sr and s in rr]
+    if not ks:
+        return []
+    camp = [greedy(sr[s])[-1] for s in ks]
+    re = [greedy(rr[s])[-1] for s in ks]
+    return ["| | final greedy return |", "|---|---|", f"| campaign (surgery chain) | {_ci(camp)} |",
+            f"| rerun (final architecture from zero, the same total steps) | {_ci(re)} |",
+            f"| campaign - rerun (paired) | {_ci([a - b for a, b in zip(camp, re)])} |"]
+
+
+def offsets(budget: dict) -> list[int]:
+    """Total environment steps of the campaign at the start of each stage."""
+    u = budget["n_envs"] * budget["n_steps"]
+    return [0] + [(budget["base_updates"] + budget["stage_updates"] * (k - 1)) * u for k in range(1, len(STAGES))]
+
+
+def _mean_curve(rs: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """Mean greedy curve over runs on the longest run's steps; a run that stopped early (scratch at
+    the threshold) holds its last value."""
+    longest = max(rs, key=lambda r: len(r["eval_steps"]))
+    n = len(longest["eval_steps"])
+    ys = [np.concatenate([greedy(r), np.full(n - len(r["eval_steps"]), greedy(r)[-1])]) for r in rs]
+    return np.asarray(longest["eval_steps"], dtype=float), np.mean(ys, axis=0)
+
+
+def plot(runs, budget: dict, seeds: list[int], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    off, last = offsets(budget), len(STAGES) - 1
+    fig, ax = plt.subplots(figsize=(12, 5))
+    for k in range(len(STAGES)):
+        for v, style in (("surgery", dict(color=COLORS["transfer"], lw=2.4)),
+                         ("naive", dict(color=COLORS["naive"], lw=1.2)), ("keep", dict(color=COLORS["keep"], lw=1.2)),
+                         ("scratch", dict(color=COLORS["scratch"], lw=1.2, ls="--"))):
+            rs = [runs[(k, v)][s] for s in seeds if s in runs.get((k, v), {})]
+            if not rs:
+                continue
+            x, y = _mean_curve(rs)
+            # the chain's stage k starts where its stage k-1 ended; scratch after change k too
+            ax.plot(x + off[k], y, label=v if k == 1 or (k == 0 and v == "surgery") else None, **style)
+        if k:
+            ax.axvline(off[k], color="grey", lw=0.8, ls=":")
+            ax.text(off[k], 1.0, f" {STAGES[k].name}", transform=ax.get_xaxis_transform(), va="top", fontsize=8)
+    rr = [runs[(last, "rerun")][s] for s in seeds if s in runs.get((last, "rerun"), {})]
+    if rr:
+        x, y = _mean_curve(rr)
+        ax.plot(x, y, color="black", lw=1.4, label="rerun (final architecture from zero)")
+    ax.axhline(budget["threshold"], color="grey", lw=1, ls="--")
+    ax.set_xlabel("total environment steps of the campaign (scratch after change k drawn from the change)")
+    ax.set_ylabel(f"greedy return, {budget['n_eval']} fixed episodes")
+    ax.set_title(f"LunarLander: one PPO agent through {last} surgeries (mean of {len(seeds)} seeds)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def goal_lines(goals: dict) -> list[str]:
+    if not goals["ratio"]:
+        return []
+    worst_ratio = max(r for _, r, _, _ in goals["ratio"])
+    out = ["Against the goals (fixed before the run):", "",
+           f"- steps to each threshold, surgery / scratch at most {STEPS_RATIO_GOAL:.2f}: "
+           + ("met on every stage" if worst_ratio <= STEPS_RATIO_GOAL else "missed on "
+              + ", ".join(f"{n} ({r:.2f})" for n, r, _, _ in goals["ratio"] if r > STEPS_RATIO_GOAL))
+           + "; " + ", ".join(f"{n} {r:.2f}" + (f" ({a} surgery, {b} scratch seeds not reached: counted at "
+                                                "the budget, so a bound)" if a or b else "")
+                              for n, r, a, b in goals["ratio"]) + ".",
+           f"- no stage's worst point more than {WORST_DROP_GOAL:.0%} below its pre-surgery return: "
+           + ("met on every stage and seed" if not any(d for _, d, _ in goals["drops"]) else "missed: "
+              + "; ".join(f"{n}, seeds {', '.join(map(str, d))} (worst - before: "
+                          f"{min(x for x in diff):.1f})" for n, d, diff in goals["drops"] if d)) + ".", ""]
+    return out
+
+
+def section(tag: str = "") -> list[str]:
+    """RESULTS.md's campaign section (and its plot, saved beside the other plots)."""
+    runs = load(tag)
+    if not runs:
+        return []
+    budget = dataclasses.asdict(budget_for(tag == SMOKE_TAG))
+    base = runs.get((0, "surgery"), {})
+    seeds = sorted(s for s in base if all(s in runs.get((k, "surgery"), {}) for k in range(len(STAGES))))
+    u = budget["n_envs"] * budget["n_steps"]
+    md = ["## The surgery campaign (issue 22)", "",
+          "One PPO agent on LunarLander-v3 carried through five changes by onnx-surgery's public API "
+          "(`converters.sb3.export`, `onnx_surgery.surgery` with its default preserving init, "
+          "`converters.sb3.load_weights`), against the same change done other ways. Generated by "
+          "`python -m experiments.campaign` (`--report-only` regenerates this from the cached runs under "
+          f"`experiments/results/runs/campaign{tag}/`).", "",
+          "| stage | the change | observations | actions | pi and vf networks |", "|---|---|---|---|---|"]
+    md += [f"| {k} {s.name} | {s.change} | {len(s.obs_units())} | {len(s.actions)} | {list(s.net_arch)} |"
+           for k, s in enumerate(STAGES)]
+    md += ["", f"PPO (SB3 `MlpPolicy`, separate pi/vf networks, Tanh) with the RL Zoo's LunarLander settings "
+               f"(n_envs {budget['n_envs']}, n_steps {budget['n_steps']}, n_epochs 4, gae_lambda 0.98, "
+               f"gamma 0.999, ent_coef 0.01) but batch_size {budget['batch_size']} (the Zoo's is 64): on this "
+               "2-core machine that is 3,000 environment steps/s against 1,400, the one change made for the "
+               f"budget. One update = {u:,} steps. The base trains {budget['base_updates']} updates "
+               f"({budget['base_updates'] * u:,} steps) from zero; every stage after it trains "
+               f"{budget['stage_updates']} updates ({budget['stage_updates'] * u:,} steps) after its surgery. "
+               f"Greedy return: the deterministic policy on {budget['n_eval']} fixed episodes (env seeds "
+               "10000+i), before the first update and after every update (the policy only moves at an "
+               f"update). Threshold, fixed before the run: greedy {budget['threshold']:g} at every stage.", "",
+           "Variants, paired by seed (at stage k every variant's new agent has the same init and env seeds):", "",
+           "- **surgery**: the chain; the stage k-1 agent through the default surgery into stage k's agent.",
+           "- **naive**: from the same stage k-1 agent, every state_dict entry whose name and shape are "
+           "unchanged copied (what `strict=False` users do); the rest fresh. "
+           f"{budget['branch_updates']} updates, then the branch ends.",
+           "- **keep**: the same with `surgery(init=\"keep\")` (Canal and Taschin 2020); "
+           f"{budget['branch_updates']} updates.",
+           f"- **scratch**: stage k's agent from zero, until its greedy return reaches the threshold or "
+           f"{budget['scratch_cap_updates']} updates ({budget['scratch_cap_updates'] * u:,} steps). The last "
+           "stage's scratch is the rerun's prefix.",
+           f"- **rerun**: the final architecture from zero for the campaign's whole budget "
+           f"({budget['base_updates'] + budget['stage_updates'] * (len(STAGES) - 1)} updates), OpenAI's rerun.",
+           "", f"Seeds: {', '.join(map(str, seeds)) or 'none finished'}. ± is the 95% t interval across seeds; "
+           "differences are paired by seed. A run that did not reach the threshold is counted at its "
+           "budget (the chain's stage) or cap (scratch), so its steps and the savings are bounds.", ""]
+    table, goals = stage_rows(runs, budget, seeds)
+    md += ["### Each surgery", "", *table, "",
+           "Worst, first 10%: the lowest greedy point in the first 10% of the stage's budget, and at least "
+           "through its first update. Seeds below -10%: how many seeds' worst point fell more than 10% "
+           "(of |before|) below the return before the surgery.", ""]
+    md += goal_lines(goals)
+    md += ["### Surgery against the naive load and keep (each branch from the same agent)", "",
+           *branch_rows(runs, budget, seeds), "",
+           "Greedy area: the mean greedy return over the branch's evaluation points.", ""]
+    rr = rerun_rows(runs, seeds)
+    if rr:
+        md += ["### The campaign against one rerun", "", *rr, ""]
+    png = results_root() / f"campaign{tag}.png"
+    try:
+        plot(runs, budget, seeds, png)
+        md += [f"![campaign](results/{png.name})", ""]
+    except Exception as e:  # a plot must not stop the report
+        md += [f"(plot failed: {e!r})", ""]
+    md += ["Commands: `python -m experiments.campaign` (5 seeds, `--jobs 2`), "
+           "`python -m experiments.campaign --report-only`, `python -m experiments.campaign --smoke`.", ""]
+    return md
+
+
+def write_alone(tag: str) -> Path:
+    """The section alone, as ``campaign<tag>.md`` in the results tree (the smoke budget's report; the
+    full budget's section is in RESULTS.md, through experiments/report.py)."""
+    out = results_root() / f"campaign{tag}.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(section(tag)))
+    return out

@@ -1,0 +1,58 @@
+"""The surgery campaign (issue 22) end to end on its tiny budget, one seed, in a temporary results
+folder: every run cached, the report's tables, and the preserving surgery's promise on the fixed
+evaluation episodes."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    root = tmp_path_factory.mktemp("campaign_results")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("ONNX_SURGERY_EXPERIMENTS_RESULTS", str(root))
+    try:
+        from experiments.campaign import main, run_campaign, tasks_for
+        from experiments.campaign_env import SMOKE_TAG
+
+        lines: list[str] = []
+        results = run_campaign([0], smoke=True, jobs=1, log=lines.append)
+        again: list[str] = []
+        run_campaign([0], smoke=True, jobs=1, log=again.append)
+        assert main(["--smoke", "--seeds", "1", "--report-only"]) == 0
+    finally:
+        mp.undo()
+    return dict(root=root, results=results, lines=lines, again=again, tasks=tasks_for([0]), tag=SMOKE_TAG)
+
+
+def test_every_run_succeeded_was_cached_and_resumes(campaign):
+    bad = [(r["stage"], r["variant"], r.get("error")) for r in campaign["results"] if r["status"] != "ok"]
+    assert not bad, bad
+    assert len(campaign["results"]) == len(campaign["tasks"]) == 6 + 2 * 5 + 4 + 1
+    runs = sorted((campaign["root"] / "runs" / f"campaign{campaign['tag']}").glob("stage*/*/seed0.json"))
+    assert len(runs) == len(campaign["tasks"])
+    assert campaign["again"] == ["all runs cached"]
+
+
+def test_the_surgery_preserves_the_greedy_return(campaign):
+    """Just after each surgery the agent takes the pre-surgery agent's actions on the fixed episodes:
+    the same greedy return (the added layer after a Tanh preserves only approximately)."""
+    by = {(r["stage"], r["variant"]): r for r in campaign["results"]}
+    for k in range(1, 6):
+        r = by[(k, "surgery")]
+        before, after = np.mean(r["pre_eval"]), np.mean(r["eval_returns"][0])
+        assert r["pre_eval"] == by[(k - 1, "surgery")]["eval_returns"][-1]
+        if r["stage_name"] == "deep":
+            assert r["surgery"]["max_abs_diff"] < 0.5
+        else:
+            assert r["surgery"]["preserved"] is True
+            assert after == pytest.approx(before, abs=1e-6), r["stage_name"]
+
+
+def test_report_has_a_row_per_stage_and_the_plot(campaign):
+    md = (campaign["root"] / f"campaign{campaign['tag']}.md").read_text()
+    assert (campaign["root"] / f"campaign{campaign['tag']}.png").stat().st_size > 1000
+    for name in ("legs", "combo", "wide", "deep", "prev"):
+        assert sum(line.startswith(f"| {i} {name}") for i in range(1, 6) for line in md.splitlines()) == 3, name
+    assert "campaign - rerun (paired)" in md and "Against the goals" in md
