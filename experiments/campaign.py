@@ -21,7 +21,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from pathlib import Path
 from typing import NamedTuple
 
-from .campaign_env import SMOKE_TAG, budget_for
+from .campaign_env import SMOKE_TAG, budget_for, same_budget
 from .common import read_json, results_root, write_json
 
 VARIANTS = ("surgery", "naive", "keep", "scratch", "rerun")
@@ -62,8 +62,7 @@ def cached(task: Task, tag: str, budget) -> dict | None:
         r = read_json(p)
     except Exception:
         return None
-    ok = r.get("status") == "ok" and r.get("budget") == dataclasses.asdict(budget)
-    return r if ok else None
+    return r if r.get("status") == "ok" and same_budget(r, budget) else None
 
 
 def tasks_for(seeds: list[int]) -> list[Task]:

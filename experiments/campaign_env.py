@@ -2,6 +2,7 @@
 greedy evaluation on fixed episodes and training one PPO update at a time."""
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -103,8 +104,8 @@ class Budget:
     batch_size: int = 256
     base_updates: int = 18          # stage 0 from zero: 294,912 steps
     stage_updates: int = 3          # after each surgery: 49,152 steps
-    branch_updates: int = 2         # naive and keep, from the chain's pre-surgery agent: 32,768 steps
-    scratch_cap_updates: int = 8    # scratch after each change: to the threshold or 131,072 steps
+    branch_updates: int = 1         # naive and keep, from the chain's pre-surgery agent: 16,384 steps
+    scratch_cap_updates: int = 4    # scratch after each change: to the threshold or 65,536 steps
     n_eval: int = 10                # greedy episodes on env seeds EVAL_SEED + i
     # greedy return every stage must reach: fixed on a pilot base run (seed 99, not a campaign seed),
     # whose greedy return first passed -200 at 213k steps and stayed near -150..-220 up to 262k
@@ -118,6 +119,24 @@ class Budget:
 
     def campaign_updates(self) -> int:
         return self.base_updates + self.stage_updates * (len(STAGES) - 1)
+
+
+COMMON = ("n_envs", "n_steps", "batch_size", "n_eval", "hp")
+
+
+def relevant(variant: str, stage: int) -> tuple[str, ...]:
+    """The Budget fields a run depends on: a cached run stays valid when only the others change."""
+    if variant == "scratch":
+        return COMMON + ("scratch_cap_updates", "threshold")
+    if variant == "surgery" and stage == 0:
+        return COMMON + ("base_updates",)
+    return COMMON + ("base_updates", "stage_updates") + (("branch_updates",) if variant in ("naive", "keep") else ())
+
+
+def same_budget(r: dict, budget: Budget) -> bool:
+    """Whether the cached run ``r`` ran with what ``budget`` says for its variant and stage."""
+    mine, theirs = dataclasses.asdict(budget), r.get("budget") or {}
+    return all(theirs.get(f) == mine[f] for f in relevant(r["variant"], r["stage"]))
 
 
 SMOKE_TAG = "@smoke"

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .campaign_env import SMOKE_TAG, STAGES, budget_for
+from .campaign_env import SMOKE_TAG, STAGES, budget_for, same_budget
 from .common import COLORS, fmt_ci, mean_ci, read_json, results_root
 from .metrics import rl_metrics
 
@@ -17,7 +17,7 @@ WORST_DROP_GOAL = 0.10         # no stage's worst point more than 10% below its 
 
 def load(tag: str) -> dict[tuple[int, str], dict[int, dict]]:
     """(stage, variant) -> seed -> run, the finished runs of the current budget only."""
-    budget = dataclasses.asdict(budget_for(tag != ""))
+    budget = budget_for(tag != "")
     root = results_root() / "runs" / f"campaign{tag}"
     out: dict[tuple[int, str], dict[int, dict]] = {}
     for p in sorted(root.glob("stage*/*/seed*.json")):
@@ -25,7 +25,7 @@ def load(tag: str) -> dict[tuple[int, str], dict[int, dict]]:
             r = read_json(p)
         except Exception:
             continue
-        if r.get("status") == "ok" and r.get("budget") == budget:
+        if r.get("status") == "ok" and same_budget(r, budget):
             out.setdefault((r["stage"], r["variant"]), {})[r["seed"]] = r
     return out
 
@@ -73,7 +73,8 @@ def stage_rows(runs, budget: dict, seeds: list[int]) -> tuple[list[str], dict]:
     stage_steps = budget["stage_updates"] * budget["n_envs"] * budget["n_steps"]
     lines = ["| stage (change) | before the surgery | just after | worst, first 10% | surgery: steps to "
              "threshold | scratch: steps to threshold | surgery / scratch | cumulative steps saved | "
-             "seeds below -10% |", "|---|---|---|---|---|---|---|---|---|"]
+             "seeds below -10% | surgery - scratch, greedy area over the stage |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     saved = {s: 0.0 for s in seeds}
     goals: dict = {"ratio": [], "drops": []}
     for k in range(1, last + 1):
@@ -98,12 +99,43 @@ def stage_rows(runs, budget: dict, seeds: list[int]) -> tuple[list[str], dict]:
         goals["drops"].append((STAGES[k].name, drops, [w - b for w, b in zip(worst, before)]))
         miss_su = sum(x is None for x in su)
         miss_sc = sum(x is None for x in sc)
+        n = budget["stage_updates"] + 1
+        d_area = [area(sr[s], n) - area(scratch_run(runs, k, last, s), n) for s in ks]
         lines.append(
             f"| {k} {STAGES[k].name} ({STAGES[k].change}) | {_ci(before)} | {_ci(after)} | {_ci(worst)} | "
             f"{_ci(su_c, 0)}{f' ({miss_su} not reached: {_k(stage_steps)})' if miss_su else ''} | "
             f"{_ci(sc_c, 0)}{f' ({miss_sc} not reached: {_k(limit)})' if miss_sc else ''} | "
-            f"{ratio:.2f} | {_ci([saved[s] for s in ks], 0)} | {len(drops)} of {len(ks)} |")
+            f"{fmt_ci(ratio, float('nan'), 2)} | {_ci([saved[s] for s in ks], 0)} | {len(drops)} of {len(ks)} | {_ci(d_area)} |")
     return lines, goals
+
+
+def area(r: dict, n: int) -> float:
+    """The mean of a run's first ``n`` greedy points; a run that stopped early (scratch at the
+    threshold) holds its last value."""
+    g = greedy(r)[:n]
+    return float(np.concatenate([g, np.full(n - len(g), g[-1])]).mean())
+
+
+def from_zero_lines(runs, budget: dict, seeds: list[int]) -> list[str]:
+    """Scratch's steps to the threshold where it ran long enough to reach it: the base (stage 0's
+    architecture from zero) and the rerun (the last stage's)."""
+    T, last, u = budget["threshold"], len(STAGES) - 1, budget["n_envs"] * budget["n_steps"]
+    out = []
+    for key, what, steps in (((0, "surgery"), "the base (stage 0 from zero)", budget["base_updates"] * u),
+                             ((last, "rerun"), "the rerun (the final architecture from zero)",
+                              (budget["base_updates"] + budget["stage_updates"] * last) * u)):
+        rs = [runs.get(key, {}).get(s) for s in seeds]
+        got = [reach(r, T) for r in rs if r is not None]
+        hit = [x for x in got if x is not None]
+        if got:
+            out.append(f"{what}: {len(hit)} of {len(got)} seeds reached greedy {T:g}"
+                       + (f", after {_ci(hit, 0)} steps" if hit else "")
+                       + f" (of {steps:,})")
+    if not out:
+        return []
+    return ["Scratch from zero where it ran long enough to reach the threshold: " + "; ".join(out)
+            + ". Scratch after changes 1-4 is capped well below that (the budget), so its steps above are "
+            "lower bounds.", ""]
 
 
 def branch_rows(runs, budget: dict, seeds: list[int]) -> list[str]:
@@ -119,10 +151,12 @@ def branch_rows(runs, budget: dict, seeds: list[int]) -> list[str]:
         cut = {v: [_upto(got[v][s], window) for s in ks] for v in got}
         just = " / ".join(_ci([greedy(r)[0] for r in cut[v]]) for v in cut)
         worst = " / ".join(_ci([greedy(r).min() for r in cut[v]]) for v in cut)
-        area = {v: [greedy(r).mean() for r in cut[v]] for v in cut}
-        d_n = _ci([a - b for a, b in zip(area["surgery"], area["naive"])])
-        d_k = _ci([a - b for a, b in zip(area["surgery"], area["keep"])])
-        lines.append(f"| {k} {STAGES[k].name} | {just} | {worst} | {d_n} | {d_k} |")
+        ar = {v: [greedy(r).mean() for r in cut[v]] for v in cut}
+        d_n = _ci([a - b for a, b in zip(ar["surgery"], ar["naive"])])
+        d_k = _ci([a - b for a, b in zip(ar["surgery"], ar["keep"])])
+        same = all(r["eval_returns"] == q["eval_returns"] for r, q in zip(cut["surgery"], cut["keep"]))
+        lines.append(f"| {k} {STAGES[k].name} | {just} | {worst} | {d_n} | {d_k}"
+                     f"{' (keep ran identically: the same surgery result)' if same else ''} |")
     return lines
 
 
@@ -262,6 +296,7 @@ def section(tag: str = "") -> list[str]:
            "Worst, first 10%: the lowest greedy point in the first 10% of the stage's budget, and at least "
            "through its first update. Seeds below -10%: how many seeds' worst point fell more than 10% "
            "(of |before|) below the return before the surgery.", ""]
+    md += from_zero_lines(runs, budget, seeds)
     md += goal_lines(goals)
     md += ["### Surgery against the naive load and keep (each branch from the same agent)", "",
            *branch_rows(runs, budget, seeds), "",
