@@ -167,8 +167,8 @@ def run_task(task: Task, smoke: bool, tag: str) -> dict:
 
 # ------------------------------------------------------------------ the scheduler
 
-# the chain is the critical path, the rerun the longest run: both first
-PRIORITY = {"surgery": 0, "rerun": 1, "scratch": 2, "keep": 3, "naive": 3}
+# the chain is the critical path; the short branches next; the long rerun fills idle workers
+PRIORITY = {"surgery": 0, "naive": 1, "keep": 1, "scratch": 2, "rerun": 3}
 
 
 def run_campaign(seeds: list[int], smoke: bool, jobs: int, log: Callable[[str], None] = print) -> list[dict]:

@@ -103,9 +103,11 @@ class Budget:
     n_steps: int = 1024
     batch_size: int = 256
     base_updates: int = 18          # stage 0 from zero: 294,912 steps
-    stage_updates: int = 3          # after each surgery: 49,152 steps
+    # cut for the machine's load (other engineers' test suites left the campaign ~0.3 of a core): first
+    # 4, 2 and 15 updates were planned, then 3, 1 and 4
+    stage_updates: int = 2          # after each surgery: 32,768 steps
     branch_updates: int = 1         # naive and keep, from the chain's pre-surgery agent: 16,384 steps
-    scratch_cap_updates: int = 4    # scratch after each change: to the threshold or 65,536 steps
+    scratch_cap_updates: int = 2    # scratch after each change: to the threshold or 32,768 steps
     n_eval: int = 10                # greedy episodes on env seeds EVAL_SEED + i
     # greedy return every stage must reach: fixed on a pilot base run (seed 99, not a campaign seed),
     # whose greedy return first passed -200 at 213k steps and stayed near -150..-220 up to 262k
