@@ -21,6 +21,8 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
+
 from .campaign_env import SMOKE_TAG, budget_for, same_budget
 from .common import read_json, results_root, write_json
 
@@ -34,8 +36,11 @@ class Task(NamedTuple):
     seed: int
 
     def deps(self) -> list[Task]:
+        """The chain's agent this run starts from (first) and, for keep, the chain's run at its own
+        stage (keep's run is that run when both surgeries make the same weights)."""
         if self.variant in ("surgery", "naive", "keep") and self.stage > 0:
-            return [Task("surgery", self.stage - 1, self.seed)]
+            return [Task("surgery", self.stage - 1, self.seed)] + (
+                [Task("surgery", self.stage, self.seed)] if self.variant == "keep" else [])
         return []
 
 
@@ -127,11 +132,32 @@ def prepare(task: Task, budget, tag: str):
         info["naive"] = naive_load(old, new)
         return new, info
     # the README's API: export both agents with unit ids, surgery, load the result back
-    res = onnx_surgery.surgery(_export(old, STAGES[parent.stage]), _export(new, stage),
-                               init="keep" if task.variant == "keep" else "preserve")
+    old_m, new_m = _export(old, STAGES[parent.stage]), _export(new, stage)
+    res = onnx_surgery.surgery(old_m, new_m, init="keep" if task.variant == "keep" else "preserve")
     sb3.load_weights(new, res)
     info["surgery"] = _verification(res)
+    if task.variant == "keep":
+        # the same weights as the chain's surgery, the same init and env seeds: the same run
+        # (PPO on one CPU thread is deterministic), so it is not run again
+        info["same_as_surgery"] = _same_weights(res.model, onnx_surgery.surgery(old_m, new_m).model)
     return new, info
+
+
+def _same_weights(a, b) -> bool:
+    from onnx import numpy_helper
+
+    wa = {t.name: numpy_helper.to_array(t) for t in a.graph.initializer}
+    wb = {t.name: numpy_helper.to_array(t) for t in b.graph.initializer}
+    return wa.keys() == wb.keys() and all(np.array_equal(wa[k], wb[k]) for k in wa)
+
+
+def _prefix(r: dict, updates: int, rollout: int) -> dict:
+    """The first ``updates`` updates of a run's curves."""
+    n = rollout * updates
+    return {"eval_steps": r["eval_steps"][:updates + 1], "eval_returns": r["eval_returns"][:updates + 1],
+            "train_steps": [s for s in r["train_steps"] if s <= n],
+            "train_returns": [x for s, x in zip(r["train_steps"], r["train_returns"]) if s <= n],
+            "seconds": 0.0, "cpu_seconds": 0.0}
 
 
 def run_task(task: Task, smoke: bool, tag: str) -> dict:
@@ -153,7 +179,11 @@ def run_task(task: Task, smoke: bool, tag: str) -> dict:
         else:
             updates = budget.scratch_cap_updates
         stop = budget.threshold if task.variant == "scratch" else None
-        r = dict(base, status="ok", **info, **train(model, STAGES[task.stage], budget, updates, stop_at=stop))
+        if info.get("same_as_surgery"):
+            curves = _prefix(read_json(run_file(task.deps()[1], tag)), updates, budget.rollout)
+        else:
+            curves = train(model, STAGES[task.stage], budget, updates, stop_at=stop)
+        r = dict(base, status="ok", **info, **curves)
         if task.variant == "surgery":
             path = model_file(task, tag)
             path.parent.mkdir(parents=True, exist_ok=True)

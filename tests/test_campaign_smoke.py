@@ -56,3 +56,13 @@ def test_report_has_a_row_per_stage_and_the_plot(campaign):
     for name in ("legs", "combo", "wide", "deep", "prev"):
         assert sum(line.startswith(f"| {i} {name}") for i in range(1, 6) for line in md.splitlines()) == 3, name
     assert "campaign - rerun (paired)" in md and "Against the goals" in md
+
+
+def test_keep_is_not_run_again_where_it_makes_the_surgery_weights(campaign):
+    """Where keep and preserve make the same weights (the added actions, the added layer), keep's run
+    is the chain's own (same weights, init and env seeds), copied, not trained again."""
+    by = {(r["stage"], r["variant"]): r for r in campaign["results"]}
+    same = [k for k in range(1, 6) if by[(k, "keep")]["same_as_surgery"]]
+    assert same == [2, 4], same   # the added inputs (legs, sensor) and the widening start differently
+    for k in same:
+        assert by[(k, "keep")]["eval_returns"] == by[(k, "surgery")]["eval_returns"][:2]
