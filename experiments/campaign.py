@@ -19,34 +19,28 @@ import traceback
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
-from .campaign_env import SMOKE_TAG, budget_for, same_budget
+from .campaign_env import (
+    SMOKE_TAG,
+    STAGES,
+    Task,
+    budget_for,
+    build_ppo,
+    naive_load,
+    same_budget,
+    tasks_for,
+    train,
+    train_seed,
+)
 from .common import read_json, results_root, write_json
 
 VARIANTS = ("surgery", "naive", "keep", "scratch", "rerun")
 DEFAULT_SEEDS = 5
 
 
-class Task(NamedTuple):
-    variant: str
-    stage: int      # rerun: the last stage (its architecture)
-    seed: int
-
-    def deps(self) -> list[Task]:
-        """The chain's agent this run starts from (first) and, for keep, the chain's run at its own
-        stage (keep's run is that run when both surgeries make the same weights)."""
-        if self.variant in ("surgery", "naive", "keep") and self.stage > 0:
-            return [Task("surgery", self.stage - 1, self.seed)] + (
-                [Task("surgery", self.stage, self.seed)] if self.variant == "keep" else [])
-        return []
-
-
 def stage_dir(k: int) -> str:
-    from .campaign_env import STAGES
-
     return f"stage{k}-{STAGES[k].name}"
 
 
@@ -68,19 +62,6 @@ def cached(task: Task, tag: str, budget) -> dict | None:
     except Exception:
         return None
     return r if r.get("status") == "ok" and same_budget(r, budget) else None
-
-
-def tasks_for(seeds: list[int]) -> list[Task]:
-    from .campaign_env import STAGES
-
-    last = len(STAGES) - 1
-    out = []
-    for s in seeds:
-        out += [Task("surgery", k, s) for k in range(last + 1)]
-        out += [Task(v, k, s) for k in range(1, last + 1) for v in ("naive", "keep")]
-        out += [Task("scratch", k, s) for k in range(1, last)]   # stage 0's is the base, the last's the rerun
-        out.append(Task("rerun", last, s))
-    return out
 
 
 def to_run(tasks: list[Task], tag: str, budget) -> list[Task]:
@@ -117,8 +98,6 @@ def prepare(task: Task, budget, tag: str):
     import onnx_surgery
     from onnx_surgery.converters import sb3
 
-    from .campaign_env import STAGES, build_ppo, train_seed
-
     stage = STAGES[task.stage]
     new = build_ppo(stage, budget, train_seed(task.seed, task.stage))
     if not task.deps():
@@ -127,8 +106,6 @@ def prepare(task: Task, budget, tag: str):
     old = PPO.load(model_file(parent, tag), device="cpu")
     info = {"pre_eval": read_json(run_file(parent, tag))["eval_returns"][-1]}
     if task.variant == "naive":
-        from .campaign_env import naive_load
-
         info["naive"] = naive_load(old, new)
         return new, info
     # the README's API: export both agents with unit ids, surgery, load the result back
@@ -162,8 +139,6 @@ def _prefix(r: dict, updates: int, rollout: int) -> dict:
 
 def run_task(task: Task, smoke: bool, tag: str) -> dict:
     """Run one task and cache its JSON (status ``error`` with the traceback when it fails)."""
-    from .campaign_env import STAGES, train
-
     budget = budget_for(smoke)
     base = {"variant": task.variant, "stage": task.stage, "stage_name": STAGES[task.stage].name,
             "seed": task.seed, "budget": dataclasses.asdict(budget)}

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -123,6 +122,31 @@ class Budget:
         return self.base_updates + self.stage_updates * (len(STAGES) - 1)
 
 
+class Task(NamedTuple):
+    variant: str
+    stage: int      # rerun: the last stage (its architecture)
+    seed: int
+
+    def deps(self) -> list[Task]:
+        """The chain's agent this run starts from (first) and, for keep, the chain's run at its own
+        stage (keep's run is that run when both surgeries make the same weights)."""
+        if self.variant in ("surgery", "naive", "keep") and self.stage > 0:
+            return [Task("surgery", self.stage - 1, self.seed)] + (
+                [Task("surgery", self.stage, self.seed)] if self.variant == "keep" else [])
+        return []
+
+
+def tasks_for(seeds: list[int]) -> list[Task]:
+    last = len(STAGES) - 1
+    out = []
+    for s in seeds:
+        out += [Task("surgery", k, s) for k in range(last + 1)]
+        out += [Task(v, k, s) for k in range(1, last + 1) for v in ("naive", "keep")]
+        out += [Task("scratch", k, s) for k in range(1, last)]   # stage 0's is the base, the last's the rerun
+        out.append(Task("rerun", last, s))
+    return out
+
+
 COMMON = ("n_envs", "n_steps", "batch_size", "n_eval", "hp")
 
 
@@ -224,11 +248,3 @@ def naive_load(old, new) -> dict:
     from .rl import naive_shape_match
 
     return naive_shape_match(old, new)
-
-
-def units_of(stage: Stage) -> tuple[list[str], list[str]]:
-    return stage.obs_units(), stage.action_units()
-
-
-def mean_curve(evals: Sequence[Sequence[float]]) -> list[float]:
-    return [float(np.mean(e)) for e in evals]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .campaign_env import SMOKE_TAG, STAGES, budget_for, same_budget
+from .campaign_env import SMOKE_TAG, STAGES, budget_for, same_budget, tasks_for
 from .common import COLORS, fmt_ci, mean_ci, read_json, results_root
 from .metrics import rl_metrics
 
@@ -136,6 +136,32 @@ def from_zero_lines(runs, budget: dict, seeds: list[int]) -> list[str]:
     return ["Scratch from zero where it ran long enough to reach the threshold: " + "; ".join(out)
             + ". Scratch after changes 1-4 is capped well below that (the budget), so its steps above are "
             "lower bounds.", ""]
+
+
+def weak_threshold_line(runs, budget: dict, seeds: list[int]) -> list[str]:
+    """How often a fresh agent passed the threshold at once: the greedy return of 10 episodes is noisy."""
+    fresh = [r for (k, v), by in runs.items() if v in ("scratch", "rerun") or (k == 0 and v == "surgery")
+             for s, r in by.items() if s in seeds]
+    early = [r for r in fresh if (x := reach(r, budget["threshold"])) is not None
+             and x <= budget["n_envs"] * budget["n_steps"]]
+    if not fresh:
+        return []
+    return [f"Runs from zero that passed the threshold by their first update: {len(early)} of {len(fresh)} "
+            "(a fresh agent's greedy return on 10 episodes is noisy: it can pass by chance).", ""]
+
+
+def coverage_lines(runs, seeds: list[int]) -> list[str]:
+    """Which planned runs are missing from the tables (a run that did not finish in the session)."""
+    missing = [t for t in tasks_for(seeds) if t.seed not in runs.get((t.stage, t.variant), {})]
+    cpu = sum(r.get("cpu_seconds", 0.0) for by in runs.values() for r in by.values())
+    out = [f"CPU time of the runs reported: {cpu / 60:.0f} minutes (one thread each)."]
+    if missing:
+        by: dict[str, list[str]] = {}
+        for t in missing:
+            by.setdefault(t.variant, []).append(f"{STAGES[t.stage].name}/seed{t.seed}")
+        out.append("Not run (the session's machine time ran out; `python -m experiments.campaign` resumes "
+                   "them): " + "; ".join(f"{v}: {', '.join(x)}" for v, x in by.items()) + ".")
+    return [" ".join(out), ""]
 
 
 def branch_rows(runs, budget: dict, seeds: list[int]) -> list[str]:
@@ -296,7 +322,7 @@ def section(tag: str = "") -> list[str]:
            "Worst, first 10%: the lowest greedy point in the first 10% of the stage's budget, and at least "
            "through its first update. Seeds below -10%: how many seeds' worst point fell more than 10% "
            "(of |before|) below the return before the surgery.", ""]
-    md += from_zero_lines(runs, budget, seeds)
+    md += from_zero_lines(runs, budget, seeds) + weak_threshold_line(runs, budget, seeds)
     md += goal_lines(goals)
     md += ["### Surgery against the naive load and keep (each branch from the same agent)", "",
            *branch_rows(runs, budget, seeds), "",
@@ -310,6 +336,7 @@ def section(tag: str = "") -> list[str]:
         md += [f"![campaign](results/{png.name})", ""]
     except Exception as e:  # a plot must not stop the report
         md += [f"(plot failed: {e!r})", ""]
+    md += coverage_lines(runs, seeds)
     md += ["Commands: `python -m experiments.campaign` (5 seeds, `--jobs 2`), "
            "`python -m experiments.campaign --report-only`, `python -m experiments.campaign --smoke`.", ""]
     return md
