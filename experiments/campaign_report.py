@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .campaign_env import SMOKE_TAG, STAGES, budget_for, same_budget, tasks_for
-from .common import COLORS, fmt_ci, mean_ci, read_json, results_root
+from .common import COLORS, first_reaching, fmt_ci, mean_ci, read_json, results_root
 from .metrics import rl_metrics
 
 # the goals of issue 22
@@ -138,6 +138,44 @@ def from_zero_lines(runs, budget: dict, seeds: list[int]) -> list[str]:
             "lower bounds.", ""]
 
 
+# A second level, chosen after the run (the threshold fixed before it, -200, proved too weak: fresh
+# agents passed it by chance): how many total steps the chain and the rerun need to reach it.
+SKILL = 100.0
+
+
+def chain_curve(runs, budget: dict, seed: int) -> tuple[list[float], list[float]] | None:
+    """The chain's greedy return against the campaign's total steps (None unless every stage ran)."""
+    off = offsets(budget)
+    xs: list[float] = []
+    ys: list[float] = []
+    for k in range(len(STAGES)):
+        r = runs.get((k, "surgery"), {}).get(seed)
+        if r is None:
+            return None
+        xs += [off[k] + s for s in r["eval_steps"]]
+        ys += list(greedy(r))
+    return xs, ys
+
+
+def skill_lines(runs, budget: dict, seeds: list[int]) -> list[str]:
+    last = len(STAGES) - 1
+    rows = []
+    for s in seeds:
+        c, rr = chain_curve(runs, budget, s), runs.get((last, "rerun"), {}).get(s)
+        if c is None or rr is None:
+            continue
+        rows.append((s, first_reaching(*c, SKILL), reach(rr, SKILL)))
+    if not rows:
+        return []
+    total = (budget["base_updates"] + budget["stage_updates"] * last) * budget["n_envs"] * budget["n_steps"]
+
+    def txt(x):
+        return "not reached" if x is None else f"{x:,.0f}"
+    return [f"Steps to greedy {SKILL:g} (a level chosen after the run, see above), campaign total steps of "
+            f"{total:,}: " + "; ".join(f"seed {s}: the campaign {txt(a)}, the rerun {txt(b)}" for s, a, b in rows)
+            + ".", ""]
+
+
 def weak_threshold_line(runs, budget: dict, seeds: list[int]) -> list[str]:
     """How often a fresh agent passed the threshold at once: the greedy return of 10 episodes is noisy."""
     fresh = [r for (k, v), by in runs.items() if v in ("scratch", "rerun") or (k == 0 and v == "surgery")
@@ -147,7 +185,8 @@ def weak_threshold_line(runs, budget: dict, seeds: list[int]) -> list[str]:
     if not fresh:
         return []
     return [f"Runs from zero that passed the threshold by their first update: {len(early)} of {len(fresh)} "
-            "(a fresh agent's greedy return on 10 episodes is noisy: it can pass by chance).", ""]
+            "(a fresh agent's greedy return on 10 episodes is noisy: it can pass by chance, so steps to this "
+            "threshold say little; the greedy areas and the rerun comparison below say more).", ""]
 
 
 def coverage_lines(runs, seeds: list[int]) -> list[str]:
@@ -281,7 +320,7 @@ def section(tag: str = "") -> list[str]:
         return []
     budget = dataclasses.asdict(budget_for(tag == SMOKE_TAG))
     base = runs.get((0, "surgery"), {})
-    seeds = sorted(s for s in base if all(s in runs.get((k, "surgery"), {}) for k in range(len(STAGES))))
+    seeds = sorted(base)   # every seed whose base ran; a table row uses the seeds that have its runs
     u = budget["n_envs"] * budget["n_steps"]
     md = ["## The surgery campaign (issue 22)", "",
           "One PPO agent on LunarLander-v3 carried through five changes by onnx-surgery's public API "
@@ -329,7 +368,7 @@ def section(tag: str = "") -> list[str]:
            "Greedy area: the mean greedy return over the branch's evaluation points.", ""]
     rr = rerun_rows(runs, seeds)
     if rr:
-        md += ["### The campaign against one rerun", "", *rr, ""]
+        md += ["### The campaign against one rerun", "", *rr, "", *skill_lines(runs, budget, seeds)]
     png = results_root() / f"campaign{tag}.png"
     try:
         plot(runs, budget, seeds, png)
