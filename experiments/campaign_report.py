@@ -313,6 +313,24 @@ def goal_lines(goals: dict) -> list[str]:
     return out
 
 
+def noise_lines(runs, seeds: list[int]) -> list[str]:
+    """What one PPO update does to the greedy return with no surgery before it: the chain's updates
+    after the first of each stage, against the same 10% rule. The worst point above includes the
+    stage's first update, so this is the rate to hold it against."""
+    pairs = [(g[i], g[i + 1]) for k in range(1, len(STAGES)) for s in seeds
+             if (r := runs.get((k, "surgery"), {}).get(s)) is not None
+             for g in [greedy(r)] for i in range(1, len(g) - 1)]
+    after = [(g[0], g[1]) for k in range(1, len(STAGES)) for s in seeds
+             if (r := runs.get((k, "surgery"), {}).get(s)) is not None for g in [greedy(r)] if len(g) > 1]
+    if not pairs or not after:
+        return []
+    n_drop = sum(too_low(b, a) for a, b in pairs)
+    n_after = sum(too_low(b, a) for a, b in after)
+    return [f"One PPO update, no surgery before it (the chain's second update of each stage): the greedy return "
+            f"fell more than {WORST_DROP_GOAL:.0%} in {n_drop} of {len(pairs)} cases; the first update after a "
+            f"surgery: {n_after} of {len(after)}. The surgery's own change is the just-after column.", ""]
+
+
 def section(tag: str = "") -> list[str]:
     """RESULTS.md's campaign section (and its plot, saved beside the other plots)."""
     runs = load(tag)
@@ -362,7 +380,7 @@ def section(tag: str = "") -> list[str]:
            "through its first update. Seeds below -10%: how many seeds' worst point fell more than 10% "
            "(of |before|) below the return before the surgery.", ""]
     md += from_zero_lines(runs, budget, seeds) + weak_threshold_line(runs, budget, seeds)
-    md += goal_lines(goals)
+    md += goal_lines(goals) + noise_lines(runs, seeds)
     md += ["### Surgery against the naive load and keep (each branch from the same agent)", "",
            *branch_rows(runs, budget, seeds), "",
            "Greedy area: the mean greedy return over the branch's evaluation points.", ""]
