@@ -259,6 +259,10 @@ def _mean_curve(rs: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(longest["eval_steps"], dtype=float), np.mean(ys, axis=0)
 
 
+LABELS = {"surgery": "surgery (the campaign)", "naive": "naive load (a branch)", "keep": "keep (a branch)",
+          "scratch": "scratch after each change (drawn from the change)"}
+
+
 def plot(runs, budget: dict, seeds: list[int], path: Path) -> None:
     import matplotlib
 
@@ -276,7 +280,8 @@ def plot(runs, budget: dict, seeds: list[int], path: Path) -> None:
                 continue
             x, y = _mean_curve(rs)
             # the chain's stage k starts where its stage k-1 ended; scratch after change k too
-            ax.plot(x + off[k], y, label=v if k == 1 or (k == 0 and v == "surgery") else None, **style)
+            first = k == (0 if v == "surgery" else 1)
+            ax.plot(x + off[k], y, label=LABELS[v] if first else None, **style)
         if k:
             ax.axvline(off[k], color="grey", lw=0.8, ls=":")
             ax.text(off[k], 1.0, f" {STAGES[k].name}", transform=ax.get_xaxis_transform(), va="top", fontsize=8)
