@@ -66,6 +66,28 @@ def _k(x: float) -> str:
     return f"{x / 1000:.0f}k"
 
 
+def _steps(vals: list[float]) -> str:
+    """Steps across seeds in thousands, mean ± 95% interval."""
+    m, h, _ = mean_ci([v / 1000 for v in vals])
+    return fmt_ci(m, h, 1) + "k"
+
+
+def preserve_lines(runs, seeds: list[int]) -> list[str]:
+    """Where the default surgery did not preserve the function exactly, and by how much."""
+    out = []
+    for k in range(1, len(STAGES)):
+        rs = [r for s, r in runs.get((k, "surgery"), {}).items() if s in seeds]
+        bad = [r["surgery"]["max_abs_diff"] for r in rs if not r["surgery"]["preserved"]]
+        if bad:
+            out.append(f"{STAGES[k].name}: not preserved on {len(bad)} of {len(rs)} seeds, the largest output "
+                       f"difference on the verification inputs {max(bad):.3g}")
+    if not out:
+        return ["The surgery preserved the function on every stage and seed (onnxruntime verification).", ""]
+    return ["Where the surgery did not preserve the function (onnxruntime verification): " + "; ".join(out)
+            + ". An added layer after a Tanh cannot be an exact identity: the copy makes tanh(h) into "
+            "tanh(tanh(h)).", ""]
+
+
 def stage_rows(runs, budget: dict, seeds: list[int]) -> tuple[list[str], dict]:
     """The per-stage table (one row per surgery) and the numbers the goals are checked on."""
     T, last = budget["threshold"], len(STAGES) - 1
@@ -103,9 +125,9 @@ def stage_rows(runs, budget: dict, seeds: list[int]) -> tuple[list[str], dict]:
         d_area = [area(sr[s], n) - area(scratch_run(runs, k, last, s), n) for s in ks]
         lines.append(
             f"| {k} {STAGES[k].name} ({STAGES[k].change}) | {_ci(before)} | {_ci(after)} | {_ci(worst)} | "
-            f"{_ci(su_c, 0)}{f' ({miss_su} not reached: {_k(stage_steps)})' if miss_su else ''} | "
-            f"{_ci(sc_c, 0)}{f' ({miss_sc} not reached: {_k(limit)})' if miss_sc else ''} | "
-            f"{fmt_ci(ratio, float('nan'), 2)} | {_ci([saved[s] for s in ks], 0)} | {len(drops)} of {len(ks)} | {_ci(d_area)} |")
+            f"{_steps(su_c)}{f' ({miss_su} not reached: {_k(stage_steps)})' if miss_su else ''} | "
+            f"{_steps(sc_c)}{f' ({miss_sc} not reached: {_k(limit)})' if miss_sc else ''} | "
+            f"{fmt_ci(ratio, float('nan'), 2)} | {_steps([saved[s] for s in ks])} | {len(drops)} of {len(ks)} | {_ci(d_area)} |")
     return lines, goals
 
 
@@ -385,7 +407,7 @@ def section(tag: str = "") -> list[str]:
            "through its first update. Seeds below -10%: how many seeds' worst point fell more than 10% "
            "(of |before|) below the return before the surgery.", ""]
     md += from_zero_lines(runs, budget, seeds) + weak_threshold_line(runs, budget, seeds)
-    md += goal_lines(goals) + noise_lines(runs, seeds)
+    md += goal_lines(goals) + noise_lines(runs, seeds) + preserve_lines(runs, seeds)
     md += ["### Surgery against the naive load and keep (each branch from the same agent)", "",
            *branch_rows(runs, budget, seeds), "",
            "Greedy area: the mean greedy return over the branch's evaluation points.", ""]
