@@ -72,6 +72,49 @@ def _steps(vals: list[float]) -> str:
     return fmt_ci(m, h, 1) + "k"
 
 
+def _updates(n: int) -> str:
+    return f"{n} update" + ("" if n == 1 else "s")
+
+
+def in_short(runs, budget: dict, seeds: list[int]) -> list[str]:
+    """The section's findings in a few generated lines (the tables below hold the numbers)."""
+    last = len(STAGES) - 1
+    exact = [STAGES[k].name for k in range(1, last + 1)
+             if all(r["surgery"]["preserved"] for r in runs.get((k, "surgery"), {}).values())]
+    window = budget["branch_updates"] + 1
+    d_naive = []
+    for k in range(1, last + 1):
+        sr, nv = runs.get((k, "surgery"), {}), runs.get((k, "naive"), {})
+        ks = [s for s in seeds if s in sr and s in nv]
+        if ks:
+            d_naive.append(float(np.mean([area(sr[s], window) - area(nv[s], window) for s in ks])))
+    sr, rr = runs.get((last, "surgery"), {}), runs.get((last, "rerun"), {})
+    ks = [s for s in seeds if s in sr and s in rr]
+    out = ["In short:", ""]
+    out.append(f"- the surgery kept the greedy return exactly at {len(exact)} of {last} changes "
+               f"({', '.join(exact)}); where it did not, see below.")
+    if d_naive:
+        out.append(f"- against the naive load from the same agent, its greedy area over the branch was ahead by "
+                   f"{min(d_naive):.0f} to {max(d_naive):.0f} (mean by stage)"
+                   + (": the naive load lost the skill the surgery kept at every change." if min(d_naive) > 0 else "."))
+    if ks:
+        d = [greedy(sr[s])[-1] - greedy(rr[s])[-1] for s in ks]
+        m, h, _ = mean_ci(d)
+        verdict = ("ahead of" if m - h > 0 else "behind" if m + h < 0 else "level with")
+        base = runs.get((0, "surgery"), {})
+        n0 = budget["base_updates"]
+        faster = [greedy(rr[s])[n0] - greedy(base[s])[-1] for s in ks if s in base]
+        why = (f"; at the base's budget the rerun was ahead of the base by {fmt_ci(*mean_ci(faster)[:2])}: the final "
+               "architecture learns faster from zero than the base did (the plot), so what the campaign saves is "
+               "the retraining after each change, not steps against a rerun" if faster and mean_ci(faster)[0]
+               - mean_ci(faster)[1] > 0 else "")
+        out.append(f"- after the whole campaign the agent is {verdict} one rerun of the final architecture from zero "
+                   f"with the same total steps ({fmt_ci(m, h)}, paired){why}.")
+    out.append("- point 4 of issue 22 (a collapse-preventing lever in `continue_from`, tuned on other seeds) was "
+               "not measured in this run.")
+    return out + [""]
+
+
 def preserve_lines(runs, seeds: list[int]) -> list[str]:
     """Where the default surgery did not preserve the function exactly, and by how much."""
     out = []
@@ -390,9 +433,9 @@ def section(tag: str = "") -> list[str]:
            "- **surgery**: the chain; the stage k-1 agent through the default surgery into stage k's agent.",
            "- **naive**: from the same stage k-1 agent, every state_dict entry whose name and shape are "
            "unchanged copied (what `strict=False` users do); the rest fresh. "
-           f"{budget['branch_updates']} updates, then the branch ends.",
+           f"{_updates(budget['branch_updates'])}, then the branch ends.",
            "- **keep**: the same with `surgery(init=\"keep\")` (Canal and Taschin 2020); "
-           f"{budget['branch_updates']} updates.",
+           f"{_updates(budget['branch_updates'])}.",
            f"- **scratch**: stage k's agent from zero, until its greedy return reaches the threshold or "
            f"{budget['scratch_cap_updates']} updates ({budget['scratch_cap_updates'] * u:,} steps). The last "
            "stage's scratch is the rerun's prefix.",
@@ -402,6 +445,7 @@ def section(tag: str = "") -> list[str]:
            "differences are paired by seed. A run that did not reach the threshold is counted at its "
            "budget (the chain's stage) or cap (scratch), so its steps and the savings are bounds.", ""]
     table, goals = stage_rows(runs, budget, seeds)
+    md += in_short(runs, budget, seeds)
     md += ["### Each surgery", "", *table, "",
            "Worst, first 10%: the lowest greedy point in the first 10% of the stage's budget, and at least "
            "through its first update. Seeds below -10%: how many seeds' worst point fell more than 10% "
