@@ -182,7 +182,9 @@ def run_campaign(seeds: list[int], smoke: bool, jobs: int, log: Callable[[str], 
     budget = budget_for(smoke)
     todo = to_run(tasks_for(seeds), tag, budget)
     log(f"{len(todo)} runs to do" if todo else "all runs cached")
-    pending, done, failed, results = list(todo), set(), set(), []
+    pending, results = list(todo), []
+    done: set[Task] = set()
+    failed: set[Task] = set()
 
     def ready(t: Task) -> bool:
         return all(d in done or (d not in todo and model_file(d, tag).exists()) for d in t.deps())

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -144,7 +145,8 @@ def stage_rows(runs, budget: dict, seeds: list[int]) -> tuple[list[str], dict]:
     goals: dict = {"ratio": [], "drops": []}
     for k in range(1, last + 1):
         sr = runs.get((k, "surgery"), {})
-        ks = [s for s in seeds if s in sr and scratch_run(runs, k, last, s) is not None]
+        sc_runs = {s: r for s in seeds if s in sr and (r := scratch_run(runs, k, last, s)) is not None}
+        ks = list(sc_runs)
         if not ks:
             continue
         before = [float(np.mean(sr[s]["pre_eval"])) for s in ks]
@@ -152,7 +154,7 @@ def stage_rows(runs, budget: dict, seeds: list[int]) -> tuple[list[str], dict]:
         worst = [worst_early(sr[s], budget) for s in ks]
         # not reached: counted at the budget (surgery) or the cap (scratch), so the ratio is a bound
         su = [reach(sr[s], T) for s in ks]
-        sc = [reach(scratch_run(runs, k, last, s), T) for s in ks]
+        sc = [reach(sc_runs[s], T) for s in ks]
         limit = cap if k < last else budget["base_updates"] * budget["n_envs"] * budget["n_steps"] + stage_steps * k
         su_c = [stage_steps if x is None else x for x in su]
         sc_c = [limit if x is None else x for x in sc]
@@ -165,7 +167,7 @@ def stage_rows(runs, budget: dict, seeds: list[int]) -> tuple[list[str], dict]:
         miss_su = sum(x is None for x in su)
         miss_sc = sum(x is None for x in sc)
         n = budget["stage_updates"] + 1
-        d_area = [area(sr[s], n) - area(scratch_run(runs, k, last, s), n) for s in ks]
+        d_area = [area(sr[s], n) - area(sc_runs[s], n) for s in ks]
         lines.append(
             f"| {k} {STAGES[k].name} ({STAGES[k].change}) | {_ci(before)} | {_ci(after)} | {_ci(worst)} | "
             f"{_steps(su_c)}{f' ({miss_su} not reached: {_k(stage_steps)})' if miss_su else ''} | "
@@ -337,9 +339,10 @@ def plot(runs, budget: dict, seeds: list[int], path: Path) -> None:
     off, last = offsets(budget), len(STAGES) - 1
     fig, ax = plt.subplots(figsize=(12, 5))
     for k in range(len(STAGES)):
-        for v, style in (("surgery", dict(color=COLORS["transfer"], lw=2.4)),
+        styles: tuple[tuple[str, dict[str, Any]], ...] = (("surgery", dict(color=COLORS["transfer"], lw=2.4)),
                          ("naive", dict(color=COLORS["naive"], lw=1.2)), ("keep", dict(color=COLORS["keep"], lw=1.2)),
-                         ("scratch", dict(color=COLORS["scratch"], lw=1.2, ls="--"))):
+                         ("scratch", dict(color=COLORS["scratch"], lw=1.2, ls="--")))
+        for v, style in styles:
             rs = [runs[(k, v)][s] for s in seeds if s in runs.get((k, v), {})]
             if not rs:
                 continue
