@@ -8,13 +8,14 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+import ray  # the rllib extra
 import torch
 
 import onnx_surgery
 from onnx_surgery.converters import ConversionError
 from onnx_surgery.converters import rllib as cr
 
-ray = pytest.importorskip("ray")
+
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 SEEN = [1, 2]  # the old agent's sensors: cart velocity and pole angle

@@ -74,7 +74,7 @@ def build(out: Path) -> subprocess.CompletedProcess[str]:
 
 @pytest.fixture(scope="module")
 def site(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    pytest.importorskip("mkdocs", reason="the docs extra")
+    import mkdocs  # noqa: F401  (the docs extra: a missing one fails here, it never skips)
     out = tmp_path_factory.mktemp("site")
     start = time.process_time(), time.perf_counter()
     r = build(out)
@@ -120,7 +120,7 @@ def served(site: Path) -> Iterator[str]:
 
 @pytest.fixture(scope="module")
 def browser(tmp_path_factory: pytest.TempPathFactory):
-    webdriver = pytest.importorskip("selenium.webdriver", reason="the docs extra")
+    from selenium import webdriver  # the docs extra
     if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
         pytest.skip("Debian's chromium and chromium-driver are not installed (the README's test command installs them)")
     options = webdriver.ChromeOptions()
@@ -150,6 +150,21 @@ def _page(url: str) -> str:
     return urldefrag(url)[0]
 
 
+SNAPSHOT = """
+if (document.readyState !== 'complete') { return null; }
+return [Array.from(document.querySelectorAll('[id]'), e => e.id),
+        Array.from(document.querySelectorAll('a[href]'), a => a.href)];
+"""
+
+
+def _snapshot(browser, url: str, wait: float = 60.0) -> tuple[list[str], list[str]]:
+    deadline = time.monotonic() + wait
+    while (got := browser.execute_script(SNAPSHOT)) is None:
+        assert time.monotonic() < deadline, f"{url} did not finish loading in {wait:.0f} s"
+        time.sleep(0.05)
+    return got[0], got[1]
+
+
 def test_every_page_loads_and_every_link_resolves(browser, served):
     start = time.perf_counter()
     seen: dict[str, set[str]] = {}  # page -> the ids of its elements
@@ -160,9 +175,11 @@ def test_every_page_loads_and_every_link_resolves(browser, served):
         if url in seen:
             continue
         browser.get(url)
-        seen[url] = set(browser.execute_script("return Array.from(document.querySelectorAll('[id]'), e => e.id)"))
+        # the ids and the links of one and the same document, read at once once it has loaded (read
+        # apart, on a loaded machine, a page's own table of contents could be read before its headings)
+        ids, hrefs = _snapshot(browser, url)
+        seen[url] = set(ids)
         errors += [f"{url}: {e['message']}" for e in browser.get_log("browser") if e["level"] == "SEVERE"]
-        hrefs = browser.execute_script("return Array.from(document.querySelectorAll('a[href]'), a => a.href)")
         for href in hrefs:
             if urlparse(href).netloc != urlparse(served).netloc:
                 continue  # an external link: not followed (no network)

@@ -10,9 +10,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import griffe  # the docs extra: mkdocstrings reads docstrings with it
 import pytest
-
-griffe = pytest.importorskip("griffe", reason="the docs extra")
 
 ROOT = Path(__file__).resolve().parents[1]
 CONVERTERS = sorted(p.stem for p in (ROOT / "converters").glob("*.py") if not p.stem.startswith("_"))
