@@ -67,6 +67,22 @@ def _reshape(p: Walk, k, node, ins):
     static = (
         in_shape is not None and out_shape is not None and all(isinstance(d, int) for d in in_shape[1:] + out_shape[1:])
     )
+    try:
+        return _reshape_static(p, k, node, tu, where, in_shape, out_shape, static)
+    except UnitAxisDropped as gone:  # a value head's squeeze(-1): the tensor is that one unit, compared whole
+        p.notes.append(f"{where}: drops the axis of its one unit {gone.unit!r}; what reads it carries no unit axis")
+        return [None]
+
+
+class UnitAxisDropped(Exception):
+    """A reshape that drops the size-1 axis of a tensor's one unit."""
+
+    def __init__(self, unit: str):
+        super().__init__(unit)
+        self.unit = unit
+
+
+def _reshape_static(p: Walk, k, node, tu: TU, where: str, in_shape, out_shape, static: bool) -> list:
     if tu.grid or not static:  # heads, or dims shape inference left open: line them up on concrete shapes
         moved = _reshape_concrete(p, node, tu, where, required=bool(tu.grid))
         if moved is not None:
@@ -175,6 +191,8 @@ def _reshape_concrete(p: Walk, node, tu: TU, where: str, required: bool) -> TU |
             p.rename(names)
             ids = [names.get(u, u) for u in ids]
     grid = [dig + (w1 and w2,) for dig, w1, w2 in zip(first[1], first[3], second[3])]
+    if not grid:  # no axis of the output holds the (one) unit
+        raise UnitAxisDropped(ids[0] if ids else "")
     return heads.make_tu(grid, ids, len(b[0]))
 
 
