@@ -68,7 +68,7 @@ def _reshape(p: Walk, k, node, ins):
         in_shape is not None and out_shape is not None and all(isinstance(d, int) for d in in_shape[1:] + out_shape[1:])
     )
     try:
-        return _reshape_static(p, k, node, tu, where, in_shape, out_shape, static)
+        return _follow_reshape(p, k, node, tu, where, in_shape, out_shape, static)
     except UnitAxisDropped as gone:  # a value head's squeeze(-1): the tensor is that one unit, compared whole
         p.notes.append(f"{where}: drops the axis of its one unit {gone.unit!r}; what reads it carries no unit axis")
         return [None]
@@ -82,7 +82,8 @@ class UnitAxisDropped(Exception):
         self.unit = unit
 
 
-def _reshape_static(p: Walk, k, node, tu: TU, where: str, in_shape, out_shape, static: bool) -> list:
+def _follow_reshape(p: Walk, k, node, tu: TU, where: str, in_shape, out_shape, static: bool) -> list:
+    """The units after the reshape: on the shapes shape inference gives (static), else on concrete ones."""
     if tu.grid or not static:  # heads, or dims shape inference left open: line them up on concrete shapes
         moved = _reshape_concrete(p, node, tu, where, required=bool(tu.grid))
         if moved is not None:
