@@ -16,10 +16,12 @@ import onnx
 from . import verify_blocks
 from .analyse import ModelView, Port
 from .errors import NotPreservedError, SurgeryError
-from .io import LazyTensor
+from .io import LazyTensor, model_shell, tensor_header
+from .io.tensors import set_external
+from .progress import Progress
 
 SEQUENCE_LEN = 5
-DTYPE_TOL = {np.dtype(np.float16): 1e-2, np.dtype(np.float64): 1e-9}
+HALF_TOL = 1e-2  # the least atol and rtol of a float16 output (its values round at about 1e-3)
 
 
 @dataclass
@@ -96,31 +98,20 @@ IN_MEMORY = "onnx-surgery-in-memory"  # external data location of tensors handed
 
 def headers_only(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
     """The model with the initializers in `values` as external-data headers onnxruntime replaces."""
-    from .io import copy_except, tensor_header
-
-    out = onnx.ModelProto()
-    copy_except(model, out, {"graph"})
-    copy_except(model.graph, out.graph, {"initializer"})
+    out = model_shell(model)
     for t in model.graph.initializer:
         if t.name not in values:
             out.graph.initializer.add().CopyFrom(t)
             continue
         h = tensor_header(t)
-        h.data_location = onnx.TensorProto.EXTERNAL
-        for k, v in (("location", IN_MEMORY), ("offset", "0"), ("length", str(values[t.name].nbytes))):
-            e = h.external_data.add()
-            e.key, e.value = k, v
+        set_external(h, IN_MEMORY, 0, values[t.name].nbytes)
         out.graph.initializer.append(h)
     return out
 
 
 def _weights_as_inputs(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
     """The model with the initializers in `values` turned into graph inputs of the same type and shape."""
-    from .io import copy_except
-
-    out = onnx.ModelProto()
-    copy_except(model, out, {"graph"})
-    copy_except(model.graph, out.graph, {"initializer"})
+    out = model_shell(model)
     declared = {i.name for i in out.graph.input}
     for t in model.graph.initializer:
         if t.name not in values:
@@ -387,20 +378,17 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
         shared_old = [i for i, u in enumerate(old_port.units) if u in pos_new]
         shared_new = [pos_new[old_port.units[i]] for i in shared_old]
         new_value = np.zeros_like(value)
-        index: list[slice | list[int]] = [slice(None)] * value.ndim
-        index[port.axis] = shared_new
-        new_value[tuple(index)] = value[tuple(index)]
+        index, oindex = along(port.axis, shared_new), along(old_port.axis, shared_old)
+        new_value[index] = value[index]
         old_value = np.zeros(old_shape, dtype=_np_type(old_port.elem_type))
-        oindex: list[slice | list[int]] = [slice(None)] * old_value.ndim
-        oindex[old_port.axis] = shared_old
         # the unit axis may sit elsewhere in the old model (Keras NHWC against torch NCHW)
-        block = np.moveaxis(value[tuple(index)], port.axis, old_port.axis)
-        if block.shape != old_value[tuple(oindex)].shape:
+        block = np.moveaxis(value[index], port.axis, old_port.axis)
+        if block.shape != old_value[oindex].shape:
             raise SurgeryError(
                 f"{new.where}: input {name!r}: shape {list(value.shape)} in the new model and {list(old_value.shape)} in "
                 "the old one differ beyond the unit axis; the models cannot be compared on the same samples"
             )
-        old_value[tuple(oindex)] = block
+        old_value[oindex] = block
         feeds_new[name] = new_value
         feeds_old[old_port.name] = old_value
     missing = [n for n in old.inputs if n not in feeds_old]
@@ -410,6 +398,11 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
             _check_feed(_concrete(port.shape, None, samples, sizes_old), old.where, n), dtype=_np_type(port.elem_type)
         )
     return feeds_old, feeds_new
+
+
+def along(axis: int, positions: list[int]) -> tuple:
+    """The index of `positions` along `axis` (every position of the axes before it)."""
+    return (slice(None),) * axis + (positions,)
 
 
 def _select(value: np.ndarray, port: Port, units: list[str]) -> np.ndarray:
@@ -423,20 +416,17 @@ def _mapped_values(view: ModelView) -> dict | None:
     return dict(data.arrays) if data is not None and data.arrays else None
 
 
-def _whole(data: dict, progress) -> dict:
+def _whole(data: dict, progress: Progress) -> dict:
     """Every value as an array; computed tensors are kept, so that saving does not compute them again."""
     out = {}
-    if progress is not None:
-        progress.start("verifying", sum(int(v.nbytes) for v in data.values()), len(data))
+    progress.start("verifying", sum(int(v.nbytes) for v in data.values()), len(data))
     try:
         for name, v in data.items():
             out[name] = v.keep() if isinstance(v, LazyTensor) else np.asarray(v)
-            if progress is not None:
-                progress.advance(int(v.nbytes))
-                progress.tensor_done(name)
+            progress.advance(int(v.nbytes))
+            progress.tensor_done(name)
     finally:
-        if progress is not None:
-            progress.finish()
+        progress.finish()
     return out
 
 
@@ -451,7 +441,7 @@ def verify(
     rtol: float = 1e-5,
     expected: bool = False,
     data: dict | None = None,
-    progress=None,
+    progress: Progress | None = None,
     max_memory: int | None = None,
 ) -> Verification:
     """`data`: values of initializers that new_model holds only the headers of (see surgery.Result);
@@ -461,7 +451,7 @@ def verify(
     one's weights are computed, so that the peak memory is about the larger model's weights. A model
     whose weights exceed `max_memory` bytes (None: the memory available) runs as a chain of blocks
     (verify_blocks), with the same outputs."""
-    clock = _Clock()
+    clock, progress = _Clock(), progress or Progress(False)
     samples = auto_samples(new) if samples is None else samples
     result = Verification(samples, seed, atol, rtol, expected_preserved=expected, timings=clock.times)
     feeds_old, feeds_new = make_feeds(old, new, samples, seed)
@@ -475,7 +465,7 @@ def verify(
         where = f"{new.where} (with the transferred weights)"
         chain_new = memory.plan("new", new_model, data)
         where = old.where
-        out_old = _run(chain_old, old.model, _mapped_values(old), feeds_old, memory, clock, [old], None)
+        out_old = _run(chain_old, old.model, _mapped_values(old), feeds_old, memory, clock, [old], Progress(False))
         where = f"{new.where} (with the transferred weights)"
         out_new = _run(chain_new, new_model, data, feeds_new, memory, clock, [old, new], progress, compute=True)
         result.memory = memory.as_dict()
@@ -511,7 +501,7 @@ def _run(
     memory: verify_blocks.Budget,
     clock: _Clock,
     views: list[ModelView],
-    progress: object,
+    progress: Progress,
     compute: bool = False,
 ) -> dict:
     """A model's outputs by name: whole in one session (compute: its lazy weights computed and kept
@@ -525,7 +515,7 @@ def _run(
 
         def release() -> None:
             for view in views:  # a new model's weights may be views of the old model's mapped file
-                _release_all(view)
+                _release_pages(view)
 
         return verify_blocks.run_chain(
             run, model, values, feeds, make_session=session, prefetch=prefetch, release=release, lap=clock.lap,
@@ -534,14 +524,15 @@ def _run(
     if compute:
         values = _whole(values, progress) if values else None
         clock.lap("weights")
-    _prefetch_all(views[-1])
+    if views[-1].gi.data is not None:  # the kernel reads the weights ahead in large requests
+        views[-1].gi.data.prefetch()
     sess = session(model, values)
     clock.lap("session")
     out = dict(zip([o.name for o in model.graph.output], sess.run(None, feeds)))
     clock.lap("run")
     run.rss = verify_blocks.resident_bytes()
     del sess, values
-    _release_all(views[-1])
+    _release_pages(views[-1])
     return out
 
 
@@ -556,8 +547,7 @@ def _compare(
         compared = len(shared)
     else:
         compared = 1
-    tol_a = max(atol, DTYPE_TOL.get(a.dtype, 0.0)) if a.dtype == np.float16 else atol
-    tol_r = max(rtol, DTYPE_TOL.get(a.dtype, 0.0)) if a.dtype == np.float16 else rtol
+    tol_a, tol_r = (max(atol, HALF_TOL), max(rtol, HALF_TOL)) if a.dtype == np.float16 else (atol, rtol)
     if a.shape != b.shape:
         return OutputDiff(name, old_port.name, 0, float("inf"), float("inf"), False, tol_a, tol_r)
     if a.size == 0:  # no sample row, or no shared unit: nothing of this output was compared
@@ -586,15 +576,7 @@ class _Clock:
         self.t = now
 
 
-def _prefetch_all(view: ModelView) -> None:
-    """Have the kernel read a model's mapped weights ahead in large requests, not page fault by page fault."""
-    if view.gi.data is not None:
-        for name in view.gi.data.arrays:
-            view.gi.data.prefetch(name)
-
-
-def _release_all(view: ModelView) -> None:
+def _release_pages(view: ModelView) -> None:
     """Drop a model's mapped pages from the process (they stay in the page cache for saving)."""
     if view.gi.data is not None:
-        for name in view.gi.data.arrays:
-            view.gi.data.release(name)
+        view.gi.data.release()

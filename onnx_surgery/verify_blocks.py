@@ -17,7 +17,6 @@ import os
 import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import onnx
@@ -25,8 +24,9 @@ import onnx
 from . import cuts
 from .errors import SurgeryError
 from .graph import tensor_array
-from .io import LazyTensor, copy_except, machine_memory_bytes, tensor_nbytes
+from .io import LazyTensor, machine_memory_bytes, model_shell, tensor_nbytes
 from .io.tensors import np_dtype
+from .progress import Progress
 
 SPILL_SHARE = 8  # activations held between blocks beyond 1/8 of the budget go to disk
 PIECE_BYTES = 1 << 22  # a computed weight is assembled from pieces this large (a remap's temporaries scale with it)
@@ -175,9 +175,6 @@ class Handoff:
         self.values[name] = arr
         self.most = max(self.most, self.held)
 
-    def get(self, name: str) -> np.ndarray:
-        return self.values[name]
-
     def keep_only(self, last: dict[str, int], stop: int) -> None:
         """Forget the activations no node at or after `stop` reads (last: cuts.Graph.last)."""
         for name in [n for n in self.values if last.get(n, -1) < stop]:
@@ -196,10 +193,8 @@ class Handoff:
 def block_model(model: onnx.ModelProto, graph: cuts.Graph, b: cuts.Block, feeds: dict) -> onnx.ModelProto:
     """The sub-model of one block: its nodes (and the Constant nodes it reads), the initializers
     they read (headers stay headers), its inputs typed like the arrays fed, its outputs untyped."""
-    out = onnx.ModelProto()
-    copy_except(model, out, {"graph"})
+    out = model_shell(model, ("node", "initializer", "sparse_initializer", "input", "output", "value_info"))
     g = out.graph
-    copy_except(model.graph, g, {"node", "initializer", "sparse_initializer", "input", "output", "value_info"})
     g.node.extend(graph.nodes[k] for k in b.consts)
     g.node.extend(graph.nodes[b.start : b.stop])
     wanted = set(b.weights)
@@ -241,7 +236,7 @@ def run_chain(
     release: Callable[[], None],
     lap: Callable[[str], None],
     spill_at: int,
-    progress: Any = None,
+    progress: Progress,
 ) -> dict:
     """The model's outputs by name, run block by block. make_session(model, values) is verify.session;
     prefetch(names) reads a block's mapped weights ahead, release() drops the pages a block read;
@@ -252,7 +247,7 @@ def run_chain(
     headers = {t.name: t for t in model.graph.initializer}
     hand = Handoff(spill_at)
     lazy = [x for b in blocks for x in b.weights if isinstance(values.get(x), LazyTensor)]
-    if progress is not None and lazy:
+    if lazy:
         progress.start("verifying", sum(int(values[x].nbytes) for x in lazy), len(lazy))
     try:
         for name, value in feeds.items():
@@ -268,7 +263,7 @@ def run_chain(
             else:
                 sess = make_session(block_model(model, graph, b, hand.values), weights or None)
                 lap("session")
-                outs = sess.run(b.outputs, {x: hand.get(x) for x in b.inputs}) if b.outputs else []
+                outs = sess.run(b.outputs, {x: hand.values[x] for x in b.inputs}) if b.outputs else []
                 lap("run")
                 run.rss = _most(run.rss, resident_bytes())
                 del sess
@@ -282,7 +277,7 @@ def run_chain(
         return out
     finally:
         hand.close()
-        if progress is not None and lazy:
+        if lazy:
             progress.finish()
 
 
@@ -337,7 +332,7 @@ def sliced_run(
     source = values[w] if w in values else tensor_array(headers[w])
     for lo, slab in row_slabs(source, headers[w], b.rows):
         lap("weights")
-        feeds = {a: hand.get(a), w: slab}
+        feeds = {a: hand.values[a], w: slab}
         if c is not None:
             feeds[c_name] = c if c.size == 1 else c.reshape(-1)[lo : lo + len(slab)]
         part = cuts.Block(b.start, b.stop, inputs=list(feeds), outputs=[node.output[0]])
@@ -350,9 +345,7 @@ def sliced_run(
     return [np.concatenate(pieces, axis=-1)] if b.outputs else []
 
 
-def _advance(progress: Any, names: list[str], values: dict) -> None:
-    if progress is None:
-        return
+def _advance(progress: Progress, names: list[str], values: dict) -> None:
     for x in names:
         if isinstance(values.get(x), LazyTensor):
             progress.advance(int(values[x].nbytes))
@@ -362,7 +355,7 @@ def _advance(progress: Any, names: list[str], values: dict) -> None:
 def _output(hand: Handoff, name: str, model: onnx.ModelProto, values: dict) -> np.ndarray:
     """A graph output: as a block made it (read back into memory if it was spilled), or an initializer."""
     if name in hand.values:
-        v = hand.get(name)
+        v = hand.values[name]
         return np.array(v) if isinstance(v, np.memmap) else v
     if name in values:
         return np.array(values[name])

@@ -32,7 +32,7 @@ from .limits import machine_memory_bytes
 from .loading import ModelSource, load
 from .mapped import MappedData
 from .saving import save
-from .tensors import all_tensors, copy_except, tensor_header, tensor_nbytes, tensor_numel
+from .tensors import all_tensors, copy_except, model_shell, tensor_header, tensor_nbytes, tensor_numel
 
 __all__ = [
     "EXTERNAL_KEYS",
@@ -49,6 +49,7 @@ __all__ = [
     "copy_except",
     "load",
     "machine_memory_bytes",
+    "model_shell",
     "new_data_name",
     "save",
     "tensor_header",

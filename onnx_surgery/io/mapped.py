@@ -57,30 +57,27 @@ class MappedData:
     def __getitem__(self, name: str) -> np.ndarray:
         return self.arrays[name]
 
-    def release(self, name: str) -> None:
-        """Let the kernel drop the pages of `name` from this process (they stay in the page cache)."""
-        advice = getattr(mmap, "MADV_DONTNEED", None)
-        if name not in self._where or advice is None:
-            return
-        mm, offset, length = self._where[name]
-        page = mmap.PAGESIZE
-        start = offset - offset % page
-        try:
-            mm.madvise(advice, start, min(len(mm), offset + length) - start)
-        except (OSError, ValueError):  # pragma: no cover - an old kernel: the pages simply stay
-            pass
+    def release(self, name: str | None = None) -> None:
+        """Let the kernel drop the pages of `name` (None: of every tensor) from this process (they stay
+        in the page cache)."""
+        self._advise(name, "MADV_DONTNEED")
 
-    def prefetch(self, name: str) -> None:
-        """Ask the kernel to read a tensor's pages ahead (large reads, not one page fault at a time)."""
-        advice = getattr(mmap, "MADV_WILLNEED", None)
-        if name not in self._where or advice is None:
-            return
-        mm, offset, length = self._where[name]
-        start = offset - offset % mmap.PAGESIZE
-        try:
-            mm.madvise(advice, start, min(len(mm), offset + length) - start)
-        except (OSError, ValueError):  # pragma: no cover - advice only
-            pass
+    def prefetch(self, name: str | None = None) -> None:
+        """Ask the kernel to read the pages of `name` (None: of every tensor) ahead: large reads, not one
+        page fault at a time."""
+        self._advise(name, "MADV_WILLNEED")
+
+    def _advise(self, name: str | None, advice_name: str) -> None:
+        advice = getattr(mmap, advice_name, None)
+        for n in list(self._where) if name is None else [name]:
+            if n not in self._where or advice is None:
+                continue
+            mm, offset, length = self._where[n]
+            start = offset - offset % mmap.PAGESIZE
+            try:
+                mm.madvise(advice, start, min(len(mm), offset + length) - start)
+            except (OSError, ValueError):  # pragma: no cover - an old kernel: advice only
+                pass
 
     def nbytes(self) -> int:
         return sum(length for _, _, length in self._where.values())

@@ -21,17 +21,10 @@ SUB_BYTE_BITS = {getattr(_T, n): b for n, b in _SUB_BYTE.items() if hasattr(_T, 
 MAPPABLE = {
     getattr(_T, n) for n in "FLOAT DOUBLE FLOAT16 BOOL INT8 UINT8 INT16 UINT16 INT32 UINT32 INT64 UINT64".split()
 }
-DATA_FIELDS = {
-    "raw_data",
-    "external_data",
-    "data_location",
-    "float_data",
-    "int32_data",
-    "int64_data",
-    "double_data",
-    "uint64_data",
-    "string_data",
-}
+# the fields of a TensorProto that hold its values (tensor_header drops them)
+DATA_FIELDS = set(
+    "raw_data external_data data_location float_data int32_data int64_data double_data uint64_data string_data".split()
+)
 
 
 def all_tensors(model: onnx.ModelProto) -> Iterable[onnx.TensorProto]:
@@ -90,6 +83,14 @@ def copy_except(src: Message, dst: Message, skip: set[str]) -> None:
             raise SurgeryError(
                 f"field {fd.name!r} of the model cannot be copied ({first_line(exc)}); is its text valid UTF-8?"
             ) from None
+
+
+def model_shell(model: onnx.ModelProto, skip: Iterable[str] = ("initializer",)) -> onnx.ModelProto:
+    """A copy of the model without the graph fields named in `skip` (which are never copied)."""
+    out = onnx.ModelProto()
+    copy_except(model, out, {"graph"})
+    copy_except(model.graph, out.graph, set(skip))
+    return out
 
 
 def tensor_header(tensor: onnx.TensorProto) -> onnx.TensorProto:
