@@ -18,7 +18,7 @@ from . import ids as idmod
 from .analyse import ModelView, analyse, pair_ports
 from .apply import apply_plan
 from .errors import NotPreservedError, SurgeryError
-from .io import LazyTensor, MappedData, ModelSource, load, save, tensor_header
+from .io import LazyTensor, MappedData, ModelSource, load, model_shell, save, tensor_header
 from .io.limits import MAP_MIN_BYTES
 from .plan_value import Plan
 from .planner import make_plan, parse_new_units
@@ -173,11 +173,11 @@ def analyse_pair(
 ):
     """Load and read both models: (old view, new view). pairing: ids, names or auto (see pairing.py;
     None: by layer id only, for a comparison that needs no pairs); pairs: old layer id -> new layer id."""
+    timings = {} if timings is None else timings
     start = time.perf_counter()
     old_m, old_d = _load_mapped(old, "old", max_bytes)
     new_m, new_d = _load_mapped(new, "new", max_bytes)
-    if timings is not None:
-        timings["load"] = time.perf_counter() - start
+    timings["load"] = time.perf_counter() - start
     start = time.perf_counter()
     old_v = analyse(old_m, _name(old, "old"), data=old_d)
     explicit = dict(idmod.renames(idmod.props(new_m)))
@@ -206,8 +206,7 @@ def analyse_pair(
     elif pairs:
         raise SurgeryError("pairs= needs a pairing mode (ids, names or auto)")
     new_v = analyse(new_m, _name(new, "new"), rename=ports, new_layers_of=set(old_v.layer_by_id), data=new_d, pair=pair)
-    if timings is not None:
-        timings["analyse"] = time.perf_counter() - start
+    timings["analyse"] = time.perf_counter() - start
     return old_v, new_v
 
 
@@ -268,13 +267,8 @@ def plan(
 def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
     """The new model without the values of its large initializers, and those values by name
     (the new model's own, until the plan replaces them): no copy of a whole model."""
-    from .io import copy_except
-
     model, gi = new.model, new.gi
-    out = onnx.ModelProto()
-    copy_except(model, out, {"graph"})
-    copy_except(model.graph, out.graph, {"initializer"})
-    data = {}
+    out, data = model_shell(model), {}
     for t in model.graph.initializer:
         if (gi.data is not None and t.name in gi.data) or t.ByteSize() >= MAP_MIN_BYTES:
             out.graph.initializer.add().CopyFrom(tensor_header(t))

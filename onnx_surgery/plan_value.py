@@ -10,7 +10,7 @@ takes again: a plan read back applies to the same bytes."""
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
@@ -132,24 +132,16 @@ class PortPlan:
     name: str  # in the new model (old name for removed ports)
     old_name: str | None
     status: str  # paired | new | removed
-    shared: int = 0
-    added: tuple[str, ...] = ()
-    removed: tuple[str, ...] = ()
+    shared: int = field(default=0, metadata={"key": "shared_units"})
+    added: tuple[str, ...] = field(default=(), metadata={"key": "new_units"})
+    removed: tuple[str, ...] = field(default=(), metadata={"key": "removed_units"})
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "added", tuple(self.added))
         object.__setattr__(self, "removed", tuple(self.removed))
 
     def as_dict(self) -> dict:
-        return {
-            "kind": self.kind,
-            "name": self.name,
-            "old_name": self.old_name,
-            "status": self.status,
-            "shared_units": self.shared,
-            "new_units": list(self.added),
-            "removed_units": list(self.removed),
-        }
+        return to_value(self)
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,7 +175,7 @@ class Plan:
     layers: tuple[LayerPlan, ...]
     ports: tuple[PortPlan, ...]
     expected_preserved: bool
-    reasons: tuple[str, ...]
+    reasons: tuple[str, ...] = field(metadata={"key": "not_preserved_because"})
     notes: tuple[str, ...]
     old: ModelView
     new: ModelView
@@ -229,25 +221,14 @@ class Plan:
         d = json.loads(text)
         if d.get("version") != JSON_VERSION:
             raise ValueError(f"plan JSON version {d.get('version')!r}: this onnx-surgery reads version {JSON_VERSION}")
-        ports = tuple(
-            PortPlan(
-                p["kind"], p["name"], p["old_name"], p["status"], p["shared_units"], p["new_units"], p["removed_units"]
-            )
-            for p in d["ports"]
-        )
-        return cls(
-            d["init"],
-            d["new_units"],
-            tuple(LayerPlan.from_value(lp, old, new) for lp in d["layers"]),
-            ports,
-            d["expected_preserved"],
-            tuple(d["not_preserved_because"]),
-            tuple(d["notes"]),
-            old,
-            new,
-            d["noise"],
-            d["pairing"],
-            tuple(TensorPlan.from_dict(t) for t in d["tensors"]),
+        return from_value(
+            cls,
+            {**d, "old": None, "new": None},  # the analysed models are given, not read
+            layers=lambda ls: tuple(LayerPlan.from_value(lp, old, new) for lp in ls),
+            ports=lambda ps: tuple(from_value(PortPlan, p) for p in ps),
+            old=lambda _: old,
+            new=lambda _: new,
+            tensors=lambda ts: tuple(TensorPlan.from_dict(t) for t in ts),
         )
 
     def tensor(self, layer: str, slot: str) -> TensorPlan:

@@ -7,7 +7,7 @@ optimiser-state remap and perturb only read them."""
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, fields, is_dataclass
+from dataclasses import Field, dataclass, fields, is_dataclass
 from typing import Any, TypeVar
 
 import numpy as np
@@ -143,11 +143,16 @@ class TensorPlan:
 T = TypeVar("T")
 
 
+def json_key(f: Field) -> str:
+    """The key of a dataclass field in JSON: its name, or the one its metadata gives (`key`)."""
+    return f.metadata.get("key", f.name)
+
+
 def to_value(obj: Any) -> Any:
-    """A plan's part as JSON values: a dataclass as a dict of its fields in their order, an index
-    map (or any sequence) as a list, a mapping as a dict."""
+    """A plan's part as JSON values: a dataclass as a dict of its fields in their order (json_key),
+    an index map (or any sequence) as a list, a mapping as a dict."""
     if is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_value(getattr(obj, f.name)) for f in fields(obj)}
+        return {json_key(f): to_value(getattr(obj, f.name)) for f in fields(obj)}
     if isinstance(obj, np.ndarray):
         return [int(x) for x in obj]
     if isinstance(obj, (tuple, list)):
@@ -162,7 +167,7 @@ def from_value(cls: type[T], d: Mapping[str, Any], **decode: Callable[[Any], Any
     list as a tuple (the plan's sequences are tuples) and any other value as it is."""
     values = {}
     for f in fields(cls):  # type: ignore[arg-type]  # cls is a dataclass by contract
-        v = d[f.name]
+        v = d[json_key(f)]
         values[f.name] = decode[f.name](v) if f.name in decode else tuple(v) if isinstance(v, list) else v
     return cls(**values)
 
@@ -184,7 +189,6 @@ def plan_tensor(
     """The tensor plan of one slot of a layer plan (lp: a planner.LayerPlan, slot: its SlotPlan);
     the weights map names to TensorProtos (GraphIndex.weights): only their headers are read."""
     shape = _dims(new_weights, slot.new_tensor)
-    old_shape = _dims(old_weights, slot.old_tensor)
     base: dict[str, Any] = {
         "name": slot.new_tensor,
         "layer": lp.id,
@@ -193,54 +197,36 @@ def plan_tensor(
         "old_roles": tuple(slot.old_roles),
         "gates": slot.gates,
         "shape": shape,
+        "old_shape": _dims(old_weights, slot.old_tensor),  # None for a new layer's slot: it has no old tensor
         "create": slot.create,
     }
+    old_shape = base["old_shape"]
     if lp.status == "new":
         how = "zero" if lp.zero else "identity" if lp.new.identity else "own"
-        why = {
-            "zero": "a new layer writing into a stream starts at zero: it adds nothing",
-            "identity": "a new layer starts as an identity",
-            "own": "a new layer keeps the new model's initialisation",
-        }
-        return TensorPlan(source=None, old_shape=None, maps=None, init=how, why=why[how], **base)
+        return TensorPlan(source=None, maps=None, init=how, why=NEW_LAYER_WHY[how], **base)
     if slot.create:
-        old_roles = (
-            core_axes(slot.old_roles, old_shape)[0]
-            if old_shape is not None and len(old_shape) == len(slot.old_roles)
-            else ()
-        )
+        fits = old_shape is not None and len(old_shape) == len(slot.old_roles)
+        old_roles = core_axes(slot.old_roles, old_shape)[0] if fits else ()
         out_map = (frozen(gated(lp.out_map, slot.gates, len(lp.old.out_ids))),) if "out" in old_roles else None
-        return TensorPlan(
-            source=slot.old_tensor,
-            old_shape=old_shape,
-            maps=out_map,
-            init="copy",
-            why="the new model lacks it: added holding the old values",
-            **base,
-        )
+        why = "the new model lacks it: added holding the old values"
+        return TensorPlan(source=slot.old_tensor, maps=out_map, init="copy", why=why, **base)
     if not lp.copy:
-        return TensorPlan(
-            source=None,
-            old_shape=old_shape,
-            maps=None,
-            init="own",
-            why="the layer is not copied (its structure changed)",
-            **base,
-        )
+        why = "the layer is not copied (its structure changed)"
+        return TensorPlan(source=None, maps=None, init="own", why=why, **base)
     if not slot.old_tensor:  # the old model has none (a zero bias an exporter dropped): it is zero
-        old_shape = tuple(len(lp.old.out_ids) * slot.gates if r == "out" else 1 for r in slot.roles)
+        old_shape = base["old_shape"] = tuple(len(lp.old.out_ids) * slot.gates if r == "out" else 1 for r in slot.roles)
     maps, fills, share, noisy = _copy_layout(lp, slot, shape, old_shape, init=init, new_units=new_units, noise=noise)
+    why = "copied from the old tensor where the maps say"
     return TensorPlan(
-        source=slot.old_tensor or None,
-        old_shape=old_shape,
-        maps=maps,
-        init="copy",
-        why="copied from the old tensor where the maps say",
-        fills=fills,
-        share=share,
-        noisy=noisy,
-        **base,
+        source=slot.old_tensor or None, maps=maps, init="copy", why=why, fills=fills, share=share, noisy=noisy, **base
     )
+
+
+NEW_LAYER_WHY = {
+    "zero": "a new layer writing into a stream starts at zero: it adds nothing",
+    "identity": "a new layer starts as an identity",
+    "own": "a new layer keeps the new model's initialisation",
+}
 
 
 def _copy_layout(
@@ -297,13 +283,9 @@ def _fills(
             pos = np.concatenate([np.array(lp.new_outputs) + g * h for g in range(slot.gates)])
             out.append(Fill(axis, "zero", frozen(pos), "--new-units zero: new output units start at zero"))
         elif new_units == "mean" and slot.gates == 1 and m is not None and bool((m >= 0).any()):
+            pos = np.array(lp.new_outputs, dtype=np.int64)
             out.append(
-                Fill(
-                    axis,
-                    "mean",
-                    frozen(np.array(lp.new_outputs, dtype=np.int64)),
-                    "--new-units mean: new output units start as the mean of the old ones",
-                )
+                Fill(axis, "mean", frozen(pos), "--new-units mean: new output units start as the mean of the old ones")
             )
     return tuple(out)
 

@@ -24,7 +24,8 @@ import onnx
 from . import cuts
 from .errors import SurgeryError
 from .graph import tensor_array
-from .io import LazyTensor, machine_memory_bytes, model_shell, tensor_nbytes
+from .io import LazyTensor, model_shell, tensor_nbytes
+from .io.limits import available_memory_bytes, proc_bytes
 from .io.tensors import np_dtype
 from .progress import Progress
 
@@ -35,8 +36,7 @@ PIECE_BYTES = 1 << 22  # a computed weight is assembled from pieces this large (
 def available_memory() -> int:
     """Bytes this process can get without swapping: the machine's MemAvailable (else half its memory),
     and no more than its data limit leaves (RLIMIT_DATA, as `prlimit --data` sets it)."""
-    avail = proc_bytes("/proc/meminfo", "MemAvailable:")
-    avail = machine_memory_bytes() // 2 if avail is None else avail
+    avail = available_memory_bytes()
     try:
         import resource
 
@@ -46,18 +46,6 @@ def available_memory() -> int:
     except (ImportError, ValueError, OSError):  # pragma: no cover - non-POSIX
         pass
     return max(1, avail)
-
-
-def proc_bytes(path: str, key: str) -> int | None:
-    """A `key: N kB` line of a /proc file, in bytes."""
-    try:
-        with open(path) as fh:
-            for line in fh:
-                if line.startswith(key):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
 
 
 def resident_bytes() -> int | None:

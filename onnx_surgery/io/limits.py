@@ -24,14 +24,20 @@ TUNABLES = (
 
 def available_memory_bytes() -> int:
     """Memory a new allocation can have now without swapping (Linux MemAvailable), else half the machine's."""
+    avail = proc_bytes("/proc/meminfo", "MemAvailable:")
+    return machine_memory_bytes() // 2 if avail is None else avail
+
+
+def proc_bytes(path: str, key: str) -> int | None:
+    """A `key: N kB` line of a /proc file, in bytes."""
     try:
-        with open("/proc/meminfo", encoding="ascii") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
+        with open(path, encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith(key):
                     return int(line.split()[1]) * 1024
     except (OSError, ValueError, IndexError):
         pass
-    return machine_memory_bytes() // 2
+    return None
 
 
 def machine_memory_bytes() -> int:
