@@ -189,9 +189,14 @@ def verify_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _verification(args: argparse.Namespace) -> tuple:
-    options.byte_size(args.max_memory, "--max-memory")
-    return options.verification(samples=args.samples, seed_value=args.seed, atol=args.atol, rtol=args.rtol, cli=True)
+VERIFYING = ("samples", "seed", "atol", "rtol")  # the verification's options, as the API names them
+
+
+def _verification(args: argparse.Namespace) -> int | None:
+    """The verification's options checked; the memory it may use, in bytes (None: the default)."""
+    max_memory = options.byte_size(args.max_memory, "--max-memory")
+    options.verification(samples=args.samples, seed_value=args.seed, atol=args.atol, rtol=args.rtol, cli=True)
+    return max_memory
 
 
 def _checked_main(args: argparse.Namespace) -> tuple[dict[str, str], dict[str, str]]:
@@ -249,7 +254,7 @@ def run_main(args) -> int:
     check_output_path(out, [args.old, args.new])
     if args.report:
         check_output_path(Path(args.report), [args.old, args.new, out])
-    verifying = {k: getattr(args, k) for k in ("samples", "seed", "atol", "rtol", "perturb")}
+    verifying = {k: getattr(args, k) for k in (*VERIFYING, "perturb")}
     try:
         result = surgery(
             args.old,
@@ -328,18 +333,10 @@ def run_verify(args) -> int:
     from .api import verify_models
     from .report import verification_text
 
-    _verification(args)
+    max_memory = _verification(args)
     rename = options.items(args.rename, "--rename", "NEW", "OLD")
-    v = verify_models(
-        args.old,
-        args.new,
-        samples=args.samples,
-        seed=args.seed,
-        atol=args.atol,
-        rtol=args.rtol,
-        rename=rename,
-        max_memory=options.byte_size(args.max_memory, "--max-memory"),
-    )
+    checks = {k: getattr(args, k) for k in VERIFYING}
+    v = verify_models(args.old, args.new, **checks, rename=rename, max_memory=max_memory)
     print(json.dumps(v.as_dict(), indent=2) if args.json else verification_text(v))
     return 0 if v.preserved else 1
 

@@ -18,7 +18,8 @@ import numpy as np
 from .errors import SurgeryError
 from .io import LazyTensor
 
-MODES = ("small", "shrink")
+DEFAULTS = {"small": {"tolerance": 0.01}, "shrink": {"shrink": 0.8, "noise": 0.2}}  # the numbers of each mode
+MODES = tuple(DEFAULTS)
 
 
 def parse(spec) -> dict | None:
@@ -28,19 +29,16 @@ def parse(spec) -> dict | None:
     if isinstance(spec, dict):
         d = dict(spec)
     else:
-        parts = str(spec).split(":")
+        given, *parts = str(spec).split(":")
         try:
-            nums = [float(x) for x in parts[1:]]
+            nums = [float(x) for x in parts]
         except ValueError:
             nums = None
-        if parts[0] == "small" and nums is not None and len(nums) <= 1:
-            d = {"mode": "small", "tolerance": nums[0] if nums else 0.01}
-        elif parts[0] == "shrink" and nums is not None and len(nums) <= 2:
-            d = {"mode": "shrink", "shrink": nums[0] if nums else 0.8, "noise": nums[1] if len(nums) > 1 else 0.2}
-        else:
+        if given not in MODES or nums is None or len(nums) > len(DEFAULTS[given]):
             raise SurgeryError(
                 f"--perturb {spec!r}: use small[:TOL] or shrink[:SHRINK[:NOISE]] (e.g. small:0.01, shrink:0.8:0.2)"
             )
+        d = {"mode": given, **DEFAULTS[given], **dict(zip(DEFAULTS[given], nums))}
     mode = d.get("mode")
     if mode not in MODES:
         raise SurgeryError(f"perturb mode {mode!r}: use one of {', '.join(MODES)}")
@@ -49,7 +47,8 @@ def parse(spec) -> dict | None:
             raise SurgeryError(f"perturb {k} {d[k]!r}: must be a finite number >= 0")
     if mode == "small" and not d.get("tolerance", 0.0) > 0:
         raise SurgeryError("perturb small: the tolerance must be > 0")
-    d.setdefault("tolerance", 0.01) if mode == "small" else (d.setdefault("shrink", 0.8), d.setdefault("noise", 0.2))
+    for k, v in DEFAULTS[mode].items():  # a dict's missing numbers
+        d.setdefault(k, v)
     return d
 
 
@@ -85,7 +84,7 @@ def _outputs(result, values: dict, feeds: dict) -> list[np.ndarray]:
 
 def _active_feeds(plan, samples: int, seed: int) -> dict:
     """The verification's inputs for the new model, with its new input units drawn too."""
-    from .verify import make_feeds
+    from .verify import along, make_feeds
 
     _, feeds = make_feeds(plan.old, plan.new, samples, seed)
     rng = np.random.default_rng(seed + 1)
@@ -104,9 +103,8 @@ def _active_feeds(plan, samples: int, seed: int) -> dict:
             old_units = set(old_port.units)
             new_pos = [i for i, u in enumerate(port.units) if u not in old_units]
             if new_pos:
-                idx: list[slice | list[int]] = [slice(None)] * value.ndim
-                idx[port.axis] = new_pos
-                value[tuple(idx)] = rng.standard_normal(value[tuple(idx)].shape).astype(value.dtype)
+                idx = along(port.axis, new_pos)
+                value[idx] = rng.standard_normal(value[idx].shape).astype(value.dtype)
         out[name] = value
     return out
 
@@ -127,7 +125,6 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
     new_gi = plan.new.gi
     floats = [n for n in srcs if n in values and values[n].dtype.kind == "f"]
     own = {n: np.asarray(new_gi.array(n)) for n in floats}  # the new model's own initial values
-    rng = np.random.default_rng(seed)
     info = dict(d)
     if d["mode"] == "shrink":
         lam, sig = float(d["shrink"]), float(d["noise"])
@@ -141,10 +138,14 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
         )
         plan = result.plan = plan.amended(reasons=(why,))
     else:
-        small = _small(result, plan, float(d["tolerance"]), srcs, values, own, samples, seed, rng, info)
-        if small is None:
+        masks = {n: m for n in own if (m := srcs[n].zeroed()).any()}  # the positions the surgery zeroed
+        if not masks:
+            nothing = "the surgery zeroed nothing (no new inputs or units): nothing to perturb"
+            info.update(scale=0.0, max_abs_change=0.0, positions=0, note=nothing)
+            result.perturbation = info
+            result.notes.append("perturb small: nothing to perturb (no zeroed positions)")
             return info
-        changed = small
+        changed = _small(result, float(d["tolerance"]), masks, values, own, samples, seed, info)
     _store(result, changed)
     result.perturbation = info
     result.notes.append(describe(info))
@@ -158,28 +159,15 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
     return info
 
 
+Arrays = dict[str, np.ndarray]
+
+
 def _small(
-    result,
-    plan,
-    tol: float,
-    srcs: dict,
-    values: dict[str, np.ndarray],
-    own: dict[str, np.ndarray],
-    samples: int,
-    seed: int,
-    rng: np.random.Generator,
-    info: dict,
-) -> dict[str, np.ndarray] | None:
-    """small:TOL: the zeroed positions get the new model's own values scaled down until the outputs move
-    by at most `tol`; the changed tensors, or None when the surgery zeroed nothing (said in `info`)."""
-    masks = {n: srcs[n].zeroed() for n in own}  # own: the new model's values of the float tensors
-    masks = {n: m for n, m in masks.items() if m.any()}
-    if not masks:
-        nothing = "the surgery zeroed nothing (no new inputs or units): nothing to perturb"
-        info.update(scale=0.0, max_abs_change=0.0, positions=0, note=nothing)
-        result.perturbation = info
-        result.notes.append("perturb small: nothing to perturb (no zeroed positions)")
-        return None
+    result, tol: float, masks: Arrays, values: Arrays, own: Arrays, samples: int, seed: int, info: dict
+) -> Arrays:
+    """small:TOL: the zeroed positions (`masks`) get the new model's own values (`own`) scaled down until
+    the outputs move by at most `tol`; the changed tensors (what was done goes in `info`)."""
+    plan, rng = result.plan, np.random.default_rng(seed)
     # the new model's own values there; where they are zero too (a zero init), unit normal noise
     noise = {}
     for n, m in masks.items():

@@ -131,12 +131,6 @@ class _Fed:
     def run(self, output_names, feeds, *args, **kwargs):
         return self.sess.run(output_names, {**feeds, **self.weights}, *args, **kwargs)
 
-    def get_inputs(self):
-        return [i for i in self.sess.get_inputs() if i.name not in self.weights]
-
-    def get_outputs(self):
-        return self.sess.get_outputs()
-
 
 def session(model: onnx.ModelProto, values: dict | None = None):
     """An onnxruntime session; for a bfloat16 model onnxruntime's CPU provider has no kernels for, a session
@@ -252,7 +246,9 @@ def _np_type(elem_type: int):
 MAX_FEED_VALUES = 1 << 26  # values in one input of the verification samples
 
 
-def _check_feed(shape: list[int], where: str, name: str) -> list[int]:
+def _feed_shape(where: str, name: str, shape, other_shape, samples: int, sizes: dict) -> list[int]:
+    """The sizes of a feed (_concrete), refused when they need more than MAX_FEED_VALUES values."""
+    shape = _concrete(shape, other_shape, samples, sizes)
     n = int(np.prod(shape, dtype=object)) if shape else 1
     if n > MAX_FEED_VALUES:
         raise SurgeryError(
@@ -342,13 +338,10 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
     feeds_old: dict[str, np.ndarray] = {}
     sizes_new: dict[str, int] = {}  # a dim name's size, the same across the inputs of one model
     sizes_old: dict[str, int] = {}
-    old_by_name = old.inputs
     for name, port in new.inputs.items():
-        old_port = old_by_name.get(port.canonical)
+        old_port = old.inputs.get(port.canonical)
         dtype = _np_type(port.elem_type)
-        shape = _check_feed(
-            _concrete(port.shape, old_port.shape if old_port else None, samples, sizes_new), new.where, name
-        )
+        shape = _feed_shape(new.where, name, port.shape, old_port.shape if old_port else None, samples, sizes_new)
         if np.issubdtype(dtype, np.integer):
             # every token id both tables hold (2 where no embedding reads the input)
             vocab = min([v for v in (_vocab(new, name), _vocab(old, old_port.name) if old_port else None) if v] or [2])
@@ -366,7 +359,7 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
             feeds_new[name] = value
             feeds_old[old_port.name] = value
             continue
-        old_shape = _check_feed(_concrete(old_port.shape, shape, samples, sizes_old), old.where, old_port.name)
+        old_shape = _feed_shape(old.where, old_port.name, old_port.shape, shape, samples, sizes_old)
         if len(old_shape) != len(shape):
             raise SurgeryError(
                 f"{new.where}: input {name!r} has rank {len(shape)}, but rank {len(old_shape)} in {old.where}; "
@@ -391,11 +384,10 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
         old_value[oindex] = block
         feeds_new[name] = new_value
         feeds_old[old_port.name] = old_value
-    missing = [n for n in old.inputs if n not in feeds_old]
-    for n in missing:  # an input the new model dropped: give the old model zeros
+    for n in [n for n in old.inputs if n not in feeds_old]:  # an input the new model dropped: zeros
         port = old.inputs[n]
         feeds_old[n] = np.zeros(
-            _check_feed(_concrete(port.shape, None, samples, sizes_old), old.where, n), dtype=_np_type(port.elem_type)
+            _feed_shape(old.where, n, port.shape, None, samples, sizes_old), _np_type(port.elem_type)
         )
     return feeds_old, feeds_new
 
