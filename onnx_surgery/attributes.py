@@ -18,38 +18,17 @@ from .errors import SurgeryError
 
 _A = onnx.AttributeProto
 TYPE_NAMES = {v: k for k, v in _A.AttributeType.items()}
-# the field of an AttributeProto that holds a value of each type
-_VALUE_FIELDS = {
-    "f": _A.FLOAT,
-    "i": _A.INT,
-    "s": _A.STRING,
-    "t": _A.TENSOR,
-    "g": _A.GRAPH,
-    "sparse_tensor": _A.SPARSE_TENSOR,
-    "tp": _A.TYPE_PROTO,
-    "floats": _A.FLOATS,
-    "ints": _A.INTS,
-    "strings": _A.STRINGS,
-    "tensors": _A.TENSORS,
-    "graphs": _A.GRAPHS,
-    "sparse_tensors": _A.SPARSE_TENSORS,
-    "type_protos": _A.TYPE_PROTOS,
-}
+# the field of an AttributeProto that holds a value of each type: a list's is the type's name (floats),
+# a single value's a short one
+_SHORT = dict(FLOAT="f", INT="i", STRING="s", TENSOR="t", GRAPH="g", SPARSE_TENSOR="sparse_tensor", TYPE_PROTO="tp")
+_VALUE_FIELDS = {_SHORT.get(n, n.lower()): v for n, v in _A.AttributeType.items() if n != "UNDEFINED"}
 
 CONV = ("Conv", "ConvTranspose")
 POOL = ("MaxPool", "AveragePool", "LpPool")
 RECURRENT = ("LSTM", "GRU", "RNN")
-REDUCE = (
-    "ReduceMean",
-    "ReduceMax",
-    "ReduceMin",
-    "ReduceSum",
-    "ReduceProd",
-    "ReduceL1",
-    "ReduceL2",
-    "ReduceLogSum",
-    "ReduceLogSumExp",
-    "ReduceSumSquare",
+# ReduceMean, ReduceMax, ... ReduceSumSquare
+REDUCE = tuple(
+    "Reduce" + r for r in ("Mean", "Max", "Min", "Sum", "Prod", "L1", "L2", "LogSum", "LogSumExp", "SumSquare")
 )
 FLAGS = {
     "transA": ("Gemm",),

@@ -133,17 +133,12 @@ class Graph:
 
     def live_counts(self) -> list[int]:
         """Activations crossing each position 0..len(nodes): made before it, read at or after it."""
-        counts, live = [], 0
-        born: dict[int, int] = {}
-        dead: dict[int, int] = {}
+        change = np.zeros(len(self.nodes) + 2, dtype=np.int64)  # activations born minus those dead, per position
         for x, k in self.made.items():
             if x in self.last and self.last[x] > k:
-                born[k + 1] = born.get(k + 1, 0) + 1
-                dead[self.last[x] + 1] = dead.get(self.last[x] + 1, 0) + 1
-        for p in range(len(self.nodes) + 1):
-            live += born.get(p, 0) - dead.get(p, 0)
-            counts.append(live)
-        return counts
+                change[k + 1] += 1
+                change[self.last[x] + 1] -= 1
+        return np.cumsum(change)[: len(self.nodes) + 1].tolist()
 
     def weights(self, start: int, stop: int) -> set[str]:
         return {x for k in range(start, stop) for x in self.reads[k] if x in self.inits}

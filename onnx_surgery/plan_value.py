@@ -251,20 +251,15 @@ class Plan:
         """A new plan with what a later phase found: reasons it is not preserved (each also sets
         expected_preserved False), notes, and the names of tensors apply created ((layer, slot) -> name)."""
         layers, tensors = self.layers, self.tensors
-        if created:
-            layers = tuple(
-                replace(
-                    lp,
-                    slots=tuple(
-                        replace(s, new_tensor=created[(lp.id, s.name)]) if (lp.id, s.name) in created else s
-                        for s in lp.slots
-                    ),
-                )
-                for lp in self.layers
-            )
-            tensors = tuple(
-                replace(t, name=created[(t.layer, t.slot)]) if (t.layer, t.slot) in created else t for t in self.tensors
-            )
+        if created:  # apply's names of the tensors it created, in their slots and their tensor plans
+            names = created
+
+            def named(lp: LayerPlan) -> LayerPlan:
+                slots = tuple(replace(s, new_tensor=names.get((lp.id, s.name), s.new_tensor)) for s in lp.slots)
+                return replace(lp, slots=slots)
+
+            layers = tuple(named(lp) for lp in layers)
+            tensors = tuple(replace(t, name=names.get((t.layer, t.slot), t.name)) for t in tensors)
         return replace(
             self,
             layers=layers,

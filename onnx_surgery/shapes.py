@@ -18,6 +18,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import onnx
@@ -70,23 +71,14 @@ def _eval_dim(text: str, value: int) -> int | None:
 
 
 def static_samples(shape) -> tuple[list[int], list[int]] | None:
-    if shape is None:
+    """The shape in the two SAMPLES runs when it is known without running the model (every symbolic
+    dimension an expression of the free sizes), else None."""
+    if shape is None or not all(isinstance(d, (int, str)) for d in shape):
         return None
-    runs = []
-    for v in SAMPLES:
-        dims = []
-        for d in shape:
-            if isinstance(d, int):
-                dims.append(d)
-            elif isinstance(d, str):
-                e = _eval_dim(d, v)
-                if e is None:
-                    return None
-                dims.append(e)
-            else:
-                return None
-        runs.append(dims)
-    return runs[0], runs[1]
+    runs = [[d if isinstance(d, int) else _eval_dim(d, v) for d in shape] for v in SAMPLES]
+    if any(None in dims for dims in runs):
+        return None
+    return cast("tuple[list[int], list[int]]", (runs[0], runs[1]))
 
 
 class RuntimeShapes:

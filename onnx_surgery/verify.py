@@ -77,20 +77,13 @@ class Verification:
         )
 
     def as_dict(self) -> dict:
-        return {
-            "max_abs_diff": self.max_abs_diff,
-            "max_rel_diff": self.max_rel_diff,
-            "preserved": self.preserved,
-            "expected_preserved": self.expected_preserved,
-            "samples": self.samples,
-            "seed": self.seed,
-            "atol": self.atol,
-            "rtol": self.rtol,
-            "skipped": self.skipped,
-            "timings": {k: round(v, 4) for k, v in self.timings.items()},
-            "outputs": [o.as_dict() for o in self.outputs],
-            **({"memory": self.memory} if self.memory is not None else {}),
-        }
+        d = {k: getattr(self, k) for k in AS_DICT}
+        d.update(timings={k: round(v, 4) for k, v in self.timings.items()}, outputs=[o.as_dict() for o in self.outputs])
+        return d if self.memory is None else {**d, "memory": self.memory}
+
+
+# the report's keys of a Verification, in order (then its timings, outputs and memory)
+AS_DICT = "max_abs_diff max_rel_diff preserved expected_preserved samples seed atol rtol skipped".split()
 
 
 IN_MEMORY = "onnx-surgery-in-memory"  # external data location of tensors handed to onnxruntime as arrays

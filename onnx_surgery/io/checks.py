@@ -4,6 +4,7 @@ sizes match their shapes (all within --max-bytes)."""
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING
 
 import onnx
@@ -74,17 +75,13 @@ def check_inline_sizes(model: onnx.ModelProto, where: str, max_bytes: int, mappe
         )
 
 
+@functools.cache
 def _string_fields(desc) -> tuple[list, list]:
-    """(string fields, message fields) of a message type, cached."""
-    if desc not in _FIELDS:
-        fd = desc.fields[0].__class__
-        strings = [f.name for f in desc.fields if f.type == fd.TYPE_STRING]
-        messages = [(f.name, f.is_repeated) for f in desc.fields if f.type == fd.TYPE_MESSAGE]
-        _FIELDS[desc] = (strings, messages)
-    return _FIELDS[desc]
-
-
-_FIELDS: dict = {}
+    """(string fields, message fields) of a message type."""
+    fd = desc.fields[0].__class__
+    strings = [f.name for f in desc.fields if f.type == fd.TYPE_STRING]
+    messages = [(f.name, f.is_repeated) for f in desc.fields if f.type == fd.TYPE_MESSAGE]
+    return strings, messages
 
 
 class _BadText(Exception):

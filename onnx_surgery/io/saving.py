@@ -7,12 +7,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import onnx
-from onnx import external_data_helper as ext
 
 from . import limits
 from .atomic import check_output_path, fsync_write, new_data_name, output_folder, publish, temp_file
 from .streaming import save_streaming
-from .tensors import all_tensors
+from .tensors import all_tensors, set_external
 
 if TYPE_CHECKING:
     from ..progress import Progress
@@ -74,9 +73,7 @@ def save(
                     offset += pad
                     raw = tensor.raw_data
                     fh.write(raw)
-                    ext.set_external_data(tensor, location=data_name, offset=offset, length=len(raw))
-                    tensor.data_location = onnx.TensorProto.EXTERNAL
-                    tensor.ClearField("raw_data")
+                    set_external(tensor, data_name, offset, len(raw))
                     offset += len(raw)
                 fh.flush()
                 os.fsync(fh.fileno())

@@ -8,21 +8,19 @@ from __future__ import annotations
 import errno
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, BinaryIO
+from typing import BinaryIO
 
 import numpy as np
 import onnx
 from onnx import external_data_helper as ext
 
 from ..errors import SurgeryError
+from ..progress import Progress
 from . import limits
 from .atomic import new_data_name, publish, temp_file
 from .lazy import FileSpan, LazyTensor, SpannedTensor, iter_chunks
 from .tensors import copy_except, set_external, tensor_header
 from .wire import GRAPH_INITIALIZER, MODEL_GRAPH, TENSOR_RAW_DATA, key_len
-
-if TYPE_CHECKING:
-    from ..progress import Progress
 
 
 class Copier:
@@ -36,20 +34,18 @@ class Copier:
         self.fds: dict[Path, int] = {}
         self.ok = hasattr(os, "copy_file_range") or hasattr(os, "sendfile")
 
-    def copy(self, fh: BinaryIO, value: np.ndarray | LazyTensor, wb: _Writeback, progress: Progress | None) -> bool:
+    def copy(self, fh: BinaryIO, value: np.ndarray | LazyTensor, wb: _Writeback, progress: Progress) -> bool:
         where = value.file_range() if self.ok and isinstance(value, LazyTensor) else None
-        if where is None or where[2] != _value_nbytes(value):
+        if where is None or where[2] != int(value.nbytes):
             return False
         return self.copy_span(fh, FileSpan(*where), wb, progress)
 
-    def copy_span(self, fh: BinaryIO, span: FileSpan, wb: _Writeback, progress: Progress | None) -> bool:
+    def copy_span(self, fh: BinaryIO, span: FileSpan, wb: _Writeback, progress: Progress) -> bool:
         """The span's bytes at the file's position, inside the kernel; False (nothing written) when
         that is not possible here."""
         if not self.ok:
             return False
-        if span.path not in self.fds:
-            self.fds[span.path] = os.open(span.path, os.O_RDONLY)
-        src, dst = self.fds[span.path], fh.fileno()
+        src, dst = self._fd(span.path), fh.fileno()
         start, done = os.lseek(dst, 0, os.SEEK_CUR), 0
         try:
             while done < span.length:
@@ -58,10 +54,9 @@ class Copier:
                     raise OSError("no progress")
                 done += n
                 wb.wrote(n)
-                if progress is not None:
-                    progress.advance(n)
+                progress.advance(n)
         except OSError:  # another file system, an old kernel: write from user space instead
-            if progress is not None and done:
+            if done:
                 progress.advance(-done)
             os.lseek(dst, start, os.SEEK_SET)
             os.ftruncate(dst, start)
@@ -71,16 +66,19 @@ class Copier:
 
     def read_span(self, span: FileSpan) -> np.ndarray:
         """The span's bytes read into memory (where they cannot be copied inside the kernel)."""
-        if span.path not in self.fds:
-            self.fds[span.path] = os.open(span.path, os.O_RDONLY)
         out = np.empty(span.length, np.uint8)
         view, at = out.data, 0
         while at < span.length:
-            n = os.preadv(self.fds[span.path], [view[at:]], span.offset + at)
+            n = os.preadv(self._fd(span.path), [view[at:]], span.offset + at)
             if n <= 0:
                 raise SurgeryError(f"{span.path}: ended before the tensor's bytes (truncated while writing?)")
             at += n
         return out
+
+    def _fd(self, path: Path) -> int:
+        if path not in self.fds:
+            self.fds[path] = os.open(path, os.O_RDONLY)
+        return self.fds[path]
 
     @staticmethod
     def _step(src: int, dst: int, offset: int, count: int) -> int:
@@ -101,7 +99,7 @@ class Copier:
 
 
 def _write_value(
-    fh: BinaryIO, value: np.ndarray | LazyTensor, wb: _Writeback, progress: Progress | None, copier: Copier
+    fh: BinaryIO, value: np.ndarray | LazyTensor, wb: _Writeback, progress: Progress, copier: Copier
 ) -> None:
     """One tensor's bytes at the file's position: copied inside the kernel where they lie in a file
     (the whole tensor, or the spans of its pieces)."""
@@ -115,12 +113,7 @@ def _write_value(
             piece = copier.read_span(piece)
         _write_all(fh, piece)
         wb.wrote(piece.nbytes)
-        if progress is not None:
-            progress.advance(piece.nbytes)
-
-
-def _value_nbytes(value: np.ndarray | LazyTensor) -> int:
-    return int(value.nbytes)
+        progress.advance(piece.nbytes)
 
 
 def _write_all(fh: BinaryIO, chunk: np.ndarray) -> None:
@@ -166,7 +159,7 @@ def save_streaming(
     for t in graph.initializer:
         if t.name not in data and ext.uses_external_data(t):
             raise SurgeryError(f"tensor {t.name!r} refers to external data that was not loaded; nothing written")
-    sizes = {name: _value_nbytes(v) for name, v in data.items()}
+    sizes = {name: int(v.nbytes) for name, v in data.items()}
     head = onnx.ModelProto()
     copy_except(model, head, {"graph"})
     g = onnx.GraphProto()
@@ -179,8 +172,8 @@ def save_streaming(
         inline_total += h.ByteSize() + sizes.get(t.name, 0) + 16
     external = bool(external) or inline_total > limits.PROTOBUF_LIMIT - 2**20
     data_name = new_data_name(out)
-    if progress is not None:
-        progress.start("writing", sum(sizes.values()), len(data))
+    progress = progress or Progress(False)
+    progress.start("writing", sum(sizes.values()), len(data))
     tmp_model = tmp_data = None
     copier = Copier()
     try:
@@ -197,8 +190,7 @@ def save_streaming(
         tmp_model = tmp_data = None
     finally:
         copier.close()
-        if progress is not None:
-            progress.finish()
+        progress.finish()
         for leftover in (tmp_model, tmp_data):
             if leftover and os.path.exists(leftover):
                 os.unlink(leftover)
@@ -212,7 +204,7 @@ def _write_data_file(
     sizes: dict,
     data: dict,
     data_name: str,
-    progress: Progress | None,
+    progress: Progress,
     copier: Copier,
 ) -> None:
     """The external data file: the given values and the model's own large inline tensors, 4 KiB aligned;
@@ -238,8 +230,7 @@ def _write_data_file(
         set_external(h, data_name, offset, n)
         headers[i] = h
         offset += n
-        if progress is not None:
-            progress.tensor_done(t.name)
+        progress.tensor_done(t.name)
         sizes[t.name] = -1  # written externally
 
 
@@ -264,7 +255,7 @@ def _write_model_file(
     g: onnx.GraphProto,
     pieces: list,
     data: dict,
-    progress: Progress | None,
+    progress: Progress,
     copier: Copier,
 ) -> None:
     """The model file: the model's fields, then the graph's, then each initializer with its values."""
@@ -278,5 +269,4 @@ def _write_model_file(
         if name is None:
             continue
         _write_value(fh, data[name], wb, progress, copier)
-        if progress is not None:
-            progress.tensor_done(name)
+        progress.tensor_done(name)
