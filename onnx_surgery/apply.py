@@ -288,9 +288,7 @@ def _rewrite_nodes(graph: onnx.GraphProto, inserts: dict[int, list], drop: set[s
             continue
         nodes.append(node)
         nodes.extend(inserts.get(k, []))
-    copies = [onnx.NodeProto() for _ in nodes]
-    for c, n in zip(copies, nodes):
-        c.CopyFrom(n)
+    copies = [onnx.NodeProto.FromString(n.SerializeToString()) for n in nodes]  # before the originals go
     del graph.node[:]
     graph.node.extend(copies)
 

@@ -6,6 +6,7 @@ axis holds nothing else (no batch merged outside them)."""
 
 from __future__ import annotations
 
+import math
 import re
 
 import numpy as np
@@ -47,10 +48,8 @@ def make_tu(grid, ids: list[str], rank: int) -> TU:
 
 
 def _strides(shape) -> list[int]:
-    out = [1] * len(shape)
-    for i in range(len(shape) - 2, -1, -1):
-        out[i] = out[i + 1] * shape[i + 1]
-    return out
+    """C-order strides, in elements."""
+    return [math.prod(shape[i + 1 :]) for i in range(len(shape))]
 
 
 def reshape_grid(tu: TU, in_shape: list[int], out_shape: list[int]):

@@ -176,15 +176,12 @@ def int_array(a: Sequence[int] | None) -> np.ndarray | None:
     return None if a is None else frozen(np.asarray(a, dtype=np.int64).reshape(-1))
 
 
+Shape = tuple[int, ...] | None
+Weights = Mapping[str, Any]  # tensor name -> its TensorProto
+
+
 def plan_tensor(
-    lp: Any,
-    slot: Any,
-    new_weights: Mapping[str, Any],
-    old_weights: Mapping[str, Any],
-    *,
-    init: str,
-    new_units: str,
-    noise: float,
+    lp: Any, slot: Any, new_weights: Weights, old_weights: Weights, *, init: str, new_units: str, noise: float
 ) -> TensorPlan:
     """The tensor plan of one slot of a layer plan (lp: a planner.LayerPlan, slot: its SlotPlan);
     the weights map names to TensorProtos (GraphIndex.weights): only their headers are read."""
@@ -215,11 +212,9 @@ def plan_tensor(
         return TensorPlan(source=None, maps=None, init="own", why=why, **base)
     if not slot.old_tensor:  # the old model has none (a zero bias an exporter dropped): it is zero
         old_shape = base["old_shape"] = tuple(len(lp.old.out_ids) * slot.gates if r == "out" else 1 for r in slot.roles)
-    maps, fills, share, noisy = _copy_layout(lp, slot, shape, old_shape, init=init, new_units=new_units, noise=noise)
+    layout = _copy_layout(lp, slot, shape, old_shape, init=init, new_units=new_units, noise=noise)
     why = "copied from the old tensor where the maps say"
-    return TensorPlan(
-        source=slot.old_tensor or None, maps=maps, init="copy", why=why, fills=fills, share=share, noisy=noisy, **base
-    )
+    return TensorPlan(source=slot.old_tensor or None, init="copy", why=why, **layout, **base)
 
 
 NEW_LAYER_WHY = {
@@ -230,41 +225,30 @@ NEW_LAYER_WHY = {
 
 
 def _copy_layout(
-    lp: Any,
-    slot: Any,
-    shape: tuple[int, ...] | None,
-    old_shape: tuple[int, ...] | None,
-    *,
-    init: str,
-    new_units: str,
-    noise: float,
-) -> tuple[tuple[np.ndarray | None, ...] | None, tuple[Fill, ...], tuple[Share, ...], Any]:
-    """How a copied tensor takes the old values: its index maps per core axis, the fills of the
-    positions they leave, the clone shares, and the cloned positions that get noise."""
-    maps: tuple[np.ndarray | None, ...] | None = None
-    fills: tuple[Fill, ...] = ()
-    share: tuple[Share, ...] = ()
-    noisy = None
-    if (
-        shape is None
-        or old_shape is None
-        or len(shape) != len(slot.roles)
-        or len(old_shape) != len(slot.old_roles if slot.old_tensor else slot.roles)
-    ):
-        return maps, fills, share, noisy
+    lp: Any, slot: Any, shape: Shape, old_shape: Shape, *, init: str, new_units: str, noise: float
+) -> dict[str, Any]:
+    """How a copied tensor takes the old values, as fields of its TensorPlan: the index maps per core
+    axis (maps), the fills of the positions they leave (fills), the clone shares (share), and the
+    cloned positions that get noise (noisy)."""
+    old_roles_all = slot.old_roles if slot.old_tensor else slot.roles
+    out: dict[str, Any] = {"maps": None}
+    if shape is None or old_shape is None or len(shape) != len(slot.roles) or len(old_shape) != len(old_roles_all):
+        return out
     roles, new_core = core_axes(slot.roles, shape)
-    old_roles, old_core = core_axes(slot.old_roles if slot.old_tensor else slot.roles, old_shape)
+    old_roles, old_core = core_axes(old_roles_all, old_shape)
     if sorted(roles) == sorted(old_roles):
-        maps = tuple(
+        out["maps"] = maps = tuple(
             maybe_frozen(axis_map(r, new_core[a], old_core[old_roles.index(r)], lp.in_map, lp.out_map, slot.gates))
             for a, r in enumerate(roles)
         )
-        fills = _fills(lp, slot, roles, maps, init, new_units)
-    share = tuple(Share(a, lp.share[r], slot.name in SHARED_SLOTS[r]) for a, r in enumerate(roles) if r in lp.share)
+        out["fills"] = _fills(lp, slot, roles, maps, init, new_units)
+    out["share"] = tuple(
+        Share(a, lp.share[r], slot.name in SHARED_SLOTS[r]) for a, r in enumerate(roles) if r in lp.share
+    )
     if noise and lp.cloned is not None and len(lp.cloned) and slot.name in WEIGHT_SLOTS and "out" in roles:
         h = len(lp.new.out_ids)
-        noisy = frozen(np.concatenate([lp.cloned + g * h for g in range(slot.gates)]))
-    return maps, fills, share, noisy
+        out["noisy"] = frozen(np.concatenate([lp.cloned + g * h for g in range(slot.gates)]))
+    return out
 
 
 def _fills(
@@ -290,6 +274,6 @@ def _fills(
     return tuple(out)
 
 
-def _dims(weights: Mapping[str, Any], name: str) -> tuple[int, ...] | None:
+def _dims(weights: Weights, name: str) -> Shape:
     t = weights.get(name) if name else None
     return None if t is None else tuple(int(d) for d in t.dims)

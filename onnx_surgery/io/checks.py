@@ -12,7 +12,7 @@ from onnx import external_data_helper as ext
 
 from ..attributes import check_attributes
 from ..errors import SurgeryError
-from .tensors import SUB_BYTE_BITS, all_tensors, elem_bits, first_line, tensor_nbytes, tensor_numel
+from .tensors import SUB_BYTE_BITS, all_tensors, elem_bits, first_line, subgraphs, tensor_nbytes, tensor_numel
 
 if TYPE_CHECKING:
     from .mapped import MappedData
@@ -136,13 +136,6 @@ def _known_domains() -> dict[str, int]:
     return out
 
 
-def _subgraphs(node):
-    for a in node.attribute:
-        if a.HasField("g"):
-            yield a.g
-        yield from a.graphs
-
-
 def _has_sparse(graph) -> bool:
     if len(graph.sparse_initializer):
         return True
@@ -150,7 +143,7 @@ def _has_sparse(graph) -> bool:
         for a in node.attribute:
             if a.HasField("sparse_tensor") or len(a.sparse_tensors):
                 return True
-        if any(_has_sparse(g) for g in _subgraphs(node)):
+        if any(_has_sparse(g) for g in subgraphs(node)):
             return True
     return False
 
@@ -176,7 +169,7 @@ def check_header(model: onnx.ModelProto, where: str) -> None:
     opsets = _declared_opsets(model, where, known)
     if "" not in opsets:
         raise SurgeryError(f"{where}: declares no opset for the ONNX domain")
-    if _has_sparse(model.graph) or any(_has_sparse(g) for f in model.functions for n in f.node for g in _subgraphs(n)):
+    if _has_sparse(model.graph) or any(_has_sparse(g) for f in model.functions for n in f.node for g in subgraphs(n)):
         raise SurgeryError(f"{where}: holds sparse tensors, which onnx-surgery does not support")
     funcs = {(f.domain, f.name) for f in model.functions}
     schema_error = getattr(onnx.defs, "SchemaError", Exception)
@@ -202,7 +195,7 @@ def check_header(model: onnx.ModelProto, where: str) -> None:
                         f"{label}: {node.op_type[:80]!r} is not an operator of opset {opsets[domain]} "
                         f"of domain {node.domain or 'ai.onnx'!r}"
                     ) from None
-                if not any(True for _ in _subgraphs(node)):  # attributes and input counts against the schema
+                if not any(True for _ in subgraphs(node)):  # attributes and input counts against the schema
                     try:
                         if node.domain == "ai.onnx":  # the checker knows ONNX's schemas under "" only
                             node = _with_domain(node, "")
@@ -214,7 +207,7 @@ def check_header(model: onnx.ModelProto, where: str) -> None:
                     f"{label} uses operator domain {node.domain!r}, which neither ONNX nor onnxruntime defines "
                     "and no local function provides"
                 )
-            for g in _subgraphs(node):
+            for g in subgraphs(node):
                 check_nodes(g.node, f"{scope}{node.op_type} body: ")
 
     check_attributes(model, where)  # before onnx's checker: its messages name neither expected nor found type

@@ -18,22 +18,20 @@ from .tensors import all_tensors, first_line, tensor_nbytes
 EXTERNAL_KEYS = ("location", "offset", "length", "checksum")
 
 
-def _external_info(tensor: onnx.TensorProto, model_path: Path) -> dict[str, str]:
+def _external_info(tensor: onnx.TensorProto, where: str) -> dict[str, str]:
     info: dict[str, str] = {}
     for e in tensor.external_data:
         if e.key not in EXTERNAL_KEYS:
             raise SurgeryError(
-                f"{model_path}: tensor {tensor.name!r}: unknown external data key {e.key[:40]!r} "
-                f"(allowed: {', '.join(EXTERNAL_KEYS)})"
+                f"{where}: unknown external data key {e.key[:40]!r} (allowed: {', '.join(EXTERNAL_KEYS)})"
             )
         if e.key in info:
-            raise SurgeryError(f"{model_path}: tensor {tensor.name!r}: external data key {e.key!r} is given twice")
+            raise SurgeryError(f"{where}: external data key {e.key!r} is given twice")
         info[e.key] = e.value
     return info
 
 
-def _safe_external_path(base: Path, location: str, model_path: Path, tensor: str) -> Path:
-    where = f"{model_path}: tensor {tensor!r}"
+def _safe_external_path(base: Path, location: str, where: str) -> Path:
     if "\0" in location:
         raise SurgeryError(f"{where}: external data location {location!r} holds a NUL byte; refused")
     if not location or os.path.isabs(location) or location.startswith(("/", "\\")) or ":" in location[:3]:
@@ -86,27 +84,23 @@ def load_external(model: onnx.ModelProto, model_path: Path, max_bytes: int, mapp
     for tensor in all_tensors(model):
         if not ext.uses_external_data(tensor):
             continue
-        info = _external_info(tensor, model_path)
-        path = _safe_external_path(base, info.get("location", ""), model_path, tensor.name)
+        where = f"{model_path}: tensor {tensor.name!r}"
+        info = _external_info(tensor, where)
+        path = _safe_external_path(base, info.get("location", ""), where)
         _EXTERNAL_FILES.setdefault(_key(model_path), set()).add(path)
         size = path.stat().st_size
         try:
             offset = int(info.get("offset", 0))
             length = int(info["length"]) if "length" in info else size - offset
         except ValueError:
-            raise SurgeryError(
-                f"{model_path}: tensor {tensor.name!r}: external data offset/length are not integers"
-            ) from None
+            raise SurgeryError(f"{where}: external data offset/length are not integers") from None
         need = tensor_nbytes(tensor)
         if offset < 0 or length < 0 or offset + length > size:
             raise SurgeryError(
-                f"{model_path}: tensor {tensor.name!r}: external data asks for bytes {offset}..{offset + length} "
-                f"but {path.name} has {size}"
+                f"{where}: external data asks for bytes {offset}..{offset + length} but {path.name} has {size}"
             )
         if length != need:
-            raise SurgeryError(
-                f"{model_path}: tensor {tensor.name!r}: shape needs {need} bytes, external data holds {length}"
-            )
+            raise SurgeryError(f"{where}: shape needs {need} bytes, external data holds {length}")
         total += length
         if total > max_bytes:
             raise SurgeryError(

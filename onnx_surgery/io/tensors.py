@@ -33,6 +33,14 @@ def all_tensors(model: onnx.ModelProto) -> Iterable[onnx.TensorProto]:
     return ext._get_all_tensors(model)
 
 
+def subgraphs(node: onnx.NodeProto) -> Iterable[onnx.GraphProto]:
+    """The graphs a node's attributes hold (If, Loop, Scan bodies)."""
+    for a in node.attribute:
+        if a.HasField("g"):
+            yield a.g
+        yield from a.graphs
+
+
 def elem_bits(data_type: int) -> int | None:
     """Bits per element of a tensor data type, None for a type this onnx does not know (or UNDEFINED)."""
     if data_type in SUB_BYTE_BITS:
