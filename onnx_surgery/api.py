@@ -20,6 +20,7 @@ from .apply import apply_plan
 from .errors import NotPreservedError, SurgeryError
 from .io import LazyTensor, MappedData, ModelSource, load, model_shell, save, tensor_header
 from .io.limits import MAP_MIN_BYTES
+from .io.tensors import set_raw
 from .plan_value import Plan
 from .planner import make_plan, parse_new_units
 from .progress import Progress
@@ -71,10 +72,7 @@ class Result:
             m.CopyFrom(self._model)
             for t in m.graph.initializer:
                 if t.name in self.data:
-                    arr = np.ascontiguousarray(np.asarray(self.data[t.name]))
-                    del t.external_data[:]
-                    t.data_location = onnx.TensorProto.DEFAULT
-                    t.raw_data = arr.tobytes()
+                    set_raw(t, np.ascontiguousarray(np.asarray(self.data[t.name])).tobytes())
             self._model, self.data = m, None
         return self._model
 
@@ -180,15 +178,11 @@ def analyse_pair(
     timings["load"] = time.perf_counter() - start
     start = time.perf_counter()
     old_v = analyse(old_m, _name(old, "old"), data=old_d)
-    explicit = dict(idmod.renames(idmod.props(new_m)))
-    explicit.update(rename or {})
+    explicit = {**dict(idmod.renames(idmod.props(new_m))), **(rename or {})}
+    weights = {t.name for t in new_m.graph.initializer}
+    feeds = [i.name for i in new_m.graph.input if i.name not in weights]
     try:
-        inputs = pair_ports(
-            list(old_v.inputs),
-            [i.name for i in new_m.graph.input if i.name not in {t.name for t in new_m.graph.initializer}],
-            explicit,
-            "input",
-        )
+        inputs = pair_ports(list(old_v.inputs), feeds, explicit, "input")
         outputs = pair_ports(list(old_v.outputs), [o.name for o in new_m.graph.output], explicit, "output")
     except SurgeryError as exc:  # a rename (--rename or the new model's metadata) that names no old port
         raise SurgeryError(f"{_name(new, 'new')}: {exc} ({_name(old, 'old')})") from None

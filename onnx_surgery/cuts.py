@@ -117,14 +117,9 @@ class Graph:
             self.const_of.pop(o, None)
         self.reads = [reads(n) for n in self.nodes]
         end = len(self.nodes)
-        self.made = {x: -1 for x in feeds}
-        for k, n in enumerate(self.nodes):
-            self.made.update({o: k for o in n.output if o})
-        self.last = {}  # activation -> the last position that reads it (graph outputs: the end)
-        for k, names in enumerate(self.reads):
-            for x in names:
-                if self.is_activation(x):
-                    self.last[x] = k
+        # where each activation is made (-1: a feed), and the last position that reads it (graph outputs: the end)
+        self.made = {**{x: -1 for x in feeds}, **{o: k for k, n in enumerate(self.nodes) for o in n.output if o}}
+        self.last = {x: k for k, names in enumerate(self.reads) for x in names if self.is_activation(x)}
         self.last.update({o: end for o in self.outputs if self.is_activation(o)})
 
     def is_activation(self, name: str) -> bool:

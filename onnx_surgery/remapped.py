@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from .io import FileSpan
+from .io.lazy import iter_chunks
 from .plan_value import LayerPlan, SlotPlan
 from .tensorplan import core_axes
 
@@ -93,10 +94,7 @@ class RemappedTensor:
 
     def iter_chunks(self, limit: int):
         if self._whole is not None:
-            flat = self._whole.reshape(-1)
-            step = max(1, limit // flat.itemsize)
-            for lo in range(0, flat.size, step):
-                yield flat[lo : lo + step]
+            yield from iter_chunks(self._whole, limit)
             return
         step = max(1, limit // self.row_bytes)
         self._prefetch()

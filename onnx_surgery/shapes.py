@@ -27,6 +27,7 @@ from . import shape_probe
 from .errors import SurgeryError
 from .graph import GraphIndex
 from .io import limits
+from .io.tensors import set_raw
 
 SAMPLES = (3, 5)  # the size of every free dimension in the probe's two runs
 PROBE = Path(__file__).with_name("shape_probe.py")
@@ -144,9 +145,7 @@ def probe_model(gi: GraphIndex) -> tuple[onnx.ModelProto, int]:
         c = g.initializer.add()
         c.CopyFrom(t)
         if gi.data is not None and t.name in gi.data:  # memory-mapped from the model's file: headers only here
-            del c.external_data[:]
-            c.data_location = onnx.TensorProto.DEFAULT
-            c.raw_data = np.ascontiguousarray(gi.array(t.name)).tobytes()
+            set_raw(c, np.ascontiguousarray(gi.array(t.name)).tobytes())
         size += c.ByteSize()
     made = {n.output[0] for n in stand_ins}
     g.input.extend(i for i in src.graph.input if i.name not in made)  # (an old IR lists initializers as inputs)

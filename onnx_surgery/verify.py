@@ -89,28 +89,20 @@ AS_DICT = "max_abs_diff max_rel_diff preserved expected_preserved samples seed a
 IN_MEMORY = "onnx-surgery-in-memory"  # external data location of tensors handed to onnxruntime as arrays
 
 
-def headers_only(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
-    """The model with the initializers in `values` as external-data headers onnxruntime replaces."""
-    out = model_shell(model)
-    for t in model.graph.initializer:
-        if t.name not in values:
-            out.graph.initializer.add().CopyFrom(t)
-            continue
-        h = tensor_header(t)
-        set_external(h, IN_MEMORY, 0, values[t.name].nbytes)
-        out.graph.initializer.append(h)
-    return out
-
-
-def _weights_as_inputs(model: onnx.ModelProto, values: dict) -> onnx.ModelProto:
-    """The model with the initializers in `values` turned into graph inputs of the same type and shape."""
+def headers_only(model: onnx.ModelProto, values: dict, as_inputs: bool = False) -> onnx.ModelProto:
+    """The model with the initializers in `values` as external-data headers onnxruntime replaces, or
+    (as_inputs) as graph inputs of the same type and shape."""
     out = model_shell(model)
     declared = {i.name for i in out.graph.input}
     for t in model.graph.initializer:
         if t.name not in values:
             out.graph.initializer.add().CopyFrom(t)
-        elif t.name not in declared:
+        elif as_inputs and t.name not in declared:
             out.graph.input.append(onnx.helper.make_tensor_value_info(t.name, t.data_type, list(t.dims)))
+        elif not as_inputs:
+            h = tensor_header(t)
+            set_external(h, IN_MEMORY, 0, values[t.name].nbytes)
+            out.graph.initializer.append(h)
     return out
 
 
@@ -208,7 +200,9 @@ def _session(model: onnx.ModelProto, values: dict | None = None):
             arrays = {k: np.ascontiguousarray(v) for k, v in values.items()}
             try:  # the weights as graph inputs, fed on each run: onnxruntime reads the arrays in place
                 sess = ort.InferenceSession(
-                    _weights_as_inputs(model, arrays).SerializeToString(), opts, providers=["CPUExecutionProvider"]
+                    headers_only(model, arrays, as_inputs=True).SerializeToString(),
+                    opts,
+                    providers=["CPUExecutionProvider"],
                 )
                 return _Fed(sess, arrays)
             except Exception:  # an op that needs a constant there: hand them over as initializers (a copy)

@@ -16,7 +16,7 @@ import onnx
 from google.protobuf.message import DecodeError
 
 from . import limits
-from .tensors import MAPPABLE, np_dtype, tensor_nbytes
+from .tensors import MAPPABLE, np_dtype, set_raw, tensor_nbytes
 from .wire import GRAPH_INITIALIZER, MODEL_GRAPH, TENSOR_RAW_DATA, fields
 
 
@@ -141,6 +141,4 @@ def map_external(model: onnx.ModelProto, base: Path, found: list, mapped: Mapped
         else:
             with open(path, "rb") as fh:
                 fh.seek(offset)
-                tensor.raw_data = fh.read(length)
-            del tensor.external_data[:]
-            tensor.data_location = onnx.TensorProto.DEFAULT
+                set_raw(tensor, fh.read(length))

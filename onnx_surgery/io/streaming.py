@@ -98,22 +98,30 @@ class Copier:
         self.fds.clear()
 
 
-def _write_value(
-    fh: BinaryIO, value: np.ndarray | LazyTensor, wb: _Writeback, progress: Progress, copier: Copier
-) -> None:
-    """One tensor's bytes at the file's position: copied inside the kernel where they lie in a file
-    (the whole tensor, or the spans of its pieces)."""
-    if copier.copy(fh, value, wb, progress):
-        return
-    pieces = value.pieces(limits.CHUNK_BYTES) if isinstance(value, SpannedTensor) else None
-    for piece in pieces if pieces is not None else iter_chunks(value, limits.CHUNK_BYTES):
-        if isinstance(piece, FileSpan):
-            if copier.copy_span(fh, piece, wb, progress):
-                continue
-            piece = copier.read_span(piece)
-        _write_all(fh, piece)
-        wb.wrote(piece.nbytes)
-        progress.advance(piece.nbytes)
+class _Sink:
+    """One file being written: its writeback, the progress bar, and the copier for bytes that lie in files."""
+
+    def __init__(self, fh: BinaryIO, progress: Progress, copier: Copier) -> None:
+        self.fh, self.wb, self.progress, self.copier = fh, _Writeback(fh), progress, copier
+
+    def raw(self, data: bytes) -> None:
+        _write_all(self.fh, np.frombuffer(data, np.uint8))
+
+    def value(self, value: np.ndarray | LazyTensor) -> None:
+        """One tensor's bytes at the file's position: copied inside the kernel where they lie in a file
+        (the whole tensor, or the spans of its pieces)."""
+        fh, wb, progress, copier = self.fh, self.wb, self.progress, self.copier
+        if copier.copy(fh, value, wb, progress):
+            return
+        pieces = value.pieces(limits.CHUNK_BYTES) if isinstance(value, SpannedTensor) else None
+        for piece in pieces if pieces is not None else iter_chunks(value, limits.CHUNK_BYTES):
+            if isinstance(piece, FileSpan):
+                if copier.copy_span(fh, piece, wb, progress):
+                    continue
+                piece = copier.read_span(piece)
+            _write_all(fh, piece)
+            wb.wrote(piece.nbytes)
+            progress.advance(piece.nbytes)
 
 
 def _write_all(fh: BinaryIO, chunk: np.ndarray) -> None:
@@ -180,11 +188,11 @@ def save_streaming(
         if external:
             fd, tmp_data = temp_file(folder, ".data.tmp")
             with os.fdopen(fd, "wb", buffering=0) as fh:
-                _write_data_file(fh, graph, headers, sizes, data, data_name, progress, copier)
+                _write_data_file(_Sink(fh, progress, copier), graph, headers, sizes, data, data_name)
                 os.fsync(fh.fileno())
         fd, tmp_model = temp_file(folder, ".onnx.tmp")
         with os.fdopen(fd, "wb", buffering=0) as fh:
-            _write_model_file(fh, head, g, _pieces(graph, headers, sizes), data, progress, copier)
+            _write_model_file(_Sink(fh, progress, copier), head, g, _pieces(graph, headers, sizes), data)
             os.fsync(fh.fileno())
         publish(out, folder, tmp_model, tmp_data, data_name, inputs)
         tmp_model = tmp_data = None
@@ -198,19 +206,11 @@ def save_streaming(
 
 
 def _write_data_file(
-    fh: BinaryIO,
-    graph: onnx.GraphProto,
-    headers: list,
-    sizes: dict,
-    data: dict,
-    data_name: str,
-    progress: Progress,
-    copier: Copier,
+    out: _Sink, graph: onnx.GraphProto, headers: list, sizes: dict, data: dict, data_name: str
 ) -> None:
     """The external data file: the given values and the model's own large inline tensors, 4 KiB aligned;
     their headers then name it, and their sizes are set to -1 (written externally)."""
     offset = 0
-    wb = _Writeback(fh)
     for i, t in enumerate(graph.initializer):
         h = headers[i]
         n = sizes.get(t.name)
@@ -223,14 +223,14 @@ def _write_data_file(
             value = data[t.name]
         pad = (-offset) % 4096
         if pad:
-            fh.write(b"\0" * pad)
+            out.fh.write(b"\0" * pad)
             offset += pad
-            wb.wrote(pad)
-        _write_value(fh, value, wb, progress, copier)
+            out.wb.wrote(pad)
+        out.value(value)
         set_external(h, data_name, offset, n)
         headers[i] = h
         offset += n
-        progress.tensor_done(t.name)
+        out.progress.tensor_done(t.name)
         sizes[t.name] = -1  # written externally
 
 
@@ -249,24 +249,15 @@ def _pieces(graph: onnx.GraphProto, headers: list, sizes: dict) -> list[tuple[by
     return pieces
 
 
-def _write_model_file(
-    fh: BinaryIO,
-    head: onnx.ModelProto,
-    g: onnx.GraphProto,
-    pieces: list,
-    data: dict,
-    progress: Progress,
-    copier: Copier,
-) -> None:
+def _write_model_file(out: _Sink, head: onnx.ModelProto, g: onnx.GraphProto, pieces: list, data: dict) -> None:
     """The model file: the model's fields, then the graph's, then each initializer with its values."""
-    wb = _Writeback(fh)
-    _write_all(fh, np.frombuffer(head.SerializeToString(), np.uint8))
+    out.raw(head.SerializeToString())
     g_bytes = g.SerializeToString()
     g_len = len(g_bytes) + sum(len(p) + n for p, _, n in pieces)
-    _write_all(fh, np.frombuffer(key_len(MODEL_GRAPH, g_len) + g_bytes, np.uint8))
+    out.raw(key_len(MODEL_GRAPH, g_len) + g_bytes)
     for prefix, name, _ in pieces:
-        _write_all(fh, np.frombuffer(prefix, np.uint8))
+        out.raw(prefix)
         if name is None:
             continue
-        _write_value(fh, data[name], wb, progress, copier)
-        progress.tensor_done(name)
+        out.value(data[name])
+        out.progress.tensor_done(name)

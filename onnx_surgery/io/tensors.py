@@ -108,6 +108,13 @@ def tensor_header(tensor: onnx.TensorProto) -> onnx.TensorProto:
     return t
 
 
+def set_raw(tensor: onnx.TensorProto, raw: bytes) -> None:
+    """Make a tensor hold `raw` as its values, inline (no external data)."""
+    del tensor.external_data[:]
+    tensor.data_location = onnx.TensorProto.DEFAULT
+    tensor.raw_data = raw
+
+
 def set_external(tensor: onnx.TensorProto, location: str, offset: int, length: int) -> None:
     """Make a header name its bytes in an external data file."""
     del tensor.external_data[:]
