@@ -14,9 +14,13 @@ The result's verification is run again on the changed weights and `Result.pertur
 from __future__ import annotations
 
 import numpy as np
+from onnx import numpy_helper
 
 from .errors import SurgeryError
 from .io import LazyTensor
+from .remap import sources
+from .verify import along, auto_samples, headers_only, make_feeds, session
+from .verify import verify as _verify
 
 DEFAULTS = {"small": {"tolerance": 0.01}, "shrink": {"shrink": 0.8, "noise": 0.2}}  # the numbers of each mode
 MODES = tuple(DEFAULTS)
@@ -54,8 +58,6 @@ def parse(spec) -> dict | None:
 
 def _values(result) -> dict:
     """The result's initializer values as arrays (new arrays: the result's own are not changed in place)."""
-    from onnx import numpy_helper
-
     if result.data is not None:
         return {k: (v.array() if isinstance(v, LazyTensor) else np.array(v)) for k, v in result.data.items()}
     return {t.name: numpy_helper.to_array(t) for t in result.model.graph.initializer}
@@ -65,8 +67,6 @@ def _store(result, values: dict) -> None:
     if result.data is not None:
         result.data.update(values)
         return
-    from onnx import numpy_helper
-
     for t in result.model.graph.initializer:
         if t.name in values:
             value = np.ascontiguousarray(values[t.name]).astype(numpy_helper.to_array(t).dtype)
@@ -74,18 +74,12 @@ def _store(result, values: dict) -> None:
 
 
 def _outputs(result, values: dict, feeds: dict) -> list[np.ndarray]:
-    from .verify import headers_only, session
-
-    model = result._model if result.data is not None else result.model
-    if result.data is None:
-        model = headers_only(model, values)
+    model = result._model if result.data is not None else headers_only(result.model, values)
     return session(model, values).run(None, feeds)
 
 
 def _active_feeds(plan, samples: int, seed: int) -> dict:
     """The verification's inputs for the new model, with its new input units drawn too."""
-    from .verify import along, make_feeds
-
     _, feeds = make_feeds(plan.old, plan.new, samples, seed)
     rng = np.random.default_rng(seed + 1)
     out = {}
@@ -112,9 +106,6 @@ def _active_feeds(plan, samples: int, seed: int) -> dict:
 def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | None:
     """Apply the lever `spec` (see parse) to `result`'s weights; returns (and stores as
     result.perturbation) what was done. samples None: at least 64, as many as the verification uses."""
-    from .remap import sources
-    from .verify import auto_samples
-
     d = parse(spec)
     if d is None:
         return None
@@ -150,8 +141,6 @@ def apply(result, spec, *, samples: int | None = None, seed: int = 0) -> dict | 
     result.perturbation = info
     result.notes.append(describe(info))
     if result.verification is not None:
-        from .verify import verify as _verify
-
         checks = {k: getattr(result.verification, k) for k in ("samples", "seed", "atol", "rtol")}
         data = dict(result.data) if result.data is not None else None
         model = result._model if data is not None else result.model

@@ -195,33 +195,30 @@ def _session(model: onnx.ModelProto, values: dict | None = None):
     opts = ort.SessionOptions()
     opts.log_severity_level = 4  # fatal only: the command prints one line per error
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+
+    def open_session(src: str | bytes):  # with these options (read when it opens), on the CPU
+        return ort.InferenceSession(src, opts, providers=["CPUExecutionProvider"])
+
     try:
         if values:
             arrays = {k: np.ascontiguousarray(v) for k, v in values.items()}
             try:  # the weights as graph inputs, fed on each run: onnxruntime reads the arrays in place
-                sess = ort.InferenceSession(
-                    headers_only(model, arrays, as_inputs=True).SerializeToString(),
-                    opts,
-                    providers=["CPUExecutionProvider"],
-                )
-                return _Fed(sess, arrays)
+                return _Fed(open_session(headers_only(model, arrays, as_inputs=True).SerializeToString()), arrays)
             except Exception:  # an op that needs a constant there: hand them over as initializers (a copy)
                 pass
             names = [t.name for t in model.graph.initializer if t.name in arrays]
             ortvalues = [ort.OrtValue.ortvalue_from_numpy(arrays[n]) for n in names]
             opts.add_session_config_entry("session.disable_prepacking", "1")  # prepacking copies weights
             opts.add_external_initializers(names, ortvalues)
-            sess = ort.InferenceSession(
-                headers_only(model, arrays).SerializeToString(), opts, providers=["CPUExecutionProvider"]
-            )
+            sess = open_session(headers_only(model, arrays).SerializeToString())
             sess._onnx_surgery_keep = (arrays, ortvalues)  # the buffers must live as long as the session
             return sess
         if model.ByteSize() < 2**31 - 2**20:
-            return ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+            return open_session(model.SerializeToString())
         with tempfile.TemporaryDirectory() as tmp:
             path = os.path.join(tmp, "model.onnx")
             onnx.save_model(model, path, save_as_external_data=True, location="model.data")
-            return ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+            return open_session(path)
     except Exception as exc:  # onnxruntime's own errors: the model cannot run
         raise SurgeryError(f"onnxruntime cannot load the model: {str(exc).splitlines()[0]}") from None
 
@@ -259,9 +256,7 @@ def _batch_axes(shape) -> set[int]:
     or a sequence-first [seq, batch, F], whose steps are then a short sequence), else a free axis 0."""
     shape = shape or []
     named = {i for i, d in enumerate(shape) if _is_batch_name(d)}
-    if named:
-        return named
-    return {0} if shape and not (isinstance(shape[0], int) and shape[0] > 0) else set()
+    return named or ({0} if shape and not (isinstance(shape[0], int) and shape[0] > 0) else set())
 
 
 def _concrete(shape, other_shape, samples: int, sizes: dict | None = None) -> list[int]:

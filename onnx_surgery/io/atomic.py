@@ -78,15 +78,17 @@ def _check_output_path(out: Path, inputs: Iterable) -> None:
         raise SurgeryError(f"{out}: give a file name for the output")
     if out.exists() and out.is_dir():
         raise SurgeryError(f"{out}: is a directory; give a file name for the output")
-    for src in inputs:
-        if src is None or isinstance(src, onnx.ModelProto):
-            continue
-        src = Path(src)
+    for src in _paths(inputs):
         if _same_file(out, src) or os.path.realpath(out) == os.path.realpath(src):
             raise SurgeryError(f"{out}: is one of the input models; choose another output path")
         for used in external_files(src):
             if _same_file(out, used) or os.path.realpath(out) == str(used):
                 raise SurgeryError(f"{out}: is the external data of the input model {src}; choose another output path")
+
+
+def _paths(inputs: Iterable) -> list[Path]:
+    """The inputs that are files (not models in memory, not None)."""
+    return [Path(src) for src in inputs if src is not None and not isinstance(src, onnx.ModelProto)]
 
 
 def new_data_name(out: Path) -> str:
@@ -98,10 +100,9 @@ def _earlier_data_files(out: Path, folder: Path, keep: str, inputs: Iterable) ->
     """Data files of earlier writes to `out`, never one an input reads."""
     pattern = re.compile(re.escape(out.name) + r"(\.[0-9a-f]{16})?\.data")
     protected = set()
-    for src in inputs:
-        if src is not None and not isinstance(src, onnx.ModelProto):
-            protected |= {str(p) for p in external_files(src)}
-            protected.add(os.path.realpath(src))
+    for src in _paths(inputs):
+        protected |= {str(p) for p in external_files(src)}
+        protected.add(os.path.realpath(src))
     try:
         names = os.listdir(folder)
     except OSError:
