@@ -213,15 +213,13 @@ def _checked_main(args: argparse.Namespace) -> tuple[dict[str, str], dict[str, s
         max_bytes_value=args.max_bytes,
         cli=True,
     )
-    written = [
-        (flag, Path(v).absolute())
-        for flag, v in (("-o", args.output), ("--report", args.report), ("--picture", args.picture))
-        if v
-    ]
-    for i, (flag, path) in enumerate(written):
-        for flag2, path2 in written[:i]:
-            if path == path2:
-                raise options.OptionError(f"{flag} and {flag2} name the same file {str(path)!r}")
+    first: dict[Path, str] = {}  # a file written -> the first option that names it
+    for flag, v in (("-o", args.output), ("--report", args.report), ("--picture", args.picture)):
+        path = Path(v).absolute() if v else None
+        if path in first:
+            raise options.OptionError(f"{flag} and {first[path]} name the same file {str(path)!r}")
+        if path is not None:
+            first[path] = flag
     return rename, pairs
 
 
@@ -255,17 +253,10 @@ def run_main(args) -> int:
     if args.report:
         check_output_path(Path(args.report), [args.old, args.new, out])
     verifying = {k: getattr(args, k) for k in (*VERIFYING, "perturb")}
+    verifying.update(verify=not args.no_verify, strict=not args.force, progress=False if args.quiet else None)
+    verifying["max_memory"] = options.byte_size(args.max_memory, "--max-memory")
     try:
-        result = surgery(
-            args.old,
-            args.new,
-            **planned,
-            **verifying,
-            verify=not args.no_verify,
-            strict=not args.force,
-            progress=False if args.quiet else None,
-            max_memory=options.byte_size(args.max_memory, "--max-memory"),
-        )
+        result = surgery(args.old, args.new, **planned, **verifying)
     except NotPreservedError as exc:
         if not args.quiet and exc.result is not None:
             print(result_text(exc.result))
