@@ -262,7 +262,8 @@ def _output_model(new: ModelView) -> tuple[onnx.ModelProto, dict]:
     """The new model without the values of its large initializers, and those values by name
     (the new model's own, until the plan replaces them): no copy of a whole model."""
     model, gi = new.model, new.gi
-    out, data = model_shell(model), {}
+    out = model_shell(model)
+    data = {}
     for t in model.graph.initializer:
         if (gi.data is not None and t.name in gi.data) or t.ByteSize() >= MAP_MIN_BYTES:
             out.graph.initializer.add().CopyFrom(tensor_header(t))

@@ -156,7 +156,8 @@ def _small(
 ) -> Arrays:
     """small:TOL: the zeroed positions (`masks`) get the new model's own values (`own`) scaled down until
     the outputs move by at most `tol`; the changed tensors (what was done goes in `info`)."""
-    plan, rng = result.plan, np.random.default_rng(seed)
+    plan = result.plan
+    rng = np.random.default_rng(seed)
     # the new model's own values there; where they are zero too (a zero init), unit normal noise
     noise = {}
     for n, m in masks.items():

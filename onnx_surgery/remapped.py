@@ -60,9 +60,7 @@ class RemappedTensor:
         return self.applier.remap(self.lp, self.slot, self.new, self.old, rows=(lo, hi), count=self.count)[0]
 
     def array(self) -> np.ndarray:
-        if self._whole is not None:
-            return self._whole
-        return self.slab(0, self.rows).reshape(self.shape)
+        return self._whole if self._whole is not None else self.slab(0, self.rows).reshape(self.shape)
 
     def __array__(self, dtype=None, copy=None):
         a = self.array()

@@ -15,7 +15,7 @@ import onnx
 
 from . import verify_blocks
 from .analyse import ModelView, Port
-from .errors import NotPreservedError, SurgeryError
+from .errors import SurgeryError
 from .io import LazyTensor, model_shell, tensor_header
 from .io.tensors import set_external
 from .progress import Progress
@@ -425,7 +425,8 @@ def verify(
     one's weights are computed, so that the peak memory is about the larger model's weights. A model
     whose weights exceed `max_memory` bytes (None: the memory available) runs as a chain of blocks
     (verify_blocks), with the same outputs."""
-    clock, progress = _Clock(), progress or Progress(False)
+    clock = _Clock()
+    progress = progress or Progress(False)
     samples = auto_samples(new) if samples is None else samples
     result = Verification(samples, seed, atol, rtol, expected_preserved=expected, timings=clock.times)
     feeds_old, feeds_new = make_feeds(old, new, samples, seed)
@@ -443,9 +444,7 @@ def verify(
         where = f"{new.where} (with the transferred weights)"
         out_new = _run(chain_new, new_model, data, feeds_new, memory, clock, [old, new], progress, compute=True)
         result.memory = memory.as_dict()
-    except NotPreservedError:
-        raise
-    except SurgeryError as exc:
+    except SurgeryError as exc:  # (nothing here raises NotPreservedError: only api's strict check does)
         raise SurgeryError(f"{where}: {exc}") from None
     except Exception as exc:
         raise SurgeryError(

@@ -14,7 +14,8 @@ It reports, for onnx_surgery/, converters/, experiments/, benchmarks/, scripts/ 
             of an imported module (``mod._x``); a package's private submodule imported by the
             package's own modules is not one;
 - size:     in the core, every file over 600 lines, class over 250, function over 80, and the
-            core's total code lines (no blank, comment-only or docstring line) above its budget.
+            core's total code lines (no blank, comment-only or docstring line) above its budget
+            (CORE_LINE_BUDGET, the goal) and above its ceiling (CORE_LINE_CEILING, a ratchet).
 
 Imports are read with ``ast`` (nothing is imported); only imports that resolve to a file of the
 tree count.  A directory without ``__init__.py`` holds scripts: they import their siblings by
@@ -74,6 +75,10 @@ MAX_FILE, MAX_CLASS, MAX_FUNCTION = 600, 250, 80
 # neither cost nor win anything: onnx_surgery/ at commit 1970e3a^, formatted with this repository's
 # ruff config (pyproject.toml), counts 6,678.
 CORE_LINE_BUDGET = 6678
+# the ratchet on the way there: the core's code lines after issue 20 point 9's pass (rounded up to the next 10).
+# It may only move down: a change that adds code lines to the core takes as many out elsewhere in it, and a
+# change that takes lines out lowers it, until the core meets CORE_LINE_BUDGET.
+CORE_LINE_CEILING = 8450
 
 
 @dataclass
@@ -407,6 +412,9 @@ def check_sizes(root: Path, modules: dict[str, Module], findings: Findings) -> N
     findings.core_lines = total
     if total > CORE_LINE_BUDGET:
         findings.sizes.append(f"{CORE}/: {total} code lines in all (at most {CORE_LINE_BUDGET})")
+    if total > CORE_LINE_CEILING:
+        findings.sizes.append(f"{CORE}/: {total} code lines in all, above the ceiling {CORE_LINE_CEILING} "
+                              "(CORE_LINE_CEILING may only move down)")
 
 
 # -- the command -------------------------------------------------------------------------------
@@ -433,7 +441,8 @@ def main(argv: list[str] | None = None) -> int:
         for line in lines:
             print(f"{kind}: {line}")
     counts = ", ".join(f"{len(lines)} {kind}" for kind, lines in findings.kinds().items())
-    print(f"{CORE}/ has {findings.core_lines} code lines (budget {CORE_LINE_BUDGET}); found {counts}")
+    print(f"{CORE}/ has {findings.core_lines} code lines (budget {CORE_LINE_BUDGET}, ceiling {CORE_LINE_CEILING}); "
+          f"found {counts}")
     return 1 if any(findings.kinds().values()) else 0
 
 

@@ -1,7 +1,8 @@
 """scripts/check_structure.py catches each kind of violation on small synthetic trees, passes a
 clean one, and finds none in the repository itself: no import circle, no core import that climbs
 the layer order, no private name imported across modules, no oversize core file, class or function.
-(The core's total line budget is the lead's call; it is reported, not asserted here.)"""
+(The core's total line budget is the lead's call; it is reported, not asserted here. Its ceiling, the
+ratchet of issue 20 point 9 that only moves down towards the budget, is asserted.)"""
 from __future__ import annotations
 
 import importlib.util
@@ -142,6 +143,13 @@ def test_the_core_budget_is_caught(tmp_path: Path, capsys: pytest.CaptureFixture
     assert rc == 1 and "size: onnx_surgery/: " in out and "lines in all (at most 3)" in out, out
 
 
+def test_the_core_ceiling_is_caught(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(CS, "CORE_LINE_CEILING", 3)
+    rc, out = findings(write_tree(tmp_path, CLEAN), capsys)
+    assert rc == 1 and "size: onnx_surgery/: " in out and "above the ceiling 3" in out, out
+
+
 REPO = SCRIPT.parents[1]
 
 
@@ -160,3 +168,13 @@ def test_the_repository_has_no_oversize_core_file_class_or_function(real_tree: o
     budget = f"{CS.CORE}/: "   # the total against CORE_LINE_BUDGET: the lead decides it
     found = [line for line in real_tree.sizes if not line.startswith(budget)]
     assert not found, "\n".join(found)
+
+
+def test_the_core_is_no_larger_than_its_ceiling(real_tree: object) -> None:
+    """The ratchet: the core's code lines stay at most CORE_LINE_CEILING, which lies between the
+    issue's goal (CORE_LINE_BUDGET) and the core as it was, and may only move down."""
+    assert CS.CORE_LINE_BUDGET <= CS.CORE_LINE_CEILING
+    assert real_tree.core_lines <= CS.CORE_LINE_CEILING, (
+        f"the core has {real_tree.core_lines} code lines, above its ceiling {CS.CORE_LINE_CEILING}: "
+        "take as many out as the change adds (the ceiling may only move down)"
+    )
