@@ -66,12 +66,21 @@ def _elementwise(p: Walk, k, node, ins):
                 raise SurgeryError(f"{where}: its operands carry attention heads laid out differently")
             p.table.unify(carried[0].ids, t.ids, where)
         return [heads.make_tu(grids[0], carried[0].ids, out_rank)] + [None] * (len(node.output) - 1)
-    first = carried[0]
+    # a size-1 unit axis broadcast against a wider one (a dueling head's value added to every action's
+    # advantage): the one unit reaches every position, so the result carries the wide operand's units
+    widest = max(len(t.ids) for t in carried)
+    first = next(t for t in carried if len(t.ids) == widest)
     axis = aligned(first, out_rank)
     ids = first.ids
-    for other in carried[1:]:
+    for other in carried:
+        if other is first:
+            continue
         if aligned(other, out_rank) != axis:
             raise SurgeryError(f"{where}: its operands carry units on different axes; cannot pair them")
+        if len(other.ids) == 1 < widest:
+            p.notes.append(f"{p.gi.node_label(k)}: an operand's single unit is broadcast over the other's "
+                           "units (the value of a dueling head added to each action); the result carries those")
+            continue
         p.table.unify(ids, other.ids, where)
     # a constant operand that varies along the unit axis is a per-unit parameter outside any layer
     for name, t in zip(node.input, ins):
