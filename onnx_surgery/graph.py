@@ -73,6 +73,8 @@ class Findings:
     tensordot: dict[str, str] = field(default_factory=dict)
     # Transpose output -> the 2-D weight it transposes at run time for a MatMul (normalise/transposed.py)
     transposed: dict[str, str] = field(default_factory=dict)
+    # Gather output -> the tensor a strided view of it reads unchanged (normalise/strided.py)
+    views: dict[str, str] = field(default_factory=dict)
     # pass name -> what it found, one line each (passes that found nothing are absent)
     by_pass: dict[str, list[str]] = field(default_factory=dict)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import onnx
 
 from ..graph import Findings, GraphIndex
-from . import tf2onnx, torch_dynamo, torch_legacy, transposed  # noqa: F401  (they register their passes)
+from . import strided, tf2onnx, torch_dynamo, torch_legacy, transposed  # noqa: F401  (they register their passes)
 from .registry import PASSES, Normalisation, normalisation
 
 ORDER = (
@@ -19,6 +19,7 @@ ORDER = (
     "torch-parameter-names",
     "torch-dynamo-scopes",
     "torch-dynamo-recurrent-names",
+    "torch-dynamo-strided-views",
     "tf2onnx-fused-names",
     "tf2onnx-tensordot",
     "runtime-transposed-weights",

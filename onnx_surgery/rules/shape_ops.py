@@ -140,6 +140,9 @@ def _gather(p: Walk, k, node, ins):
     tu = ins[0]
     if tu is None:
         raise SurgeryError(f"{where} uses unit-carrying values as indices")
+    view = p.gi.found.views.get(node.output[0])
+    if view is not None:  # a strided view that reads a tensor unchanged carries its units
+        return [p.units.get(view)]
     axis = attributes.axis(attr(node, "axis", 0), tu.rank, where)
     idx = p.gi.const(node.input[1])
     idx_rank = len(p.gi.shape(node.input[1]) or ([] if idx is None else list(np.shape(idx))))
