@@ -83,6 +83,7 @@ def make_plan(
     ports = _plan_ports(old, new, reasons)
     pairing = _pairing(old, new)
     plans = _plan_layers(old, new, pairing, mode, copy_id, reasons)
+    _regroup(plans, init, reasons)
     sources = plan_clones(old, new, plans, reasons, noise) if init == "clone" else None
     _mixer_reasons(old, new, sources, reasons)
     notes += _streams(new, plans)
@@ -153,6 +154,24 @@ def _plan_layers(
             + ("" if pairing.mode == "auto" else f" (pairing {pairing.mode}; --pairing auto also pairs by structure)")
         )
     return plans
+
+
+def _regroup(plans: list[LayerDraft], init: str, reasons: list[str]) -> None:
+    """A layer whose weight reads its inputs in groups (a grouped conv) copies through the map over one
+    group's inputs (`LayerKind.regroup`), which its 'in' axis then takes; --init clone does not remap groups."""
+    for lp in plans:
+        if lp.status != "transferred" or not lp.copy or lp.in_map is None or lp.out_map is None:
+            continue
+        assert lp.new is not None and lp.old is not None  # a transferred layer has both sides
+        got = lp.new.kind_spec.regroup(lp.new, lp.old, lp.in_map, lp.out_map)
+        if got is not None and init == "clone":
+            got = "grouped convolution: --init clone does not remap its groups"
+        if isinstance(got, str):
+            lp.copy = False
+            lp.notes.append(f"{got}: initialised, not copied")
+            reasons.append(f"layer {lp.id!r}: {got}")
+        elif got is not None:
+            lp.in_map = got
 
 
 def _mixer_reasons(old: ModelView, new: ModelView, sources: dict[str, str] | None, reasons: list[str]) -> None:

@@ -135,6 +135,11 @@ class LayerKind:
         """(note, reason) for a change the copy handles only in part (a kernel size), or None."""
         return None
 
+    def regroup(self, new: Layer, old: Layer, in_map: np.ndarray, out_map: np.ndarray) -> np.ndarray | str | None:
+        """A layer whose weight reads its inputs in groups (a grouped conv): the map over the inputs of one
+        group that serves every copied output (its 'in' axis then), or why there is none; None for the others."""
+        return None
+
     def gain_for_tied(self, layer: Layer) -> bool:
         """Is it a per-unit gain that can take the 1/n share of units cloned into a tied projection?"""
         return False

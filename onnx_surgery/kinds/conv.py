@@ -16,7 +16,7 @@ from .dense import eye_or_zero, sizes_or_layout
 @dataclass(frozen=True)
 class ConvAttrs(LayerAttrs):
     group: int = 1
-    grouped: bool = False  # groups that are neither 1 nor depthwise: copied as is, not remapped
+    grouped: bool = False  # groups that are neither 1 nor depthwise: remapped group by group (regroup)
     kernel: tuple[int, ...] = ()
     pads: tuple[int, ...] | None = None
     strides: tuple[int, ...] | None = None
@@ -57,8 +57,10 @@ class Conv(LayerKind):
         elif not self.transpose and group == in_size and out_size == in_size:
             roles = ("out", "none") + spatial  # depthwise: filter c reads channel c only
             tied = True
+        elif not self.transpose:
+            roles = ("out", "in") + spatial  # grouped: 'in' is the inputs of one group (planner: regroup)
         else:
-            roles = None  # grouped convolution: see plan
+            roles = None  # grouped ConvTranspose: see plan
         bias = node.input[2] if len(node.input) > 2 and is_weight(gi, node.input[2]) else ""
         if bias and init_shape(gi, bias) != [out_size]:
             raise SurgeryError(
@@ -79,7 +81,7 @@ class Conv(LayerKind):
             in_size,
             out_size,
             group,
-            roles is None,
+            group > 1 and not tied,
             tuple(shape[2:]),
             _ints(attr(node, "pads")),
             _ints(attr(node, "strides")),
@@ -113,7 +115,7 @@ class Conv(LayerKind):
         a, b = _attrs(new), _attrs(old)
         if len(a.kernel) != len(b.kernel):
             return f"kernel rank changed ({len(b.kernel)}-D -> {len(a.kernel)}-D)"
-        if a.grouped or b.grouped:
+        if self.transpose and (a.grouped or b.grouped):
             return f"grouped convolution (group {b.group} -> {a.group}) is not remapped"
         if new.tied != old.tied:
             return f"group structure changed (group {b.group} -> {a.group})"
@@ -124,6 +126,29 @@ class Conv(LayerKind):
         if a.kernel == b.kernel:
             return None
         return f"kernel {list(b.kernel)} -> {list(a.kernel)}: the centred overlap is copied", "changed its kernel size"
+
+    def regroup(self, new: Layer, old: Layer, in_map: np.ndarray, out_map: np.ndarray) -> np.ndarray | str | None:
+        """Output channel o of a grouped conv reads the inputs of its group through weight[o, :]: a copy is
+        exact when every copied channel's group reads its old group's inputs at the same positions (groups
+        added whole, or each group widened alike). Positions reading a new input or one of another group
+        get no partner (preserve zeroes them)."""
+        a, b = _attrs(new), _attrs(old)
+        if not (a.grouped or b.grouped) or self.transpose:
+            return None
+        why = f"grouped convolution (group {b.group} -> {a.group})"
+        new_w, old_w = a.in_size // a.group, b.in_size // b.group   # inputs per group
+        rows = np.flatnonzero(out_map >= 0)
+        if not len(rows):
+            return np.full(new_w, -1, dtype=np.int64)
+        new_g = rows // (a.out_size // a.group)
+        old_g = out_map[rows] // (b.out_size // b.group)
+        cols = in_map[new_g[:, None] * new_w + np.arange(new_w)]
+        within = np.where((cols >= 0) & (cols // old_w == old_g[:, None]), cols - old_g[:, None] * old_w, -1)
+        if not (within == within[0]).all():
+            return f"{why}: the new groups do not hold each old group's inputs at the same places; not remapped"
+        if sorted(within[0][within[0] >= 0].tolist()) != list(range(old_w)):
+            return f"{why}: a group no longer reads all of its old inputs; not remapped"
+        return within[0]
 
     def slot_input(self, layer: Layer, slot: str) -> int | None:
         return 2
