@@ -136,12 +136,12 @@ class Conv(LayerKind):
         if not (a.grouped or b.grouped) or self.transpose:
             return None
         why = f"grouped convolution (group {b.group} -> {a.group})"
-        new_w, old_w = a.in_size // a.group, b.in_size // b.group   # inputs per group
+        new_w, old_w = new.in_size // a.group, old.in_size // b.group   # inputs per group
         rows = np.flatnonzero(out_map >= 0)
         if not len(rows):
             return np.full(new_w, -1, dtype=np.int64)
-        new_g = rows // (a.out_size // a.group)
-        old_g = out_map[rows] // (b.out_size // b.group)
+        new_g = rows // (new.out_size // a.group)
+        old_g = out_map[rows] // (old.out_size // b.group)
         cols = in_map[new_g[:, None] * new_w + np.arange(new_w)]
         within = np.where((cols >= 0) & (cols // old_w == old_g[:, None]), cols - old_g[:, None] * old_w, -1)
         if not (within == within[0]).all():
