@@ -62,6 +62,7 @@ import torch
 
 from . import ConversionError
 from . import _common as C
+from .onnxscript_optimizer import optimize
 from .quiet import quiet_torch_exporter
 from .torchvision_shim import prepare as prepare_torchvision
 
@@ -166,24 +167,6 @@ def _default_input_names(module: torch.nn.Module, n: int) -> list[str]:
 
 
 @contextlib.contextmanager
-def _keep_batchnorm() -> Iterator[None]:
-    """Run the onnxscript optimizer without BN folding and optional-bias removal."""
-    try:
-        import onnxscript.rewriter as rw
-        from onnxscript.rewriter.rules.common import _fuse_batchnorm, _remove_optional_bias
-    except Exception:  # pragma: no cover - other onnxscript layouts
-        yield
-        return
-    saved = rw._DEFAULT_REWRITE_RULES
-    drop = set(_fuse_batchnorm.rules.rules) | set(_remove_optional_bias.rules.rules)
-    rw._DEFAULT_REWRITE_RULES = tuple(r for r in saved if r not in drop)
-    try:
-        yield
-    finally:
-        rw._DEFAULT_REWRITE_RULES = saved
-
-
-@contextlib.contextmanager
 def _no_fused_attention() -> Iterator[None]:
     """nn.TransformerEncoderLayer / nn.MultiheadAttention take a fused kernel in eval mode under
     no_grad (aten::_transformer_encoder_layer_fwd, _native_multi_head_attention) that has no ONNX
@@ -256,8 +239,7 @@ def _run_exporter(
                 dynamic_shapes=tuple(dyn) if any_dynamic else None,
                 opset_version=opset_version,
             )
-            with _keep_batchnorm():
-                prog.optimize()
+            optimize(prog)
             return prog.model_proto
         buf = io.BytesIO()
         dynamic_axes: dict[str, dict[int, str]] = {}
