@@ -79,12 +79,10 @@ def _split(p: Walk, k, node, ins):
     where = f"{p.gi.where}: {p.gi.node_label(k)}"
     tu = ins[0]
     axis = attributes.axis(attr(node, "axis", 0), tu.rank, where)
-    if tu.grid and axis not in [g[0] for g in tu.grid]:
-        return [tu] * len(node.output)
-    if axis != tu.axis:
+    if (axis not in [g[0] for g in tu.grid]) if tu.grid else axis != tu.axis:  # not across the units
         return [tu] * len(node.output)
     sizes = int_list(p, node, 1, "split")
-    n = len(tu.ids) if not tu.grid else tu.grid[-1][1]
+    n = len(tu.ids) if not tu.grid else int(np.prod([g[1] for g in tu.grid if g[0] == axis]))  # the split axis
     if sizes is None:
         parts = len(node.output)
         step = -(-n // parts)
