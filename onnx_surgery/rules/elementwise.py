@@ -69,7 +69,7 @@ def _elementwise(p: Walk, k, node, ins):
     # a size-1 unit axis broadcast against a wider one (a dueling head's value added to every action's
     # advantage): the one unit reaches every position, so the result carries the wide operand's units
     widest = max(len(t.ids) for t in carried)
-    first = next(t for t in carried if len(t.ids) == widest)
+    first = carried[0] if len(carried[0].ids) > 1 else next(t for t in carried if len(t.ids) == widest)
     axis = aligned(first, out_rank)
     ids = first.ids
     for other in carried:

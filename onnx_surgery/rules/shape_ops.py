@@ -59,7 +59,9 @@ def concat(p: Walk, k, node, ins):
         ids: list[str] = []
         for i, (name, t) in enumerate(zip(node.input, ins)):
             if t is not None:
-                ids += t.ids
+                # a part with the ids of an earlier one (GhostNet's cat(x, depthwise(x))) holds other units
+                taken = set(p.table.resolve(ids))
+                ids += [p.table.add(f"{r}~{i}") if r in taken else u for u, r in zip(t.ids, p.table.resolve(t.ids))]
             else:
                 shape = p.gi.shape(name)
                 if not shape or not isinstance(shape[axis], int):
