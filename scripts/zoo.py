@@ -252,9 +252,11 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     before = json.loads((args.out / "zoo.json").read_text()) if args.merge and (args.out / "zoo.json").exists() else {}
     earlier = {(r["zoo"], r["model"]): r for r in before.get("results", [])}
-    if before:   # the sweep's own command still regenerates it all; this run is said beside it
-        command = f"{before['command']}`; rows rerun {started} with `{command}"
-        started = f"{before['started']} and {started}"
+    reruns: list[dict[str, str]] = []
+    if before:   # the sweep's own command still regenerates it all; this run is listed below it
+        base, reruns = reruns_of(before)
+        reruns = [*reruns, {"started": started, "command": command}]
+        command, started = base, before["started"].split(" and ")[0]
     for m in models:
         results.append(run_model(m, args.smoke, args.timeout, args.until, args.exporter))
         r = results[-1]
@@ -266,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         if earlier:   # this run's rows replace the earlier ones of the same models, in the earlier order
             mine = {(r["zoo"], r["model"]): r for r in now}
             now = [mine.pop(key, row) for key, row in earlier.items()] + list(mine.values())
-        (args.out / "zoo.json").write_text(json.dumps({"command": command, "started": started,
+        (args.out / "zoo.json").write_text(json.dumps({"command": command, "started": started, "reruns": reruns,
                                                        "minutes": round(before.get("minutes", 0)
                                                                         + (time.time() - t0) / 60, 2),
                                                        "load": load_now(),   # sampled after each model
@@ -275,12 +277,22 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def reruns_of(data: dict[str, Any]) -> tuple[str, list[dict[str, str]]]:
+    """The sweep's own command and the subsets rerun with --merge since (a zoo.json written before the
+    list existed kept them in its command, joined by '; rows rerun ... with ')."""
+    base, *parts = data["command"].split("`; rows rerun ")
+    older = [dict(zip(("started", "command"), part.split(" with `", 1), strict=True)) for part in parts]
+    return base, older + list(data.get("reruns", []))
+
+
 def render(out: Path) -> None:
     data = json.loads((out / "zoo.json").read_text())
     results = data["results"]
     ran = [r for r in results if r["status"] != NOT_RUN]
     minutes = data.get("minutes", sum(r.get("seconds", 0) for r in ran) / 60)
-    (out / "ZOO.md").write_text(markdown(results, data["command"], data["started"], minutes, data.get("load")))
+    command, reruns = reruns_of(data)
+    (out / "ZOO.md").write_text(markdown(results, command, data["started"].split(" and ")[0], minutes,
+                                         data.get("load"), reruns))
 
 
 if __name__ == "__main__":

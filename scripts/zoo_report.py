@@ -102,8 +102,9 @@ def table(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def markdown(results: list[dict[str, Any]], command: str, started: str, minutes: float,
-             load: str | None = None) -> str:
+             load: str | None = None, reruns: list[dict[str, str]] | None = None) -> str:
     ran = [r for r in results if r["status"] != NOT_RUN]
+    since = [f"- {r['started']}: `{r['command']}`" for r in reruns or []]
     lines = ["# The zoo sweep", "",
              "Real architectures built from their libraries' constructors with random weights (nothing "
              "downloads), exported with `converters.torch.export` (dynamo, then the legacy exporter if it "
@@ -116,8 +117,11 @@ def markdown(results: list[dict[str, Any]], command: str, started: str, minutes:
              "norms at one) gets noise of 0.05 (`zoo_cases.trained_looking`), so that the own comparison does "
              "not compare zeros with zeros; rows run before 2026-12-17 18:35 UTC kept the constructors' values.",
              "", f"Regenerate: `{command}` (`--zoo`, `--only`, `--smoke`, `--timeout`; `--render` rewrites this "
-             "file from benchmarks/zoo.json)", "",
-             f"Run {started} on {machine(load)}, shared with other work, under `nice -n 19`: "
+             "file from benchmarks/zoo.json; `--exporter legacy` tries the legacy exporter first, the "
+             "rows say which exporter each export took)", "",
+             *(["Rows rerun since, a subset at a time with `--merge` (the last run of a model is its row):", "",
+                *since, ""] if since else []),
+             f"Run {started} first, on {machine(load)}, shared with other work, under `nice -n 19`: "
              f"{len(ran)} models in {minutes:.1f} min ({len(ran) / max(minutes, 1e-9):.2f} models/min). "
              f"Rows marked `{NOT_RUN}` are the ones the session's time did not reach.", ""]
     for zoo in ZOOS:
