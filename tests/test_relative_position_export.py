@@ -57,3 +57,29 @@ def test_relative_position_tables_stay_parameters(tmp_path, build):
         want = module(probe).numpy()
     got = ort.InferenceSession(str(path)).run(None, {"image": probe.numpy()})[0]
     assert float(np.abs(got - want).max()) <= 1e-4
+
+
+class ReshapedGamma(torch.nn.Module):
+    """timm's ConvNeXt layer scale, `x * gamma.reshape(1, -1, 1, 1)`: both exporters fold the reshape."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv = torch.nn.Conv2d(3, 4, 3, padding=1)
+        self.gamma = torch.nn.Parameter(torch.randn(4))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv(x) * self.gamma.reshape(1, -1, 1, 1)
+
+
+@pytest.mark.parametrize("dynamo", [True, False], ids=["dynamo", "legacy"])
+def test_a_parameter_folded_into_a_reshape_is_found_and_loads_back(tmp_path, dynamo):
+    torch.manual_seed(0)
+    module = ReshapedGamma().eval()
+    path = tmp_path / "m.onnx"
+    ct.export(module, (torch.randn(2, 3, 8, 8),), path, input_names=["x"], output_names=["y"], dynamo=dynamo)
+    meta = {p.key: p.value for p in onnx.load(path).metadata_props}
+    entry = next(e for e in json.loads(meta["onnx_surgery.param_map"])["params"] if e["param"] == "gamma")
+    assert entry["transform"] == "reshape" and entry["initializer"]
+    fresh = ReshapedGamma()
+    ct.load_weights(fresh, path)
+    assert torch.equal(fresh.gamma, module.gamma)
