@@ -141,6 +141,9 @@ def run_case(case: Case, work: Path, shared: dict[str, tuple[Path, str]]) -> dic
         result = onnx_surgery.surgery(str(old_path), str(new_path), init=case.init, atol=case.atol, rtol=case.atol,
                                       progress=False)
         row["verdict"] = verdict(result)
+        if row["verdict"] == "not expected to preserve" and result.plan.reasons:   # the plan's why, in one line
+            more = len(result.plan.reasons) - 1
+            row["verdict"] += f": {clean(result.plan.reasons[0])[:200]}" + (f" (and {more} more)" if more else "")
         v = result.verification
         row["tool_max_abs_diff"] = v.max_abs_diff if v is not None else None
         result.save(out_path)

@@ -65,6 +65,8 @@ def reason(c: dict[str, Any]) -> str | None:
         return f"{out}: max abs diff {c.get('tool_max_abs_diff')}"
     if out.startswith(("timeout", "child exited")):
         return out
+    if out == "not expected to preserve" and ": " in c.get("verdict", ""):
+        return "plan: " + clean(c["verdict"])
     return None
 
 
