@@ -59,7 +59,9 @@ def concat(p: Walk, k, node, ins):
         ids: list[str] = []
         for i, (name, t) in enumerate(zip(node.input, ins)):
             if t is not None:
-                ids += t.ids
+                # a part with the ids of an earlier one (GhostNet's cat(x, depthwise(x))) holds other units
+                taken = set(p.table.resolve(ids))
+                ids += [p.table.add(f"{r}~{i}") if r in taken else u for u, r in zip(t.ids, p.table.resolve(t.ids))]
             else:
                 shape = p.gi.shape(name)
                 if not shape or not isinstance(shape[axis], int):
@@ -79,12 +81,10 @@ def _split(p: Walk, k, node, ins):
     where = f"{p.gi.where}: {p.gi.node_label(k)}"
     tu = ins[0]
     axis = attributes.axis(attr(node, "axis", 0), tu.rank, where)
-    if tu.grid and axis not in [g[0] for g in tu.grid]:
-        return [tu] * len(node.output)
-    if axis != tu.axis:
+    if (axis not in [g[0] for g in tu.grid]) if tu.grid else axis != tu.axis:  # not across the units
         return [tu] * len(node.output)
     sizes = int_list(p, node, 1, "split")
-    n = len(tu.ids) if not tu.grid else tu.grid[-1][1]
+    n = len(tu.ids) if not tu.grid else int(np.prod([g[1] for g in tu.grid if g[0] == axis]))  # the split axis
     if sizes is None:
         parts = len(node.output)
         step = -(-n // parts)
@@ -140,6 +140,9 @@ def _gather(p: Walk, k, node, ins):
     tu = ins[0]
     if tu is None:
         raise SurgeryError(f"{where} uses unit-carrying values as indices")
+    view = p.gi.found.views.get(node.output[0])
+    if view is not None:  # a strided view that reads a tensor unchanged carries its units
+        return [p.units.get(view)]
     axis = attributes.axis(attr(node, "axis", 0), tu.rank, where)
     idx = p.gi.const(node.input[1])
     idx_rank = len(p.gi.shape(node.input[1]) or ([] if idx is None else list(np.shape(idx))))
