@@ -126,19 +126,28 @@ def prepare(folder: Path) -> None:
         link.symlink_to(ROOT / "models", target_is_directory=True)
 
 
+def chain_source(chain: list[Block]) -> str:
+    """What runs for ``chain``: its blocks' sources joined, as one paste."""
+    return "\n".join(b.text for b in chain)
+
+
+def chain_env() -> dict[str, str]:
+    """The environment a chain runs in: a user's, with one torch/BLAS thread (on a small machine
+    shared with other jobs, two threads per process make torch's training many times slower; the
+    suite's one_torch_thread says the same)."""
+    return {**user_env(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+
+
 def run_chain(chain: list[Block], folder: Path, timeout: float = 600) -> subprocess.CompletedProcess[str]:
     """Run the joined sources of ``chain`` in ``folder``: python blocks with ``python -``, the rest with bash."""
-    source = "\n".join(b.text for b in chain)
+    source = chain_source(chain)
     if chain[0].lang == "python":
         cmd = [sys.executable, "-"]
     else:
         cmd = ["bash", "-euo", "pipefail", "-s"]
         source = _without_install(_console_commands(source))
     prepare(folder)
-    # One torch/BLAS thread: on a small machine shared with other jobs, two threads per
-    # process make torch's training many times slower (the suite's one_torch_thread says the same).
-    env = {**user_env(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
-    return subprocess.run(cmd, check=False, input=source, cwd=folder, env=env, capture_output=True, text=True,
+    return subprocess.run(cmd, check=False, input=source, cwd=folder, env=chain_env(), capture_output=True, text=True,
                           timeout=timeout)
 
 

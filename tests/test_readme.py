@@ -7,8 +7,15 @@ converters silence, and write only files that .gitignore covers at the root of a
 generated blocks (sample outputs, the command reference) must be what
 `python scripts/readme_outputs.py` would write. Block markers: see that script's docstring.
 
-Slow (about 140 s of CPU): each block is a fresh interpreter, as a user pastes it, importing torch,
-TensorFlow or transformers and training the SB3 agents the examples train."""
+The python blocks run as `python -` in their own process, forked from one warm interpreter per
+worker that has imported torch, SB3 and the package (tests/warm_python.py), instead of paying
+about 3 s of CPU for those imports each; the Hugging Face page keeps a fresh interpreter, so that
+an import-order bug (torchvision before transformers) would still show, and TensorFlow is not
+preloaded, so that the Keras block's own import shows TensorFlow's log noise if the converter
+stops silencing it. The bash blocks run in bash, their commands in fresh interpreters.
+
+Slow (about 100 s of CPU): the examples train the SB3 and RLlib agents they show and export with
+torch's dynamo exporter."""
 from __future__ import annotations
 
 import importlib.util
@@ -19,6 +26,7 @@ import time
 from pathlib import Path
 
 import pytest
+from warm_python import WarmPython
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -40,6 +48,19 @@ NOISE = ("torchvision is not installed", "cpu_feature_guard", "single_machine.cc
          "absl::InitializeLog", "Traceback")
 
 
+# What the warm interpreter imports before it forks a block: what most blocks import first.
+WARM = ["numpy", "onnx", "onnxruntime", "torch", "gymnasium", "stable_baselines3", "onnx_surgery",
+        "onnx_surgery.converters.torch", "onnx_surgery.converters.sb3", "torch.onnx._internal.exporter._core"]
+COLD = ("huggingface.md",)  # pages whose python blocks start a fresh interpreter
+
+
+@pytest.fixture(scope="module")
+def warm():
+    server = WarmPython(WARM, RO.chain_env())
+    yield server
+    server.close()
+
+
 def _children_cpu() -> float:
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     return usage.ru_utime + usage.ru_stime
@@ -56,10 +77,15 @@ def _not_ignored(names: list[str]) -> list[str]:
 
 
 @pytest.mark.parametrize("chain", CHAINS, ids=[c[0].test_id if c[0].path == RO.README else f"{c[0].path.stem}-{c[0].test_id}" for c in CHAINS])
-def test_block_runs_as_pasted(chain, tmp_path):
+def test_block_runs_as_pasted(chain, tmp_path, warm):
     cpu = _children_cpu()
     wall = time.perf_counter()
-    r = RO.run_chain(chain, tmp_path)
+    if chain[0].lang == "python" and chain[0].path.name not in COLD:
+        RO.prepare(tmp_path)
+        r = warm.run(RO.chain_source(chain), tmp_path)
+        cpu -= warm.cpu  # the forked run is the warm server's child, not ours
+    else:
+        r = RO.run_chain(chain, tmp_path)
     # shown by `pytest -rP`: the wall time depends on the machine's load, the CPU time less so
     print(f"{chain[0].name}: {time.perf_counter() - wall:.1f} s wall, {_children_cpu() - cpu:.1f} s CPU")
     assert r.returncode == 0, f"{chain[-1].name} failed:\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}"
