@@ -23,6 +23,17 @@ from onnx_surgery.converters.torchvision_shim import prepare  # noqa: E402
 prepare()  # tests import transformers and timm directly: torchvision (a CUDA build) must import first
 
 
+@pytest.fixture(scope="session", autouse=True)
+def dynamo_export_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """torch's dynamo exports, traced once per session and shared by the xdist workers
+    (tests/export_cache.py says what the key holds): a folder of the session's temporary root,
+    which the workers' own folders sit in."""
+    import export_cache
+
+    root = tmp_path_factory.getbasetemp()
+    export_cache.install((root.parent if "PYTEST_XDIST_WORKER" in os.environ else root) / "dynamo-exports")
+
+
 @pytest.fixture(scope="module")
 def one_torch_thread():
     """Small nets and tiny convolutions run many times faster on one torch thread than on two
