@@ -48,19 +48,21 @@ def one_torch_thread():
 # The slowest files start first, so that the two workers end together instead of one of them
 # finishing a long test alone at the end (xdist hands tests out in collection order). Each of
 # these files says in its docstring why it is slow.
-SLOW_FIRST = (  # by their CPU seconds (per-test --durations, 2-core machine), the one-worker groups first
-    "test_experiments_smoke.py",  # every experiment trains agents on a tiny budget (one worker)
-    "test_hf.py",                 # dynamo exports of three Hugging Face families (one worker)
-    "test_zoo_smoke.py",          # four real-size zoo models exported and operated on (one worker)
-    "test_converters_rllib.py",   # Ray started once, two PPO agents trained a few iterations (one worker)
-    "test_readme.py",             # every README block in a fresh process (SB3 training, HF exports)
-    "test_attention.py",          # transformer encoders and decoders under both torch exporters
-    "test_fuzz.py",
-    "test_benchmarks_smoke.py",   # the scale benchmark's every measurement on tiny pairs
-    "test_converters_torch.py",   # every module family round-tripped under both torch exporters
+SLOW_FIRST = (  # by their CPU seconds (a per-test CPU plugin, whole suite, -n 2), the one-worker groups first
+    "test_experiments_smoke.py",  # 135 s: every experiment trains agents on a tiny budget (one worker)
+    "test_zoo_smoke.py",          # 75 s: four real-size zoo models exported and operated on (one worker)
+    "test_hf.py",                 # 55 s: dynamo exports of three Hugging Face families (one worker)
+    "test_converters_rllib.py",   # 40 s: Ray started once, two PPO agents trained a few iterations (one worker)
+    "test_readme.py",             # 110 s: every README block, the examples' own training and exports
+    "test_attention.py",          # 45 s: transformer encoders and decoders under both torch exporters
+    "test_fuzz.py",               # 40 s: the CI fuzz's mutated cases
+    "test_benchmarks_smoke.py",   # 40 s: the scale benchmark's every measurement on tiny pairs
+    "test_layers.py",             # 30 s: each layer kind under both torch exporters
     "test_sb3_surgery.py",
     "test_converters_jax.py",     # jax2onnx traces and onnxruntime checks of Flax modules
-    "test_layers.py",
+    "test_tied_head_large.py",
+    "test_converters_torch.py",   # every module family round-tripped under both torch exporters
+    "test_free_params.py",
     "test_properties.py",
     "test_migration.py",
 )

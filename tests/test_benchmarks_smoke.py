@@ -1,6 +1,6 @@
 """The scale benchmark's --smoke mode: tiny models through every measurement.
 
-Slow (about a minute on a quiet 2-core machine): it runs benchmarks/run.py, which runs the command
+Slow (about 40 s of CPU): it runs benchmarks/run.py, which runs the command
 a few times on each pair, measures memory, scaling and two loaders and draws a plot. It reads no
 clock: how long planning takes is the benchmark's to report (RESULTS.md, "Goals"), not a test's
 to fail on a loaded machine; the test checks what the code records."""

@@ -1,9 +1,11 @@
 """Hugging Face models (built from a config, random weights, no downloads) through
 converters.torch (dynamo exporter): export, load_weights round trip, and surgeries.
 
-Slow (about 100 s of CPU): nine dynamo exports of GPT-2, Llama and BERT (a few seconds each, the
-first one more), each surgery verified; the exports are cached per process and the file runs on
-one worker (tests/conftest.py's ONE_WORKER), so each model is exported once."""
+Slow (about 55 s of CPU, 80 before the suite's export cache): dynamo exports of GPT-2, Llama and
+BERT (a few seconds each, the first one in a process more), each surgery verified. `exported` keeps
+a module and its export per process and the file runs on one worker (tests/conftest.py's
+ONE_WORKER), so each model is exported once; tests/export_cache.py serves the traces the surgeries
+repeat."""
 from __future__ import annotations
 
 import functools
