@@ -24,6 +24,7 @@ a worker never reads a half-written file and two workers never export the same e
 """
 from __future__ import annotations
 
+import contextvars
 import enum
 import fcntl
 import functools
@@ -40,6 +41,7 @@ from typing import Any
 
 TESTS = Path(__file__).resolve().parent
 _MAX_DEPTH = 12
+_UNSET = "<unset>"  # what an unset ContextVar holds, for the hash
 
 
 class Unfingerprintable(Exception):
@@ -94,6 +96,9 @@ class _Hasher:
                 self.feed(x, depth)
         elif isinstance(v, (set, frozenset)):
             self.tag(type(v).__qualname__, sorted(_digest(x) for x in v))
+        elif isinstance(v, contextvars.ContextVar):  # its name and the value it holds now
+            self.tag("contextvar", v.name)
+            self.feed(v.get(_UNSET), depth)
         elif isinstance(v, types.ModuleType):
             self.tag("module", v.__name__)
         elif isinstance(v, type):

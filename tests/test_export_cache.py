@@ -60,6 +60,19 @@ def test_what_changes_a_trace_changes_the_key(change: str) -> None:
             torch.backends.mha.set_fastpath_enabled(before)
 
 
+def test_a_context_variable_counts_by_its_value() -> None:
+    import contextvars
+    m = mlp()
+    m.flag = contextvars.ContextVar("flag", default=False)  # as transformers' attention modules hold one
+    unset = key(m)
+    token = m.flag.set(True)
+    try:
+        assert key(m) != unset
+    finally:
+        m.flag.reset(token)
+    assert key(m) == unset
+
+
 def test_a_value_without_plain_state_is_not_cached() -> None:
     m = mlp()
     m.lock = functools.partial(print, file=None)  # a builtin partial hashes; a lock object does not
