@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import select
+import shutil
 import signal
 import subprocess
 import sys
@@ -151,6 +152,7 @@ class WarmPython:
             self.proc.stdin.close()
             self.proc.wait(60)
             self.proc = None
+        shutil.rmtree(self.tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":
