@@ -49,15 +49,15 @@ def one_torch_thread():
 # finishing a long test alone at the end (xdist hands tests out in collection order). Each of
 # these files says in its docstring why it is slow.
 SLOW_FIRST = (  # by their CPU seconds (a per-test CPU plugin, whole suite, -n 2), the one-worker groups first
-    "test_experiments_smoke.py",  # 135 s: every experiment trains agents on a tiny budget (one worker)
-    "test_zoo_smoke.py",          # 75 s: four real-size zoo models exported and operated on (one worker)
+    "test_experiments_smoke.py",  # 115-135 s: every experiment trains agents on a tiny budget (one worker)
+    "test_zoo_smoke.py",          # 70 s: four real-size zoo models exported and operated on (one worker)
     "test_hf.py",                 # 55 s: dynamo exports of three Hugging Face families (one worker)
-    "test_converters_rllib.py",   # 40 s: Ray started once, two PPO agents trained a few iterations (one worker)
-    "test_readme.py",             # 110 s: every README block, the examples' own training and exports
-    "test_attention.py",          # 45 s: transformer encoders and decoders under both torch exporters
+    "test_converters_rllib.py",   # 30 s: Ray started once, two PPO agents trained a few iterations (one worker)
+    "test_readme.py",             # 100 s: every README block, the examples' own training and exports
+    "test_attention.py",          # 50 s: transformer encoders and decoders under both torch exporters
     "test_fuzz.py",               # 40 s: the CI fuzz's mutated cases
-    "test_benchmarks_smoke.py",   # 40 s: the scale benchmark's every measurement on tiny pairs
-    "test_layers.py",             # 30 s: each layer kind under both torch exporters
+    "test_benchmarks_smoke.py",   # 35 s: the scale benchmark's every measurement on tiny pairs
+    "test_layers.py",             # 20 s: each layer kind under both torch exporters
     "test_sb3_surgery.py",
     "test_converters_jax.py",     # jax2onnx traces and onnxruntime checks of Flax modules
     "test_tied_head_large.py",

@@ -1,7 +1,7 @@
 """Attention and transformers: surgeries on torch nn.TransformerEncoder / nn.MultiheadAttention
 models under both torch exporters, checked by the tool and by our own onnxruntime comparison.
 
-Slow (about 45 s of CPU, 65 before the suite's export cache): torch's dynamo exporter traces each
+Slow (about 50 s of CPU, 65 before the suite's export cache): torch's dynamo exporter traces each
 transformer through torch.export, about 2 s of CPU per model, and every case exports two models
 (tests/export_cache.py keeps a trace the suite repeats, and builds the exporter's registry once)."""
 from __future__ import annotations

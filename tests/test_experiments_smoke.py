@@ -1,7 +1,7 @@
 """Every experiment end to end on a tiny budget (one seed), through
 ``python -m experiments``'s own runner, in a temporary results folder.
 
-Slow (the slowest file, about 135 s of CPU): 45 runs (9 experiments x 5 variants) in two worker
+Slow (the slowest file, 115 to 135 s of CPU): 45 runs (9 experiments x 5 variants) in two worker
 processes, each training a small agent or network, exporting it and running a surgery; the fixture
 runs once, on one worker (tests/conftest.py's ONE_WORKER). Acrobot (1000 steps, 500-step greedy
 episodes), MNIST and LunarLander take half of it; the budgets are experiments/definitions.py's
