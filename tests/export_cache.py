@@ -312,8 +312,13 @@ def _registry_once(registration: Any) -> None:
 def install(folder: Path) -> None:
     """Route this process's dynamo exports through the cache in `folder`, and build the operator
     registry once (idempotent)."""
-    from torch.onnx._internal.exporter import _core, _registration
-
+    try:  # torch's internals as of the pinned torch (constraints.txt): another torch runs uncached
+        import onnx_ir
+        from torch.onnx._internal.exporter import _core, _registration
+        assert callable(_core.export) and callable(_registration.ONNXRegistry.from_torchlib)
+        assert hasattr(onnx_ir.Graph, "_name_authority")
+    except (ImportError, AttributeError, AssertionError):
+        return
     if getattr(_core.export, "export_cache", None) is not None:
         return
     folder.mkdir(parents=True, exist_ok=True)
