@@ -23,6 +23,17 @@ from onnx_surgery.converters.torchvision_shim import prepare  # noqa: E402
 prepare()  # tests import transformers and timm directly: torchvision (a CUDA build) must import first
 
 
+@pytest.fixture(scope="session", autouse=True)
+def dynamo_export_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """torch's dynamo exports, traced once per session and shared by the xdist workers
+    (tests/export_cache.py says what the key holds): a folder of the session's temporary root,
+    which the workers' own folders sit in."""
+    import export_cache
+
+    root = tmp_path_factory.getbasetemp()
+    export_cache.install((root.parent if "PYTEST_XDIST_WORKER" in os.environ else root) / "dynamo-exports")
+
+
 @pytest.fixture(scope="module")
 def one_torch_thread():
     """Small nets and tiny convolutions run many times faster on one torch thread than on two
@@ -37,19 +48,21 @@ def one_torch_thread():
 # The slowest files start first, so that the two workers end together instead of one of them
 # finishing a long test alone at the end (xdist hands tests out in collection order). Each of
 # these files says in its docstring why it is slow.
-SLOW_FIRST = (  # by their CPU seconds (per-test --durations, 2-core machine), the one-worker groups first
-    "test_experiments_smoke.py",  # every experiment trains agents on a tiny budget (one worker)
-    "test_hf.py",                 # dynamo exports of three Hugging Face families (one worker)
-    "test_zoo_smoke.py",          # four real-size zoo models exported and operated on (one worker)
-    "test_converters_rllib.py",   # Ray started once, two PPO agents trained a few iterations (one worker)
-    "test_readme.py",             # every README block in a fresh process (SB3 training, HF exports)
-    "test_attention.py",          # transformer encoders and decoders under both torch exporters
-    "test_fuzz.py",
-    "test_benchmarks_smoke.py",   # the scale benchmark's every measurement on tiny pairs
-    "test_converters_torch.py",   # every module family round-tripped under both torch exporters
+SLOW_FIRST = (  # by their CPU seconds (a per-test CPU plugin, whole suite, -n 2), the one-worker groups first
+    "test_experiments_smoke.py",  # 115-135 s: every experiment trains agents on a tiny budget (one worker)
+    "test_zoo_smoke.py",          # 70 s: four real-size zoo models exported and operated on (one worker)
+    "test_hf.py",                 # 55 s: dynamo exports of three Hugging Face families (one worker)
+    "test_converters_rllib.py",   # 30 s: Ray started once, two PPO agents trained a few iterations (one worker)
+    "test_readme.py",             # 100 s: every README block, the examples' own training and exports
+    "test_attention.py",          # 50 s: transformer encoders and decoders under both torch exporters
+    "test_fuzz.py",               # 40 s: the CI fuzz's mutated cases
+    "test_benchmarks_smoke.py",   # 35 s: the scale benchmark's every measurement on tiny pairs
+    "test_layers.py",             # 20 s: each layer kind under both torch exporters
     "test_sb3_surgery.py",
     "test_converters_jax.py",     # jax2onnx traces and onnxruntime checks of Flax modules
-    "test_layers.py",
+    "test_tied_head_large.py",
+    "test_converters_torch.py",   # every module family round-tripped under both torch exporters
+    "test_free_params.py",
     "test_properties.py",
     "test_migration.py",
 )
