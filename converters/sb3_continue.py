@@ -39,6 +39,10 @@ from the recipe and refused in one line when asked for explicitly:
     changed beyond the unit axis (an image's height or width), a change between a Dict and a Box or
     between Discrete and Box actions, ``HerReplayBuffer``, ``optimize_memory_usage``.
 
+Levers for the first updates of PPO/A2C (``converters.sb3_warmup``), off unless asked for:
+``lr_warmup=N`` (and ``lr_warmup_scale``), ``freeze_copied=N``, ``value_warmup=N``; each counts N
+updates after the load (the campaign of issue 22 measured them: experiments/RESULTS.md).
+
 Always, not a part: PPO/A2C with Box actions keep ``policy.log_std`` outside the graph; the old
 entries of the action units that survived (matched by the ids of ``action_mean``) are copied, new
 units keep the new agent's init (with the ``optimizer`` part, its Adam moments follow the same way).
@@ -59,6 +63,7 @@ from . import ConversionError
 from . import _common as C
 from . import optimizer_state as O
 from . import sb3_policies as P
+from . import sb3_warmup as W
 
 # The recipe the study in experiments/ chose by its rule (experiments/RESULTS.md, "Continuing to
 # train"): on the tuning seeds of three CartPole DQN surgeries, shrink and perturb on top of the
@@ -85,7 +90,9 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
         result: the surgery's ``Result`` (not a file: the plan says where each old position went).
         old_algo: the old algorithm, of the same type.
         strict: as in ``converters.sb3.load_weights``.
-        **parts: ``optimizer``, ``exploration``, ``counters``, ``replay_buffer``: True or False.
+        **parts: ``optimizer``, ``exploration``, ``counters``, ``replay_buffer``: True or False;
+            the levers ``lr_warmup``, ``lr_warmup_scale``, ``freeze_copied``, ``value_warmup``
+            (``converters.sb3_warmup``).
 
     Returns:
         What was carried, part by part, and why a part was skipped.
@@ -97,9 +104,12 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
     Examples:
         >>> done = load_continuing(new, result, old, optimizer=True)
     """
+    levers = {k: parts.pop(k) for k in W.LEVERS if k in parts}
     unknown = sorted(set(parts) - set(PARTS))
     if unknown:
-        raise ConversionError(f"continue_from: unknown part(s) {unknown}; the parts are {list(PARTS)}")
+        raise ConversionError(
+            f"continue_from: unknown part(s) {unknown}; the parts are {list(PARTS)}, the levers {list(W.LEVERS)}"
+        )
     plan = getattr(result, "plan", None)
     if plan is None:
         raise ConversionError(
@@ -111,6 +121,7 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
             f"continue_from: the old agent is a {type(old_algo).__name__}, the new one a {type(algo).__name__}"
         )
     want = dict(RECIPE, **{k: C.check_flag(v, f"{k}=") for k, v in parts.items()})
+    levers = W.check(algo, levers)
     # every check that can refuse runs before anything is loaded: a refusal leaves algo as it was.
     # A part asked for explicitly is refused when it cannot be carried; a part the recipe asks for by
     # default is skipped instead, and the result says why.
@@ -154,6 +165,9 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
         done["counters"] = {"num_timesteps": algo.num_timesteps, "_n_updates": getattr(algo, "_n_updates", 0)}
     if buffer is not None:
         done["replay_buffer"] = _carry_buffer(algo, old_algo, buffer)
+    warmup = W.install(algo, result, levers)  # after the counters: it counts updates from here
+    if warmup is not None:
+        done["warmup"] = warmup
     if skipped:
         done["skipped"] = skipped
     return done
