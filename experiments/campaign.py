@@ -28,12 +28,19 @@ from .campaign_env import (
     Task,
     budget_for,
     build_ppo,
+    confirm_tasks,
+    is_lever,
+    lever_kwargs,
     naive_load,
     same_budget,
+    split_for,
     tasks_for,
     train,
     train_seed,
+    tuning_tasks,
 )
+from .campaign_levers import chosen
+from .campaign_report import load
 from .common import read_json, results_root, write_json
 
 VARIANTS = ("surgery", "naive", "keep", "scratch", "rerun")
@@ -73,7 +80,7 @@ def to_run(tasks: list[Task], tag: str, budget) -> list[Task]:
             if d not in todo and not model_file(d, tag).exists():
                 todo.add(d)
                 frontier.append(d)
-    return [t for t in tasks if t in todo]
+    return [t for t in tasks if t in todo] + [d for d in todo if d not in tasks]
 
 
 # ------------------------------------------------------------------ one run
@@ -111,7 +118,12 @@ def prepare(task: Task, budget, tag: str):
     # the README's API: export both agents with unit ids, surgery, load the result back
     old_m, new_m = _export(old, STAGES[parent.stage]), _export(new, stage)
     res = onnx_surgery.surgery(old_m, new_m, init="keep" if task.variant == "keep" else "preserve")
-    sb3.load_weights(new, res)
+    if is_lever(task.variant):  # the chain's surgery, then continue_from with one lever on
+        info["lever"] = lever_kwargs(task.variant)
+        done = sb3.load_weights(new, res, continue_from=old, **info["lever"])
+        info["carried"] = {k: v for k, v in done.items() if k in ("optimizer", "warmup")}
+    else:
+        sb3.load_weights(new, res)
     info["surgery"] = _verification(res)
     if task.variant == "keep":
         # the same weights as the chain's surgery, the same init and env seeds: the same run
@@ -134,6 +146,7 @@ def _prefix(r: dict, updates: int, rollout: int) -> dict:
     return {"eval_steps": r["eval_steps"][:updates + 1], "eval_returns": r["eval_returns"][:updates + 1],
             "train_steps": [s for s in r["train_steps"] if s <= n],
             "train_returns": [x for s, x in zip(r["train_steps"], r["train_returns"]) if s <= n],
+            "train_lengths": [x for s, x in zip(r["train_steps"], r.get("train_lengths", [])) if s <= n],
             "seconds": 0.0, "cpu_seconds": 0.0}
 
 
@@ -145,7 +158,7 @@ def run_task(task: Task, smoke: bool, tag: str) -> dict:
     t0 = time.time()
     try:
         model, info = prepare(task, budget, tag)
-        if task.variant == "surgery":
+        if task.variant == "surgery" or is_lever(task.variant):
             updates = budget.base_updates if task.stage == 0 else budget.stage_updates
         elif task.variant in ("naive", "keep"):
             updates = budget.branch_updates
@@ -172,16 +185,26 @@ def run_task(task: Task, smoke: bool, tag: str) -> dict:
 
 # ------------------------------------------------------------------ the scheduler
 
-# the chain is the critical path; the short branches next; the long rerun fills idle workers
-PRIORITY = {"surgery": 0, "naive": 1, "keep": 1, "scratch": 2, "rerun": 3}
+# the chain is the critical path; the levers (point 4) and the short branches next; the long rerun
+# fills idle workers
+PRIORITY = {"surgery": 0, "lever": 1, "naive": 2, "keep": 2, "scratch": 3, "rerun": 4}
 
 
-def run_campaign(seeds: list[int], smoke: bool, jobs: int, log: Callable[[str], None] = print) -> list[dict]:
-    """Run every task not cached, ``jobs`` at a time, each once its parent agent exists."""
+def priority(t: Task) -> tuple[int, int, int]:
+    return (PRIORITY["lever" if is_lever(t.variant) else t.variant], t.stage, t.seed)
+
+
+def run_campaign(seeds: list[int], smoke: bool, jobs: int, log: Callable[[str], None] = print,
+                 tasks: list[Task] | None = None,
+                 then: Callable[[], list[Task]] | None = None) -> list[dict]:
+    """Run every task not cached (``tasks``, by default the campaign's), ``jobs`` at a time, each once
+    its parent agent exists. ``then``: asked after each finished run for more tasks (the levers'
+    confirmation, once their tuning is done); what it gives once is added once."""
     tag = SMOKE_TAG if smoke else ""
     budget = budget_for(smoke)
-    todo = to_run(tasks_for(seeds), tag, budget)
+    todo = to_run(tasks_for(seeds) if tasks is None else tasks, tag, budget)
     log(f"{len(todo)} runs to do" if todo else "all runs cached")
+    todo = list(todo)
     pending, results = list(todo), []
     done: set[Task] = set()
     failed: set[Task] = set()
@@ -192,13 +215,19 @@ def run_campaign(seeds: list[int], smoke: bool, jobs: int, log: Callable[[str], 
     def finished(t: Task, r: dict) -> None:
         (done if r["status"] == "ok" else failed).add(t)
         results.append(r)
+        more = [m for m in (then() if then else []) if m not in todo and m not in done]
+        if more:
+            new = to_run(more, tag, budget)
+            todo.extend(x for x in new if x not in todo)
+            pending.extend(x for x in new if x not in pending and x not in done)
+            log(f"{len(new)} runs added")
         curve = r.get("eval_returns") or [[float("nan")]]
         last = sum(curve[-1]) / len(curve[-1])
         log(f"{stage_dir(t.stage)}/{t.variant}/seed{t.seed} {r['status']} {r['wall_seconds']:.0f}s "
             f"greedy {last:.1f}" + (f" {r.get('error')}" if r["status"] != "ok" else ""))
 
     def next_ready() -> Task | None:
-        for t in sorted(pending, key=lambda t: (PRIORITY[t.variant], t.stage, t.seed)):
+        for t in sorted(pending, key=priority):
             if ready(t):
                 pending.remove(t)
                 return t
@@ -223,6 +252,28 @@ def run_campaign(seeds: list[int], smoke: bool, jobs: int, log: Callable[[str], 
     return results
 
 
+def campaign_tasks(seeds: list[int], smoke: bool) -> list[Task]:
+    """The campaign's runs and the levers' tuning runs (point 4)."""
+    return tasks_for(seeds) + tuning_tasks(split_for(smoke), seeds)
+
+
+def confirm_when_tuned(seeds: list[int], smoke: bool) -> Callable[[], list[Task]]:
+    """For run_campaign's ``then``: the chosen lever's confirmation runs, once its tuning is done."""
+    tag, split = (SMOKE_TAG if smoke else ""), split_for(smoke)
+    budget = dataclasses.asdict(budget_for(smoke))
+    given: list[Task] = []
+
+    def more() -> list[Task]:
+        if given:
+            return []
+        name = chosen(load(tag), budget, split)
+        if name is not None:
+            given.extend(confirm_tasks(split, seeds, name))
+        return list(given)
+
+    return more
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.campaign", description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=DEFAULT_SEEDS)
@@ -233,7 +284,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     seeds = list(range(a.first_seed, a.first_seed + a.seeds))
     if not a.report_only:
-        results = run_campaign(seeds, a.smoke, a.jobs)
+        results = run_campaign(seeds, a.smoke, a.jobs, tasks=campaign_tasks(seeds, a.smoke),
+                               then=confirm_when_tuned(seeds, a.smoke))
         if any(r["status"] != "ok" for r in results):
             print("some runs failed: see their JSON's traceback", file=sys.stderr)
     if a.smoke:

@@ -102,15 +102,14 @@ class Budget:
     n_steps: int = 1024
     batch_size: int = 256
     base_updates: int = 18          # stage 0 from zero: 294,912 steps
-    # cut for the machine's load (other engineers' test suites left the campaign ~0.3 of a core): first
-    # 4, 2 and 15 updates were planned, then 3, 1 and 4
-    stage_updates: int = 2          # after each surgery: 32,768 steps
+    stage_updates: int = 4          # after each surgery: 65,536 steps (the first campaign ran 2: runs/campaign@2u)
     branch_updates: int = 1         # naive and keep, from the chain's pre-surgery agent: 16,384 steps
-    scratch_cap_updates: int = 2    # scratch after each change: to the threshold or 32,768 steps
+    scratch_cap_updates: int = 12   # scratch after each change: to the threshold or 3x the stage's budget
     n_eval: int = 10                # greedy episodes on env seeds EVAL_SEED + i
-    # greedy return every stage must reach: fixed on a pilot base run (seed 99, not a campaign seed),
-    # whose greedy return first passed -200 at 213k steps and stayed near -150..-220 up to 262k
-    threshold: float = -200.0
+    # greedy return every stage must reach, fixed before the campaign by experiments/campaign_pilot.py
+    # (seed 99, not a campaign seed; its rule is in that module's doc): the pilot base ended at -162,
+    # a pilot agent from zero reached -115 within its first update, so -115 + 25 -> -90
+    threshold: float = -90.0
     hp: dict = field(default_factory=lambda: dict(
         n_epochs=4, gae_lambda=0.98, gamma=0.999, ent_coef=0.01))
 
@@ -130,7 +129,7 @@ class Task(NamedTuple):
     def deps(self) -> list[Task]:
         """The chain's agent this run starts from (first) and, for keep, the chain's run at its own
         stage (keep's run is that run when both surgeries make the same weights)."""
-        if self.variant in ("surgery", "naive", "keep") and self.stage > 0:
+        if (self.variant in ("surgery", "naive", "keep") or is_lever(self.variant)) and self.stage > 0:
             return [Task("surgery", self.stage - 1, self.seed)] + (
                 [Task("surgery", self.stage, self.seed)] if self.variant == "keep" else [])
         return []
@@ -145,6 +144,50 @@ def tasks_for(seeds: list[int]) -> list[Task]:
         out += [Task("scratch", k, s) for k in range(1, last)]   # stage 0's is the base, the last's the rerun
         out.append(Task("rerun", last, s))
     return out
+
+
+# Point 4 of issue 22: the levers of continue_from tried against the chain's own first updates (the
+# default surgery, plain load), each a branch from the chain's pre-surgery agent for the stage's budget;
+# tuned on TUNE, the one the rule chooses (experiments/campaign_levers.py) confirmed on CONFIRM.
+LEVERS: dict[str, dict[str, Any]] = {
+    "optimizer": {"optimizer": True},                           # Adam's moments carried through the plan
+    "lr_warmup": {"lr_warmup": 1, "lr_warmup_scale": 0.1},      # a tenth of the rate for the first update
+    "freeze": {"freeze_copied": 1},                             # the copied positions held for one update
+    "value_warmup": {"value_warmup": 1},                        # only the critic trains in the first update
+}
+LEVER_PREFIX = "lever-"
+
+
+def is_lever(variant: str) -> bool:
+    return variant.startswith(LEVER_PREFIX)
+
+
+def lever_kwargs(variant: str) -> dict[str, Any]:
+    return LEVERS[variant[len(LEVER_PREFIX):]]
+
+
+@dataclass(frozen=True)
+class Split:
+    """The stages and seeds the levers are tuned on, and the ones the choice is confirmed on."""
+
+    tune_stages: tuple[int, ...] = (1, 2)
+    tune_seeds: tuple[int, ...] = (0, 1)
+    confirm_stages: tuple[int, ...] = (3, 4, 5)
+    confirm_seeds: tuple[int, ...] = (2, 3, 4)
+
+
+def split_for(smoke: bool) -> Split:
+    # the smoke budget has one seed: both halves on it (every code path once, nothing to conclude)
+    return Split(tune_seeds=(0,), confirm_seeds=(0,)) if smoke else Split()
+
+
+def tuning_tasks(split: Split, seeds: list[int]) -> list[Task]:
+    return [Task(LEVER_PREFIX + name, k, s) for s in split.tune_seeds if s in seeds
+            for k in split.tune_stages for name in LEVERS]
+
+
+def confirm_tasks(split: Split, seeds: list[int], name: str) -> list[Task]:
+    return [Task(LEVER_PREFIX + name, k, s) for s in split.confirm_seeds if s in seeds for k in split.confirm_stages]
 
 
 COMMON = ("n_envs", "n_steps", "batch_size", "n_eval", "hp")
@@ -162,6 +205,8 @@ def relevant(variant: str, stage: int) -> tuple[str, ...]:
 def same_budget(r: dict, budget: Budget) -> bool:
     """Whether the cached run ``r`` ran with what ``budget`` says for its variant and stage."""
     mine, theirs = dataclasses.asdict(budget), r.get("budget") or {}
+    if is_lever(r["variant"]) and r.get("lever") != lever_kwargs(r["variant"]):
+        return False
     return all(theirs.get(f) == mine[f] for f in relevant(r["variant"], r["stage"]))
 
 
@@ -216,12 +261,14 @@ class Episodes(BaseCallback):
         super().__init__()
         self.steps: list[int] = []
         self.returns: list[float] = []
+        self.lengths: list[int] = []
 
     def _on_step(self) -> bool:
         for info in self.locals.get("infos", []):
             if "episode" in info:
                 self.steps.append(int(self.num_timesteps))
                 self.returns.append(float(info["episode"]["r"]))
+                self.lengths.append(int(info["episode"]["l"]))
         return True
 
 
@@ -240,6 +287,7 @@ def train(model, stage: Stage, budget: Budget, updates: int, stop_at: float | No
         evals.append(greedy_eval(model, stage, budget.n_eval))
     # every stage's model is a new one: its num_timesteps count from this call's start
     return {"eval_steps": steps, "eval_returns": evals, "train_steps": rec.steps, "train_returns": rec.returns,
+            "train_lengths": rec.lengths,
             "seconds": time.time() - t0, "cpu_seconds": time.process_time() - c0}
 
 

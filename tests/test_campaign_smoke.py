@@ -13,24 +13,29 @@ def campaign(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setenv("ONNX_SURGERY_EXPERIMENTS_RESULTS", str(root))
     try:
-        from experiments.campaign import main, run_campaign, tasks_for
+        from experiments.campaign import campaign_tasks, confirm_when_tuned, main, run_campaign, tasks_for
         from experiments.campaign_env import SMOKE_TAG
 
         lines: list[str] = []
         results = run_campaign([0], smoke=True, jobs=1, log=lines.append)
         again: list[str] = []
         run_campaign([0], smoke=True, jobs=1, log=again.append)
+        lever_log: list[str] = []
+        levers = run_campaign([0], smoke=True, jobs=1, log=lever_log.append, tasks=campaign_tasks([0], True),
+                              then=confirm_when_tuned([0], True))
         assert main(["--smoke", "--seeds", "1", "--report-only"]) == 0
     finally:
         mp.undo()
-    return dict(root=root, results=results, lines=lines, again=again, tasks=tasks_for([0]), tag=SMOKE_TAG)
+    return dict(root=root, results=results, lines=lines, again=again, tasks=tasks_for([0]), tag=SMOKE_TAG,
+                levers=levers, lever_log=lever_log)
 
 
 def test_every_run_succeeded_was_cached_and_resumes(campaign):
     bad = [(r["stage"], r["variant"], r.get("error")) for r in campaign["results"] if r["status"] != "ok"]
     assert not bad, bad
     assert len(campaign["results"]) == len(campaign["tasks"]) == 6 + 2 * 5 + 4 + 1
-    runs = sorted((campaign["root"] / "runs" / f"campaign{campaign['tag']}").glob("stage*/*/seed0.json"))
+    runs = sorted(p for p in (campaign["root"] / "runs" / f"campaign{campaign['tag']}").glob("stage*/*/seed0.json")
+                  if not p.parent.name.startswith("lever-"))   # the levers' runs: the test below
     assert len(runs) == len(campaign["tasks"])
     assert campaign["again"] == ["all runs cached"]
 
@@ -66,3 +71,25 @@ def test_keep_is_not_run_again_where_it_makes_the_surgery_weights(campaign):
     assert same == [2, 4], same   # the added inputs (legs, sensor) and the widening start differently
     for k in same:
         assert by[(k, "keep")]["eval_returns"] == by[(k, "surgery")]["eval_returns"][:2]
+
+
+def test_levers_tuned_then_the_chosen_one_confirmed(campaign):
+    """Point 4: every lever's tuning runs (stages 1-2) after the campaign's, then the chosen lever's
+    confirmation (stages 3-5) added once the tuning is done; each lever run records what it carried."""
+    from experiments.campaign_env import LEVERS
+
+    got = [(r["stage"], r["variant"], r["status"]) for r in campaign["levers"]]
+    assert all(st == "ok" for _, _, st in got), campaign["levers"]
+    tuned = sorted((k, v) for k, v, _ in got if k in (1, 2))
+    assert tuned == sorted((k, "lever-" + n) for k in (1, 2) for n in LEVERS)
+    confirmed = {v for k, v, _ in got if k >= 3}
+    assert len(confirmed) == 1 and sorted(k for k, _, _ in got if k >= 3) == [3, 4, 5]
+    assert "3 runs added" in campaign["lever_log"]
+    for r in campaign["levers"]:
+        name = r["variant"].removeprefix("lever-")
+        assert r["lever"] == LEVERS[name]
+        assert ("optimizer" in r["carried"]) == (name == "optimizer")
+        assert ("warmup" in r["carried"]) == (name != "optimizer")
+        assert len(r["eval_returns"]) == 2 and len(r["train_lengths"]) == len(r["train_returns"])
+    md = (campaign["root"] / f"campaign{campaign['tag']}.md").read_text()
+    assert "Point 4" in md and "Chosen by the rule" in md and "Confirmation:" in md

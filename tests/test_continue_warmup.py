@@ -9,13 +9,12 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
+from stable_baselines3 import DQN, PPO
+from toy_env import Toy
 
 import onnx_surgery
-from stable_baselines3 import DQN, PPO
-
 from onnx_surgery.converters import ConversionError
 from onnx_surgery.converters import sb3 as cs
-from toy_env import Toy
 
 warnings.filterwarnings("ignore")
 OLD_OBS, NEW_OBS, ACTS = ["a", "b", "c"], ["a", "d", "b", "c"], ["l", "r"]   # d is new
