@@ -104,7 +104,9 @@ class Budget:
     base_updates: int = 18          # stage 0 from zero: 294,912 steps
     stage_updates: int = 4          # after each surgery: 65,536 steps (the first campaign ran 2: runs/campaign@2u)
     branch_updates: int = 1         # naive and keep, from the chain's pre-surgery agent: 16,384 steps
-    scratch_cap_updates: int = 12   # scratch after each change: to the threshold or 3x the stage's budget
+    # scratch after each change: to the threshold or 2x the stage's budget (3x was planned; cut because
+    # the machine gave the campaign under half a core at the start, see RESULTS.md)
+    scratch_cap_updates: int = 8
     n_eval: int = 10                # greedy episodes on env seeds EVAL_SEED + i
     # greedy return every stage must reach, fixed before the campaign by experiments/campaign_pilot.py
     # (seed 99, not a campaign seed; its rule is in that module's doc): the pilot base ended at -162,
