@@ -122,30 +122,8 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
         )
     want = dict(RECIPE, **{k: C.check_flag(v, f"{k}=") for k, v in parts.items()})
     levers = W.check(algo, levers)
-    # every check that can refuse runs before anything is loaded: a refusal leaves algo as it was.
-    # A part asked for explicitly is refused when it cannot be carried; a part the recipe asks for by
-    # default is skipped instead, and the result says why.
-    skipped: dict[str, str] = {}
-    # parts that do not act on this algorithm (an on-policy agent): always skipped, and named
-    if want["exploration"] and not hasattr(algo, "exploration_schedule"):
-        skipped["exploration"] = f"{type(algo).__name__} has no exploration schedule"
-    if want["replay_buffer"] and getattr(old_algo, "replay_buffer", None) is None:
-        skipped["replay_buffer"] = f"the old {type(old_algo).__name__} has no replay buffer"
-    buffer = None
-    if want["replay_buffer"] and "replay_buffer" not in skipped:
-        try:
-            buffer = _prepare_buffer(algo, old_algo, plan)
-        except ConversionError as e:
-            if "replay_buffer" in parts:
-                raise
-            skipped["replay_buffer"] = str(e)
-    # the old rate is what its schedule reached; an old agent that never stepped reached none (SB3
-    # starts exploration_rate at 0.0, which would mean never exploring)
-    if want["exploration"] and "exploration" not in skipped and getattr(old_algo, "num_timesteps", 0) == 0:
-        why = "the old agent never stepped: it has no exploration rate to continue from"
-        if "exploration" in parts:
-            raise ConversionError(f"continue_from: exploration: {why}")
-        skipped["exploration"] = why
+    # every check that can refuse runs before anything is loaded: a refusal leaves algo as it was
+    skipped, buffer = _prepare_parts(algo, old_algo, plan, want, parts)
     log_std = _prepare_log_std(algo, old_algo, plan)
     if want["optimizer"]:
         _check_optimizers(algo, old_algo)
@@ -171,6 +149,34 @@ def load_continuing(algo: Any, result: Any, old_algo: Any, *, strict: bool = Tru
     if skipped:
         done["skipped"] = skipped
     return done
+
+
+def _prepare_parts(algo, old_algo, plan, want: dict, parts: dict) -> tuple[dict[str, str], dict | None]:
+    """The parts skipped (and why), and the buffer's carry prepared.  A part asked for explicitly is
+    refused when it cannot be carried; a part the recipe asks for by default is skipped instead, and
+    the result says why."""
+    skipped: dict[str, str] = {}
+    # parts that do not act on this algorithm (an on-policy agent): always skipped, and named
+    if want["exploration"] and not hasattr(algo, "exploration_schedule"):
+        skipped["exploration"] = f"{type(algo).__name__} has no exploration schedule"
+    if want["replay_buffer"] and getattr(old_algo, "replay_buffer", None) is None:
+        skipped["replay_buffer"] = f"the old {type(old_algo).__name__} has no replay buffer"
+    buffer = None
+    if want["replay_buffer"] and "replay_buffer" not in skipped:
+        try:
+            buffer = _prepare_buffer(algo, old_algo, plan)
+        except ConversionError as e:
+            if "replay_buffer" in parts:
+                raise
+            skipped["replay_buffer"] = str(e)
+    # the old rate is what its schedule reached; an old agent that never stepped reached none (SB3
+    # starts exploration_rate at 0.0, which would mean never exploring)
+    if want["exploration"] and "exploration" not in skipped and getattr(old_algo, "num_timesteps", 0) == 0:
+        why = "the old agent never stepped: it has no exploration rate to continue from"
+        if "exploration" in parts:
+            raise ConversionError(f"continue_from: exploration: {why}")
+        skipped["exploration"] = why
+    return skipped, buffer
 
 
 # ---------------------------------------------------------------- log_std
