@@ -253,8 +253,11 @@ def run_campaign(seeds: list[int], smoke: bool, jobs: int, log: Callable[[str], 
 
 
 def campaign_tasks(seeds: list[int], smoke: bool) -> list[Task]:
-    """The campaign's runs and the levers' tuning runs (point 4)."""
-    return tasks_for(seeds) + tuning_tasks(split_for(smoke), seeds)
+    """The campaign's runs, the levers' tuning runs (point 4), and scratch at the last stage capped like
+    the others (the rerun's first updates, the same run: it measures the last stage's scratch when the
+    session's machine time cannot hold the whole rerun)."""
+    last = len(STAGES) - 1
+    return tasks_for(seeds) + tuning_tasks(split_for(smoke), seeds) + [Task("scratch", last, s) for s in seeds]
 
 
 def confirm_when_tuned(seeds: list[int], smoke: bool) -> Callable[[], list[Task]]:

@@ -46,15 +46,17 @@ def tuning_lines(runs: dict, budget: dict, split: Split) -> list[str]:
     lines = [f"Tuning: stages {stages}, seeds {', '.join(map(str, split.tune_seeds))} ({n} cases), each lever "
              "a branch from the chain's pre-surgery agent for the stage's budget, paired with the chain's run "
              "(the default).", "",
-             "| lever (continue_from keywords) | collapses | worst - before, first 10% | greedy area | "
-             "length-weighted training return | score - default's (paired) |", "|---|---|---|---|---|---|",
+             "| lever (continue_from keywords) | collapses | worst - before, first 10% | worst - before, whole "
+             "stage | greedy area | length-weighted training return | score - default's (paired) |",
+             "|---|---|---|---|---|---|---|",
              f"| default (preserving surgery, fresh optimiser) | {base['collapses']} of {n} | {_ci(base['drop'])} "
-             f"| {_ci(base['area'])} | {_ci(base['train'])} | 0 |"]
+             f"| {_ci(base['drop_all'])} | {_ci(base['area'])} | {_ci(base['train'])} | 0 |"]
     order = rank(t)
     for name in order:
         s = t[name]
         lines.append(f"| {name} ({_settings(name)}) | {s['collapses']} of {n} | {_ci(s['drop'])} | "
-                     f"{_ci(s['area'])} | {_ci(s['train'])} | {fmt_ci(s['d_mean'], s['d_half'], 1)} |")
+                     f"{_ci(s['drop_all'])} | {_ci(s['area'])} | {_ci(s['train'])} | "
+                     f"{fmt_ci(s['d_mean'], s['d_half'], 1)} |")
     lines += ["", f"Chosen by the rule (fewest collapses, then the highest mean score difference): **{order[0]}**"
               + ("" if len(t) == len(LEVERS) else " (not every lever's tuning ran)") + ".", ""]
     return lines
@@ -73,12 +75,12 @@ def confirm_lines(runs: dict, budget: dict, split: Split) -> list[str]:
     stages = ", ".join(STAGES[k].name for k in split.confirm_stages)
     lines = [f"Confirmation: stages {stages}, seeds {', '.join(map(str, split.confirm_seeds))} ({s['n']} of "
              f"{want} cases ran), never used in the tuning.", "",
-             "| | collapses | worst - before, first 10% | greedy area | length-weighted training return |",
-             "|---|---|---|---|---|",
-             f"| default | {base['collapses']} of {s['n']} | {_ci(base['drop'])} | {_ci(base['area'])} | "
-             f"{_ci(base['train'])} |",
-             f"| {name} ({_settings(name)}) | {s['collapses']} of {s['n']} | {_ci(s['drop'])} | {_ci(s['area'])} | "
-             f"{_ci(s['train'])} |", "",
+             "| | collapses | worst - before, first 10% | worst - before, whole stage | greedy area | "
+             "length-weighted training return |", "|---|---|---|---|---|---|",
+             f"| default | {base['collapses']} of {s['n']} | {_ci(base['drop'])} | {_ci(base['drop_all'])} | "
+             f"{_ci(base['area'])} | {_ci(base['train'])} |",
+             f"| {name} ({_settings(name)}) | {s['collapses']} of {s['n']} | {_ci(s['drop'])} | "
+             f"{_ci(s['drop_all'])} | {_ci(s['area'])} | {_ci(s['train'])} |", "",
              f"Score, {name} - default (paired): {fmt_ci(s['d_mean'], s['d_half'], 1)}. "
              + (f"By the rule it pays: {name} is worth making the default for PPO." if pays(s) and s["n"] == want
                 else "By the rule it does not pay" + ("" if s["n"] == want else " (yet: not every case ran)")

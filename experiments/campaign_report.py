@@ -38,9 +38,10 @@ def reach(r: dict, threshold: float) -> float | None:
 
 
 def scratch_run(runs, k: int, last: int, seed: int) -> dict | None:
-    """Scratch after change k: its own run, or for the last stage the rerun (the same architecture
-    from zero, its prefix)."""
-    return runs.get((k, "rerun" if k == last else "scratch"), {}).get(seed)
+    """Scratch after change k: its own run, or for the last stage (whose scratch was added late, for
+    the machine time: the same run as the rerun's prefix) the rerun when that is missing."""
+    own = runs.get((k, "scratch"), {}).get(seed)
+    return own if own is not None or k != last else runs.get((k, "rerun"), {}).get(seed)
 
 
 def _ci(vals, d: int = 1) -> str:
@@ -142,9 +143,11 @@ def stage_rows(runs, budget: dict, seeds: list[int]) -> tuple[list[str], dict]:
         # not reached: counted at the budget (surgery) or the cap (scratch), so the ratio is a bound
         su = [reach(sr[s], T) for s in ks]
         sc = [reach(sc_runs[s], T) for s in ks]
-        limit = cap if k < last else budget["base_updates"] * budget["n_envs"] * budget["n_steps"] + stage_steps * k
+        rerun_steps = budget["base_updates"] * budget["n_envs"] * budget["n_steps"] + stage_steps * k
+        limits = [cap if sc_runs[s]["variant"] == "scratch" else rerun_steps for s in ks]
+        limit = max(limits)
         su_c = [stage_steps if x is None else x for x in su]
-        sc_c = [limit if x is None else x for x in sc]
+        sc_c = [lim if x is None else x for x, lim in zip(sc, limits)]
         for s, a, b in zip(ks, su_c, sc_c):
             saved[s] += b - a
         drops = [s for s, w, b in zip(ks, worst, before) if too_low(w, b)]

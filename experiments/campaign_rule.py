@@ -74,6 +74,9 @@ def summary(pairs: list[tuple[dict, dict]], budget: dict) -> dict:
     return {"n": len(pairs), "collapses": sum(collapsed(b, budget) for _, b in pairs),
             "default_collapses": sum(collapsed(a, budget) for a, _ in pairs),
             "drop": [worst_early(b, budget) - float(np.mean(b["pre_eval"])) for _, b in pairs],
+            # over the whole stage: a lever that holds the policy for the first update (value_warmup)
+            # cannot fall inside the window; this says whether it fell after it
+            "drop_all": [float(greedy(b).min()) - float(np.mean(b["pre_eval"])) for _, b in pairs],
             "area": [float(greedy(b).mean()) for _, b in pairs], "train": [train_weighted(b) for _, b in pairs],
             "d_score": d, "d_mean": m, "d_half": h}
 

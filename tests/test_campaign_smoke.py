@@ -78,14 +78,16 @@ def test_levers_tuned_then_the_chosen_one_confirmed(campaign):
     confirmation (stages 3-5) added once the tuning is done; each lever run records what it carried."""
     from experiments.campaign_env import LEVERS
 
-    got = [(r["stage"], r["variant"], r["status"]) for r in campaign["levers"]]
+    levers = [r for r in campaign["levers"] if r["variant"].startswith("lever-")]
+    assert [(r["stage"], r["variant"]) for r in campaign["levers"] if r not in levers] == [(5, "scratch")]
+    got = [(r["stage"], r["variant"], r["status"]) for r in levers]
     assert all(st == "ok" for _, _, st in got), campaign["levers"]
     tuned = sorted((k, v) for k, v, _ in got if k in (1, 2))
     assert tuned == sorted((k, "lever-" + n) for k in (1, 2) for n in LEVERS)
     confirmed = {v for k, v, _ in got if k >= 3}
     assert len(confirmed) == 1 and sorted(k for k, _, _ in got if k >= 3) == [3, 4, 5]
     assert "3 runs added" in campaign["lever_log"]
-    for r in campaign["levers"]:
+    for r in levers:
         name = r["variant"].removeprefix("lever-")
         assert r["lever"] == LEVERS[name]
         assert ("optimizer" in r["carried"]) == (name == "optimizer")
