@@ -35,7 +35,8 @@ def test_every_run_succeeded_was_cached_and_resumes(campaign):
     assert not bad, bad
     assert len(campaign["results"]) == len(campaign["tasks"]) == 6 + 2 * 5 + 4 + 1
     runs = sorted(p for p in (campaign["root"] / "runs" / f"campaign{campaign['tag']}").glob("stage*/*/seed0.json")
-                  if not p.parent.name.startswith("lever-"))   # the levers' runs: the test below
+                  if not p.parent.name.startswith("lever-")      # the levers' runs: the test below
+                  and not (p.parent.name == "scratch" and p.parent.parent.name.startswith("stage5")))
     assert len(runs) == len(campaign["tasks"])
     assert campaign["again"] == ["all runs cached"]
 
