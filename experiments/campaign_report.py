@@ -153,7 +153,10 @@ def stage_rows(runs, budget: dict, seeds: list[int]) -> tuple[list[str], dict]:
         drops = [s for s, w, b in zip(ks, worst, before) if too_low(w, b)]
         ratio = sum(su_c) / sum(sc_c) if sum(sc_c) else float("nan")
         goals["ratio"].append((STAGES[k].name, ratio, sum(x is None for x in su), sum(x is None for x in sc)))
-        goals["drops"].append((STAGES[k].name, drops, [w - b for w, b in zip(worst, before)]))
+        # where each drop happened: the surgery's own change (just after), or the first update(s)
+        at_surgery = [s for s, a, b in zip(ks, after, before) if s in drops and too_low(a, b)]
+        goals["drops"].append((STAGES[k].name, drops, [w - b for w, b in zip(worst, before)], at_surgery))
+        goals["steps"] = [x + y for x, y in zip(goals.get("steps", (0.0, 0.0)), (sum(su_c), sum(sc_c)))]
         miss_su = sum(x is None for x in su)
         miss_sc = sum(x is None for x in sc)
         n = budget["stage_updates"] + 1
@@ -370,9 +373,15 @@ def goal_lines(goals: dict) -> list[str]:
                                                 "the budget, so a bound)" if a or b else "")
                               for n, r, a, b in goals["ratio"]) + ".",
            f"- no stage's worst point more than {WORST_DROP_GOAL:.0%} below its pre-surgery return: "
-           + ("met on every stage and seed" if not any(d for _, d, _ in goals["drops"]) else "missed: "
-              + "; ".join(f"{n}, seeds {', '.join(map(str, d))} (worst - before: "
-                          f"{min(x for x in diff):.1f})" for n, d, diff in goals["drops"] if d)) + ".", ""]
+           + ("met on every stage and seed" if not any(d for _, d, _, _ in goals["drops"]) else "missed: "
+              + "; ".join(f"{n}, seeds {', '.join(map(str, d))} (worst - before: {min(x for x in diff):.1f}; "
+                          + (f"already just after the surgery: seeds {', '.join(map(str, at))}" if at
+                             else "at the first update, not the surgery")
+                          + ")" for n, d, diff, at in goals["drops"] if d)) + ".", ""]
+    su, sc = goals["steps"]
+    out.insert(3, f"- across the whole campaign (every stage's steps summed, seeds paired): surgery / scratch = "
+               f"{su / sc:.2f} ({su:,.0f} against {sc:,.0f} steps; the goal at most {STEPS_RATIO_GOAL:.2f}, OpenAI's "
+               "saving was about 4x)." if sc else "")
     return out
 
 
