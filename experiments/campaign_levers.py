@@ -82,9 +82,24 @@ def confirm_lines(runs: dict, budget: dict, split: Split) -> list[str]:
              f"| {name} ({_settings(name)}) | {s['collapses']} of {s['n']} | {_ci(s['drop'])} | "
              f"{_ci(s['drop_all'])} | {_ci(s['area'])} | {_ci(s['train'])} |", "",
              f"Score, {name} - default (paired): {fmt_ci(s['d_mean'], s['d_half'], 1)}. "
-             + (f"By the rule it pays: {name} is worth making the default for PPO." if pays(s) and s["n"] == want
+             + (f"By the rule it pays: {name} is the lever to use with PPO "
+                f"(`load_weights(new, result, continue_from=old, {_settings(name)})`); the levers stay opt-in in "
+                "`continue_from`, and the surgery's own default (preserve) is unchanged."
+                if pays(s) and s["n"] == want
                 else "By the rule it does not pay" + ("" if s["n"] == want else " (yet: not every case ran)")
                 + ": the default (no lever) stays."),
              f"A collapse: the worst greedy point in the first 10% of the stage (at least its first update) more "
              f"than {WORST_DROP_GOAL:.0%} of |before| below the pre-surgery return.", ""]
     return lines
+
+
+def confirm_summary(runs: dict, budget: dict, split: Split) -> str | None:
+    """One line for the section's summary: the chosen lever's confirmation against the default."""
+    name = chosen(runs, budget, split)
+    pairs = cases(runs, LEVER_PREFIX + name, split.confirm_stages, split.confirm_seeds) if name else []
+    if not pairs:
+        return None
+    s = summary(pairs, budget)
+    return (f"on the {s['n']} confirmation cases it collapsed at {s['collapses']} against the default's "
+            f"{s['default_collapses']}, score {fmt_ci(s['d_mean'], s['d_half'], 1)} (paired): "
+            + ("by the rule it pays." if pays(s) else "by the rule it does not pay."))

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from .campaign_env import SMOKE_TAG, STAGES, budget_for, same_budget, split_for, tasks_for
-from .campaign_levers import chosen, confirm_lines, tuning_lines
+from .campaign_levers import chosen, confirm_lines, confirm_summary, tuning_lines
 from .campaign_rule import WORST_DROP_GOAL, greedy, too_low, worst_early
 from .common import COLORS, first_reaching, fmt_ci, mean_ci, read_json, results_root
 from .metrics import rl_metrics
@@ -99,7 +99,7 @@ def in_short(runs, budget: dict, seeds: list[int], split) -> list[str]:
                    f"with the same total steps ({fmt_ci(m, h)}, paired){why}.")
     name = chosen(runs, budget, split)
     out.append("- point 4 (a lever of `continue_from` for the first updates, tuned on stages 1-2 and seeds 0-1): "
-               + (f"the rule chose {name}; its confirmation on stages and seeds it never saw is below."
+               + (f"the rule chose {name}; " + (confirm_summary(runs, budget, split) or "its confirmation did not run.")
                   if name else "not every lever's tuning ran."))
     return out + [""]
 
