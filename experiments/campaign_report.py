@@ -442,8 +442,9 @@ def section(tag: str = "") -> list[str]:
            "- **keep**: the same with `surgery(init=\"keep\")` (Canal and Taschin 2020); "
            f"{_updates(budget['branch_updates'])}.",
            f"- **scratch**: stage k's agent from zero, until its greedy return reaches the threshold or "
-           f"{budget['scratch_cap_updates']} updates ({budget['scratch_cap_updates'] * u:,} steps). The last "
-           "stage's scratch is the rerun's prefix.",
+           f"{budget['scratch_cap_updates']} updates ({budget['scratch_cap_updates'] * u:,} steps; 3x the stage's "
+           "budget was planned, cut to 2x when the machine gave the campaign under half a core). The last "
+           "stage's scratch is the rerun's prefix (the same run).",
            f"- **rerun**: the final architecture from zero for the campaign's whole budget "
            f"({budget['base_updates'] + budget['stage_updates'] * (len(STAGES) - 1)} updates), OpenAI's rerun.",
            "", f"Seeds: {', '.join(map(str, seeds)) or 'none finished'}. ± is the 95% t interval across seeds; "
