@@ -7,13 +7,14 @@ from typing import Any
 
 import numpy as np
 
-from .campaign_env import SMOKE_TAG, STAGES, budget_for, same_budget, tasks_for
+from .campaign_env import SMOKE_TAG, STAGES, budget_for, same_budget, split_for, tasks_for
+from .campaign_levers import chosen, confirm_lines, confirm_summary, tuning_lines
+from .campaign_rule import WORST_DROP_GOAL, greedy, too_low, worst_early
 from .common import COLORS, first_reaching, fmt_ci, mean_ci, read_json, results_root
 from .metrics import rl_metrics
 
-# the goals of issue 22
+# the goals of issue 22 (the other, no worst point more than 10% below: campaign_rule.WORST_DROP_GOAL)
 STEPS_RATIO_GOAL = 1 / 3       # surgery's steps to each threshold against scratch-after-each-change's
-WORST_DROP_GOAL = 0.10         # no stage's worst point more than 10% below its pre-surgery return
 
 
 def load(tag: str) -> dict[tuple[int, str], dict[int, dict]]:
@@ -31,31 +32,16 @@ def load(tag: str) -> dict[tuple[int, str], dict[int, dict]]:
     return out
 
 
-def greedy(r: dict) -> np.ndarray:
-    return np.asarray([np.mean(x) for x in r["eval_returns"]])
-
-
 def reach(r: dict, threshold: float) -> float | None:
     """Steps from the run's start to its first greedy point at or above the threshold."""
     return rl_metrics(r, threshold)["steps_to_threshold"]
 
 
-def worst_early(r: dict, budget: dict) -> float:
-    """The worst greedy point in the first 10% of the stage's budget, and at least through the first
-    update: the policy only moves at an update, so before it the worst is the just-after point."""
-    horizon = max(0.1 * budget["stage_updates"], 1) * budget["n_envs"] * budget["n_steps"]
-    g = greedy(r)
-    return float(g[np.asarray(r["eval_steps"]) <= horizon].min())
-
-
-def too_low(worst: float, before: float) -> bool:
-    return worst < before - WORST_DROP_GOAL * abs(before)
-
-
 def scratch_run(runs, k: int, last: int, seed: int) -> dict | None:
-    """Scratch after change k: its own run, or for the last stage the rerun (the same architecture
-    from zero, its prefix)."""
-    return runs.get((k, "rerun" if k == last else "scratch"), {}).get(seed)
+    """Scratch after change k: its own run, or for the last stage (whose scratch was added late, for
+    the machine time: the same run as the rerun's prefix) the rerun when that is missing."""
+    own = runs.get((k, "scratch"), {}).get(seed)
+    return own if own is not None or k != last else runs.get((k, "rerun"), {}).get(seed)
 
 
 def _ci(vals, d: int = 1) -> str:
@@ -77,7 +63,7 @@ def _updates(n: int) -> str:
     return f"{n} update" + ("" if n == 1 else "s")
 
 
-def in_short(runs, budget: dict, seeds: list[int]) -> list[str]:
+def in_short(runs, budget: dict, seeds: list[int], split) -> list[str]:
     """The section's findings in a few generated lines (the tables below hold the numbers)."""
     last = len(STAGES) - 1
     exact = [STAGES[k].name for k in range(1, last + 1)
@@ -111,8 +97,10 @@ def in_short(runs, budget: dict, seeds: list[int]) -> list[str]:
                - mean_ci(faster)[1] > 0 else "")
         out.append(f"- after the whole campaign the agent is {verdict} one rerun of the final architecture from zero "
                    f"with the same total steps ({fmt_ci(m, h)}, paired){why}.")
-    out.append("- point 4 of issue 22 (a collapse-preventing lever in `continue_from`, tuned on other seeds) was "
-               "not measured in this run.")
+    name = chosen(runs, budget, split)
+    out.append("- point 4 (a lever of `continue_from` for the first updates, tuned on stages 1-2 and seeds 0-1): "
+               + (f"the rule chose {name}; " + (confirm_summary(runs, budget, split) or "its confirmation did not run.")
+                  if name else "not every lever's tuning ran."))
     return out + [""]
 
 
@@ -155,15 +143,20 @@ def stage_rows(runs, budget: dict, seeds: list[int]) -> tuple[list[str], dict]:
         # not reached: counted at the budget (surgery) or the cap (scratch), so the ratio is a bound
         su = [reach(sr[s], T) for s in ks]
         sc = [reach(sc_runs[s], T) for s in ks]
-        limit = cap if k < last else budget["base_updates"] * budget["n_envs"] * budget["n_steps"] + stage_steps * k
+        rerun_steps = budget["base_updates"] * budget["n_envs"] * budget["n_steps"] + stage_steps * k
+        limits = [cap if sc_runs[s]["variant"] == "scratch" else rerun_steps for s in ks]
+        limit = max(limits)
         su_c = [stage_steps if x is None else x for x in su]
-        sc_c = [limit if x is None else x for x in sc]
+        sc_c = [lim if x is None else x for x, lim in zip(sc, limits)]
         for s, a, b in zip(ks, su_c, sc_c):
             saved[s] += b - a
         drops = [s for s, w, b in zip(ks, worst, before) if too_low(w, b)]
         ratio = sum(su_c) / sum(sc_c) if sum(sc_c) else float("nan")
         goals["ratio"].append((STAGES[k].name, ratio, sum(x is None for x in su), sum(x is None for x in sc)))
-        goals["drops"].append((STAGES[k].name, drops, [w - b for w, b in zip(worst, before)]))
+        # where each drop happened: the surgery's own change (just after), or the first update(s)
+        at_surgery = [s for s, a, b in zip(ks, after, before) if s in drops and too_low(a, b)]
+        goals["drops"].append((STAGES[k].name, drops, [w - b for w, b in zip(worst, before)], at_surgery))
+        goals["steps"] = [x + y for x, y in zip(goals.get("steps", (0.0, 0.0)), (sum(su_c), sum(sc_c)))]
         miss_su = sum(x is None for x in su)
         miss_sc = sum(x is None for x in sc)
         n = budget["stage_updates"] + 1
@@ -205,8 +198,8 @@ def from_zero_lines(runs, budget: dict, seeds: list[int]) -> list[str]:
             "lower bounds.", ""]
 
 
-# A second level, chosen after the run (the threshold fixed before it, -200, proved too weak: fresh
-# agents passed it by chance): how many total steps the chain and the rerun need to reach it.
+# A second level, a skill the base never had (chosen by the first campaign, after its -200 proved too
+# weak): how many total steps the chain and the rerun need to reach it.
 SKILL = 100.0
 
 
@@ -238,7 +231,7 @@ def skill_lines(runs, budget: dict, seeds: list[int]) -> list[str]:
 
     def txt(x):
         return "not reached" if x is None else f"{x:,.0f}"
-    return [f"Steps to greedy {SKILL:g} (a level chosen after the run, see above), campaign total steps of "
+    return [f"Steps to greedy {SKILL:g} (a skill the base never had), campaign total steps of "
             f"{total:,}: " + "; ".join(f"seed {s}: the campaign {txt(a)}, the rerun {txt(b)}" for s, a, b in rows)
             + ".", ""]
 
@@ -380,9 +373,15 @@ def goal_lines(goals: dict) -> list[str]:
                                                 "the budget, so a bound)" if a or b else "")
                               for n, r, a, b in goals["ratio"]) + ".",
            f"- no stage's worst point more than {WORST_DROP_GOAL:.0%} below its pre-surgery return: "
-           + ("met on every stage and seed" if not any(d for _, d, _ in goals["drops"]) else "missed: "
-              + "; ".join(f"{n}, seeds {', '.join(map(str, d))} (worst - before: "
-                          f"{min(x for x in diff):.1f})" for n, d, diff in goals["drops"] if d)) + ".", ""]
+           + ("met on every stage and seed" if not any(d for _, d, _, _ in goals["drops"]) else "missed: "
+              + "; ".join(f"{n}, seeds {', '.join(map(str, d))} (worst - before: {min(x for x in diff):.1f}; "
+                          + (f"already just after the surgery: seeds {', '.join(map(str, at))}" if at
+                             else "at the first update, not the surgery")
+                          + ")" for n, d, diff, at in goals["drops"] if d)) + ".", ""]
+    su, sc = goals["steps"]
+    out.insert(3, f"- across the whole campaign (every stage's steps summed, seeds paired): surgery / scratch = "
+               f"{su / sc:.2f} ({su:,.0f} against {sc:,.0f} steps; the goal at most {STEPS_RATIO_GOAL:.2f}, OpenAI's "
+               "saving was about 4x)." if sc else "")
     return out
 
 
@@ -419,6 +418,9 @@ def section(tag: str = "") -> list[str]:
           "`converters.sb3.load_weights`), against the same change done other ways. Generated by "
           "`python -m experiments.campaign` (`--report-only` regenerates this from the cached runs under "
           f"`experiments/results/runs/campaign{tag}/`).", "",
+          "The first campaign (2 updates a stage, threshold -200, no levers) is archived apart, under "
+          "`experiments/results/runs/campaign@2u/` (its plot `results/campaign@2u.png`); none of its runs is "
+          "in these tables.", "",
           "| stage | the change | observations | actions | pi and vf networks |", "|---|---|---|---|---|"]
     md += [f"| {k} {s.name} | {s.change} | {len(s.obs_units())} | {len(s.actions)} | {list(s.net_arch)} |"
            for k, s in enumerate(STAGES)]
@@ -440,15 +442,16 @@ def section(tag: str = "") -> list[str]:
            "- **keep**: the same with `surgery(init=\"keep\")` (Canal and Taschin 2020); "
            f"{_updates(budget['branch_updates'])}.",
            f"- **scratch**: stage k's agent from zero, until its greedy return reaches the threshold or "
-           f"{budget['scratch_cap_updates']} updates ({budget['scratch_cap_updates'] * u:,} steps). The last "
-           "stage's scratch is the rerun's prefix.",
+           f"{budget['scratch_cap_updates']} updates ({budget['scratch_cap_updates'] * u:,} steps; 3x the stage's "
+           "budget was planned, cut to 2x when the machine gave the campaign under half a core). The last "
+           "stage's scratch is the rerun's prefix (the same run).",
            f"- **rerun**: the final architecture from zero for the campaign's whole budget "
            f"({budget['base_updates'] + budget['stage_updates'] * (len(STAGES) - 1)} updates), OpenAI's rerun.",
            "", f"Seeds: {', '.join(map(str, seeds)) or 'none finished'}. ± is the 95% t interval across seeds; "
            "differences are paired by seed. A run that did not reach the threshold is counted at its "
            "budget (the chain's stage) or cap (scratch), so its steps and the savings are bounds.", ""]
     table, goals = stage_rows(runs, budget, seeds)
-    md += in_short(runs, budget, seeds)
+    md += in_short(runs, budget, seeds, split_for(tag == SMOKE_TAG))
     md += ["### Each surgery", "", *table, "",
            "Worst, first 10%: the lowest greedy point in the first 10% of the stage's budget, and at least "
            "through its first update. Seeds below -10%: how many seeds' worst point fell more than 10% "
@@ -458,6 +461,7 @@ def section(tag: str = "") -> list[str]:
     md += ["### Surgery against the naive load and keep (each branch from the same agent)", "",
            *branch_rows(runs, budget, seeds), "",
            "Greedy area: the mean greedy return over the branch's evaluation points.", ""]
+    md += lever_section(runs, budget, tag)
     rr = rerun_rows(runs, seeds)
     if rr:
         md += ["### The campaign against one rerun", "", *rr, "", *skill_lines(runs, budget, seeds)]
@@ -471,6 +475,19 @@ def section(tag: str = "") -> list[str]:
     md += ["Commands: `python -m experiments.campaign` (5 seeds, `--jobs 2`), "
            "`python -m experiments.campaign --report-only`, `python -m experiments.campaign --smoke`.", ""]
     return md
+
+
+def lever_section(runs, budget: dict, tag: str) -> list[str]:
+    from . import campaign_rule
+
+    split = split_for(tag == SMOKE_TAG)
+    lines = tuning_lines(runs, budget, split)
+    if not lines:
+        return []
+    rule = campaign_rule.__doc__.split("\n\n", 1)[1].strip()
+    return (["### Point 4: a lever of `continue_from` for the first updates after a surgery", "",
+             "The rule, fixed before any lever ran (experiments/campaign_rule.py):", "", rule, ""]
+            + lines + confirm_lines(runs, budget, split))
 
 
 def write_alone(tag: str) -> Path:
