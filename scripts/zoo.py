@@ -214,6 +214,8 @@ def run_model(model: Model, smoke: bool, timeout: float, deadline: float | None,
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=limit)
             status = "ran" if proc.returncode == 0 else f"child exited {proc.returncode}: " + \
                 (proc.stderr.strip().splitlines() or [""])[-1][:200]
+            if proc.returncode == -9:   # SIGKILL with nothing said: on this machine, the kernel's OOM killer
+                status = "child exited -9: killed, out of memory (the kernel's OOM killer; 24 GiB shared)"
         except subprocess.TimeoutExpired:
             status = f"timeout after {limit:.0f} s"
         data = json.loads(out.read_text()) if out.exists() and out.read_text() else {"rows": []}
