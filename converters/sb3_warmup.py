@@ -168,9 +168,10 @@ def install(algo: Any, result: Any, levers: dict[str, Any]) -> dict | None:
     if levers["lr_warmup"]:
         out["lr_warmup"] = {"updates": levers["lr_warmup"], "scale": float(levers["lr_warmup_scale"])}
     if levers["freeze_copied"]:
-        out["freeze_copied"] = {"updates": levers["freeze_copied"],
-                                "positions": int(sum(int(m.sum()) for _, m, _ in freeze.masked))}
+        out["freeze_copied"] = {
+            "updates": levers["freeze_copied"],
+            "positions": int(sum(int(m.sum()) for _, m, _ in freeze.masked)),
+        }
     if levers["value_warmup"]:
-        out["value_warmup"] = {"updates": levers["value_warmup"],
-                               "held": int(sum(p.numel() for p in value_hold.whole))}
+        out["value_warmup"] = {"updates": levers["value_warmup"], "held": int(sum(p.numel() for p in value_hold.whole))}
     return out

@@ -388,8 +388,11 @@ def _match(
             transform = "transpose"
         if not hits and value.size > 1:  # a reshape the exporter folded (timm's gamma.reshape(1, -1, 1, 1))
             flat = np.ascontiguousarray(value).ravel()
-            hits = [n for n, a in index.arrays.items()
-                    if a.size == value.size and a.dtype == value.dtype and np.array_equal(a.ravel(), flat)]
+            hits = [
+                n
+                for n, a in index.arrays.items()
+                if a.size == value.size and a.dtype == value.dtype and np.array_equal(a.ravel(), flat)
+            ]
             transform = "reshape"
         parts = [] if hits else index.find_rows(value)
         if hits:

@@ -136,7 +136,7 @@ class Conv(LayerKind):
         if not (a.grouped or b.grouped) or self.transpose:
             return None
         why = f"grouped convolution (group {b.group} -> {a.group})"
-        new_w, old_w = new.in_size // a.group, old.in_size // b.group   # inputs per group
+        new_w, old_w = new.in_size // a.group, old.in_size // b.group  # inputs per group
         rows = np.flatnonzero(out_map >= 0)
         if not len(rows):
             return np.full(new_w, -1, dtype=np.int64)

@@ -78,8 +78,10 @@ def _elementwise(p: Walk, k, node, ins):
         if aligned(other, out_rank) != axis:
             raise SurgeryError(f"{where}: its operands carry units on different axes; cannot pair them")
         if len(other.ids) == 1 < widest:
-            p.notes.append(f"{p.gi.node_label(k)}: an operand's single unit is broadcast over the other's "
-                           "units (the value of a dueling head added to each action); the result carries those")
+            p.notes.append(
+                f"{p.gi.node_label(k)}: an operand's single unit is broadcast over the other's "
+                "units (the value of a dueling head added to each action); the result carries those"
+            )
             continue
         p.table.unify(ids, other.ids, where)
     # a constant operand that varies along the unit axis is a per-unit parameter outside any layer
