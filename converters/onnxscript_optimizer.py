@@ -11,7 +11,18 @@ from typing import Any
 
 @contextlib.contextmanager
 def keep_batchnorm() -> Iterator[None]:
-    """Run the onnxscript optimizer without BN folding and optional-bias removal."""
+    """Run the onnxscript optimizer without BN folding and optional-bias removal.
+
+    BatchNormalization stays a node, so a surgery finds it as a norm layer with its own
+    parameters, and a Conv keeps its bias input even where the bias is zero.
+
+    Returns:
+        A context manager; onnxscript's default rewrite rules are restored on exit.
+
+    Examples:
+        >>> with keep_batchnorm():
+        ...     program.optimize()  # a torch.onnx.ONNXProgram from the dynamo exporter
+    """
     try:
         import onnxscript.rewriter as rw
         from onnxscript.rewriter.rules.common import _fuse_batchnorm, _remove_optional_bias
@@ -29,7 +40,17 @@ def keep_batchnorm() -> Iterator[None]:
 
 def optimize_unfolded_tables(prog: Any) -> None:
     """onnxscript's optimizer, except that a parameter read through an index (Swin's and MaxViT's relative
-    position bias table) stays a Gather: folded, the gathered values are a constant no parameter maps to."""
+    position bias table) stays a Gather: folded, the gathered values are a constant no parameter maps to.
+
+    Args:
+        prog: a ``torch.onnx.ONNXProgram``; its model is optimised in place.
+
+    Returns:
+        None.
+
+    Examples:
+        >>> optimize_unfolded_tables(program)  # program = torch.onnx.export(..., dynamo=True)
+    """
     try:
         from onnxscript.optimizer import optimize_ir
     except ImportError:  # pragma: no cover - other onnxscript layouts
@@ -46,6 +67,17 @@ def optimize_unfolded_tables(prog: Any) -> None:
 
 
 def optimize(prog: Any) -> None:
-    """Optimise a torch ONNXProgram in place, as the module docstring says."""
+    """Optimise a torch ONNXProgram in place, as the module docstring says.
+
+    Args:
+        prog: a ``torch.onnx.ONNXProgram`` from the dynamo exporter.
+
+    Returns:
+        None.
+
+    Examples:
+        >>> program = torch.onnx.export(net, (x,), dynamo=True, optimize=False)
+        >>> optimize(program)  # what converters.torch.export runs before saving
+    """
     with keep_batchnorm():
         optimize_unfolded_tables(prog)

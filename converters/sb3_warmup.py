@@ -37,7 +37,23 @@ DEFAULTS: dict[str, Any] = {"lr_warmup": 0, "lr_warmup_scale": 0.1, "freeze_copi
 
 
 def check(algo: Any, levers: dict[str, Any]) -> dict[str, Any]:
-    """The levers with their defaults filled in, or a one-line refusal (before anything is loaded)."""
+    """The levers with their defaults filled in, or a one-line refusal (before anything is loaded).
+
+    Args:
+        algo: the new SB3 agent that ``continue_from`` loads into.
+        levers: the lever keywords given to ``load_weights`` (any subset of ``LEVERS``).
+
+    Returns:
+        Every lever with its value: counts as ints, the scale as a number in (0, 1].
+
+    Raises:
+        ConversionError: a count that is not an int >= 0, a scale outside (0, 1], or a lever
+            asked of an agent that is not PPO/A2C.
+
+    Examples:
+        >>> check(ppo, {"value_warmup": 1})
+        {'lr_warmup': 0, 'lr_warmup_scale': 0.1, 'freeze_copied': 0, 'value_warmup': 1}
+    """
     out = dict(DEFAULTS, **levers)
     for k in ("lr_warmup", "freeze_copied", "value_warmup"):
         v = out[k]
@@ -64,14 +80,29 @@ def _on_policy(algo: Any) -> bool:
 @dataclass
 class Hold:
     """Parameters held still, wholly (they skip the optimiser) or at masked positions (their values
-    restored after each step), while a lever is on."""
+    restored after each step), while a lever is on.
+
+    Examples:
+        >>> hold = policy_only(ppo)  # the policy's parameters, held whole
+        >>> len(hold.masked)
+        0
+    """
 
     whole: list[torch.nn.Parameter] = field(default_factory=list)
     masked: list[tuple[torch.nn.Parameter, torch.Tensor, torch.Tensor]] = field(default_factory=list)
 
 
 class Warmup:
-    """The hooks of the levers on one agent's optimiser, for the first updates after the load."""
+    """The hooks of the levers on one agent's optimiser, for the first updates after the load.
+
+    An update is one call of the agent's ``train()`` (``n_epochs`` optimiser epochs), counted from
+    the agent's ``_n_updates`` at install time; once every lever's count has passed, the hooks do
+    nothing (torch will not remove a hook while its hooks run).
+
+    Examples:
+        >>> Warmup(ppo, check(ppo, {"lr_warmup": 2}), Hold(), Hold()).on("lr_warmup")
+        True
+    """
 
     def __init__(self, algo: Any, levers: dict[str, Any], freeze: Hold, value_hold: Hold) -> None:
         self.algo = algo
@@ -128,7 +159,20 @@ class Warmup:
 
 def copied_masks(algo: Any, result: Any) -> Hold:
     """Each exported parameter's positions the surgery copied from the old model (its plan's
-    sources), as torch masks with the values to hold them at."""
+    sources), as torch masks with the values to hold them at.
+
+    Args:
+        algo: the new SB3 agent, its weights already loaded from ``result``.
+        result: the ``Result`` of ``onnx_surgery.surgery`` (its plan says what was copied).
+
+    Returns:
+        A Hold of masked parameters: a mask is True where the plan copied the position.
+
+    Examples:
+        >>> hold = copied_masks(ppo, result)
+        >>> sorted(m.dtype for _, m, _ in hold.masked)[0]
+        torch.bool
+    """
     from onnx_surgery.remap import sources
 
     module = P.policy_spec(algo, P.algo_kind(algo)).module
@@ -149,7 +193,18 @@ def copied_masks(algo: Any, result: Any) -> Hold:
 
 def policy_only(algo: Any) -> Hold:
     """Every parameter of the optimiser the value function does not own (the policy's network, its
-    action head, log_std; a features extractor it shares with the policy)."""
+    action head, log_std; a features extractor it shares with the policy).
+
+    Args:
+        algo: a PPO or A2C agent.
+
+    Returns:
+        A Hold of whole parameters, for ``value_warmup``.
+
+    Examples:
+        >>> len(policy_only(ppo).whole) > 0
+        True
+    """
     pol = algo.policy
     value = {id(p) for m in (pol.mlp_extractor.value_net, pol.value_net) for p in m.parameters()}
     if not getattr(pol, "share_features_extractor", True):
@@ -158,7 +213,21 @@ def policy_only(algo: Any) -> Hold:
 
 
 def install(algo: Any, result: Any, levers: dict[str, Any]) -> dict | None:
-    """Put the levers asked for on ``algo`` (after its weights are loaded); what was put, or None."""
+    """Put the levers asked for on ``algo`` (after its weights are loaded); what was put, or None.
+
+    Args:
+        algo: the new PPO/A2C agent, its weights loaded.
+        result: the ``Result`` of the surgery (``freeze_copied`` reads its plan).
+        levers: the checked levers (``check``).
+
+    Returns:
+        Per lever put, its updates and what it holds (``continue_from``'s report), or None when
+        no lever is on.
+
+    Examples:
+        >>> install(ppo, result, check(ppo, {"value_warmup": 1}))["value_warmup"]["updates"]
+        1
+    """
     if not any(levers[k] for k in ("lr_warmup", "freeze_copied", "value_warmup")):
         return None
     freeze = copied_masks(algo, result) if levers["freeze_copied"] else Hold()
