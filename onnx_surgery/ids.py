@@ -98,7 +98,7 @@ def default_layer_id(
     weight_module: str | None = None,
     exporter_name: str | None = None,
 ) -> str:
-    """The layer id where no annotation says otherwise (see README, 'Defaults'), from what the
+    """The layer id where no annotation says otherwise (docs/concepts.md, 'The annotation contract'), from what the
     normalisation passes found, in this order: `exporter_scope` (the module an exporter recorded for
     the node), `weight_module` (the module its weight's name gives), the scope in the node's name, then
     `exporter_name` (the id an exporter's name of a fused node implies)."""

@@ -84,7 +84,7 @@ class Propagation:
                 carried = next(i for i, t in zip(node.input, ins) if t)
                 raise SurgeryError(
                     f"{self.gi.where}: {self.gi.node_label(k)} ({node.op_type}) reads unit-carrying tensor {carried!r} "
-                    "and onnx-surgery has no rule for this op; see README 'Supported ops'"
+                    "and onnx-surgery has no rule for this op; see 'Layers and ops' in docs/concepts.md"
                 )
             if not props(node.op_type).grid and any(t is not None and t.grid for t in ins):
                 raise SurgeryError(
