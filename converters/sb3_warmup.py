@@ -33,6 +33,7 @@ from . import _common as C
 from . import sb3_policies as P
 
 LEVERS = ("lr_warmup", "lr_warmup_scale", "freeze_copied", "value_warmup")
+COUNTED = ("lr_warmup", "freeze_copied", "value_warmup")  # the levers that last N updates
 DEFAULTS: dict[str, Any] = {"lr_warmup": 0, "lr_warmup_scale": 0.1, "freeze_copied": 0, "value_warmup": 0}
 
 
@@ -55,7 +56,7 @@ def check(algo: Any, levers: dict[str, Any]) -> dict[str, Any]:
         {'lr_warmup': 0, 'lr_warmup_scale': 0.1, 'freeze_copied': 0, 'value_warmup': 1}
     """
     out = dict(DEFAULTS, **levers)
-    for k in ("lr_warmup", "freeze_copied", "value_warmup"):
+    for k in COUNTED:
         v = out[k]
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
             raise ConversionError(f"continue_from: {k}= takes a number of updates (an int >= 0), got {v!r}")
@@ -63,7 +64,7 @@ def check(algo: Any, levers: dict[str, Any]) -> dict[str, Any]:
     scale = out["lr_warmup_scale"]
     if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale <= 1:
         raise ConversionError(f"continue_from: lr_warmup_scale= takes a number in (0, 1], got {scale!r}")
-    if any(out[k] for k in ("lr_warmup", "freeze_copied", "value_warmup")) and not _on_policy(algo):
+    if any(out[k] for k in COUNTED) and not _on_policy(algo):
         raise ConversionError(
             f"continue_from: lr_warmup, freeze_copied and value_warmup count PPO/A2C updates; "
             f"a {type(algo).__name__} has none"
@@ -138,7 +139,7 @@ class Warmup:
 
     def _pre(self, opt: torch.optim.Optimizer, args: Any, kwargs: Any) -> None:
         self.saved_lr = []
-        if not any(self.on(k) for k in ("lr_warmup", "freeze_copied", "value_warmup")):
+        if not any(self.on(k) for k in COUNTED):
             return  # every lever is over (torch refuses to drop a hook while it runs its hooks)
         for hold in self._holds():
             for p in hold.whole:
@@ -228,7 +229,7 @@ def install(algo: Any, result: Any, levers: dict[str, Any]) -> dict | None:
         >>> install(ppo, result, check(ppo, {"value_warmup": 1}))["value_warmup"]["updates"]
         1
     """
-    if not any(levers[k] for k in ("lr_warmup", "freeze_copied", "value_warmup")):
+    if not any(levers[k] for k in COUNTED):
         return None
     freeze = copied_masks(algo, result) if levers["freeze_copied"] else Hold()
     value_hold = policy_only(algo) if levers["value_warmup"] else Hold()
