@@ -213,7 +213,11 @@ def test_search_finds_a_term(browser, served):
     browser.find_element(By.CSS_SELECTOR, "label[for='__search']").click()
     box = WebDriverWait(browser, 30).until(ec.element_to_be_clickable((By.CSS_SELECTOR, "input.md-search__input")))
     box.send_keys(SEARCH_TERM)
-    hits = WebDriverWait(browser, 60).until(
-        lambda d: d.find_elements(By.CSS_SELECTOR, ".md-search-result__item") or False
-    )
-    assert hits and SEARCH_TERM in hits[0].text.lower()
+    from selenium.common.exceptions import StaleElementReferenceException
+
+    def first_hit(d):  # the results list re-renders as the search index loads: read it in one go
+        items = d.find_elements(By.CSS_SELECTOR, ".md-search-result__item")
+        return items[0].text.lower() if items else False
+
+    first = WebDriverWait(browser, 60, ignored_exceptions=[StaleElementReferenceException]).until(first_hit)
+    assert SEARCH_TERM in first
