@@ -195,6 +195,7 @@ def _session(model: onnx.ModelProto, values: dict | None = None):
     opts = ort.SessionOptions()
     opts.log_severity_level = 4  # fatal only: the command prints one line per error
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    opts.enable_cpu_mem_arena = False  # the arena rounds up what a run asks for: GPT-2's peak 2.07 -> 1.79 GB
 
     def open_session(src: str | bytes):  # with these options (read when it opens), on the CPU
         return ort.InferenceSession(src, opts, providers=["CPUExecutionProvider"])
