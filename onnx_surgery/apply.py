@@ -13,7 +13,7 @@ import onnx
 from onnx import helper, numpy_helper
 
 from .errors import SurgeryError
-from .init import zeros_
+from .init import along, zeros_
 from .plan_value import LayerPlan, Plan, SlotPlan
 from .remapped import RemappedTensor, slab_axis
 from .tensorplan import Fill, TensorPlan, core_axes
@@ -148,7 +148,7 @@ class Applier:
             return
         seen[rows] = True
         r = _run(rows)
-        block = old[(slice(None),) * ax + (r,)] if r is not None else np.take(old, rows, axis=ax)
+        block = old[along(ax, r)] if r is not None else np.take(old, rows, axis=ax)
         bad = _nonfinite(block)
         if bad:
             self.nan_counts[name] = self.nan_counts.get(name, 0) + bad
@@ -207,7 +207,7 @@ class Applier:
             ax = slab_axis(out.shape)
             lo = rows[0]
             maps[ax] = maps[ax][rows[0] : rows[1]]
-            out = out[(slice(None),) * ax + (slice(rows[0], rows[1]),)]
+            out = out[along(ax, slice(rows[0], rows[1]))]
         if cols is not None:
             maps[1], out = maps[1][cols:], out[:, cols:]
             tp = replace(tp, fills=tuple(_from_column(f, cols) for f in tp.fills))
@@ -306,7 +306,7 @@ def _move_values(
         miss = np.flatnonzero(m < 0)
         if len(miss):
             r = _run(miss)
-            idx = (slice(None),) * a + (r if r is not None else miss,)
+            idx = along(a, r if r is not None else miss)
             out[idx] = src[idx]
     for fill in tp.fills:
         if fill.value == "zero":  # the rest of the uncovered positions keep the new model's values
@@ -379,9 +379,7 @@ def _share_and_perturb(out: np.ndarray, roles: tuple[str, ...], tp: TensorPlan, 
     block = np.take(out, pos, axis=axis)
     rng = np.random.default_rng([zlib.crc32(tp.name.encode()), lo])
     scale = float(block.std()) or 1.0
-    index: list[slice | np.ndarray] = [slice(None)] * out.ndim
-    index[axis] = pos
-    out[tuple(index)] = block + (noise * scale * rng.standard_normal(block.shape)).astype(out.dtype)
+    out[along(axis, pos)] = block + (noise * scale * rng.standard_normal(block.shape)).astype(out.dtype)
 
 
 def _same(a, b) -> bool:

@@ -17,7 +17,7 @@ import onnx
 
 from .errors import SurgeryError
 from .io import tensor_nbytes
-from .io.tensors import subgraphs
+from .io.tensors import outer_reads, subgraphs
 
 MAX_LIVE = 8  # activations that may cross a cut: more, and the position is not one
 SLAB_MIN_ROWS = 512  # a Gemm run in slabs of its weight rows: no slab narrower (see slab_rows)
@@ -57,14 +57,7 @@ class Block:
 
 def subgraph_reads(node: onnx.NodeProto) -> set[str]:
     """Names a node's subgraphs (If, Loop, Scan bodies) read from the enclosing graph."""
-    out: set[str] = set()
-    for g in subgraphs(node):
-        local = {i.name for i in g.input} | {t.name for t in g.initializer}
-        for n in g.node:
-            local.update(n.output)
-        for n in g.node:
-            out.update(x for x in list(n.input) + sorted(subgraph_reads(n)) if x and x not in local)
-    return out
+    return {x for g in subgraphs(node) for x in outer_reads(g)}
 
 
 def reads(node: onnx.NodeProto) -> list[str]:

@@ -12,6 +12,7 @@ from onnx import numpy_helper
 
 from .attributes import attr as attr  # read by the layer kinds and rules from here
 from .errors import SurgeryError
+from .io import model_shell, tensor_header
 
 _SMALL = 4096  # initializers up to this many bytes keep their data for shape inference
 FLOAT_TYPES = (onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE, onnx.TensorProto.FLOAT16, onnx.TensorProto.BFLOAT16)
@@ -29,24 +30,13 @@ def tensor_array(tensor: onnx.TensorProto) -> np.ndarray:
 
 def _skeleton(model: onnx.ModelProto) -> onnx.ModelProto:
     """The model without large tensor payloads: cheap to copy, check and shape-infer."""
-    sk = onnx.ModelProto()
-    sk.ir_version = model.ir_version
-    sk.opset_import.extend(model.opset_import)
-    sk.functions.extend(model.functions)
-    g = sk.graph
-    src = model.graph
-    g.name = src.name
-    g.node.extend(src.node)
-    g.input.extend(src.input)
-    g.output.extend(src.output)
-    g.value_info.extend(src.value_info)
-    for init in src.initializer:
-        t = g.initializer.add()
+    sk = model_shell(model, ("initializer", "sparse_initializer"))
+    for init in model.graph.initializer:
+        t = sk.graph.initializer.add()
         if init.ByteSize() <= _SMALL:
             t.CopyFrom(init)
         else:
-            t.name, t.data_type = init.name, init.data_type
-            t.dims.extend(init.dims)
+            t.CopyFrom(tensor_header(init))
             t.raw_data = b""
     return sk
 

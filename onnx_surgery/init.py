@@ -5,12 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 
+def along(axis: int, positions) -> tuple:
+    """The index of `positions` (a list, an array or a slice) along `axis` (every position of the axes before it)."""
+    return (slice(None),) * axis + (positions,)
+
+
 def zeros_(a: np.ndarray, axis: int, positions: np.ndarray) -> None:
     """Zero the slices of `a` at `positions` along `axis`."""
     if len(positions):
-        index: list[slice | np.ndarray] = [slice(None)] * a.ndim
-        index[axis] = positions
-        a[tuple(index)] = 0
+        a[along(axis, positions)] = 0
 
 
 def eye_(

@@ -10,6 +10,7 @@ from . import contract
 from . import ids as idmod
 from .errors import SurgeryError
 from .graph import GraphIndex
+from .io.tensors import outer_reads
 from .kinds import Layer, kinds_for_op
 from .kinds.base import init_shape, is_weight
 from .normalise import normalise
@@ -104,7 +105,7 @@ class LayerFinder:
         uses = []
         for a in node.attribute:
             if a.type == onnx.AttributeProto.GRAPH:
-                uses += [t for t in _outer_names(a.g) if t in gi.inits and gi.inits[t].ByteSize() > 64]
+                uses += [t for t in outer_reads(a.g) if t in gi.inits and gi.inits[t].ByteSize() > 64]
                 uses += _own_weights(a.g)
         uses += [i for i in node.input if i in gi.inits and len(gi.inits[i].dims) >= 2]
         if uses:
@@ -153,20 +154,6 @@ def _own_weights(g) -> list[str]:
                 for sub in a.graphs:
                     out += _own_weights(sub)
     return out
-
-
-def _outer_names(g: onnx.GraphProto) -> set[str]:
-    """Names a subgraph reads from its enclosing scope."""
-    local = {i.name for i in g.input} | {t.name for t in g.initializer}
-    for n in g.node:
-        local.update(n.output)
-    used: set[str] = set()
-    for n in g.node:
-        used.update(i for i in n.input if i and i not in local)
-        for a in n.attribute:
-            if a.type == onnx.AttributeProto.GRAPH:
-                used |= _outer_names(a.g) - local
-    return used
 
 
 def find_layers(gi: GraphIndex) -> list[Layer]:

@@ -17,9 +17,10 @@ import numpy as np
 from onnx import numpy_helper
 
 from .errors import SurgeryError
+from .init import along
 from .io import LazyTensor
 from .remap import sources
-from .verify import along, auto_samples, headers_only, make_feeds, session
+from .verify import auto_samples, headers_only, make_feeds, session
 from .verify import verify as _verify
 
 DEFAULTS = {"small": {"tolerance": 0.01}, "shrink": {"shrink": 0.8, "noise": 0.2}}  # the numbers of each mode

@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .errors import SurgeryError
+from .init import along
 from .plan_value import Plan
 from .tensorplan import WEIGHT_SLOTS, core_axes
 
@@ -67,9 +68,7 @@ class Source:
         mask = np.zeros(self.new_core, dtype=bool)
         for axis, role in enumerate(self.roles):
             if role in ("in", "self") or role.startswith("k"):
-                idx: list[slice | np.ndarray] = [slice(None)] * len(self.roles)
-                idx[axis] = np.flatnonzero(self.maps[axis] < 0)
-                mask[tuple(idx)] = True
+                mask[along(axis, np.flatnonzero(self.maps[axis] < 0))] = True
         return mask.reshape(self.new_shape)
 
 

@@ -51,11 +51,8 @@ class UnitTable:
 
     def union(self, a: str, b: str) -> bool:
         """Join two classes; False when both are fixed (declared) ids that differ."""
-        parent = self.parent
-        if a not in parent:
-            self.add(a)
-        if b not in parent:
-            self.add(b)
+        self.add(a)
+        self.add(b)
         ra, rb = self.find(a), self.find(b)
         if ra == rb:
             return True

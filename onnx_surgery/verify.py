@@ -16,6 +16,7 @@ import onnx
 from . import verify_blocks
 from .analyse import ModelView, Port
 from .errors import SurgeryError
+from .init import along
 from .io import LazyTensor, model_shell, tensor_header
 from .io.tensors import set_external
 from .progress import Progress
@@ -372,11 +373,6 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
             _feed_shape(old.where, n, port.shape, None, samples, sizes_old), _np_type(port.elem_type)
         )
     return feeds_old, feeds_new
-
-
-def along(axis: int, positions: list[int]) -> tuple:
-    """The index of `positions` along `axis` (every position of the axes before it)."""
-    return (slice(None),) * axis + (positions,)
 
 
 def _select(value: np.ndarray, port: Port, units: list[str]) -> np.ndarray:

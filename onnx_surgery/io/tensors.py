@@ -41,6 +41,18 @@ def subgraphs(node: onnx.NodeProto) -> Iterable[onnx.GraphProto]:
         yield from a.graphs
 
 
+def outer_reads(g: onnx.GraphProto) -> set[str]:
+    """Names a subgraph reads from its enclosing scope, its own subgraphs' outer references included."""
+    local = {i.name for i in g.input} | {t.name for t in g.initializer}
+    for n in g.node:
+        local.update(n.output)
+    out: set[str] = set()
+    for n in g.node:
+        nested = {x for sub in subgraphs(n) for x in outer_reads(sub)}
+        out.update(x for x in list(n.input) + sorted(nested) if x and x not in local)
+    return out
+
+
 def elem_bits(data_type: int) -> int | None:
     """Bits per element of a tensor data type, None for a type this onnx does not know (or UNDEFINED)."""
     if data_type in SUB_BYTE_BITS:
