@@ -90,18 +90,13 @@ class Result:
             PosixPath('cartpole_obs4.trained.onnx')
         """
         start = time.perf_counter()
-        if self.data is None:
-            out = save(self._model, path, inputs=list(self.inputs))
-        else:
-            # a new model that kept its weights in external data gets an output that does too
-            external = any(t.data_location == onnx.TensorProto.EXTERNAL for t in self.plan.new.model.graph.initializer)
-            bar = Progress(self.progress)
-            out = save(
-                self._model, path, inputs=list(self.inputs), data=self.data, progress=bar, external=external or None
-            )
-            for v in self.data.values():  # kept whole for verification: not needed any more
-                if isinstance(v, LazyTensor):
-                    v.drop()
+        # with data (streamed): a new model that kept its weights in external data gets an output that does too
+        external = any(t.data_location == onnx.TensorProto.EXTERNAL for t in self.plan.new.model.graph.initializer)
+        bar = Progress(self.progress)
+        out = save(self._model, path, inputs=list(self.inputs), data=self.data, progress=bar, external=external or None)
+        for v in (self.data or {}).values():  # kept whole for verification: not needed any more
+            if isinstance(v, LazyTensor):
+                v.drop()
         self.timings["save"] = time.perf_counter() - start
         return out
 

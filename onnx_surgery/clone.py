@@ -85,23 +85,18 @@ def plan_clones(old, new, plans, reasons: list[str], noise: float) -> dict[str, 
     src = clone_sources(old, new, plans)
     table = new.table
     tied = _tied_projections(new, plans)
-    for lp in plans:
-        if lp.status != "transferred" or not lp.copy:
-            continue
+    copied = [lp for lp in plans if lp.status == "transferred" and lp.copy]
+    for lp in copied:
         layer = lp.new
         if not layer.kind_spec.reads_indices and lp.in_map is not None:
             lp.in_map, _ = _patch(lp.in_map, layer.in_ids, lp.old.in_ids, src, table)
         lp.out_map, lp.cloned = _patch(lp.out_map, layer.out_ids, lp.old.out_ids, src, table)
         if layer.tied:  # a norm or depthwise conv: its units are its input's, copied with them
             lp.cloned = np.flatnonzero(copies(lp.out_map) > 1)
-        if layer.kind_spec.reads_indices:
-            lp.units["out"] = count_units(lp.out_map, len(lp.old.out_ids))
-        else:
+        if not layer.kind_spec.reads_indices:  # (the keys are there already: their order stays)
             lp.units["in"] = count_units(lp.in_map, len(lp.old.in_ids))
-            lp.units["out"] = count_units(lp.out_map, len(lp.old.out_ids))
-    for lp in plans:  # the divisors, once every map points at its copies
-        if lp.status != "transferred" or not lp.copy:
-            continue
+        lp.units["out"] = count_units(lp.out_map, len(lp.old.out_ids))
+    for lp in copied:  # the divisors, once every map points at its copies
         layer = lp.new
         if not layer.kind_spec.reads_indices and lp.in_map is not None and copies(lp.in_map).max() > 1:
             if lp.id in tied:

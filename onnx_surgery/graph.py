@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import heapq
 from collections import defaultdict
+from collections.abc import Iterable, Mapping
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 import onnx
@@ -14,6 +17,7 @@ from .attributes import attr as attr  # read by the layer kinds and rules from h
 from .errors import SurgeryError
 from .io import model_shell, tensor_header
 
+T = TypeVar("T")
 _SMALL = 4096  # initializers up to this many bytes keep their data for shape inference
 FLOAT_TYPES = (onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE, onnx.TensorProto.FLOAT16, onnx.TensorProto.BFLOAT16)
 
@@ -214,6 +218,29 @@ class GraphIndex:
         src = self._mapped(name)
         if src is not None:
             self.data.release(src)
+
+    def reach(self, start: Iterable[str], stops: Mapping[int, T], skip: AbstractSet[str]) -> tuple[set[T], set[str]]:
+        """Walk forward from the tensors `start` through what reads them, passing no op in `skip` (ops that
+        read shapes, not values): (the values in `stops` of the nodes the walk stops at, the graph outputs
+        it reaches)."""
+        outputs = set(self.output_names)
+        found: set[T] = set()
+        ports: set[str] = set()
+        seen: set[str] = set()
+        stack = list(start)
+        while stack:
+            t = stack.pop()
+            if t in seen:
+                continue
+            seen.add(t)
+            if t in outputs:
+                ports.add(t)
+            for j in self.consumers.get(t, ()):
+                if j in stops:
+                    found.add(stops[j])
+                elif self.node(j).op_type not in skip:
+                    stack.extend(o for o in self.node(j).output if o)
+        return found, ports
 
     def first_input(self, name: str) -> str | None:
         """The first input of the node producing `name`; None for a graph input, an initializer, or a

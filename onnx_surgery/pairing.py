@@ -125,7 +125,6 @@ def structure(gi: GraphIndex, layers: list[Layer], canonical: dict[str, str], sh
     """Each layer's ports and neighbours. `canonical` maps a port name of this graph to the name it
     pairs with; `shared` is the set of canonical port names present in both models."""
     layer_of = {k: i for i, layer in enumerate(layers) for k in layer.nodes}
-    outputs = set(gi.output_names)
     infos = []
     for i, layer in enumerate(layers):
         node = gi.node(layer.node)
@@ -137,24 +136,8 @@ def structure(gi: GraphIndex, layers: list[Layer], canonical: dict[str, str], sh
 
     def walk(start: list[str], own: int | None):
         """Layers and graph outputs reached from `start` without passing through another layer."""
-        found, ports, seen, stack = set(), set(), set(), list(start)
-        while stack:
-            t = stack.pop()
-            if t in seen:
-                continue
-            seen.add(t)
-            if t in outputs:
-                ports.add(t)
-            for j in gi.consumers.get(t, ()):
-                i = layer_of.get(j)
-                if i is not None:
-                    if i != own:
-                        found.add(i)
-                    continue
-                node = gi.node(j)
-                if node.op_type in _SHAPE_OPS:
-                    continue
-                stack.extend(o for o in node.output if o)
+        found, ports = gi.reach(start, layer_of, _SHAPE_OPS)
+        found.discard(own)
         return found, ports
 
     def shared_name(name):
@@ -349,7 +332,7 @@ class _Matching:
                     self.add(o, n, "name", _name_why(o, n))
                     continue
                 self.add(o, n, "structure", _structure_why(o, n, self.old_by, self.new_by))
-        _check_parallel(res, self.old_infos, self.new_infos)
+        _check_parallel(res, self.old_infos, self.new_infos, self.old_by, self.new_by)
         taken_old.clear()
         taken_old.update({p.old: p.new for p in res.pairs.values()})
 
@@ -424,12 +407,10 @@ def _structure_why(o: _Info, n: _Info, old_by, new_by) -> str:
     return why
 
 
-def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
+def _check_parallel(res: Pairing, old_infos, new_infos, old_by, new_by) -> None:
     """Parallel layers (neither feeds the other) have no order, so the alignment's graph order
     between them means nothing: swap a structural pair with a parallel one where the swap scores
     better (names decide), and refuse where it scores the same (nothing tells them apart)."""
-    old_by = {i.layer.id: i for i in old_infos}
-    new_by = {i.layer.id: i for i in new_infos}
     for _ in range(4 * len(new_infos) + 1):
         if not _swap_once(res, old_infos, new_infos, old_by, new_by):
             break
@@ -439,18 +420,14 @@ def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
             continue
         o, n = old_by[p.old], new_by[p.new]
         here = _pair_score(o, n)
-        for n2 in new_infos:
-            if n2 is n or n2.sig != n.sig:
-                continue
-            q = res.pairs.get(n2.layer.id)
+        for n2, o2 in _rivals(res, n, new_infos, old_by):
             s1 = _score(o, n2)
-            if s1 is None or q is not None and q.how in ("manual", "id"):
+            if s1 is None:
                 continue
             if not _parallel(n, n2):
-                if q is None and s1 >= here:  # a tie along one path: say so
+                if o2 is None and s1 >= here:  # a tie along one path: say so
                     p.why += f"; new layer {n2.layer.id!r} ({n2.shape()}) fits as well and is the one left new"
                 continue
-            o2 = old_by[q.old] if q is not None else None
             if o2 is None and s1 >= here or o2 is not None and _gain(o, n, o2, n2) >= 0:
                 raise _ambiguous(f"old layer {o.layer.id!r} ({o.shape()}) fits new layers", o, n, o, n2, n.label)
         for o2 in old_infos:
@@ -459,6 +436,15 @@ def _check_parallel(res: Pairing, old_infos, new_infos) -> None:
             s2 = _score(o2, n)
             if s2 is not None and s2 >= here:
                 raise _ambiguous(f"new layer {n.layer.id!r} ({n.shape()}) fits old layers", o, n, o2, n, n.label)
+
+
+def _rivals(res: Pairing, n: _Info, new_infos, old_by):
+    """The other new layers of n's ports that a pair made by hand or by id does not hold, each with
+    the old layer paired with it (None: unpaired)."""
+    for n2 in new_infos:
+        q = res.pairs.get(n2.layer.id)
+        if n2 is not n and n2.sig == n.sig and (q is None or q.how not in ("manual", "id")):
+            yield n2, old_by[q.old] if q is not None else None
 
 
 def _ambiguous(fits: str, o: _Info, n: _Info, o2: _Info, n2: _Info, label: str) -> SurgeryError:
@@ -494,13 +480,9 @@ def _swap_once(res: Pairing, old_infos, new_infos, old_by, new_by) -> bool:
         if p.how != "structure":
             continue
         o, n = old_by[p.old], new_by[p.new]
-        for n2 in new_infos:
-            if n2 is n or n2.sig != n.sig or not _parallel(n, n2):
+        for n2, o2 in _rivals(res, n, new_infos, old_by):
+            if not _parallel(n, n2):
                 continue
-            q = res.pairs.get(n2.layer.id)
-            if q is not None and q.how in ("manual", "id"):
-                continue
-            o2 = old_by[q.old] if q is not None else None
             better = (_score(o, n2) or float("-inf")) > _pair_score(o, n) if o2 is None else _gain(o, n, o2, n2) > 0
             if better:
                 del res.pairs[n.layer.id]

@@ -262,24 +262,8 @@ def _behind_zero(view: ModelView, layer: Layer, zero: AbstractSet[str]) -> list[
     ([] when some path avoids them): a new block's inner layers behind its zeroed last projections."""
     gi = view.gi
     node_layer = {k: lyr.id for lyr in view.layers if lyr.id in zero for k in lyr.nodes}
-    outputs = set(gi.output_names)
-    todo = [o for o in gi.node(layer.nodes[-1]).output if o]
-    seen, through = set(), set()
-    while todo:
-        t = todo.pop()
-        if t in seen:
-            continue
-        seen.add(t)
-        if t in outputs:
-            return []
-        for j in gi.consumers.get(t, []):
-            if j in node_layer:
-                through.add(node_layer[j])
-                continue
-            if gi.node(j).op_type in READS_SHAPE:  # reads no values
-                continue
-            todo.extend(o for o in gi.node(j).output if o)
-    return sorted(through)
+    through, outputs = gi.reach(gi.node(layer.nodes[-1]).output, node_layer, READS_SHAPE)
+    return [] if outputs else sorted(through)
 
 
 def _plan_new_layer(new: ModelView, lp: LayerDraft, reasons: list[str], zero: AbstractSet[str] = frozenset()) -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import sys
 import time
+from contextlib import suppress
 
 MOMENT = 0.5  # seconds of work before a bar appears
 REFRESH = 0.1  # seconds between redraws
@@ -79,9 +80,7 @@ class Progress:
     def finish(self) -> None:
         if self.shown:
             self._maybe_draw(force=True)
-            try:
+            with suppress(OSError, ValueError):
                 self.stream.write("\n")
                 self.stream.flush()
-            except (OSError, ValueError):
-                pass
         self.shown = False

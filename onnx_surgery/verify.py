@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import tempfile
 import time
+from contextlib import suppress
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -203,10 +204,10 @@ def _session(model: onnx.ModelProto, values: dict | None = None):
     try:
         if values:
             arrays = {k: np.ascontiguousarray(v) for k, v in values.items()}
-            try:  # the weights as graph inputs, fed on each run: onnxruntime reads the arrays in place
+            # the weights as graph inputs, fed on each run: onnxruntime reads the arrays in place; where an op
+            # needs a constant there, they are handed over as initializers below (a copy)
+            with suppress(Exception):
                 return _Fed(open_session(headers_only(model, arrays, as_inputs=True).SerializeToString()), arrays)
-            except Exception:  # an op that needs a constant there: hand them over as initializers (a copy)
-                pass
             names = [t.name for t in model.graph.initializer if t.name in arrays]
             ortvalues = [ort.OrtValue.ortvalue_from_numpy(arrays[n]) for n in names]
             opts.add_session_config_entry("session.disable_prepacking", "1")  # prepacking copies weights

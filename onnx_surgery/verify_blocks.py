@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 import tempfile
 from collections.abc import Callable, Iterator
+from contextlib import suppress
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,14 +38,12 @@ def available_memory() -> int:
     """Bytes this process can get without swapping: the machine's MemAvailable (else half its memory),
     and no more than its data limit leaves (RLIMIT_DATA, as `prlimit --data` sets it)."""
     avail = available_memory_bytes()
-    try:
+    with suppress(ImportError, ValueError, OSError):  # (non-POSIX: no limit to read)
         import resource
 
         soft = resource.getrlimit(resource.RLIMIT_DATA)[0]
         if soft != resource.RLIM_INFINITY:
             avail = min(avail, soft - (proc_bytes("/proc/self/status", "VmData:") or 0))
-    except (ImportError, ValueError, OSError):  # pragma: no cover - non-POSIX
-        pass
     return max(1, avail)
 
 

@@ -14,6 +14,7 @@ import os
 import re
 import secrets
 from collections.abc import Iterable
+from contextlib import suppress
 from pathlib import Path
 
 import onnx
@@ -123,9 +124,8 @@ def _fsync_folder(folder: Path) -> None:
     except OSError:  # pragma: no cover - a system without folder fds
         return
     try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover - some file systems refuse fsync on folders
-        pass
+        with suppress(OSError):  # some file systems refuse fsync on folders
+            os.fsync(fd)
     finally:
         os.close(fd)
 
@@ -141,10 +141,8 @@ def publish(
     os.replace(tmp_model, out)
     _fsync_folder(folder)
     for stale in _earlier_data_files(out, folder, keep, inputs):
-        try:
+        with suppress(OSError):  # left behind, harmless: nothing names it
             stale.unlink()
-        except OSError:  # pragma: no cover - left behind, harmless: nothing names it
-            pass
 
 
 def fsync_write(fd: int, data: bytes) -> None:

@@ -4,6 +4,7 @@ setting `onnx_surgery.io.CHUNK_BYTES` (and the others) tunes the whole package (
 from __future__ import annotations
 
 import os
+from contextlib import suppress
 
 PROTOBUF_LIMIT = 2**31 - 1  # the largest message protobuf parses or serialises
 DEFAULT_MAX_BYTES_FRACTION = 0.8  # of physical memory: the default of --max-bytes
@@ -30,13 +31,10 @@ def available_memory_bytes() -> int:
 
 def proc_bytes(path: str, key: str) -> int | None:
     """A `key: N kB` line of a /proc file, in bytes."""
-    try:
-        with open(path, encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith(key):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
+    with suppress(OSError, ValueError, IndexError), open(path, encoding="ascii") as fh:
+        for line in fh:
+            if line.startswith(key):
+                return int(line.split()[1]) * 1024
     return None
 
 

@@ -9,6 +9,7 @@ the payload of each large tensor where it is: a read-only numpy view of the memo
 from __future__ import annotations
 
 import mmap
+from contextlib import suppress
 from pathlib import Path
 
 import numpy as np
@@ -74,10 +75,8 @@ class MappedData:
                 continue
             mm, offset, length = self._where[n]
             start = offset - offset % mmap.PAGESIZE
-            try:
+            with suppress(OSError, ValueError):  # an old kernel: advice only
                 mm.madvise(advice, start, min(len(mm), offset + length) - start)
-            except (OSError, ValueError):  # pragma: no cover - an old kernel: advice only
-                pass
 
     def nbytes(self) -> int:
         return sum(length for _, _, length in self._where.values())

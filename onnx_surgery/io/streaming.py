@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import errno
 import os
+from contextlib import suppress
 from pathlib import Path
 from typing import BinaryIO
 
@@ -144,10 +145,8 @@ class _Writeback:
     def wrote(self, n: int) -> None:
         self.pending += n
         if self.pending >= limits.WRITEBACK_BYTES and hasattr(os, "posix_fadvise"):
-            try:
+            with suppress(OSError):  # advice only
                 os.posix_fadvise(self.fh.fileno(), self.start, self.pending, os.POSIX_FADV_DONTNEED)
-            except OSError:  # pragma: no cover - advice only
-                pass
             self.start += self.pending
             self.pending = 0
 
