@@ -8,22 +8,16 @@ import importlib
 
 __version__ = "0.1.0"
 
-_EXPORTS = {
-    "surgery": "api",
-    "plan": "api",
-    "verify_models": "api",
-    "inspect": "api",
-    "annotate": "api",
-    "Result": "api",
-    "load": "io",
-    "save": "io",
-    "covered_ops": "rules",
-    "Plan": "plan_value",
-    "Verification": "verify",
-    "SurgeryError": "errors",
-    "NotPreservedError": "errors",
-    "remap_state": "remap",
+_MODULE_EXPORTS = {  # module -> the public names it gives the package
+    "api": ("surgery", "plan", "verify_models", "inspect", "annotate", "Result"),
+    "io": ("load", "save"),
+    "rules": ("covered_ops",),
+    "plan_value": ("Plan",),
+    "verify": ("Verification",),
+    "errors": ("SurgeryError", "NotPreservedError"),
+    "remap": ("remap_state",),
 }
+_EXPORTS = {name: module for module, names in _MODULE_EXPORTS.items() for name in names}
 __all__ = sorted(_EXPORTS) + ["__version__"]
 
 

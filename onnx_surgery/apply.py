@@ -14,6 +14,7 @@ from onnx import helper, numpy_helper
 
 from .errors import SurgeryError
 from .init import along, zeros_
+from .io.lazy import iter_chunks
 from .plan_value import LayerPlan, Plan, SlotPlan
 from .remapped import RemappedTensor, slab_axis
 from .tensorplan import Fill, TensorPlan, core_axes
@@ -433,13 +434,10 @@ LAZY_BYTES = 1 << 20  # and those above this too, when their slabs add up to the
 def _nonfinite(a: np.ndarray, release=None) -> int:
     """NaN and Inf values in `a`, counted slab by slab (a sum first: no temporary of a's size);
     `release()` after each slab lets memory-mapped pages go."""
-    flat = a.reshape(-1)
     bad = 0
-    step = max(1, SLAB_BYTES // max(1, flat.itemsize))
-    for lo in range(0, flat.size, step):
-        s = flat[lo : lo + step]
+    for s in iter_chunks(a, SLAB_BYTES):
         # NaN and Inf propagate into a sum (one pass; an overflow only leads to the exact count below)
-        if not (np.isfinite(s.sum()) if flat.itemsize >= 4 else np.isfinite(s.min()) and np.isfinite(s.max())):
+        if not (np.isfinite(s.sum()) if s.itemsize >= 4 else np.isfinite(s.min()) and np.isfinite(s.max())):
             bad += int(s.size - np.count_nonzero(np.isfinite(s)))
         if release is not None:
             release()

@@ -131,8 +131,7 @@ def _plan_layers(
     for layer in new.layers:
         src = partner.get(layer.id)
         if src is None:
-            lp = LayerDraft(layer.id, layer.kind, "new", layer, None)
-            lp.pairing_why = pairing.unpaired.get(layer.id, "")
+            lp = LayerDraft(layer.id, layer.kind, "new", layer, None, pairing_why=pairing.unpaired.get(layer.id, ""))
             _plan_new_layer(new, lp, reasons, zero)
         else:
             lp = LayerDraft(layer.id, layer.kind, "transferred", layer, src)

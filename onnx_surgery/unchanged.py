@@ -10,6 +10,7 @@ import numpy as np
 import onnx
 
 from .io import tensor_nbytes
+from .io.lazy import iter_chunks
 
 
 class UnchangedTensor:
@@ -39,8 +40,6 @@ class UnchangedTensor:
 
     def iter_chunks(self, limit: int) -> Iterator[np.ndarray]:
         self.gi.prefetch(self.name)
-        flat = np.ascontiguousarray(self.gi.array(self.name)).reshape(-1)
-        step = max(1, limit // max(1, flat.itemsize))
-        for lo in range(0, flat.size, step):
-            yield flat[lo : lo + step]
+        for chunk in iter_chunks(self.gi.array(self.name), limit):
+            yield chunk
             self.gi.release(self.name)
