@@ -77,10 +77,9 @@ class Applier:
                 self.notes.append(f"tensor {tensor!r} was shared by the exporter; its uses get their own copies")
                 continue
             layers = ", ".join(repr(lp.id) for lp, _ in items)
-            note = (
+            self.disagree.append(
                 f"tensor {tensor!r} is shared by layers {layers} whose remaps disagree; it keeps the new model's values"
             )
-            self.disagree.append(note)
         for lp in self.plan.layers:
             for slot in lp.slots:
                 if slot.create:
