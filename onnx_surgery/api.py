@@ -435,9 +435,7 @@ def inspect(model: ModelSource) -> dict:
         >>> [layer["id"] for layer in info["layers"]]
         ['hidden.0', 'out']
     """
-    m = load(model)
-    view = analyse(m, _name(model, "the"))
-    return view_dict(view)
+    return view_dict(analyse(load(model), _name(model, "the")))
 
 
 def _mapping(value, what: str) -> dict:

@@ -261,8 +261,7 @@ class Applier:
         graph = self.model.graph
         node = graph.node[layer.node]
         values = layer.kind_spec.created_values(layer, values)
-        tensor = numpy_helper.from_array(values, name)
-        graph.initializer.append(tensor)
+        graph.initializer.append(numpy_helper.from_array(values, name))
         self.inits[name] = graph.initializer[-1]
         add = _wire_input(graph, node, layer.kind_spec.slot_input(layer, slot.name), name, self.inits, layer.id)
         if add is not None:

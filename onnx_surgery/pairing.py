@@ -101,11 +101,7 @@ class _Info:
         return f"{self.layer.kind} {a.in_size}->{a.out_size}"
 
     def place(self) -> str:
-        parts = []
-        if self.reads:
-            parts.append("reads " + ", ".join(repr(p) for p in sorted(self.reads)))
-        if self.writes:
-            parts.append("writes " + ", ".join(repr(p) for p in sorted(self.writes)))
+        parts = [f"{verb} {_ports(ps)}" for verb, ps in (("reads", self.reads), ("writes", self.writes)) if ps]
         return " and ".join(parts) if parts else "hidden"
 
 
@@ -294,11 +290,16 @@ class _Matching:
                 )
                 self.add(o, n, "id", f"onnx_surgery.layer_id {n.layer.id!r} in {where}")
 
-    def by_names(self) -> None:
+    def name_partners(self):
+        """(old, new) for each new layer not paired yet whose name a free old layer has: looked up as the
+        pairs are added (see _name_partner)."""
         for n in self.new_infos:
             o = None if n.layer.id in self.res.pairs else _name_partner(n, self.old_infos, self.taken_old, self.new_by)
-            if o is None:
-                continue
+            if o is not None:
+                yield o, n
+
+    def by_names(self) -> None:
+        for o, n in self.name_partners():
             same = o.layer.id == n.layer.id
             why = f"same name {o.layer.id!r}" if same else f"recurrent {o.layer.id!r} continues as {n.layer.id!r}"
             self.add(o, n, "name", why)
@@ -338,12 +339,7 @@ class _Matching:
 
     def by_names_left(self) -> None:
         """Names the structure could not place (their ports differ) still pair, and say so."""
-        for n in self.new_infos:
-            if n.layer.id in self.res.pairs:
-                continue
-            o = _name_partner(n, self.old_infos, self.taken_old, self.new_by)
-            if o is None:
-                continue
+        for o, n in self.name_partners():
             why = f"same name {o.layer.id!r}; the structure does not place it"
             if o.sig != n.sig:
                 why += (

@@ -27,7 +27,7 @@ from . import shape_probe
 from .errors import SurgeryError
 from .graph import GraphIndex
 from .io import limits
-from .io.tensors import set_raw
+from .io.tensors import GRAPH_BODY, model_shell, set_raw
 
 SAMPLES = (3, 5)  # the size of every free dimension in the probe's two runs
 PROBE = Path(__file__).with_name("shape_probe.py")
@@ -128,12 +128,8 @@ def probe_model(gi: GraphIndex) -> tuple[onnx.ModelProto, int]:
     of float weights, so each large one is a ConstantOfShape of zeros computed at run time (held only
     while used) instead of a copy in the message, in onnxruntime and in this process."""
     src = gi.model
-    model = onnx.ModelProto()
-    model.ir_version = src.ir_version
-    model.opset_import.extend(src.opset_import)
-    model.functions.extend(src.functions)
+    model = model_shell(src, GRAPH_BODY)
     g = model.graph
-    g.name = src.graph.name
     stand_ins, size = [], 0
     for t in src.graph.initializer:
         if t.data_type in STAND_IN_TYPES and int(np.prod(t.dims)) * 4 >= STAND_IN_BYTES:

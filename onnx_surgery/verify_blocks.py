@@ -27,7 +27,7 @@ from .errors import SurgeryError
 from .graph import tensor_array
 from .io import LazyTensor, model_shell, tensor_nbytes
 from .io.limits import available_memory_bytes, proc_bytes
-from .io.tensors import np_dtype
+from .io.tensors import GRAPH_BODY, np_dtype
 from .progress import Progress
 
 SPILL_SHARE = 8  # activations held between blocks beyond 1/8 of the budget go to disk
@@ -180,7 +180,7 @@ class Handoff:
 def block_model(model: onnx.ModelProto, graph: cuts.Graph, b: cuts.Block, feeds: dict) -> onnx.ModelProto:
     """The sub-model of one block: its nodes (and the Constant nodes it reads), the initializers
     they read (headers stay headers), its inputs typed like the arrays fed, its outputs untyped."""
-    out = model_shell(model, ("node", "initializer", "sparse_initializer", "input", "output", "value_info"))
+    out = model_shell(model, GRAPH_BODY)
     g = out.graph
     g.node.extend(graph.nodes[k] for k in b.consts)
     g.node.extend(graph.nodes[b.start : b.stop])

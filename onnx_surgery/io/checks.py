@@ -148,13 +148,6 @@ def _has_sparse(graph) -> bool:
     return False
 
 
-def _with_domain(node, domain: str):
-    copy = onnx.NodeProto()
-    copy.CopyFrom(node)
-    copy.domain = domain
-    return copy
-
-
 def check_header(model: onnx.ModelProto, where: str) -> None:
     """IR version, opsets, operator domains and operators: refuse what neither ONNX nor onnxruntime knows."""
     if model.ir_version > onnx.IR_VERSION:
@@ -196,10 +189,13 @@ def check_header(model: onnx.ModelProto, where: str) -> None:
                         f"of domain {node.domain or 'ai.onnx'!r}"
                     ) from None
                 if not any(True for _ in subgraphs(node)):  # attributes and input counts against the schema
+                    checked = node
+                    if node.domain == "ai.onnx":  # the checker knows ONNX's schemas under "" only
+                        checked = onnx.NodeProto()
+                        checked.CopyFrom(node)
+                        checked.domain = ""
                     try:
-                        if node.domain == "ai.onnx":  # the checker knows ONNX's schemas under "" only
-                            node = _with_domain(node, "")
-                        onnx.checker.check_node(node, ctx)
+                        onnx.checker.check_node(checked, ctx)
                     except onnx.checker.ValidationError as exc:
                         raise SurgeryError(f"{label}: {first_line(exc)}") from None
             elif domain not in RUNTIME_DOMAINS:

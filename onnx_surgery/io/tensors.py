@@ -105,6 +105,10 @@ def copy_except(src: Message, dst: Message, skip: set[str]) -> None:
             ) from None
 
 
+# the fields of a GraphProto that hold its body: model_shell(model, GRAPH_BODY) keeps only the graph's name and notes
+GRAPH_BODY = ("node", "initializer", "sparse_initializer", "input", "output", "value_info")
+
+
 def model_shell(model: onnx.ModelProto, skip: Iterable[str] = ("initializer",)) -> onnx.ModelProto:
     """A copy of the model without the graph fields named in `skip` (which are never copied)."""
     out = onnx.ModelProto()
