@@ -412,9 +412,7 @@ def apply_plan(plan: Plan, out_model: onnx.ModelProto, data: dict | None = None)
     large tensors RemappedTensor that compute them slab by slab when written (io.save(..., data=data))."""
     applier = Applier(plan, out_model, data)
     applier.run()
-    notes = list(applier.notes)
-    for name, n in applier.nan_counts.items():
-        notes.append(_nan_note(name, n))
+    notes = applier.notes + [_nan_note(name, n) for name, n in applier.nan_counts.items()]
     applier.notes_out = notes  # tensors computed later (slabs) add their NaN notes here
     found = tuple(applier.disagree)
     amended = plan.amended(reasons=found, notes=found, created=applier.created) if found or applier.created else plan

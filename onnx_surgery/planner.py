@@ -268,8 +268,7 @@ def _behind_zero(view: ModelView, layer: Layer, zero: AbstractSet[str]) -> list[
 def _plan_new_layer(new: ModelView, lp: LayerDraft, reasons: list[str], zero: AbstractSet[str] = frozenset()) -> None:
     layer = lp.new
     assert layer is not None  # a new layer's draft has its layer
-    n_in = len(layer.in_ids or [])
-    lp.units = {"in": Units(0, n_in, 0), "out": Units(0, len(layer.out_ids or []), 0)}
+    lp.units = {"in": Units(0, len(layer.in_ids or []), 0), "out": Units(0, len(layer.out_ids or []), 0)}
     lp.slots = [SlotPlan(s.name, s.tensor, "", s.roles, (), s.gates) for s in layer.slots.values() if s.tensor]
     if layer.id in zero or layer.kind_spec.new_starts_at_zero:
         lp.zero = True
