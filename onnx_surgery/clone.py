@@ -33,9 +33,8 @@ def clone_sources(old, new, plans) -> dict[str, str]:
         mine = set(layer.out_ids)
         survivors = [u for u in lp.old.out_ids if u in mine]
         fresh = [u for u in layer.out_ids if u not in old_ids and u not in src and not table.is_fixed(u)]
-        for t, u in enumerate(fresh):
-            if survivors:
-                src[u] = survivors[t % len(survivors)]
+        if survivors:
+            src.update((u, survivors[t % len(survivors)]) for t, u in enumerate(fresh))
     return src
 
 

@@ -204,8 +204,7 @@ class GraphIndex:
 
     def prefetch(self, name: str) -> None:
         """Start reading a memory-mapped weight ahead of its use."""
-        src = self._mapped(name)
-        if src is not None:
+        if (src := self._mapped(name)) is not None:
             self.data.prefetch(src)
 
     def file_range(self, name: str):
@@ -215,8 +214,7 @@ class GraphIndex:
 
     def release(self, name: str) -> None:
         """Drop the pages of a memory-mapped weight from the process (they are read again if needed)."""
-        src = self._mapped(name)
-        if src is not None:
+        if (src := self._mapped(name)) is not None:
             self.data.release(src)
 
     def reach(self, start: Iterable[str], stops: Mapping[int, T], skip: AbstractSet[str]) -> tuple[set[T], set[str]]:
