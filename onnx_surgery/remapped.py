@@ -6,7 +6,7 @@ tensor's rows as they lie in its file, the writer copies those bytes inside the 
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -68,9 +68,9 @@ class RemappedTensor:
 
     def keep(self) -> np.ndarray:
         """Compute it whole once and keep it (verification runs on it, then it is written)."""
-        self._prefetch()
+        self._pages("prefetch")
         self._whole = self.array()
-        self._release()  # the inputs' pages: the tensor is computed, they are not needed again
+        self._pages("release")  # the inputs' pages: the tensor is computed, they are not needed again
         return self._whole
 
     def drop(self) -> None:
@@ -80,26 +80,22 @@ class RemappedTensor:
         """Computed, not read: its bytes lie in no one file range."""
         return None
 
-    def _prefetch(self) -> None:
-        self.applier.plan.new.gi.prefetch(self.slot.new_tensor)
+    def _pages(self, advice: Literal["prefetch", "release"]) -> None:
+        """Read ahead ("prefetch") or drop ("release") the mapped pages of the tensors the slabs read."""
+        getattr(self.applier.plan.new.gi, advice)(self.slot.new_tensor)
         if self.slot.old_tensor:
-            self.applier.old_gi.prefetch(self.slot.old_tensor)
-
-    def _release(self) -> None:
-        self.applier.plan.new.gi.release(self.slot.new_tensor)
-        if self.slot.old_tensor:
-            self.applier.old_gi.release(self.slot.old_tensor)
+            getattr(self.applier.old_gi, advice)(self.slot.old_tensor)
 
     def iter_chunks(self, limit: int):
         if self._whole is not None:
             yield from iter_chunks(self._whole, limit)
             return
         step = max(1, limit // self.row_bytes)
-        self._prefetch()
+        self._pages("prefetch")
         for lo in range(0, self.rows, step):
             chunk = self.slab(lo, min(self.rows, lo + step))
             yield chunk.reshape(-1)
-            self._release()
+            self._pages("release")
 
     def pieces(self, limit: int) -> Iterator[np.ndarray | FileSpan]:
         """Its values in C order: the rows the old tensor holds as they are, as spans of its file
@@ -114,9 +110,9 @@ class RemappedTensor:
         old_core = self.old.reshape(-1, old_row // self.dtype.itemsize)
         for lo, hi, copied in _row_runs(rows, step, whole=k == width):
             if not copied:
-                self._prefetch()
+                self._pages("prefetch")
                 yield self.slab(lo, hi).reshape(-1)
-                self._release()
+                self._pages("release")
                 continue
             if self.count:  # NaN/Inf of the old rows, read from the mapping (the one pass that reads them)
                 for at in range(lo, hi, step):  # a slab's worth at a time, its pages dropped after

@@ -77,10 +77,10 @@ MAX_FILE, MAX_CLASS, MAX_FUNCTION = 600, 250, 80
 CORE_LINE_BUDGET = 6678
 # the ratchet on the way there: the core's code lines after issue 20 point 9's second pass (8,442), plus the
 # rules issue 21 added after it (strided views, relative position tables, grouped convs, the dueling broadcast,
-# split heads: 159 lines), then 8,603 less the third pass (90 lines merged outside rules/, kinds/ and normalise/):
-# 8,513. A refactoring lowers it; it moves up only in a commit that names the feature that needed the lines, so
+# split heads: 159 lines), then 8,603 less the third pass (94 lines merged outside rules/, kinds/ and normalise/):
+# 8,509. A refactoring lowers it; it moves up only in a commit that names the feature that needed the lines, so
 # the core never grows by accident.
-CORE_LINE_CEILING = 8513
+CORE_LINE_CEILING = 8509
 
 
 @dataclass
