@@ -13,7 +13,8 @@ import onnx
 from onnx import helper, numpy_helper
 
 from .errors import SurgeryError
-from .init import zeros_
+from .init import along, zeros_
+from .io.lazy import iter_chunks
 from .plan_value import LayerPlan, Plan, SlotPlan
 from .remapped import RemappedTensor, slab_axis
 from .tensorplan import Fill, TensorPlan, core_axes
@@ -76,10 +77,9 @@ class Applier:
                 self.notes.append(f"tensor {tensor!r} was shared by the exporter; its uses get their own copies")
                 continue
             layers = ", ".join(repr(lp.id) for lp, _ in items)
-            note = (
+            self.disagree.append(
                 f"tensor {tensor!r} is shared by layers {layers} whose remaps disagree; it keeps the new model's values"
             )
-            self.disagree.append(note)
         for lp in self.plan.layers:
             for slot in lp.slots:
                 if slot.create:
@@ -148,7 +148,7 @@ class Applier:
             return
         seen[rows] = True
         r = _run(rows)
-        block = old[(slice(None),) * ax + (r,)] if r is not None else np.take(old, rows, axis=ax)
+        block = old[along(ax, r)] if r is not None else np.take(old, rows, axis=ax)
         bad = _nonfinite(block)
         if bad:
             self.nan_counts[name] = self.nan_counts.get(name, 0) + bad
@@ -207,7 +207,7 @@ class Applier:
             ax = slab_axis(out.shape)
             lo = rows[0]
             maps[ax] = maps[ax][rows[0] : rows[1]]
-            out = out[(slice(None),) * ax + (slice(rows[0], rows[1]),)]
+            out = out[along(ax, slice(rows[0], rows[1]))]
         if cols is not None:
             maps[1], out = maps[1][cols:], out[:, cols:]
             tp = replace(tp, fills=tuple(_from_column(f, cols) for f in tp.fills))
@@ -261,8 +261,7 @@ class Applier:
         graph = self.model.graph
         node = graph.node[layer.node]
         values = layer.kind_spec.created_values(layer, values)
-        tensor = numpy_helper.from_array(values, name)
-        graph.initializer.append(tensor)
+        graph.initializer.append(numpy_helper.from_array(values, name))
         self.inits[name] = graph.initializer[-1]
         add = _wire_input(graph, node, layer.kind_spec.slot_input(layer, slot.name), name, self.inits, layer.id)
         if add is not None:
@@ -306,7 +305,7 @@ def _move_values(
         miss = np.flatnonzero(m < 0)
         if len(miss):
             r = _run(miss)
-            idx = (slice(None),) * a + (r if r is not None else miss,)
+            idx = along(a, r if r is not None else miss)
             out[idx] = src[idx]
     for fill in tp.fills:
         if fill.value == "zero":  # the rest of the uncovered positions keep the new model's values
@@ -379,9 +378,7 @@ def _share_and_perturb(out: np.ndarray, roles: tuple[str, ...], tp: TensorPlan, 
     block = np.take(out, pos, axis=axis)
     rng = np.random.default_rng([zlib.crc32(tp.name.encode()), lo])
     scale = float(block.std()) or 1.0
-    index: list[slice | np.ndarray] = [slice(None)] * out.ndim
-    index[axis] = pos
-    out[tuple(index)] = block + (noise * scale * rng.standard_normal(block.shape)).astype(out.dtype)
+    out[along(axis, pos)] = block + (noise * scale * rng.standard_normal(block.shape)).astype(out.dtype)
 
 
 def _same(a, b) -> bool:
@@ -415,9 +412,7 @@ def apply_plan(plan: Plan, out_model: onnx.ModelProto, data: dict | None = None)
     large tensors RemappedTensor that compute them slab by slab when written (io.save(..., data=data))."""
     applier = Applier(plan, out_model, data)
     applier.run()
-    notes = list(applier.notes)
-    for name, n in applier.nan_counts.items():
-        notes.append(_nan_note(name, n))
+    notes = applier.notes + [_nan_note(name, n) for name, n in applier.nan_counts.items()]
     applier.notes_out = notes  # tensors computed later (slabs) add their NaN notes here
     found = tuple(applier.disagree)
     amended = plan.amended(reasons=found, notes=found, created=applier.created) if found or applier.created else plan
@@ -435,13 +430,10 @@ LAZY_BYTES = 1 << 20  # and those above this too, when their slabs add up to the
 def _nonfinite(a: np.ndarray, release=None) -> int:
     """NaN and Inf values in `a`, counted slab by slab (a sum first: no temporary of a's size);
     `release()` after each slab lets memory-mapped pages go."""
-    flat = a.reshape(-1)
     bad = 0
-    step = max(1, SLAB_BYTES // max(1, flat.itemsize))
-    for lo in range(0, flat.size, step):
-        s = flat[lo : lo + step]
+    for s in iter_chunks(a, SLAB_BYTES):
         # NaN and Inf propagate into a sum (one pass; an overflow only leads to the exact count below)
-        if not (np.isfinite(s.sum()) if flat.itemsize >= 4 else np.isfinite(s.min()) and np.isfinite(s.max())):
+        if not (np.isfinite(s.sum()) if s.itemsize >= 4 else np.isfinite(s.min()) and np.isfinite(s.max())):
             bad += int(s.size - np.count_nonzero(np.isfinite(s)))
         if release is not None:
             release()

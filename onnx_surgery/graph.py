@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import heapq
 from collections import defaultdict
+from collections.abc import Iterable, Mapping
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 import onnx
@@ -12,7 +15,9 @@ from onnx import numpy_helper
 
 from .attributes import attr as attr  # read by the layer kinds and rules from here
 from .errors import SurgeryError
+from .io import model_shell, tensor_header
 
+T = TypeVar("T")
 _SMALL = 4096  # initializers up to this many bytes keep their data for shape inference
 FLOAT_TYPES = (onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE, onnx.TensorProto.FLOAT16, onnx.TensorProto.BFLOAT16)
 
@@ -29,24 +34,13 @@ def tensor_array(tensor: onnx.TensorProto) -> np.ndarray:
 
 def _skeleton(model: onnx.ModelProto) -> onnx.ModelProto:
     """The model without large tensor payloads: cheap to copy, check and shape-infer."""
-    sk = onnx.ModelProto()
-    sk.ir_version = model.ir_version
-    sk.opset_import.extend(model.opset_import)
-    sk.functions.extend(model.functions)
-    g = sk.graph
-    src = model.graph
-    g.name = src.name
-    g.node.extend(src.node)
-    g.input.extend(src.input)
-    g.output.extend(src.output)
-    g.value_info.extend(src.value_info)
-    for init in src.initializer:
-        t = g.initializer.add()
+    sk = model_shell(model, ("initializer", "sparse_initializer"))
+    for init in model.graph.initializer:
+        t = sk.graph.initializer.add()
         if init.ByteSize() <= _SMALL:
             t.CopyFrom(init)
         else:
-            t.name, t.data_type = init.name, init.data_type
-            t.dims.extend(init.dims)
+            t.CopyFrom(tensor_header(init))
             t.raw_data = b""
     return sk
 
@@ -210,8 +204,7 @@ class GraphIndex:
 
     def prefetch(self, name: str) -> None:
         """Start reading a memory-mapped weight ahead of its use."""
-        src = self._mapped(name)
-        if src is not None:
+        if (src := self._mapped(name)) is not None:
             self.data.prefetch(src)
 
     def file_range(self, name: str):
@@ -221,9 +214,31 @@ class GraphIndex:
 
     def release(self, name: str) -> None:
         """Drop the pages of a memory-mapped weight from the process (they are read again if needed)."""
-        src = self._mapped(name)
-        if src is not None:
+        if (src := self._mapped(name)) is not None:
             self.data.release(src)
+
+    def reach(self, start: Iterable[str], stops: Mapping[int, T], skip: AbstractSet[str]) -> tuple[set[T], set[str]]:
+        """Walk forward from the tensors `start` through what reads them, passing no op in `skip` (ops that
+        read shapes, not values): (the values in `stops` of the nodes the walk stops at, the graph outputs
+        it reaches)."""
+        outputs = set(self.output_names)
+        found: set[T] = set()
+        ports: set[str] = set()
+        seen: set[str] = set()
+        stack = list(start)
+        while stack:
+            t = stack.pop()
+            if t in seen:
+                continue
+            seen.add(t)
+            if t in outputs:
+                ports.add(t)
+            for j in self.consumers.get(t, ()):
+                if j in stops:
+                    found.add(stops[j])
+                elif self.node(j).op_type not in skip:
+                    stack.extend(o for o in self.node(j).output if o)
+        return found, ports
 
     def first_input(self, name: str) -> str | None:
         """The first input of the node producing `name`; None for a graph input, an initializer, or a

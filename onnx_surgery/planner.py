@@ -131,8 +131,7 @@ def _plan_layers(
     for layer in new.layers:
         src = partner.get(layer.id)
         if src is None:
-            lp = LayerDraft(layer.id, layer.kind, "new", layer, None)
-            lp.pairing_why = pairing.unpaired.get(layer.id, "")
+            lp = LayerDraft(layer.id, layer.kind, "new", layer, None, pairing_why=pairing.unpaired.get(layer.id, ""))
             _plan_new_layer(new, lp, reasons, zero)
         else:
             lp = LayerDraft(layer.id, layer.kind, "transferred", layer, src)
@@ -262,31 +261,14 @@ def _behind_zero(view: ModelView, layer: Layer, zero: AbstractSet[str]) -> list[
     ([] when some path avoids them): a new block's inner layers behind its zeroed last projections."""
     gi = view.gi
     node_layer = {k: lyr.id for lyr in view.layers if lyr.id in zero for k in lyr.nodes}
-    outputs = set(gi.output_names)
-    todo = [o for o in gi.node(layer.nodes[-1]).output if o]
-    seen, through = set(), set()
-    while todo:
-        t = todo.pop()
-        if t in seen:
-            continue
-        seen.add(t)
-        if t in outputs:
-            return []
-        for j in gi.consumers.get(t, []):
-            if j in node_layer:
-                through.add(node_layer[j])
-                continue
-            if gi.node(j).op_type in READS_SHAPE:  # reads no values
-                continue
-            todo.extend(o for o in gi.node(j).output if o)
-    return sorted(through)
+    through, outputs = gi.reach(gi.node(layer.nodes[-1]).output, node_layer, READS_SHAPE)
+    return [] if outputs else sorted(through)
 
 
 def _plan_new_layer(new: ModelView, lp: LayerDraft, reasons: list[str], zero: AbstractSet[str] = frozenset()) -> None:
     layer = lp.new
     assert layer is not None  # a new layer's draft has its layer
-    n_in = len(layer.in_ids or [])
-    lp.units = {"in": Units(0, n_in, 0), "out": Units(0, len(layer.out_ids or []), 0)}
+    lp.units = {"in": Units(0, len(layer.in_ids or []), 0), "out": Units(0, len(layer.out_ids or []), 0)}
     lp.slots = [SlotPlan(s.name, s.tensor, "", s.roles, (), s.gates) for s in layer.slots.values() if s.tensor]
     if layer.id in zero or layer.kind_spec.new_starts_at_zero:
         lp.zero = True

@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import tempfile
 import time
+from contextlib import suppress
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,6 +17,7 @@ import onnx
 from . import verify_blocks
 from .analyse import ModelView, Port
 from .errors import SurgeryError
+from .init import along
 from .io import LazyTensor, model_shell, tensor_header
 from .io.tensors import set_external
 from .progress import Progress
@@ -203,10 +205,10 @@ def _session(model: onnx.ModelProto, values: dict | None = None):
     try:
         if values:
             arrays = {k: np.ascontiguousarray(v) for k, v in values.items()}
-            try:  # the weights as graph inputs, fed on each run: onnxruntime reads the arrays in place
+            # the weights as graph inputs, fed on each run: onnxruntime reads the arrays in place; where an op
+            # needs a constant there, they are handed over as initializers below (a copy)
+            with suppress(Exception):
                 return _Fed(open_session(headers_only(model, arrays, as_inputs=True).SerializeToString()), arrays)
-            except Exception:  # an op that needs a constant there: hand them over as initializers (a copy)
-                pass
             names = [t.name for t in model.graph.initializer if t.name in arrays]
             ortvalues = [ort.OrtValue.ortvalue_from_numpy(arrays[n]) for n in names]
             opts.add_session_config_entry("session.disable_prepacking", "1")  # prepacking copies weights
@@ -373,11 +375,6 @@ def make_feeds(old: ModelView, new: ModelView, samples: int, seed: int):
             _feed_shape(old.where, n, port.shape, None, samples, sizes_old), _np_type(port.elem_type)
         )
     return feeds_old, feeds_new
-
-
-def along(axis: int, positions: list[int]) -> tuple:
-    """The index of `positions` along `axis` (every position of the axes before it)."""
-    return (slice(None),) * axis + (positions,)
 
 
 def _select(value: np.ndarray, port: Port, units: list[str]) -> np.ndarray:

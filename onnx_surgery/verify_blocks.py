@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 import tempfile
 from collections.abc import Callable, Iterator
+from contextlib import suppress
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,7 +27,7 @@ from .errors import SurgeryError
 from .graph import tensor_array
 from .io import LazyTensor, model_shell, tensor_nbytes
 from .io.limits import available_memory_bytes, proc_bytes
-from .io.tensors import np_dtype
+from .io.tensors import GRAPH_BODY, np_dtype
 from .progress import Progress
 
 SPILL_SHARE = 8  # activations held between blocks beyond 1/8 of the budget go to disk
@@ -37,14 +38,12 @@ def available_memory() -> int:
     """Bytes this process can get without swapping: the machine's MemAvailable (else half its memory),
     and no more than its data limit leaves (RLIMIT_DATA, as `prlimit --data` sets it)."""
     avail = available_memory_bytes()
-    try:
+    with suppress(ImportError, ValueError, OSError):  # (non-POSIX: no limit to read)
         import resource
 
         soft = resource.getrlimit(resource.RLIMIT_DATA)[0]
         if soft != resource.RLIM_INFINITY:
             avail = min(avail, soft - (proc_bytes("/proc/self/status", "VmData:") or 0))
-    except (ImportError, ValueError, OSError):  # pragma: no cover - non-POSIX
-        pass
     return max(1, avail)
 
 
@@ -181,7 +180,7 @@ class Handoff:
 def block_model(model: onnx.ModelProto, graph: cuts.Graph, b: cuts.Block, feeds: dict) -> onnx.ModelProto:
     """The sub-model of one block: its nodes (and the Constant nodes it reads), the initializers
     they read (headers stay headers), its inputs typed like the arrays fed, its outputs untyped."""
-    out = model_shell(model, ("node", "initializer", "sparse_initializer", "input", "output", "value_info"))
+    out = model_shell(model, GRAPH_BODY)
     g = out.graph
     g.node.extend(graph.nodes[k] for k in b.consts)
     g.node.extend(graph.nodes[b.start : b.stop])

@@ -41,6 +41,18 @@ def subgraphs(node: onnx.NodeProto) -> Iterable[onnx.GraphProto]:
         yield from a.graphs
 
 
+def outer_reads(g: onnx.GraphProto) -> set[str]:
+    """Names a subgraph reads from its enclosing scope, its own subgraphs' outer references included."""
+    local = {i.name for i in g.input} | {t.name for t in g.initializer}
+    for n in g.node:
+        local.update(n.output)
+    out: set[str] = set()
+    for n in g.node:
+        nested = {x for sub in subgraphs(n) for x in outer_reads(sub)}
+        out.update(x for x in list(n.input) + sorted(nested) if x and x not in local)
+    return out
+
+
 def elem_bits(data_type: int) -> int | None:
     """Bits per element of a tensor data type, None for a type this onnx does not know (or UNDEFINED)."""
     if data_type in SUB_BYTE_BITS:
@@ -91,6 +103,10 @@ def copy_except(src: Message, dst: Message, skip: set[str]) -> None:
             raise SurgeryError(
                 f"field {fd.name!r} of the model cannot be copied ({first_line(exc)}); is its text valid UTF-8?"
             ) from None
+
+
+# the fields of a GraphProto that hold its body: model_shell(model, GRAPH_BODY) keeps only the graph's name and notes
+GRAPH_BODY = ("node", "initializer", "sparse_initializer", "input", "output", "value_info")
 
 
 def model_shell(model: onnx.ModelProto, skip: Iterable[str] = ("initializer",)) -> onnx.ModelProto:
