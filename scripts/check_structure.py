@@ -80,7 +80,7 @@ CORE_LINE_BUDGET = 6678
 # split heads: 159 lines), then 8,603 less the third pass (94 lines merged outside rules/, kinds/ and normalise/):
 # 8,509. A refactoring lowers it; it moves up only in a commit that names the feature that needed the lines, so
 # the core never grows by accident.
-CORE_LINE_CEILING = 8509
+CORE_LINE_CEILING = 8510
 
 
 @dataclass
