@@ -193,6 +193,13 @@ def _mnist(seed, w):
 
 # ---------------------------------------------------------------- RL
 
+# A smoke run's (budget scale under 0.25) cap on each agent's steps: every experiment trains the
+# same few hundred steps (a DQN's learning_starts shrinks with it, a RecurrentPPO agent does two
+# rollouts), and each evaluation point plays one greedy episode. What tests/test_experiments_smoke.py
+# checks does not depend on learning: that every run succeeds, that a transfer starts where the old
+# agent ended, the curves' shape and the report. The real budgets are the experiments' own.
+SMOKE_RL_STEPS = 500
+
 
 # Chosen by `python -m experiments.dqn_search` (see results/dqn_search.md).
 DQN_CARTPOLE = dict(
@@ -310,11 +317,11 @@ def run_rl(exp: RLExp, variant: str, seed: int, scale: float, tag: str) -> dict:
     from . import rl
 
     steps = max(200, int(round(exp.steps * scale)))
-    if scale < 0.25:   # a smoke run checks the plumbing: the long budgets (LunarLander 200k) capped
-        steps = min(steps, 4000)
+    if scale < 0.25:   # a smoke run checks the plumbing (export, surgery, the curves' shape), not learning
+        steps = min(steps, SMOKE_RL_STEPS)
     n_evals = exp.n_evals if scale >= 0.25 else 4
     eval_freq = max(1, steps // n_evals)
-    n_eval = exp.n_eval if scale >= 0.25 else 2
+    n_eval = exp.n_eval if scale >= 0.25 else 1
     hp = _scaled_hp(exp.hp, steps, exp.steps)
     mdir = model_dir(exp.name, seed, tag)
     side = exp.old if variant == "old" else exp.new

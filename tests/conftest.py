@@ -49,7 +49,7 @@ def one_torch_thread():
 # finishing a long test alone at the end (xdist hands tests out in collection order). Each of
 # these files says in its docstring why it is slow.
 SLOW_FIRST = (  # by their CPU seconds (a per-test CPU plugin, whole suite, -n 2), the one-worker groups first
-    "test_experiments_smoke.py",  # 115-135 s: every experiment trains agents on a tiny budget (one worker)
+    "test_experiments_smoke.py",  # 65 s: every experiment trains agents on a tiny budget (one worker)
     "test_zoo_smoke.py",          # 70 s: four real-size zoo models exported and operated on (one worker)
     "test_hf.py",                 # 55 s: dynamo exports of three Hugging Face families (one worker)
     "test_converters_rllib.py",   # 30 s: Ray started once, two PPO agents trained a few iterations (one worker)

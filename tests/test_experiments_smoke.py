@@ -1,11 +1,14 @@
 """Every experiment end to end on a tiny budget (one seed), through
 ``python -m experiments``'s own runner, in a temporary results folder.
 
-Slow (the slowest file, 115 to 135 s of CPU): 45 runs (9 experiments x 5 variants) in two worker
-processes, each training a small agent or network, exporting it and running a surgery; the fixture
-runs once, on one worker (tests/conftest.py's ONE_WORKER). Acrobot (1000 steps, 500-step greedy
-episodes), MNIST and LunarLander take half of it; the budgets are experiments/definitions.py's
-smoke caps (SCALE, a floor of 200 steps and a cap of 4000)."""
+Slow (about 65 s of CPU, 127 before the smoke cap of 500 steps): 45 runs (9 experiments x 5
+variants) in two worker processes, each training a small agent or network, exporting it and running
+a surgery; the fixture runs once, on one worker (tests/conftest.py's ONE_WORKER). The budgets are
+experiments/definitions.py's smoke caps (SCALE, a floor of 200 steps, SMOKE_RL_STEPS = 500, one
+greedy episode per evaluation point). No assertion here depends on how much an agent learns: a run
+succeeds, a transfer starts where its old agent ended (the same greedy episodes, the same Q-values),
+the curves have their evaluation points and the report its sections. Acrobot (500-step greedy
+episodes) is the largest share; the real budgets are the experiments' own (`python -m experiments`)."""
 from __future__ import annotations
 
 import json
