@@ -55,7 +55,7 @@ SLOW_FIRST = (  # by their CPU seconds (a per-test CPU plugin, whole suite, -n 2
     "test_converters_rllib.py",   # 30 s: Ray started once, two PPO agents trained a few iterations (one worker)
     "test_readme.py",             # 100 s: every README block, the examples' own training and exports
     "test_attention.py",          # 50 s: transformer encoders and decoders under both torch exporters
-    "test_fuzz.py",               # 40 s: the CI fuzz's mutated cases
+    "test_fuzz.py",               # 22 s: the CI fuzz's mutated cases
     "test_benchmarks_smoke.py",   # 35 s: the scale benchmark's every measurement on tiny pairs
     "test_layers.py",             # 20 s: each layer kind under both torch exporters
     "test_sb3_surgery.py",

@@ -16,9 +16,13 @@ seeds, so the same commit always runs the same cases; the long random runs are f
 each case they find is kept in the hostile corpus (tests/hostile/make_corpus.py). The tests read no
 clock: a hang is fuzz_long's to find (its parent gives each child a time limit).
 
-Slow (about a minute on 2 cores): 2500 mutated cases through load, plan, surgery and save, and 120
-option cases with verification, whose attention pairs are exported with torch first (about 5 s).
-tests/fuzz_options.py draws the options and the attention pairs.
+Slow (about 22 s of CPU, 43 with the counts of before): 1250 mutated cases through load, plan,
+surgery and save, and 60 option cases with verification, whose attention pairs are exported with torch
+first (about 5 s). tests/fuzz_options.py draws the options and the attention pairs. The counts were
+2500 and 120: what each test asserts holds case by case (no case fails; some reach the save; every
+kind of option outcome occurs, which the first 60 option seeds reach with room to spare: 8 preserved,
+13 differing, 39 refused), so fewer cases find fewer things, and finding them is the long runs' job
+(scripts/fuzz_long.py; ONNX_SURGERY_FUZZ_CASES and ONNX_SURGERY_FUZZ_OPTION_CASES raise the counts here).
 """
 from __future__ import annotations
 
@@ -542,7 +546,7 @@ def _own_working_folder(tmp_path, monkeypatch):
     cwd.mkdir()
     monkeypatch.chdir(cwd)
 
-CI_SEEDS = range(int(os.environ.get("ONNX_SURGERY_FUZZ_CASES", "2500")))   # about 30 s on 2 cores
+CI_SEEDS = range(int(os.environ.get("ONNX_SURGERY_FUZZ_CASES", "1250")))   # about 12 s of CPU
 
 
 def test_seeds_are_valid(tmp_path):
@@ -585,7 +589,7 @@ def test_fuzz_api(tmp_path):
     assert stats.get("saved", 0) > len(CI_SEEDS) // 20, stats
 
 
-OPTION_SEEDS = range(int(os.environ.get("ONNX_SURGERY_FUZZ_OPTION_CASES", "120")))
+OPTION_SEEDS = range(int(os.environ.get("ONNX_SURGERY_FUZZ_OPTION_CASES", "60")))   # about 10 s of CPU
 
 
 def test_fuzz_options_and_attention(tmp_path):
