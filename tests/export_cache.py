@@ -293,8 +293,10 @@ def cached(export: Callable[..., Any], folder: Path) -> Callable[..., Any]:
 def _registry_once(registration: Any) -> None:
     """torch.onnx builds its operator registry from torchlib anew for every export (about a third of
     a small model's export): build it once per opset and hand out copies (a copy, because a
-    custom translation table would add to it)."""
+    custom translation table would add to it). Idempotent."""
     cls = registration.ONNXRegistry
+    if getattr(cls.from_torchlib, "built_once", False):
+        return
     build = cls.from_torchlib.__func__
     built: dict[tuple[type, Any], Any] = {}
 
@@ -306,22 +308,49 @@ def _registry_once(registration: Any) -> None:
         copy._opset_version, copy.functions = one._opset_version, {k: list(v) for k, v in one.functions.items()}
         return copy
 
+    from_torchlib.built_once = True  # type: ignore[attr-defined]
     cls.from_torchlib = classmethod(from_torchlib)
 
 
-def install(folder: Path) -> None:
-    """Route this process's dynamo exports through the cache in `folder`, and build the operator
-    registry once (idempotent)."""
-    try:  # torch's internals as of the pinned torch (constraints.txt): another torch runs uncached
+def _exporter() -> tuple[Any, Any] | None:
+    """torch's exporter modules (_core, _registration) as of the pinned torch (constraints.txt), or
+    None: another torch runs uncached."""
+    try:
         import onnx_ir
         from torch.onnx._internal.exporter import _core, _registration
         assert callable(_core.export) and callable(_registration.ONNXRegistry.from_torchlib)
         assert hasattr(onnx_ir.Graph, "_name_authority")
     except (ImportError, AttributeError, AssertionError):
+        return None
+    return _core, _registration
+
+
+def install(folder: Path) -> None:
+    """Route this process's dynamo exports through the cache in `folder`, and build the operator
+    registry once (idempotent)."""
+    exporter = _exporter()
+    if exporter is None:
         return
+    _core, _registration = exporter
     if getattr(_core.export, "export_cache", None) is not None:
         return
     folder.mkdir(parents=True, exist_ok=True)
     _core.export = cached(_core.export, folder)
     _core.export.export_cache = folder
     _registry_once(_registration)
+
+
+def warm_registry() -> None:
+    """For a process that forks the runs of others (tests/warm_python.py, the README's blocks): the
+    operator registry built once per opset, and the two a default export asks for (torch.onnx's
+    default opset, and torchlib's own for a lower one) built now, before the fork, so that each
+    forked block's export copies them. Only the registry: the blocks' exports trace for real."""
+    exporter = _exporter()
+    if exporter is None:
+        return
+    from torch.onnx import _constants
+    from torch.onnx._internal.exporter import _constants as exporter_constants
+
+    _registry_once(exporter[1])
+    for opset in {_constants.ONNX_DEFAULT_OPSET, exporter_constants.TORCHLIB_OPSET}:
+        exporter[1].ONNXRegistry.from_torchlib(opset_version=opset)

@@ -8,8 +8,9 @@ generated blocks (sample outputs, the command reference) must be what
 `python scripts/readme_outputs.py` would write. Block markers: see that script's docstring.
 
 The python blocks run as `python -` in their own process, forked from one warm interpreter per
-worker that has imported torch, SB3 and the package (tests/warm_python.py), instead of paying
-about 3 s of CPU for those imports each; the Hugging Face page keeps a fresh interpreter, so that
+worker that has imported torch, SB3, the package and torch.export's tracer and built torch.onnx's
+operator registry (tests/warm_python.py, WARM below), instead of paying about 3 s of CPU for those
+imports each and 1.2 s for the registry at each dynamo export; the Hugging Face page keeps a fresh interpreter, so that
 an import-order bug (torchvision before transformers) would still show, and TensorFlow is not
 preloaded, so that the Keras block's own import shows TensorFlow's log noise if the converter
 stops silencing it. The bash blocks run in bash, their commands in fresh interpreters.
@@ -48,9 +49,14 @@ NOISE = ("torchvision is not installed", "cpu_feature_guard", "single_machine.cc
          "absl::InitializeLog", "Traceback")
 
 
-# What the warm interpreter imports before it forks a block: what most blocks import first.
+# What the warm interpreter imports before it forks a block: what most blocks import first, and
+# what a block's first dynamo export would import (torch.export's tracer, about 1.8 s of CPU);
+# then torch's operator registry, which the exporter builds anew for every export (1.2 s), built
+# once for the default opsets and copied by each export (tests/export_cache.py's warm_registry).
 WARM = ["numpy", "onnx", "onnxruntime", "torch", "gymnasium", "stable_baselines3", "onnx_surgery",
-        "onnx_surgery.converters.torch", "onnx_surgery.converters.sb3", "torch.onnx._internal.exporter._core"]
+        "onnx_surgery.converters.torch", "onnx_surgery.converters.sb3", "torch.onnx._internal.exporter._core",
+        "torch._dynamo", "torch.export", "torch._functorch.aot_autograd", "networkx",
+        f"{Path(__file__).resolve().parent / 'export_cache.py'}:warm_registry"]
 COLD = ("huggingface.md",)  # pages whose python blocks start a fresh interpreter
 
 

@@ -13,7 +13,8 @@ The server is started with the environment the runs get (the client's `env`): se
 import time (TF_CPP_MIN_LOG_LEVEL, OMP_NUM_THREADS) are the runs' own.
 
 Run as a script, this file is the server: `python warm_python.py MODULE...` preloads the modules
-and reads one JSON request per line on stdin; it answers with the child's pid, then its exit code
+(an entry `FILE.py:FUNCTION` loads that file and calls the function: tests/test_readme.py builds
+torch's operator registry so) and reads one JSON request per line on stdin; it answers with the child's pid, then its exit code
 and CPU seconds.
 """
 from __future__ import annotations
@@ -72,11 +73,27 @@ def _child(source: str, cwd: str, out: str, err: str) -> int:
     return code
 
 
-def _serve(modules: list[str]) -> None:
+def _preload(name: str) -> None:
+    """Import a module by name; or, for `FILE.py:FUNCTION`, load that file (one outside the runs'
+    path, such as tests/export_cache.py) and call the function once, before any fork."""
     import importlib
+    import importlib.util
 
-    for name in modules:
+    if ":" not in name:
         importlib.import_module(name)
+        return
+    path, function = name.rsplit(":", 1)
+    spec = importlib.util.spec_from_file_location(Path(path).stem, path)
+    assert spec is not None and spec.loader is not None, path
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses and pickling look a module up there
+    spec.loader.exec_module(module)
+    getattr(module, function)()
+
+
+def _serve(modules: list[str]) -> None:
+    for name in modules:
+        _preload(name)
     print(json.dumps({"ready": True}), flush=True)
     for line in sys.stdin:
         req = json.loads(line)
