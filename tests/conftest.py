@@ -49,20 +49,30 @@ def one_torch_thread():
 # finishing a long test alone at the end (xdist hands tests out in collection order). Each of
 # these files says in its docstring why it is slow.
 SLOW_FIRST = (  # by their CPU seconds (a per-test CPU plugin, whole suite, -n 2), the one-worker groups first
+    "test_zoo_smoke.py",          # 80 s: four real-size zoo models exported and operated on (one worker)
+    "test_hf.py",                 # 70 s: dynamo exports of three Hugging Face families (one worker)
     "test_experiments_smoke.py",  # 65 s: every experiment trains agents on a tiny budget (one worker)
-    "test_zoo_smoke.py",          # 70 s: four real-size zoo models exported and operated on (one worker)
-    "test_hf.py",                 # 55 s: dynamo exports of three Hugging Face families (one worker)
-    "test_converters_rllib.py",   # 30 s: Ray started once, two PPO agents trained a few iterations (one worker)
-    "test_readme.py",             # 100 s: every README block, the examples' own training and exports
-    "test_attention.py",          # 50 s: transformer encoders and decoders under both torch exporters
+    "test_converters_rllib.py",   # 40 s: Ray started once, two PPO agents trained a few iterations (one worker)
+    "test_crash.py",              # 25 s: a 100 MB output written, then the command killed 40 times (one worker)
+    "test_campaign_smoke.py",     # 17 s: the surgery campaign on its tiny budget (one worker)
+    "test_continue.py",           # 11 s: the continue path's agents (one worker)
+    "test_readme.py",             # 105 s: every README block, the examples' own training and exports
+    "test_attention.py",          # 55 s: transformer encoders and decoders under both torch exporters
+    "test_benchmarks_smoke.py",   # 37 s: the scale benchmark's every measurement on tiny pairs
+    "test_converters_jax.py",     # 24 s: jax2onnx traces and onnxruntime checks of Flax modules
+    "test_converters_torch.py",   # 24 s: every module family round-tripped under both torch exporters
+    "test_relative_position_export.py",  # 23 s: timm's Swin and MaxViT blocks exported with dynamo
     "test_fuzz.py",               # 22 s: the CI fuzz's mutated cases
-    "test_benchmarks_smoke.py",   # 35 s: the scale benchmark's every measurement on tiny pairs
-    "test_layers.py",             # 20 s: each layer kind under both torch exporters
     "test_sb3_surgery.py",
-    "test_converters_jax.py",     # jax2onnx traces and onnxruntime checks of Flax modules
-    "test_tied_head_large.py",
-    "test_converters_torch.py",   # every module family round-tripped under both torch exporters
+    "test_layers.py",             # 19 s: each layer kind under both torch exporters
     "test_free_params.py",
+    "test_tied_head_large.py",
+    "test_default_ids.py",
+    "test_hostile.py",
+    "test_byte_identity.py",
+    "test_docs_site.py",
+    "test_clone.py",
+    "test_wheel.py",
     "test_properties.py",
     "test_migration.py",
 )
@@ -72,7 +82,7 @@ SLOW_FIRST = (  # by their CPU seconds (a per-test CPU plugin, whole suite, -n 2
 # structure scan, test_hf's exports): all their tests go to one worker (`--dist loadgroup` in
 # pyproject), so the fixture runs, and each model is exported, once, not once per worker.
 ONE_WORKER = ("test_zoo_smoke.py", "test_experiments_smoke.py", "test_structure.py", "test_crash.py",
-              "test_continue.py", "test_hf.py", "test_converters_rllib.py")
+              "test_continue.py", "test_hf.py", "test_converters_rllib.py", "test_campaign_smoke.py")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

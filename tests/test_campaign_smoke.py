@@ -1,6 +1,10 @@
 """The surgery campaign (issue 22) end to end on its tiny budget, one seed, in a temporary results
 folder: every run cached, the report's tables, and the preserving surgery's promise on the fixed
-evaluation episodes."""
+evaluation episodes.
+
+Slow (about 17 s of CPU): the campaign's 21 runs train small PPO agents and run a surgery at each
+stage; the module's fixture runs them once, so the file runs on one worker (tests/conftest.py's
+ONE_WORKER; before, each worker ran the fixture for its share of the tests: 32 s)."""
 from __future__ import annotations
 
 import numpy as np
