@@ -34,6 +34,7 @@ import json
 import os
 import sys
 import types
+import weakref
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -99,6 +100,9 @@ class _Hasher:
         elif isinstance(v, contextvars.ContextVar):  # its name and the value it holds now
             self.tag("contextvar", v.name)
             self.feed(v.get(_UNSET), depth)
+        elif isinstance(v, weakref.ref):  # by what it refers to (an RNN's weak references to its own weights)
+            self.tag("weakref")
+            self.feed(v(), depth)
         elif isinstance(v, types.ModuleType):
             self.tag("module", v.__name__)
         elif isinstance(v, type):

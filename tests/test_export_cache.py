@@ -83,6 +83,23 @@ def test_a_value_without_plain_state_is_not_cached() -> None:
         key(m)
 
 
+def test_an_rnn_is_keyed_by_its_weights() -> None:
+    """torch's RNN modules hold weak references to their own parameters (_flat_weight_refs): a weak
+    reference counts by what it refers to, so an LSTM is cached (its dynamo export is the suite's
+    slowest small one) and its weights still tell two apart."""
+    def lstm() -> nn.Module:
+        torch.manual_seed(0)
+        return nn.LSTM(3, 4, batch_first=True).eval()
+
+    x = torch.zeros(2, 3, 3)
+    base = key(lstm(), x)
+    assert key(lstm(), x) == base
+    other = lstm()
+    with torch.no_grad():
+        other.weight_hh_l0[0, 0] += 1
+    assert key(other, x) != base
+
+
 def test_a_hit_gives_the_bytes_of_a_fresh_export(tmp_path) -> None:
     from torch.onnx._internal.exporter import _core
 
