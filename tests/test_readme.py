@@ -15,7 +15,7 @@ an import-order bug (torchvision before transformers) would still show, and Tens
 preloaded, so that the Keras block's own import shows TensorFlow's log noise if the converter
 stops silencing it. The bash blocks run in bash, their commands in fresh interpreters.
 
-Slow (about 100 s of CPU): the examples train the SB3 and RLlib agents they show and export with
+Slow (about 95 s of CPU, 128 before the warm registry): the examples train the SB3 and RLlib agents they show and export with
 torch's dynamo exporter."""
 from __future__ import annotations
 
