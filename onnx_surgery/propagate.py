@@ -16,7 +16,7 @@ from .errors import SurgeryError
 from .graph import GraphIndex
 from .ids import check_count
 from .kinds import Layer
-from .rules import AXIS_RULES, RULES, props, same_axes
+from .rules import AXIS_RULES, RULES, no_rule, props, same_axes
 from .shapes import RuntimeShapes
 from .units import TU, UnitTable
 
@@ -81,11 +81,7 @@ class Propagation:
         else:
             fn = RULES.get(node.op_type)
             if fn is None or node.domain not in ("", "ai.onnx"):
-                carried = next(i for i, t in zip(node.input, ins) if t)
-                raise SurgeryError(
-                    f"{self.gi.where}: {self.gi.node_label(k)} ({node.op_type}) reads unit-carrying tensor {carried!r} "
-                    "and onnx-surgery has no rule for this op; see 'Layers and ops' in docs/concepts.md"
-                )
+                raise no_rule(self, k, node, ins)
             if not props(node.op_type).grid and any(t is not None and t.grid for t in ins):
                 raise SurgeryError(
                     f"{self.gi.where}: {self.gi.node_label(k)} ({node.op_type}) reads attention heads (units spread "

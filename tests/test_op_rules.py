@@ -233,6 +233,18 @@ def test_matmul_of_activations_contracts_paired_units_and_keeps_the_others():
     assert ids(p) == (0, X)
 
 
+def test_einsum_as_a_matrix_product_maps_the_unit_axes_like_matmul():
+    def einsum(equation, shapes, units):
+        return run([helper.make_node("Einsum", list(shapes), ["y"], equation=equation)], shapes, units)
+
+    p = einsum("bhid,bhjd->bhij", {"x": [2, 1, 4, 3], "z": [2, 1, 5, 3]}, {"x": (3, 3), "z": (3, 3)})
+    assert p.units["y"] is None and p.head_dims  # Q K^T contracts the paired head dims
+    assert ids(einsum("bji,jk->bik", {"x": [2, 4, 3], "z": [4, 5]}, {"x": (2, 3)})) == (1, X)  # moved to i's place
+    assert ids(einsum("B J K, B I J -> B I K", {"z": [2, 4, 5], "x": [2, 3, 4]}, {"x": (1, 3)})) == (1, X)
+    with pytest.raises(SurgeryError, match="no rule for this op"):
+        einsum("bii->bi", {"x": [2, 3, 3]}, {"x": (1, 3)})
+
+
 def test_attention_op_gives_the_values_units():
     nodes = [helper.make_node("Attention", ["q", "k", "v"], ["y"], q_num_heads=1, kv_num_heads=1)]
     shapes = {n: [2, 5, 3] for n in "qkv"}
@@ -248,7 +260,7 @@ def test_every_rule_here_is_tested():
                                           "Gather", "Expand", "Tile", "Flatten", "Squeeze", "Unsqueeze", "Reshape",
                                           "Softmax", "LogSoftmax", "Hardmax", "LayerNormalization", "GlobalAveragePool",
                                           "GlobalMaxPool", "GlobalLpPool", "ArgMax", "ArgMin", "Shape", "Size",
-                                          "NonZero", "MatMul", "Attention"} | set(REDUCE)
+                                          "NonZero", "MatMul", "Attention", "Einsum"} | set(REDUCE)
     # comparisons and bitwise ops share the broadcasting rule tested above (they take non-float inputs)
     shared = {"Equal", "Less", "Greater", "LessOrEqual", "GreaterOrEqual", "And", "Or", "Xor", "BitShift", "Mod", "Upsample"}
     assert set(covered_ops()) == tested | shared

@@ -15,7 +15,7 @@ from .registry import Walk, rule
 
 
 @rule("MatMul", grid=True)
-def _matmul_activations(p: Walk, k, node, ins):
+def matmul_activations(p: Walk, k, node, ins):
     """A times B, both computed (Q K^T, attention times V): the contracted axis pairs the units of
     both operands and carries none after; the other axes keep theirs (the head axis survives)."""
     where = f"{p.gi.where}: {p.gi.node_label(k)}"

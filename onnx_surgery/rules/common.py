@@ -41,3 +41,12 @@ def int_list(p: Walk, node: Any, input_index: int, attr_name: str) -> list[int] 
 def aligned(tu: TU, rank: int) -> int:
     """The unit axis of `tu` once broadcast to `rank` (axes are added in front)."""
     return tu.axis + (rank - tu.rank)
+
+
+def no_rule(p: Walk, k: int, node: Any, ins: list) -> SurgeryError:
+    """The refusal of an op that reads units and has no rule (or a rule that does not cover this use)."""
+    carried = next(i for i, t in zip(node.input, ins) if t)
+    return SurgeryError(
+        f"{p.gi.where}: {p.gi.node_label(k)} ({node.op_type}) reads unit-carrying tensor {carried!r} "
+        "and onnx-surgery has no rule for this op; see 'Layers and ops' in docs/concepts.md"
+    )
