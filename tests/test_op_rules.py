@@ -140,6 +140,19 @@ def test_slice_picks_units_on_the_unit_axis_only():
     assert ids(p) == (1, X)
 
 
+def test_slice_by_bounds_computed_from_a_static_shape_picks_units():
+    """The legacy exporter's `chunk(2, dim=1)`: the bounds are Shape -> Gather -> Add -> Div -> Mul, the
+    channel count read from the units (the batch dim is symbolic)."""
+    nodes = [helper.make_node("Shape", ["x"], ["sh"]), helper.make_node("Gather", ["sh", "one"], ["c"], axis=0),
+             helper.make_node("Add", ["c", "one"], ["c1"]), helper.make_node("Div", ["c1", "two"], ["half"]),
+             helper.make_node("Mul", ["half", "one"], ["end"]), helper.make_node("Slice", ["x", "zero", "end", "one"], ["y"])]
+    p = run(nodes, {"x": ["batch", 3, 5]}, {"x": (1, 3)}, inits={"zero": [0], "one": [1], "two": [2]})
+    assert ids(p) == (1, X[:2])
+    nodes[1] = helper.make_node("Gather", ["sh", "zero"], ["c"], axis=0)   # the symbolic batch: still computed
+    with pytest.raises(SurgeryError, match="computed bounds"):
+        run(nodes, {"x": ["batch", 3, 5]}, {"x": (1, 3)}, inits={"zero": [0], "one": [1], "two": [2]})
+
+
 def test_gather_picks_units_or_moves_the_unit_axis():
     p = run([helper.make_node("Gather", ["x", "i"], ["y"], axis=1)], {"x": [2, 3]}, {"x": (1, 3)}, inits={"i": [2, 0]})
     assert ids(p) == (1, ["x/2", "x/0"])

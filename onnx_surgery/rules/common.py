@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -50,3 +51,37 @@ def no_rule(p: Walk, k: int, node: Any, ins: list) -> SurgeryError:
         f"{p.gi.where}: {p.gi.node_label(k)} ({node.op_type}) reads unit-carrying tensor {carried!r} "
         "and onnx-surgery has no rule for this op; see 'Layers and ops' in docs/concepts.md"
     )
+
+
+SHAPE_ARITHMETIC: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
+    "Add": np.add,
+    "Sub": np.subtract,
+    "Mul": np.multiply,
+    "Div": lambda a, b: np.trunc(a / b),
+}
+
+
+def shape_ints(p: Walk, name: str, depth: int = 12) -> np.ndarray | None:
+    """The value of a small integer computation on static shapes (the legacy exporter's chunk:
+    Shape -> Gather -> Add -> Div -> Mul as a Slice's bounds), or None when a step is not static."""
+    v = p.gi.const(name)
+    if v is not None or depth == 0 or name not in p.gi.producer:
+        return None if v is None else np.asarray(v)
+    node = p.gi.node(p.gi.producer[name])
+    if node.op_type == "Shape":
+        tu, shape = p.units.get(node.input[0]), p.gi.shape(node.input[0])
+        dims = [d if isinstance(d, int) else None for d in shape or []]  # a symbolic dim is None
+        if tu is not None and not tu.grid and len(dims) == tu.rank:  # the unit axis holds its units
+            dims[tu.axis] = len(tu.ids)
+        return np.asarray(dims[slice(attr(node, "start", 0), attr(node, "end", None))], dtype=object)
+    args = [a for a in (shape_ints(p, i, depth - 1) for i in node.input if i) if a is not None]
+    if len(args) != len(node.input) or node.op_type not in (*SHAPE_ARITHMETIC, "Gather", "Cast"):
+        return None
+    if node.op_type == "Gather":  # the one step that may read a static dim of a partly symbolic shape
+        got = np.take(args[0], args[1].astype(np.int64), axis=attr(node, "axis", 0))
+        return got.astype(np.int64) if all(isinstance(d, int) for d in got.ravel()) else None
+    if any(a.dtype == object for a in args):
+        return None
+    if node.op_type == "Cast":
+        return args[0].astype(np.int64)
+    return SHAPE_ARITHMETIC[node.op_type](args[0], args[1]).astype(np.int64)

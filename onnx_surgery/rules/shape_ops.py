@@ -11,7 +11,7 @@ from ..errors import SurgeryError
 from ..graph import GraphIndex, attr
 from ..units import TU
 from .attention import halves_of
-from .common import aligned, int_list
+from .common import aligned, int_list, shape_ints
 from .registry import Walk, rule
 
 
@@ -104,16 +104,20 @@ def _split(p: Walk, k, node, ins):
     return out
 
 
+def static_bound(p: Walk, node, j: int) -> list[int] | None:
+    v = shape_ints(p, node.input[j]) if len(node.input) > j and node.input[j] else None
+    return None if v is None else [int(x) for x in v.ravel()]
+
+
 @rule("Slice", grid=True)
 def _slice(p: Walk, k, node, ins):
     where = f"{p.gi.where}: {p.gi.node_label(k)}"
     tu = ins[0]
     if tu is None:
         raise SurgeryError(f"{where} slices by unit-carrying bounds")
-    starts = int_list(p, node, 1, "starts")
-    ends = int_list(p, node, 2, "ends")
-    axes = int_list(p, node, 3, "axes")
-    steps = int_list(p, node, 4, "steps")
+    starts, ends, axes, steps = (int_list(p, node, j, n) for j, n in enumerate(("starts", "ends", "axes", "steps"), 1))
+    if starts is None or ends is None:  # the legacy exporter's chunk: bounds computed from a static shape
+        starts, ends = (static_bound(p, node, j) for j in (1, 2))
     if starts is None or ends is None or (len(node.input) > 3 and node.input[3] and axes is None):
         raise SurgeryError(f"{where} slices unit-carrying data by computed bounds")
     axes = [attributes.axis(a, tu.rank, where, "axes") for a in (axes if axes is not None else range(len(starts)))]
