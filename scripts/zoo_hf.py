@@ -15,6 +15,9 @@ from zoo_cases import Case, Model, images, seeded, token_ids
 from onnx_surgery.converters.torchvision_shim import import_torchvision
 
 LAYERS = 2     # per stack, in the full sweep
+# the families whose default configurations are 7B-20B models: one layer at the published width,
+# heads and vocabulary (two OOM-killed the sweep's child in 24 GiB shared with other work)
+ONE_LAYER = ("pythia", "llama", "mistral", "qwen2", "gemma", "olmo")
 
 
 @dataclass(frozen=True)
@@ -90,7 +93,7 @@ def _config(name: str, smoke: bool, change: dict[str, Any]) -> Any:
     fam = HF[name]
     cfg = getattr(transformers, fam.config)(**(SMOKE.get(name, {}) if smoke else {}))
     for f in fam.layers:
-        setattr(cfg, f, 1 if smoke else min(LAYERS, getattr(cfg, f)))
+        setattr(cfg, f, 1 if smoke or name in ONE_LAYER else min(LAYERS, getattr(cfg, f)))
     if name == "gpt2" and cfg.n_inner is None:
         cfg.n_inner = 4 * cfg.n_embd
     for f, v in change.items():
@@ -144,5 +147,14 @@ def _hf_cases(name: str, smoke: bool) -> list[Case]:
 
 def hf_models(smoke: bool) -> list[Model]:
     names = list(SMOKE) if smoke else list(HF)
-    note = "smoke: 1 layer, 32 wide" if smoke else f"{LAYERS} layers per stack"
-    return [Model("hf", n, lambda s, n=n: _hf_cases(n, s), note) for n in names]
+    def note(name: str) -> str:
+        if smoke:
+            return "smoke: 1 layer, 32 wide"
+        if name in ONE_LAYER:
+            import_torchvision()   # transformers imports torchvision when it is installed
+            import transformers
+            fam = HF[name]
+            full = getattr(getattr(transformers, fam.config)(), fam.layers[0])
+            return f"1 of {full} layers (memory), published width, heads and vocabulary"
+        return f"{LAYERS} layers per stack"
+    return [Model("hf", n, lambda s, n=n: _hf_cases(n, s), note(n)) for n in names]
