@@ -21,9 +21,18 @@ STRATEGIES = ("preserve", "keep", "clone")
 
 
 def id_map(new_ids: list[str], old_ids: list[str]) -> np.ndarray:
-    """For each new position, the old position of the same id, or -1."""
-    where = {u: i for i, u in enumerate(old_ids)}
-    return np.fromiter((where.get(u, -1) for u in new_ids), dtype=np.int64, count=len(new_ids))
+    """For each new position, the old position of the same id, or -1. An id held twice (the halves of
+    Phi-3's gate_up_proj, made one unit by their product) pairs its k-th copy with the old k-th."""
+    where: dict[str, list[int]] = {}
+    for i, u in enumerate(old_ids):
+        where.setdefault(u, []).append(i)
+    seen: dict[str, int] = {}
+    out = np.full(len(new_ids), -1, dtype=np.int64)
+    for i, u in enumerate(new_ids):
+        k = seen[u] = seen.get(u, -1) + 1
+        if k < len(where.get(u, ())):
+            out[i] = where[u][k]
+    return out
 
 
 @dataclass
