@@ -33,7 +33,9 @@ class Embedding(LayerKind):
         shape = init_shape(gi, table)
         if len(shape) != 2 or attr(node, "axis", 0) != 0:
             return None
-        if node.op_type == "GatherND" and (attr(node, "batch_dims", 0) != 0 or not gi.is_const(indices)):
+        # GatherND over [..., 1] row numbers reads rows like Gather (Whisper's decoder positions, computed
+        # from the sequence length under dynamo)
+        if node.op_type == "GatherND" and (attr(node, "batch_dims", 0) != 0 or (gi.shape(indices) or [None])[-1] != 1):
             return None
         rank = len(gi.shape(indices) or [0]) - (node.op_type == "GatherND")  # GatherND's last index axis: 1
         slots = {"table": Slot("table", table, ("vocab", "out"), shape=tuple(shape))}
