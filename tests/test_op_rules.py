@@ -172,6 +172,18 @@ def test_expand_aligns_the_unit_axis_and_tile_must_not_repeat_it():
         run([helper.make_node("Tile", ["x", "r"], ["y"])], {"x": [2, 3]}, {"x": (1, 3)}, inits={"r": [1, 2]})
 
 
+def test_tile_by_repeats_computed_from_the_batch_size_keeps_the_units():
+    """XCiT's `pos.repeat(B, 1, 1, 1)` under the legacy exporter: B is read from a symbolic shape."""
+    nodes = [helper.make_node("Shape", ["x"], ["sh"]), helper.make_node("Gather", ["sh", "zero"], ["b"], axis=0),
+             helper.make_node("Unsqueeze", ["b", "zero1"], ["b1"]), helper.make_node("Concat", ["b1", "ones"], ["r"], axis=0),
+             helper.make_node("Tile", ["x", "r"], ["y"])]
+    inits = {"zero": np.array(0), "zero1": [0], "ones": [1]}
+    assert ids(run(nodes, {"x": ["batch", 3]}, {"x": (1, 3)}, inits=inits)) == (1, X)
+    with pytest.raises(SurgeryError, match="repeats along the unit axis"):   # the batch's repeat on the unit axis
+        run(nodes[:3] + [helper.make_node("Concat", ["ones", "b1"], ["r"], axis=0), nodes[4]], {"x": ["batch", 3]},
+            {"x": (1, 3)}, inits=inits)
+
+
 # -- reshape -------------------------------------------------------------------------------------
 
 def test_flatten_names_each_feature_by_its_unit_and_position():

@@ -11,7 +11,7 @@ from ..errors import SurgeryError
 from ..graph import GraphIndex, attr
 from ..units import TU
 from .attention import halves_of
-from .common import aligned, int_list, shape_ints
+from .common import aligned, int_list, static_ints
 from .registry import Walk, rule
 
 
@@ -105,8 +105,8 @@ def _split(p: Walk, k, node, ins):
 
 
 def static_bound(p: Walk, node, j: int) -> list[int] | None:
-    v = shape_ints(p, node.input[j]) if len(node.input) > j and node.input[j] else None
-    return None if v is None else [int(x) for x in v.ravel()]
+    v = static_ints(p, node.input[j]) if len(node.input) > j else None
+    return None if v is None or None in v else [int(x) for x in v if x is not None]
 
 
 @rule("Slice", grid=True)
@@ -179,8 +179,8 @@ def _expand(p: Walk, k, node, ins):
             raise SurgeryError(f"{where} repeats attention heads")
         return [heads.move_axes(tu, {a: a + rank - tu.rank for a in range(tu.rank)}, rank)]
     if node.op_type == "Tile":
-        reps = p.gi.const(node.input[1])
-        if reps is None or int(np.asarray(reps).ravel()[tu.axis]) != 1:
+        reps = static_ints(p, node.input[1])  # `pos.repeat(B, 1, 1, 1)`: B is computed, the unit axis's 1 is not
+        if reps is None or len(reps) != tu.rank or reps[tu.axis] != 1:
             raise SurgeryError(f"{where} repeats along the unit axis")
     return [TU(aligned(tu, rank), tu.ids, rank)]
 
