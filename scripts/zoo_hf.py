@@ -15,9 +15,9 @@ from zoo_cases import Case, Model, images, seeded, token_ids
 from onnx_surgery.converters.torchvision_shim import import_torchvision
 
 LAYERS = 2     # per stack, in the full sweep
-# the families whose default configurations are 7B-20B models: one layer at the published width,
+# the families whose default configurations are 3.8B-20B models: one layer at the published width,
 # heads and vocabulary (two OOM-killed the sweep's child in 24 GiB shared with other work)
-ONE_LAYER = ("pythia", "llama", "mistral", "qwen2", "gemma", "olmo")
+ONE_LAYER = ("pythia", "llama", "mistral", "qwen2", "gemma", "olmo", "phi3")
 
 
 @dataclass(frozen=True)
