@@ -80,7 +80,7 @@ def test_reduced_maxvit_keeps_every_old_logit(tmp_path):
     tv = import_torchvision()
 
     def maxvit(classes: int) -> torch.nn.Module:
-        torch.manual_seed(0)  # one seed: the relative position tables (in no layer yet) start equal, as in the sweep
+        torch.manual_seed(classes)  # other seeds: the relative position tables differ, and are copied
         return tv.models.MaxVit(input_size=(32, 32), stem_channels=16, partition_size=4, block_channels=[16],
                                 block_layers=[1], head_dim=8, stochastic_depth_prob=0.0, num_classes=classes)
 

@@ -25,6 +25,7 @@ from .embedding import Embedding
 from .free import FreeParameter
 from .norm import INSTANCE_NORM, BatchNorm, LayerNorm
 from .recurrent import GRU, LSTM, RNN
+from .relpos import RelativePositionBias
 from .scale import Scale
 from .table import Table
 
@@ -39,6 +40,7 @@ register(INSTANCE_NORM)
 register(LayerNorm())
 register(Embedding())
 register(Table())
+register(RelativePositionBias())
 register(Scale())
 register(FreeParameter())  # a fallback: asked after every other kind
 
