@@ -103,6 +103,19 @@ def test_pad_of_spatial_axes_passes_and_of_the_unit_axis_is_refused():
         run([helper.make_node("Pad", ["x", "pads"], ["y"])], {"x": [2, 3, 4]}, {"x": (1, 3)}, inits={"pads": [0, 1, 0, 0, 0, 0]})
 
 
+def test_pad_by_an_amount_computed_from_static_shapes_passes_the_units():
+    """timm's "same" padding under the legacy exporter: max(ceil(h / s) - 2, 0) rows at the bottom."""
+    n = helper.make_node
+    nodes = [n("Shape", ["x"], ["sh"]), n("Gather", ["sh", "two"], ["h"], axis=0),
+             n("Cast", ["h"], ["hf"], to=F), n("Div", ["hf", "twof"], ["q"]), n("Ceil", ["q"], ["c"]),
+             n("Cast", ["c"], ["ci"], to=TensorProto.INT64), n("Sub", ["ci", "two"], ["d"]), n("Clip", ["d", "zero"], ["e"]),
+             n("Unsqueeze", ["e", "axes0"], ["e1"]), n("Concat", ["six", "e1", "one0"], ["pads"], axis=0),
+             n("Pad", ["x", "pads"], ["y"])]
+    inits = {"two": np.array(2), "twof": np.array(2.0), "zero": np.array(0), "axes0": [0], "six": [0] * 6, "one0": [0]}
+    p = run(nodes, {"x": ["batch", 3, 5, 5]}, {"x": (1, 3)}, inits=inits)
+    assert ids(p) == (1, X)
+
+
 def test_concat_on_the_unit_axis_joins_the_ids_and_names_a_constant_part():
     p = run([helper.make_node("Concat", ["x", "z", "c"], ["y"], axis=1, name="cat")], {"x": [2, 3], "z": [2, 2]},
             {"x": (1, 3), "z": (1, 2)}, inits={"c": np.zeros([2, 1], np.float32)})

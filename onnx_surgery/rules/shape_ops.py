@@ -12,7 +12,7 @@ from ..graph import GraphIndex, attr
 from ..units import TU
 from .attention import halves_of
 from .common import aligned, int_list, static_ints
-from .registry import Walk, rule
+from .registry import Walk, rule, same_axes
 
 
 def transpose_axes(gi: GraphIndex, k: int, node: Any, ins: list) -> tuple[int, list] | None:
@@ -24,11 +24,13 @@ def transpose_axes(gi: GraphIndex, k: int, node: Any, ins: list) -> tuple[int, l
     return 0, [mapping[q] for q in perm]
 
 
-@rule("Pad")
+@rule("Pad", axes=same_axes)  # axes stay in place: an input read through Pad keeps its unit axis
 def _pad(p: Walk, k, node, ins):
     where = f"{p.gi.where}: {p.gi.node_label(k)}"
     tu = ins[0]
     pads = p.gi.const(node.input[1]) if len(node.input) > 1 else attr(node, "pads")
+    if pads is None:  # timm's "same" padding, Swin V2's windows, under the legacy exporter: from the shapes
+        pads = static_bound(p, node, 1)
     given = p.gi.const(node.input[3]) if len(node.input) > 3 and node.input[3] else None
     if pads is None:
         raise SurgeryError(f"{where} pads by a computed amount over unit-carrying data")
