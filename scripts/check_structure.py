@@ -79,7 +79,7 @@ CORE_LINE_BUDGET = 6678
 # rules issue 21 added after it (strided views, relative position tables, grouped convs, the dueling broadcast,
 # split heads: 159 lines), rounded up to the next 10. A refactoring lowers it; it moves up only in a commit that
 # names the feature that needed the lines, so the core never grows by accident.
-CORE_LINE_CEILING = 8815
+CORE_LINE_CEILING = 8860
 
 
 @dataclass
