@@ -78,9 +78,11 @@ CORE_LINE_BUDGET = 6678
 # the ratchet on the way there: the core's code lines after issue 20 point 9's second pass (8,442), plus the
 # rules issue 21 added after it (strided views, relative position tables, grouped convs, the dueling broadcast,
 # split heads: 159 lines), then 8,603 less the third pass (94 lines merged outside rules/, kinds/ and normalise/):
-# 8,509. A refactoring lowers it; it moves up only in a commit that names the feature that needed the lines, so
-# the core never grows by accident.
-CORE_LINE_CEILING = 8510
+# 8,509; +1 for verify's sessions without the memory arena; +257 for this round's issue-21 rules (Einsum 79,
+# Slice bounds 31, packed halves 8, Tile 7, relative position tables 80, Pad 45; 7 more where they met the third
+# pass in planner and propagate). A refactoring lowers it; it moves
+# up only in a commit that names the feature that needed the lines, so the core never grows by accident.
+CORE_LINE_CEILING = 8767
 
 
 @dataclass

@@ -103,6 +103,19 @@ def test_pad_of_spatial_axes_passes_and_of_the_unit_axis_is_refused():
         run([helper.make_node("Pad", ["x", "pads"], ["y"])], {"x": [2, 3, 4]}, {"x": (1, 3)}, inits={"pads": [0, 1, 0, 0, 0, 0]})
 
 
+def test_pad_by_an_amount_computed_from_static_shapes_passes_the_units():
+    """timm's "same" padding under the legacy exporter: max(ceil(h / s) - 2, 0) rows at the bottom."""
+    n = helper.make_node
+    nodes = [n("Shape", ["x"], ["sh"]), n("Gather", ["sh", "two"], ["h"], axis=0),
+             n("Cast", ["h"], ["hf"], to=F), n("Div", ["hf", "twof"], ["q"]), n("Ceil", ["q"], ["c"]),
+             n("Cast", ["c"], ["ci"], to=TensorProto.INT64), n("Sub", ["ci", "two"], ["d"]), n("Clip", ["d", "zero"], ["e"]),
+             n("Unsqueeze", ["e", "axes0"], ["e1"]), n("Concat", ["six", "e1", "one0"], ["pads"], axis=0),
+             n("Pad", ["x", "pads"], ["y"])]
+    inits = {"two": np.array(2), "twof": np.array(2.0), "zero": np.array(0), "axes0": [0], "six": [0] * 6, "one0": [0]}
+    p = run(nodes, {"x": ["batch", 3, 5, 5]}, {"x": (1, 3)}, inits=inits)
+    assert ids(p) == (1, X)
+
+
 def test_concat_on_the_unit_axis_joins_the_ids_and_names_a_constant_part():
     p = run([helper.make_node("Concat", ["x", "z", "c"], ["y"], axis=1, name="cat")], {"x": [2, 3], "z": [2, 2]},
             {"x": (1, 3), "z": (1, 2)}, inits={"c": np.zeros([2, 1], np.float32)})
@@ -140,6 +153,19 @@ def test_slice_picks_units_on_the_unit_axis_only():
     assert ids(p) == (1, X)
 
 
+def test_slice_by_bounds_computed_from_a_static_shape_picks_units():
+    """The legacy exporter's `chunk(2, dim=1)`: the bounds are Shape -> Gather -> Add -> Div -> Mul, the
+    channel count read from the units (the batch dim is symbolic)."""
+    nodes = [helper.make_node("Shape", ["x"], ["sh"]), helper.make_node("Gather", ["sh", "one"], ["c"], axis=0),
+             helper.make_node("Add", ["c", "one"], ["c1"]), helper.make_node("Div", ["c1", "two"], ["half"]),
+             helper.make_node("Mul", ["half", "one"], ["end"]), helper.make_node("Slice", ["x", "zero", "end", "one"], ["y"])]
+    p = run(nodes, {"x": ["batch", 3, 5]}, {"x": (1, 3)}, inits={"zero": [0], "one": [1], "two": [2]})
+    assert ids(p) == (1, X[:2])
+    nodes[1] = helper.make_node("Gather", ["sh", "zero"], ["c"], axis=0)   # the symbolic batch: still computed
+    with pytest.raises(SurgeryError, match="computed bounds"):
+        run(nodes, {"x": ["batch", 3, 5]}, {"x": (1, 3)}, inits={"zero": [0], "one": [1], "two": [2]})
+
+
 def test_gather_picks_units_or_moves_the_unit_axis():
     p = run([helper.make_node("Gather", ["x", "i"], ["y"], axis=1)], {"x": [2, 3]}, {"x": (1, 3)}, inits={"i": [2, 0]})
     assert ids(p) == (1, ["x/2", "x/0"])
@@ -157,6 +183,18 @@ def test_expand_aligns_the_unit_axis_and_tile_must_not_repeat_it():
     assert ids(p) == (1, X)
     with pytest.raises(SurgeryError, match="repeats along the unit axis"):
         run([helper.make_node("Tile", ["x", "r"], ["y"])], {"x": [2, 3]}, {"x": (1, 3)}, inits={"r": [1, 2]})
+
+
+def test_tile_by_repeats_computed_from_the_batch_size_keeps_the_units():
+    """XCiT's `pos.repeat(B, 1, 1, 1)` under the legacy exporter: B is read from a symbolic shape."""
+    nodes = [helper.make_node("Shape", ["x"], ["sh"]), helper.make_node("Gather", ["sh", "zero"], ["b"], axis=0),
+             helper.make_node("Unsqueeze", ["b", "zero1"], ["b1"]), helper.make_node("Concat", ["b1", "ones"], ["r"], axis=0),
+             helper.make_node("Tile", ["x", "r"], ["y"])]
+    inits = {"zero": np.array(0), "zero1": [0], "ones": [1]}
+    assert ids(run(nodes, {"x": ["batch", 3]}, {"x": (1, 3)}, inits=inits)) == (1, X)
+    with pytest.raises(SurgeryError, match="repeats along the unit axis"):   # the batch's repeat on the unit axis
+        run(nodes[:3] + [helper.make_node("Concat", ["ones", "b1"], ["r"], axis=0), nodes[4]], {"x": ["batch", 3]},
+            {"x": (1, 3)}, inits=inits)
 
 
 # -- reshape -------------------------------------------------------------------------------------
@@ -233,6 +271,18 @@ def test_matmul_of_activations_contracts_paired_units_and_keeps_the_others():
     assert ids(p) == (0, X)
 
 
+def test_einsum_as_a_matrix_product_maps_the_unit_axes_like_matmul():
+    def einsum(equation, shapes, units):
+        return run([helper.make_node("Einsum", list(shapes), ["y"], equation=equation)], shapes, units)
+
+    p = einsum("bhid,bhjd->bhij", {"x": [2, 1, 4, 3], "z": [2, 1, 5, 3]}, {"x": (3, 3), "z": (3, 3)})
+    assert p.units["y"] is None and p.head_dims  # Q K^T contracts the paired head dims
+    assert ids(einsum("bji,jk->bik", {"x": [2, 4, 3], "z": [4, 5]}, {"x": (2, 3)})) == (1, X)  # moved to i's place
+    assert ids(einsum("B J K, B I J -> B I K", {"z": [2, 4, 5], "x": [2, 3, 4]}, {"x": (1, 3)})) == (1, X)
+    with pytest.raises(SurgeryError, match="no rule for this op"):
+        einsum("bii->bi", {"x": [2, 3, 3]}, {"x": (1, 3)})
+
+
 def test_attention_op_gives_the_values_units():
     nodes = [helper.make_node("Attention", ["q", "k", "v"], ["y"], q_num_heads=1, kv_num_heads=1)]
     shapes = {n: [2, 5, 3] for n in "qkv"}
@@ -248,7 +298,7 @@ def test_every_rule_here_is_tested():
                                           "Gather", "Expand", "Tile", "Flatten", "Squeeze", "Unsqueeze", "Reshape",
                                           "Softmax", "LogSoftmax", "Hardmax", "LayerNormalization", "GlobalAveragePool",
                                           "GlobalMaxPool", "GlobalLpPool", "ArgMax", "ArgMin", "Shape", "Size",
-                                          "NonZero", "MatMul", "Attention"} | set(REDUCE)
+                                          "NonZero", "MatMul", "Attention", "Einsum"} | set(REDUCE)
     # comparisons and bitwise ops share the broadcasting rule tested above (they take non-float inputs)
     shared = {"Equal", "Less", "Greater", "LessOrEqual", "GreaterOrEqual", "And", "Or", "Xor", "BitShift", "Mod", "Upsample"}
     assert set(covered_ops()) == tested | shared

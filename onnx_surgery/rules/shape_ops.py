@@ -11,8 +11,8 @@ from ..errors import SurgeryError
 from ..graph import GraphIndex, attr
 from ..units import TU
 from .attention import halves_of
-from .common import aligned, int_list
-from .registry import Walk, rule
+from .common import aligned, int_list, static_ints
+from .registry import Walk, rule, same_axes
 
 
 def transpose_axes(gi: GraphIndex, k: int, node: Any, ins: list) -> tuple[int, list] | None:
@@ -24,11 +24,13 @@ def transpose_axes(gi: GraphIndex, k: int, node: Any, ins: list) -> tuple[int, l
     return 0, [mapping[q] for q in perm]
 
 
-@rule("Pad")
+@rule("Pad", axes=same_axes)  # axes stay in place: an input read through Pad keeps its unit axis
 def _pad(p: Walk, k, node, ins):
     where = f"{p.gi.where}: {p.gi.node_label(k)}"
     tu = ins[0]
     pads = p.gi.const(node.input[1]) if len(node.input) > 1 else attr(node, "pads")
+    if pads is None:  # timm's "same" padding, Swin V2's windows, under the legacy exporter: from the shapes
+        pads = static_bound(p, node, 1)
     given = p.gi.const(node.input[3]) if len(node.input) > 3 and node.input[3] else None
     if pads is None:
         raise SurgeryError(f"{where} pads by a computed amount over unit-carrying data")
@@ -104,16 +106,20 @@ def _split(p: Walk, k, node, ins):
     return out
 
 
+def static_bound(p: Walk, node, j: int) -> list[int] | None:
+    v = static_ints(p, node.input[j]) if len(node.input) > j else None
+    return None if v is None or None in v else [int(x) for x in v if x is not None]
+
+
 @rule("Slice", grid=True)
 def _slice(p: Walk, k, node, ins):
     where = f"{p.gi.where}: {p.gi.node_label(k)}"
     tu = ins[0]
     if tu is None:
         raise SurgeryError(f"{where} slices by unit-carrying bounds")
-    starts = int_list(p, node, 1, "starts")
-    ends = int_list(p, node, 2, "ends")
-    axes = int_list(p, node, 3, "axes")
-    steps = int_list(p, node, 4, "steps")
+    starts, ends, axes, steps = (int_list(p, node, j, n) for j, n in enumerate(("starts", "ends", "axes", "steps"), 1))
+    if starts is None or ends is None:  # the legacy exporter's chunk: bounds computed from a static shape
+        starts, ends = (static_bound(p, node, j) for j in (1, 2))
     if starts is None or ends is None or (len(node.input) > 3 and node.input[3] and axes is None):
         raise SurgeryError(f"{where} slices unit-carrying data by computed bounds")
     axes = [attributes.axis(a, tu.rank, where, "axes") for a in (axes if axes is not None else range(len(starts)))]
@@ -175,8 +181,8 @@ def _expand(p: Walk, k, node, ins):
             raise SurgeryError(f"{where} repeats attention heads")
         return [heads.move_axes(tu, {a: a + rank - tu.rank for a in range(tu.rank)}, rank)]
     if node.op_type == "Tile":
-        reps = p.gi.const(node.input[1])
-        if reps is None or int(np.asarray(reps).ravel()[tu.axis]) != 1:
+        reps = static_ints(p, node.input[1])  # `pos.repeat(B, 1, 1, 1)`: B is computed, the unit axis's 1 is not
+        if reps is None or len(reps) != tu.rank or reps[tu.axis] != 1:
             raise SurgeryError(f"{where} repeats along the unit axis")
     return [TU(aligned(tu, rank), tu.ids, rank)]
 
